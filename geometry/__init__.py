@@ -1,0 +1,33 @@
+"""The camera-geometry core: cameras, conventions, rays, sampling, compositing, encoding, paths, poses.
+
+Imports nothing from ``models`` or ``pipeline``. One convention throughout: OpenCV axes, ``c2w``
+camera-to-world, rays through pixel centres (see docs/CONVENTIONS.md).
+"""
+
+from geometry.cameras import Cameras, check_rigid
+from geometry.compositing import (
+    LAST_DELTA,
+    accumulate,
+    alpha_from_density,
+    composite_depth,
+    composite_rgb,
+    deltas_from_t,
+    transmittance_from_density,
+    weights_from_density,
+)
+from geometry.conventions import (
+    c2w_to_colmap,
+    c2w_to_rigid3d,
+    colmap_to_c2w,
+    make_transform,
+    opencv_to_opengl_c2w,
+    opengl_to_opencv_c2w,
+    rigid3d_to_c2w,
+    rigid_inverse,
+)
+from geometry.encoding import encoded_size, positional_encoding
+from geometry.errors import InputError
+from geometry.paths import OrbitSpec, look_at, orbit, orbit_from_cameras, spiral
+from geometry.poses import Sim3, absolute_trajectory_error, rotation_error_deg, umeyama
+from geometry.rays import RayBundle, image_rays, pixel_grid, rays_from_pixels, sample_pixels
+from geometry.sampling import merge_samples, midpoints_to_bins, sample_pdf, stratified_t

@@ -1,0 +1,66 @@
+"""Volume rendering of point samples along rays (Mildenhall et al. 2020, Eq. 3).
+
+Vocabulary, fixed for this module:
+- ``t [..., S]``: sorted ray parameters of the samples; ``sigma [..., S]``: densities there (>= 0);
+- ``deltas [..., S]``: ``delta_i = (t_{i+1} - t_i) * |d|`` (world distance), with ``delta_S = LAST_DELTA``;
+- ``alpha_i = 1 - exp(-sigma_i delta_i)``: the chance the ray stops within sample ``i``'s segment;
+- ``transmittance_i = exp(-sum_{j<i} sigma_j delta_j)``: the chance it reaches sample ``i``;
+- ``weights_i = transmittance_i * alpha_i``; they sum to the opacity, at most 1.
+Colour is ``C = sum_i w_i c_i`` (+ ``(1 - opacity) * background``), depth ``D = sum_i w_i t_i``.
+"""
+
+from __future__ import annotations
+
+import torch
+from torch import Tensor
+
+# The seed's choice for the last sample: an effectively infinite segment, so the ray ends there.
+LAST_DELTA = 1e9
+
+
+def deltas_from_t(t: Tensor, directions: Tensor | None = None, last_delta: float = LAST_DELTA) -> Tensor:
+    """Segment lengths ``[..., S]``; scaled by ``|directions [..., 3]|`` so they are world distances."""
+    deltas = t[..., 1:] - t[..., :-1]
+    if directions is not None:
+        deltas = deltas * directions.norm(dim=-1, keepdim=True)
+    return torch.cat([deltas, torch.full_like(t[..., :1], last_delta)], dim=-1)
+
+
+def alpha_from_density(sigma: Tensor, deltas: Tensor) -> Tensor:
+    """``1 - exp(-sigma delta)`` computed as ``-expm1(-x)`` so tiny densities keep their precision."""
+    return -torch.expm1(-sigma * deltas)
+
+
+def transmittance_from_density(sigma: Tensor, deltas: Tensor) -> Tensor:
+    """``T_i = exp(-sum_{j<i} sigma_j delta_j)`` (exclusive cumulative sum; T_1 = 1)."""
+    optical_depth = sigma * deltas
+    # Shift, never subtract: cumsum(x) - x cancels catastrophically when x_i is huge (the last delta is 1e9).
+    exclusive = torch.cat([torch.zeros_like(optical_depth[..., :1]), optical_depth[..., :-1]], dim=-1).cumsum(-1)
+    return torch.exp(-exclusive)
+
+
+def weights_from_density(sigma: Tensor, deltas: Tensor) -> tuple[Tensor, Tensor, Tensor]:
+    """``(weights, transmittance, alpha)``, each ``[..., S]``."""
+    alpha = alpha_from_density(sigma, deltas)
+    transmittance = transmittance_from_density(sigma, deltas)
+    return transmittance * alpha, transmittance, alpha
+
+
+def accumulate(weights: Tensor, values: Tensor | None = None) -> Tensor:
+    """``sum_i w_i v_i``: ``values [..., S, C]`` -> ``[..., C]``; without values, the opacity ``[..., 1]``."""
+    if values is None:
+        return weights.sum(dim=-1, keepdim=True)
+    return (weights[..., None] * values).sum(dim=-2)
+
+
+def composite_rgb(weights: Tensor, rgb: Tensor, background: Tensor | float | None = None) -> Tensor:
+    """Colour ``[..., 3]`` from ``rgb [..., S, 3]``; over ``background`` (a colour or ``[..., 3]``) if given."""
+    color = accumulate(weights, rgb)
+    if background is None:
+        return color
+    return color + (1.0 - accumulate(weights)) * torch.as_tensor(background, dtype=color.dtype, device=color.device)
+
+
+def composite_depth(weights: Tensor, t: Tensor) -> Tensor:
+    """Expected depth ``D = sum_i w_i t_i`` as ``[..., 1]`` (not normalised by opacity)."""
+    return accumulate(weights, t[..., None])

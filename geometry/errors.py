@@ -1,0 +1,9 @@
+"""The one exception type for bad user input, shared by every layer.
+
+Library code raises :class:`InputError` with a one-line message that says what was wrong and what to do;
+only ``cli`` turns it into a printed line and a non-zero exit.
+"""
+
+
+class InputError(ValueError):
+    """Input that cannot be used as given (bad camera, bad file, bad flag value)."""

@@ -1,0 +1,116 @@
+"""Camera paths for novel-view videos: look-at cameras on an orbit or a spiral around a centre.
+
+All cameras are OpenCV ``c2w [N, 4, 4]``: the camera's +z looks at the centre and its -y points along
+``up`` as far as the viewing direction allows. :func:`orbit_from_cameras` derives centre, radius, up and
+elevation from a set of (roughly inward-facing) training cameras.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import torch
+from torch import Tensor
+
+from geometry.conventions import make_transform
+from geometry.errors import InputError
+
+
+def _normalize(v: Tensor) -> Tensor:
+    return v / v.norm(dim=-1, keepdim=True)
+
+
+def look_at(eye: Tensor, target: Tensor, up: Tensor) -> Tensor:
+    """OpenCV ``c2w [..., 4, 4]`` of cameras at ``eye [..., 3]`` looking at ``target [..., 3]``."""
+    forward = target - eye
+    if (forward.norm(dim=-1) < 1e-9).any():
+        raise InputError("a look-at camera cannot sit on its target")
+    forward = _normalize(forward)
+    right = torch.linalg.cross(forward, up.expand_as(forward), dim=-1)
+    if (right.norm(dim=-1) < 1e-6).any():
+        raise InputError("the up vector is parallel to the viewing direction; choose another up or elevation")
+    right = _normalize(right)
+    down = torch.linalg.cross(forward, right, dim=-1)  # completes the right-handed frame x, y, z
+    return make_transform(torch.stack([right, down, forward], dim=-1), eye)
+
+
+def _basis(up: Tensor) -> tuple[Tensor, Tensor, Tensor]:
+    """Two unit vectors spanning the plane orthogonal to ``up``, and ``up`` normalised."""
+    up = _normalize(up)
+    helper = up.new_tensor([1.0, 0.0, 0.0]) if abs(float(up[0])) < 0.9 else up.new_tensor([0.0, 1.0, 0.0])
+    a = _normalize(torch.linalg.cross(up, helper, dim=-1))
+    b = torch.linalg.cross(up, a, dim=-1)
+    return a, b, up
+
+
+@dataclass(frozen=True)
+class OrbitSpec:
+    center: Tensor  # [3]
+    radius: float
+    up: Tensor  # [3] unit
+    elevation_deg: float
+
+
+def orbit(spec: OrbitSpec, num_frames: int, start_azimuth_deg: float = 0.0) -> Tensor:
+    """``num_frames`` cameras ``[N, 4, 4]`` evenly spaced on a full circle at fixed elevation."""
+    return spiral(spec, num_frames, spec.elevation_deg, spec.elevation_deg, turns=1.0, start_azimuth_deg=start_azimuth_deg)
+
+
+def spiral(
+    spec: OrbitSpec,
+    num_frames: int,
+    elevation_start_deg: float,
+    elevation_end_deg: float,
+    turns: float = 2.0,
+    start_azimuth_deg: float = 0.0,
+) -> Tensor:
+    """Cameras ``[N, 4, 4]`` circling ``turns`` times while the elevation moves from start to end."""
+    if num_frames < 1:
+        raise InputError(f"a camera path needs at least 1 frame, got {num_frames}")
+    if not spec.radius > 0:
+        raise InputError(f"orbit radius must be positive, got {spec.radius}")
+    a, b, up = _basis(spec.up.double())
+    steps = torch.arange(num_frames, dtype=torch.float64) / num_frames
+    azimuth = math.radians(start_azimuth_deg) + 2 * math.pi * turns * steps
+    elevation = torch.deg2rad(elevation_start_deg + (elevation_end_deg - elevation_start_deg) * steps)
+    offsets = (torch.cos(elevation)[:, None] * (torch.cos(azimuth)[:, None] * a + torch.sin(azimuth)[:, None] * b)
+               + torch.sin(elevation)[:, None] * up)
+    center = spec.center.double()
+    eyes = center + spec.radius * offsets
+    c2w = look_at(eyes, center.expand_as(eyes), up)
+    return c2w.to(spec.center.dtype)
+
+
+def closest_point_to_axes(origins: Tensor, directions: Tensor) -> Tensor:
+    """Least-squares point ``[3]`` nearest to the lines ``origins [N, 3] + s directions [N, 3]``."""
+    d = _normalize(directions.double())
+    projector = torch.eye(3, dtype=torch.float64) - d[:, :, None] * d[:, None, :]  # [N, 3, 3]
+    A = projector.sum(0)
+    b = (projector @ origins.double()[:, :, None]).sum(0)
+    return torch.linalg.solve(A, b)[:, 0]
+
+
+def orbit_from_cameras(c2w: Tensor) -> OrbitSpec:
+    """Centre, radius, up and mean elevation of an orbit that matches training cameras ``c2w [N, 4, 4]``.
+
+    Up is the mean of the cameras' up vectors (-y in OpenCV); the centre is the point closest to all optical
+    axes (where inward-facing cameras look), falling back to the cameras' mean position when the axes are
+    near-parallel (e.g. a forward-facing capture).
+    """
+    if c2w.shape[0] < 2:
+        raise InputError("deriving an orbit needs at least 2 training cameras")
+    c2w = c2w.double()
+    positions, forward = c2w[:, :3, 3], c2w[:, :3, 2]
+    up = _normalize(-c2w[:, :3, 1].mean(0))
+    d = _normalize(forward)
+    projector = torch.eye(3, dtype=torch.float64) - d[:, :, None] * d[:, None, :]
+    eigenvalues = torch.linalg.eigvalsh(projector.sum(0))
+    if eigenvalues[0] / eigenvalues[-1] > 1e-3:
+        center = closest_point_to_axes(positions, forward)
+    else:
+        center = positions.mean(0)
+    offsets = positions - center
+    distances = offsets.norm(dim=-1)
+    elevation = torch.rad2deg(torch.asin((offsets @ up / distances).clamp(-1, 1))).mean()
+    return OrbitSpec(center=center.float(), radius=float(distances.mean()), up=up.float(), elevation_deg=float(elevation))

@@ -1,0 +1,43 @@
+"""Shared fixtures: CPU first, the device as a fixture, and random synthetic cameras."""
+
+from __future__ import annotations
+
+import pytest
+import torch
+
+from geometry import Cameras, look_at
+
+DEVICES = ["cpu"] + (["cuda"] if torch.cuda.is_available() else [])
+
+
+@pytest.fixture(params=DEVICES)
+def device(request) -> str:
+    return request.param
+
+
+def random_c2w(n: int, generator: torch.Generator, dtype=torch.float64) -> torch.Tensor:
+    """``n`` random rigid OpenCV c2w [n, 4, 4]: cameras at random points looking at random targets."""
+    eyes = torch.randn(n, 3, generator=generator, dtype=dtype) * 3
+    targets = torch.randn(n, 3, generator=generator, dtype=dtype) * 0.5
+    ups = torch.nn.functional.normalize(torch.randn(n, 3, generator=generator, dtype=dtype), dim=-1)
+    return look_at(eyes, targets, ups)
+
+
+def random_cameras(n: int, seed: int = 0, distortion: bool = False, dtype=torch.float64) -> Cameras:
+    g = torch.Generator().manual_seed(seed)
+    width = 64 + int(torch.randint(0, 64, (1,), generator=g))
+    height = 48 + int(torch.randint(0, 64, (1,), generator=g))
+    fx = 40 + 80 * torch.rand(n, generator=g, dtype=dtype)
+    fy = fx * (0.9 + 0.2 * torch.rand(n, generator=g, dtype=dtype))
+    cx = width / 2 + 4 * (torch.rand(n, generator=g, dtype=dtype) - 0.5)
+    cy = height / 2 + 4 * (torch.rand(n, generator=g, dtype=dtype) - 0.5)
+    dist = None
+    if distortion:
+        # magnitudes like a phone camera's COLMAP OPENCV fit (fox: k1 ~ 0.04, p ~ 1e-3)
+        dist = torch.stack([
+            0.1 * (torch.rand(n, generator=g, dtype=dtype) - 0.5),
+            0.05 * (torch.rand(n, generator=g, dtype=dtype) - 0.5),
+            0.004 * (torch.rand(n, generator=g, dtype=dtype) - 0.5),
+            0.004 * (torch.rand(n, generator=g, dtype=dtype) - 0.5),
+        ], dim=-1)
+    return Cameras.from_params(fx, fy, cx, cy, width, height, random_c2w(n, g, dtype), dist)

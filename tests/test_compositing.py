@@ -1,0 +1,87 @@
+"""Volume rendering: analytic opacities, one-hot weights, bounded sums, finite gradients."""
+
+from __future__ import annotations
+
+import math
+
+import pytest
+import torch
+
+from geometry import (
+    LAST_DELTA,
+    accumulate,
+    composite_depth,
+    composite_rgb,
+    deltas_from_t,
+    weights_from_density,
+)
+
+
+def test_last_delta_is_effectively_infinite():
+    t = torch.tensor([1.0, 2.0, 4.0])
+    deltas = deltas_from_t(t)
+    assert deltas.tolist() == [1.0, 2.0, LAST_DELTA] and LAST_DELTA == 1e9
+
+
+def test_deltas_scale_with_direction_norm():
+    t = torch.tensor([[0.0, 1.0, 3.0]])
+    d = torch.tensor([[0.0, 3.0, 4.0]])  # |d| = 5
+    assert deltas_from_t(t, d)[0, :2].tolist() == [5.0, 10.0]
+
+
+def test_constant_density_over_segment_composites_to_beer_lambert_opacity():
+    sigma_value, length, n = 0.7, 2.0, 64
+    t = torch.linspace(0.0, length, n + 1, dtype=torch.float64)[:-1]  # n samples, spacing length / n
+    sigma = torch.full((n,), sigma_value, dtype=torch.float64)
+    deltas = deltas_from_t(t, last_delta=length / n)  # a finite segment: the last one ends at `length`
+    weights, _, _ = weights_from_density(sigma, deltas)
+    torch.testing.assert_close(weights.sum(), torch.tensor(1 - math.exp(-sigma_value * length), dtype=torch.float64))
+
+
+def test_huge_density_gives_one_hot_weight_and_depth_of_that_sample():
+    t = torch.linspace(1.0, 3.0, 16)
+    sigma = torch.zeros(16)
+    sigma[5] = 1e8
+    weights, _, _ = weights_from_density(sigma, deltas_from_t(t))
+    expected = torch.zeros(16)
+    expected[5] = 1.0
+    torch.testing.assert_close(weights, expected)
+    torch.testing.assert_close(composite_depth(weights, t), t[5:6])
+
+
+def test_weights_sum_to_at_most_one_even_with_huge_optical_depths():
+    g = torch.Generator().manual_seed(0)
+    t = torch.sort(torch.rand(100, 32, generator=g) * 5, dim=-1).values
+    sigma = torch.rand(100, 32, generator=g) * torch.logspace(-3, 3, 100)[:, None]
+    weights, _, _ = weights_from_density(sigma, deltas_from_t(t))
+    assert (weights >= 0).all() and (accumulate(weights) <= 1 + 1e-6).all()
+    # the last delta is 1e9, so any ray with density at its last sample is fully opaque
+    torch.testing.assert_close(accumulate(weights), torch.ones(100, 1))
+
+
+def test_transmittance_is_exclusive_product_of_survival():
+    sigma = torch.tensor([0.5, 1.0, 2.0], dtype=torch.float64)
+    deltas = torch.tensor([0.2, 0.3, 0.1], dtype=torch.float64)
+    _, transmittance, alpha = weights_from_density(sigma, deltas)
+    # T_1 = 1, T_2 = exp(-0.1), T_3 = exp(-0.1 - 0.3)
+    torch.testing.assert_close(transmittance, torch.exp(-torch.tensor([0.0, 0.1, 0.4], dtype=torch.float64)))
+    torch.testing.assert_close(alpha, 1 - torch.exp(-torch.tensor([0.1, 0.3, 0.2], dtype=torch.float64)))
+
+
+@pytest.mark.parametrize("magnitude", [1e-6, 1e-3, 1.0, 1e3, 1e6])
+@pytest.mark.parametrize("num_samples", [1, 64])
+def test_gradients_stay_finite_across_density_magnitudes(magnitude, num_samples):
+    t = torch.linspace(2.0, 6.0, num_samples)
+    sigma = torch.full((num_samples,), magnitude, requires_grad=True)
+    rgb = torch.rand(num_samples, 3, requires_grad=True)
+    weights, _, _ = weights_from_density(sigma, deltas_from_t(t))
+    loss = composite_rgb(weights, rgb, background=1.0).sum() + composite_depth(weights, t).sum()
+    loss.backward()
+    assert torch.isfinite(sigma.grad).all() and torch.isfinite(rgb.grad).all()
+
+
+def test_empty_ray_composites_to_background():
+    t = torch.linspace(0.0, 1.0, 8)
+    weights, _, _ = weights_from_density(torch.zeros(8), deltas_from_t(t))
+    color = composite_rgb(weights, torch.rand(8, 3), background=torch.tensor([0.2, 0.4, 0.6]))
+    torch.testing.assert_close(color, torch.tensor([0.2, 0.4, 0.6]))

@@ -1,0 +1,17 @@
+#!/usr/bin/env bash
+# open3d needs libusb-1.0, libGL and libEGL at import time. Install them with apt-get when we are root and
+# they are missing; otherwise say in one line what to install. Exits non-zero only when they stay missing.
+set -euo pipefail
+missing=()
+for lib in libusb-1.0.so.0:libusb-1.0-0 libGL.so.1:libgl1 libEGL.so.1:libegl1; do
+  so=${lib%%:*}; pkg=${lib##*:}
+  ldconfig -p 2>/dev/null | grep -q "$so" || missing+=("$pkg")
+done
+[ ${#missing[@]} -eq 0 ] && exit 0
+if [ "$(id -u)" -eq 0 ] && command -v apt-get >/dev/null; then
+  echo "installing system libraries for open3d: ${missing[*]}"
+  apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq "${missing[@]}" >/dev/null
+else
+  echo "open3d needs system libraries: run 'sudo apt-get install ${missing[*]}' (or your distribution's equivalent)" >&2
+  exit 1
+fi
