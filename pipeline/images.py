@@ -1,0 +1,82 @@
+"""Reading images for fitting: paths or images that ship inside scikit-image (``skimage:NAME``)."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import torch
+from torch import Tensor
+
+from geometry.errors import InputError
+
+SKIMAGE_PREFIX = "skimage:"
+
+
+def resolve_image(spec: str) -> Path:
+    """A path, or ``skimage:NAME`` for a photograph shipped in scikit-image's data folder (never downloaded)."""
+    if spec.startswith(SKIMAGE_PREFIX):
+        import skimage.data
+
+        name = spec[len(SKIMAGE_PREFIX):]
+        folder = Path(skimage.data.__file__).parent
+        matches = sorted(p for p in folder.glob(f"{name}.*") if p.suffix.lower() in {".png", ".jpg", ".jpeg"})
+        if not matches:
+            shipped = sorted(p.stem for p in folder.iterdir() if p.suffix.lower() in {".png", ".jpg"})
+            raise InputError(f"scikit-image ships no image named {name!r}; choose one of: {', '.join(shipped)}")
+        return matches[0]
+    path = Path(spec)
+    if not path.exists():
+        raise InputError(f"image {spec} does not exist")
+    if not path.is_file():
+        raise InputError(f"image {spec} is not a file")
+    return path
+
+
+def load_rgb(spec: str, size: int | None = None) -> Tensor:
+    """Image as float ``[H, W, 3]`` in [0, 1]; grey becomes RGB, alpha is composited on white; resized so the
+    longer side is ``size`` pixels (area filter when shrinking, cubic when enlarging)."""
+    import cv2
+    import imageio.v3 as iio
+
+    path = resolve_image(spec)
+    try:
+        image = np.asarray(iio.imread(path))
+    except Exception as error:  # imageio raises many types for undecodable files
+        raise InputError(f"{spec} is not a readable image ({type(error).__name__}); use a PNG or JPEG") from None
+    if image.ndim == 3 and image.shape[0] == 1:
+        image = image[0]
+    if image.ndim not in (2, 3) or image.size == 0:
+        raise InputError(f"{spec} has shape {image.shape}; expected a single H x W or H x W x C image")
+    scale = float(np.iinfo(image.dtype).max) if np.issubdtype(image.dtype, np.integer) else 1.0
+    image = image.astype(np.float32) / scale
+    if image.ndim == 2:
+        image = np.repeat(image[..., None], 3, axis=-1)
+    if image.shape[-1] == 4:
+        image = image[..., :3] * image[..., 3:] + (1 - image[..., 3:])
+    elif image.shape[-1] == 2:  # grey + alpha
+        image = np.repeat(image[..., :1] * image[..., 1:] + (1 - image[..., 1:]), 3, axis=-1)
+    height, width = image.shape[:2]
+    if min(height, width) < 2:
+        raise InputError(f"{spec} is {width}x{height}; an image to fit needs at least 2x2 pixels")
+    if size is not None:
+        if size < 2:
+            raise InputError(f"--size must be at least 2 pixels, got {size}")
+        factor = size / max(height, width)
+        new_size = (max(2, round(width * factor)), max(2, round(height * factor)))
+        if new_size != (width, height):
+            interpolation = cv2.INTER_AREA if factor < 1 else cv2.INTER_CUBIC
+            image = cv2.resize(image, new_size, interpolation=interpolation)
+    return torch.from_numpy(np.clip(image, 0, 1).copy())
+
+
+def save_rgb(path: Path, image: Tensor) -> None:
+    """Write ``[H, W, 3]`` in [0, 1] as PNG or JPEG (by suffix), atomically."""
+    import imageio.v3 as iio
+
+    from pipeline.io import atomic_write_bytes
+
+    array = (image.detach().clamp(0, 1).cpu().numpy() * 255 + 0.5).astype(np.uint8)
+    extension = Path(path).suffix.lower()
+    kwargs = {"quality": 85} if extension in (".jpg", ".jpeg") else {}
+    atomic_write_bytes(Path(path), iio.imwrite("<bytes>", array, extension=extension, **kwargs))

@@ -1,0 +1,17 @@
+"""Image-quality metrics for images in [0, 1]."""
+
+from __future__ import annotations
+
+import math
+
+import torch
+from torch import Tensor
+
+
+def mse_to_psnr(mse: float) -> float:
+    """PSNR in dB for a peak value of 1: ``-10 log10(mse)``."""
+    return math.inf if mse <= 0 else -10.0 * math.log10(mse)
+
+
+def psnr(prediction: Tensor, target: Tensor) -> float:
+    return mse_to_psnr(float(torch.mean((prediction.float() - target.float()) ** 2)))
