@@ -100,3 +100,83 @@ def add_ablate_image(sub) -> None:
 
 
 REGISTRY.append(add_ablate_image)
+
+
+def add_train(sub) -> None:
+    p = sub.add_parser("train", help="train a radiance field on a posed dataset (Blender, nerfstudio, npz)")
+    p.add_argument("--data", required=True, help="dataset folder or .npz")
+    p.add_argument("--out", type=Path, required=True, help="run folder")
+    p.add_argument("--model", default="nerf")
+    p.add_argument("--preset", default="paper", help="nerf: paper (8x256, 64+128 samples), small, tiny")
+    p.add_argument("--steps", type=int, default=20000)
+    p.add_argument("--max-minutes", type=float, default=None, help="stop after this much training time")
+    p.add_argument("--batch-rays", type=int, default=1024)
+    p.add_argument("--lr", type=float, default=5e-4)
+    p.add_argument("--lr-final", type=float, default=5e-5)
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--device", default="auto", choices=["auto", "cpu", "cuda"])
+    p.add_argument("--downscale", type=int, default=1)
+    p.add_argument("--background", default="auto", choices=["auto", "white", "black"])
+    p.add_argument("--checkpoint-every", type=int, default=500)
+    p.add_argument("--resume", action="store_true", help="continue the run in --out from its checkpoint")
+    p.add_argument("--overwrite", action="store_true", help="replace an existing run in --out")
+    p.add_argument("--quiet", action="store_true")
+
+    def run(args: argparse.Namespace) -> str:
+        from pipeline.train import TrainConfig, train
+
+        config = TrainConfig(data=args.data, model=args.model, preset=args.preset, steps=args.steps,
+                             max_minutes=args.max_minutes, batch_rays=args.batch_rays, lr=args.lr,
+                             lr_final=args.lr_final, seed=args.seed, device=args.device, downscale=args.downscale,
+                             background=args.background, checkpoint_every=args.checkpoint_every)
+        s = train(config, args.out, resume=args.resume, overwrite=args.overwrite, show_progress=not args.quiet)
+        return (f"{s['run']}: step {s['step']}, {s['seconds']} s, last batch PSNR {s['last_psnr']:.2f} dB, "
+                f"{s['rays_per_second']} rays/s")
+
+    p.set_defaults(run=run)
+
+
+def add_eval(sub) -> None:
+    p = sub.add_parser("eval", help="render a split of a trained run; PSNR, SSIM, RGB/depth/opacity images")
+    p.add_argument("run_dir", type=Path, metavar="RUN")
+    p.add_argument("--split", default="test")
+    p.add_argument("--every", type=int, default=1, help="evaluate every K-th image")
+    p.add_argument("--device", default="auto", choices=["auto", "cpu", "cuda"])
+    p.add_argument("--chunk", type=int, default=8192, help="rays per rendering chunk (memory bound)")
+    p.add_argument("--quiet", action="store_true")
+
+    def run(args: argparse.Namespace) -> str:
+        from pipeline.evaluate import evaluate
+
+        m = evaluate(args.run_dir, args.split, args.every, args.device, args.chunk, show_progress=not args.quiet)
+        return (f"{args.run_dir}/eval/{m['split']}: PSNR {m['psnr']:.2f} dB, SSIM {m['ssim']:.4f} over "
+                f"{m['num_images']} images ({m['resolution'][0]}x{m['resolution'][1]}, every {m['every']})")
+
+    p.set_defaults(run=run)
+
+
+def add_render_orbit(sub) -> None:
+    p = sub.add_parser("render-orbit", help="render a 360-degree orbit video (RGB and depth) of a trained run")
+    p.add_argument("run_dir", type=Path, metavar="RUN")
+    p.add_argument("--frames", type=int, default=120)
+    p.add_argument("--fps", type=int, default=30)
+    p.add_argument("--radius", type=float, default=None, help="default: the training cameras' mean distance")
+    p.add_argument("--elevation", type=float, default=None, help="degrees; default: the training cameras' mean")
+    p.add_argument("--time", type=float, default=None, help="frozen time in [0, 1] for dynamic models")
+    p.add_argument("--scale", type=float, default=1.0, help="resolution relative to the training images")
+    p.add_argument("--device", default="auto", choices=["auto", "cpu", "cuda"])
+    p.add_argument("--chunk", type=int, default=8192)
+    p.add_argument("--quiet", action="store_true")
+
+    def run(args: argparse.Namespace) -> str:
+        from pipeline.evaluate import OrbitConfig, render_orbit
+
+        config = OrbitConfig(frames=args.frames, fps=args.fps, radius=args.radius, elevation_deg=args.elevation,
+                             time=args.time, scale=args.scale)
+        s = render_orbit(args.run_dir, config, args.device, args.chunk, show_progress=not args.quiet)
+        return f"orbit video: {s['orbit']}\ndepth video: {s['depth']}"
+
+    p.set_defaults(run=run)
+
+
+REGISTRY.extend([add_train, add_eval, add_render_orbit])

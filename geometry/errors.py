@@ -7,3 +7,7 @@ only ``cli`` turns it into a printed line and a non-zero exit.
 
 class InputError(ValueError):
     """Input that cannot be used as given (bad camera, bad file, bad flag value)."""
+
+
+class RunError(RuntimeError):
+    """A run that cannot go on as asked (diverged loss, unusable checkpoint); the message says what to do."""

@@ -1,0 +1,66 @@
+"""Vanilla NeRF's field (Mildenhall et al. 2020, Fig. 7): density from position only, colour from position
+features and view direction.
+
+``gamma_L(x)`` (L = 10) feeds an ``depth x width`` ReLU MLP with the input re-injected at ``skip``; a linear
+head gives density (ReLU as in the paper; ``softplus`` is an option that cannot die) and a
+``width`` feature, which together with ``gamma_4(d)`` passes one ``width / 2`` layer to a sigmoid RGB.
+Positions are scaled into [-1, 1] by the scene box before encoding (the encoding's documented range).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+from torch import Tensor, nn
+
+from models.encodings import PositionalEncoding
+from models.field import FieldOutput, RadianceField
+from models.mlp import MLP
+
+
+@dataclass(frozen=True)
+class NeRFFieldConfig:
+    position_frequencies: int = 10
+    direction_frequencies: int = 4
+    width: int = 256
+    depth: int = 8
+    skip: int = 4
+    density_activation: str = "relu"  # relu (the paper) | softplus
+
+
+def normalize_to_box(positions: Tensor, aabb: Tensor) -> Tensor:
+    """Map the box ``aabb [2, 3]`` to [-1, 1]^3."""
+    return (positions - aabb[0]) / (aabb[1] - aabb[0]) * 2 - 1
+
+
+class NeRFField(RadianceField):
+    def __init__(self, config: NeRFFieldConfig, aabb: Tensor):
+        super().__init__()
+        self.config = config
+        self.register_buffer("aabb", aabb.clone().float())
+        self.position_encoding = PositionalEncoding(3, config.position_frequencies, include_input=True)
+        self.direction_encoding = PositionalEncoding(3, config.direction_frequencies, include_input=True)
+        skips = (config.skip,) if 0 < config.skip < config.depth else ()
+        self.trunk = MLP(self.position_encoding.out_dim, 1, config.width, config.depth, skips=skips)
+        self.feature = nn.Linear(config.width, config.width)
+        self.color = nn.Sequential(
+            nn.Linear(config.width + self.direction_encoding.out_dim, config.width // 2), nn.ReLU(inplace=True),
+            nn.Linear(config.width // 2, 3),
+        )
+
+    def _trunk(self, positions: Tensor) -> tuple[Tensor, Tensor]:
+        encoded = self.position_encoding(normalize_to_box(positions, self.aabb))
+        raw_density, hidden = self.trunk(encoded, return_features=True)
+        raw = raw_density[..., 0].float()
+        density = torch.relu(raw) if self.config.density_activation == "relu" else nn.functional.softplus(raw - 1.0)
+        return density, hidden
+
+    def forward(self, positions: Tensor, viewdirs: Tensor, times: Tensor | None = None) -> FieldOutput:
+        density, hidden = self._trunk(positions)
+        features = torch.cat([self.feature(hidden), self.direction_encoding(viewdirs).to(hidden.dtype)], dim=-1)
+        rgb = torch.sigmoid(self.color(features).float())
+        return FieldOutput(density=density, rgb=rgb)
+
+    def density(self, positions: Tensor, times: Tensor | None = None) -> Tensor:
+        return self._trunk(positions)[0]

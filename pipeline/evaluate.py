@@ -1,0 +1,158 @@
+"""``vidnerf eval`` and ``vidnerf render-orbit``: render a trained run's test views or a novel orbit.
+
+Images are rendered in chunks of rays (bounded memory at any resolution) without gradients. Depth maps are
+``D = sum_i w_i t_i`` (camera z-depth), shown with the turbo colour map between the dataset's near and far.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import asdict, dataclass
+from pathlib import Path
+
+import numpy as np
+import torch
+from torch import Tensor
+
+from geometry import Cameras, InputError, OrbitSpec, image_rays, orbit, orbit_from_cameras
+from models.presets import build_model
+from models.rendering import RenderOutput, render_chunked
+from pipeline.datasets import Dataset, load_dataset
+from pipeline.images import save_rgb
+from pipeline.io import atomic_write_json
+from pipeline.metrics import psnr
+from pipeline.progress import progress
+from pipeline.train import TrainConfig, load_checkpoint, read_run_config, resolve_device
+
+DEFAULT_CHUNK = 8192
+
+
+@dataclass
+class LoadedRun:
+    config: TrainConfig
+    dataset: Dataset
+    model: torch.nn.Module
+    device: torch.device
+    step: int
+
+
+def load_run(run: Path, device: str = "auto") -> LoadedRun:
+    config = read_run_config(run)
+    dataset = load_dataset(Path(config.data), config.downscale, config.background)
+    dev = resolve_device(device)
+    model = build_model(config.model_config, dataset.aabb).to(dev)
+    state = load_checkpoint(Path(run), dev)
+    model.load_state_dict(state["model"])
+    model.eval()
+    return LoadedRun(config, dataset, model, dev, int(state["step"]))
+
+
+def render_view(loaded: LoadedRun, cameras: Cameras, index: int, time_value: float | None = None,
+                chunk: int = DEFAULT_CHUNK) -> RenderOutput:
+    ds = loaded.dataset
+    rays = image_rays(cameras, index, ds.near, ds.far, time_value).map(lambda t: t.to(loaded.device))
+    out = render_chunked(loaded.model, rays, chunk, ds.background.to(loaded.device))
+    return RenderOutput(out.rgb.cpu(), out.depth.cpu(), out.opacity.cpu())
+
+
+def colorize_depth(depth: Tensor, near: float, far: float) -> Tensor:
+    """``[H, W, 1]`` z-depth -> ``[H, W, 3]`` turbo colours (near = blue, far = red)."""
+    from matplotlib import colormaps
+
+    normalized = ((depth[..., 0] - near) / (far - near)).clamp(0, 1).numpy()
+    return torch.from_numpy(colormaps["turbo"](normalized)[..., :3].astype(np.float32))
+
+
+def ssim(prediction: Tensor, target: Tensor) -> float:
+    """SSIM (11x11 Gaussian window) from kornia, on ``[H, W, 3]`` images in [0, 1]."""
+    from kornia.metrics import ssim as kornia_ssim
+
+    to_bchw = lambda x: x.permute(2, 0, 1)[None].float()  # noqa: E731
+    return float(kornia_ssim(to_bchw(prediction), to_bchw(target), window_size=11).mean())
+
+
+def evaluate(run: Path, split: str = "test", every: int = 1, device: str = "auto", chunk: int = DEFAULT_CHUNK,
+             show_progress: bool = True) -> dict:
+    """Render every ``every``-th image of ``split``; writes images and ``metrics.json`` to ``RUN/eval/<split>/``."""
+    if every < 1:
+        raise InputError(f"--every must be at least 1, got {every}")
+    loaded = load_run(run, device)
+    data = loaded.dataset.split(split)
+    out = Path(run) / "eval" / split
+    out.mkdir(parents=True, exist_ok=True)
+    per_image, start = [], time.perf_counter()
+    indices = list(range(0, len(data), every))
+    for i in progress(indices, f"eval {split}", enabled=show_progress):
+        result = render_view(loaded, data.cameras, i, None if data.times is None else float(data.times[i]), chunk)
+        target = data.colors(i, loaded.dataset.background)
+        name = data.names[i]
+        save_rgb(out / f"{name}_rgb.png", result.rgb)
+        save_rgb(out / f"{name}_depth.png", colorize_depth(result.depth, loaded.dataset.near, loaded.dataset.far))
+        save_rgb(out / f"{name}_opacity.png", result.opacity.expand(*result.opacity.shape[:-1], 3))
+        entry = {"name": name, "psnr": psnr(result.rgb, target), "ssim": ssim(result.rgb, target)}
+        if data.times is not None:
+            entry["time"] = float(data.times[i])
+        per_image.append(entry)
+    height, width = data.images.shape[1:3]
+    metrics = {
+        "split": split, "psnr": float(np.mean([e["psnr"] for e in per_image])),
+        "ssim": float(np.mean([e["ssim"] for e in per_image])), "num_images": len(per_image),
+        "every": every, "resolution": [int(width), int(height)], "step": loaded.step,
+        "seconds_per_image": round((time.perf_counter() - start) / len(per_image), 3), "per_image": per_image,
+    }
+    atomic_write_json(out / "metrics.json", metrics)
+    return metrics
+
+
+@dataclass(frozen=True)
+class OrbitConfig:
+    frames: int = 120
+    fps: int = 30
+    radius: float | None = None
+    elevation_deg: float | None = None
+    time: float | None = None
+    scale: float = 1.0  # resolution relative to the training images
+
+
+def orbit_cameras(loaded: LoadedRun, config: OrbitConfig) -> Cameras:
+    train = loaded.dataset.split("train").cameras
+    spec = orbit_from_cameras(train.c2w)
+    spec = OrbitSpec(spec.center, config.radius or spec.radius, spec.up,
+                     spec.elevation_deg if config.elevation_deg is None else config.elevation_deg)
+    c2w = orbit(spec, config.frames).float()
+    K = train.K[0]
+    s = config.scale
+    width, height = int(train.width[0]), int(train.height[0])
+    return Cameras.from_params(K[0, 0] * s, K[1, 1] * s, K[0, 2] * s, K[1, 2] * s, round(width * s),
+                               round(height * s), c2w)
+
+
+def _write_video(path: Path, frames: list[np.ndarray], fps: int) -> None:
+    import imageio.v3 as iio
+
+    tmp = path.with_name(f".{path.stem}.partial.mp4")
+    iio.imwrite(tmp, np.stack(frames), fps=fps, codec="libx264", quality=8, macro_block_size=1)
+    tmp.replace(path)
+
+
+def render_orbit(run: Path, config: OrbitConfig, device: str = "auto", chunk: int = DEFAULT_CHUNK,
+                 show_progress: bool = True) -> dict:
+    if config.frames < 1 or config.fps < 1 or not config.scale > 0:
+        raise InputError("--frames and --fps must be at least 1 and --scale positive")
+    loaded = load_run(run, device)
+    if config.time is not None and not 0 <= config.time <= 1:
+        raise InputError(f"--time must lie in [0, 1], got {config.time}")
+    cameras = orbit_cameras(loaded, config)
+    rgb_frames, depth_frames = [], []
+    for i in progress(range(config.frames), "render-orbit", enabled=show_progress):
+        result = render_view(loaded, cameras, i, config.time, chunk)
+        to_uint8 = lambda x: (x.clamp(0, 1).numpy() * 255 + 0.5).astype(np.uint8)  # noqa: E731
+        rgb_frames.append(to_uint8(result.rgb))
+        depth_frames.append(to_uint8(colorize_depth(result.depth, loaded.dataset.near, loaded.dataset.far)))
+    run = Path(run)
+    _write_video(run / "orbit.mp4", rgb_frames, config.fps)
+    _write_video(run / "orbit_depth.mp4", depth_frames, config.fps)
+    save_rgb(run / "orbit_frame0.png", torch.from_numpy(rgb_frames[0].astype(np.float32) / 255))
+    summary = {"orbit": str(run / "orbit.mp4"), "depth": str(run / "orbit_depth.mp4"), **asdict(config)}
+    atomic_write_json(run / "orbit.json", summary)
+    return summary

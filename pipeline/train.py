@@ -1,0 +1,214 @@
+"""``vidnerf train``: fit a radiance field to a posed dataset with random ray batches.
+
+A run folder holds ``config.json`` (every value needed to reproduce the run), ``train_log.jsonl`` (one line per
+logged step: step, seconds, loss, psnr, lr) and ``checkpoint.pt`` (model, optimiser, step, elapsed seconds and
+the batch generator's state, so a resumed run continues exactly where it stopped). Checkpoints are written to a
+temporary file and renamed, so a kill during a save leaves the previous one intact. Ctrl-C saves first.
+"""
+
+from __future__ import annotations
+
+import io
+import json
+import math
+import time
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+import torch
+
+from geometry.errors import InputError, RunError
+from models.presets import ModelConfig, build_model, describe
+from pipeline.datasets import Dataset, load_dataset, sample_batch
+from pipeline.io import atomic_write_bytes, atomic_write_json, prepare_output_dir
+from pipeline.metrics import mse_to_psnr
+from pipeline.progress import progress
+
+CHECKPOINT = "checkpoint.pt"
+LOG = "train_log.jsonl"
+
+
+@dataclass(frozen=True)
+class TrainConfig:
+    data: str
+    model: str = "nerf"
+    preset: str = "paper"
+    model_overrides: dict = field(default_factory=dict)
+    steps: int = 20000
+    max_minutes: float | None = None
+    batch_rays: int = 1024
+    lr: float = 5e-4
+    lr_final: float = 5e-5  # exponential decay from lr to lr_final over `steps`
+    seed: int = 0
+    device: str = "auto"
+    downscale: int = 1
+    background: str = "auto"
+    log_every: int = 25
+    checkpoint_every: int = 500
+
+    def validate(self) -> None:
+        if self.steps < 1 or self.batch_rays < 1 or self.log_every < 1 or self.checkpoint_every < 1:
+            raise InputError("--steps, --batch-rays and the log/checkpoint intervals must be at least 1")
+        if not (self.lr > 0 and self.lr_final > 0):
+            raise InputError(f"learning rates must be positive, got lr={self.lr} lr_final={self.lr_final}")
+        if self.max_minutes is not None and not self.max_minutes > 0:
+            raise InputError(f"--max-minutes must be positive, got {self.max_minutes}")
+        if self.device not in ("auto", "cpu", "cuda"):
+            raise InputError(f"--device must be auto, cpu or cuda, got {self.device!r}")
+        if self.device == "cuda" and not torch.cuda.is_available():
+            raise InputError("--device cuda was asked for but no CUDA GPU is available; use --device auto or cpu")
+        ModelConfig(self.model, self.preset, dict(self.model_overrides)).resolved()
+
+    @property
+    def model_config(self) -> ModelConfig:
+        return ModelConfig(self.model, self.preset, dict(self.model_overrides))
+
+
+def resolve_device(name: str) -> torch.device:
+    return torch.device("cuda" if name == "cuda" or (name == "auto" and torch.cuda.is_available()) else "cpu")
+
+
+def learning_rate(config: TrainConfig, step: int) -> float:
+    return config.lr * (config.lr_final / config.lr) ** min(1.0, step / config.steps)
+
+
+def save_checkpoint(run: Path, state: dict) -> None:
+    buffer = io.BytesIO()
+    torch.save(state, buffer)
+    atomic_write_bytes(run / CHECKPOINT, buffer.getvalue())
+
+
+def load_checkpoint(run: Path, device: torch.device) -> dict:
+    path = run / CHECKPOINT
+    if not path.exists():
+        raise InputError(f"{run} has no {CHECKPOINT} to resume or evaluate; train first")
+    try:
+        state = torch.load(path, map_location=device, weights_only=True)
+        missing = {"step", "seconds", "model", "optimizer", "generator"} - set(state)
+    except Exception as error:  # torch raises many types for truncated or foreign files
+        raise InputError(f"{path} is corrupt or not a vidnerf checkpoint ({type(error).__name__}); "
+                         f"restore a good copy or train again without --resume") from None
+    if missing:
+        raise InputError(f"{path} is incomplete (missing {', '.join(sorted(missing))}); train again")
+    return state
+
+
+def read_run_config(run: Path) -> TrainConfig:
+    path = Path(run) / "config.json"
+    if not path.exists():
+        raise InputError(f"{run} is not a training run (no config.json)")
+    try:
+        return TrainConfig(**json.loads(path.read_text())["train"])
+    except (json.JSONDecodeError, KeyError, TypeError) as error:
+        raise InputError(f"{path} is not a vidnerf run config ({error})") from None
+
+
+@dataclass
+class TrainState:
+    model: torch.nn.Module
+    optimizer: torch.optim.Optimizer
+    generator: torch.Generator
+    step: int = 0
+    seconds: float = 0.0
+
+    def checkpoint(self) -> dict:
+        return {"step": self.step, "seconds": self.seconds, "model": self.model.state_dict(),
+                "optimizer": self.optimizer.state_dict(), "generator": self.generator.get_state()}
+
+
+def _init_state(config: TrainConfig, dataset: Dataset, device: torch.device, run: Path, resume: bool) -> TrainState:
+    torch.manual_seed(config.seed)
+    model = build_model(config.model_config, dataset.aabb).to(device)
+    optimizer = torch.optim.Adam(model.parameters(), lr=config.lr)
+    generator = torch.Generator().manual_seed(config.seed)
+    state = TrainState(model, optimizer, generator)
+    if resume:
+        saved = load_checkpoint(run, device)
+        model.load_state_dict(saved["model"])
+        optimizer.load_state_dict(saved["optimizer"])
+        generator.set_state(saved["generator"].cpu())
+        state.step, state.seconds = int(saved["step"]), float(saved["seconds"])
+    return state
+
+
+def _train_step(state: TrainState, config: TrainConfig, dataset: Dataset, device: torch.device) -> tuple[float, float]:
+    rays, target = sample_batch(dataset.split("train"), dataset, config.batch_rays, state.generator)
+    rays, target = rays.map(lambda t: t.to(device)), target.to(device)
+    for group in state.optimizer.param_groups:
+        group["lr"] = learning_rate(config, state.step)
+    out = state.model(rays, randomized=True, background=dataset.background.to(device), generator=None)
+    mse = torch.mean((out.rgb - target) ** 2)
+    loss = mse + sum(torch.mean((v - target) ** 2) for k, v in out.extras.items() if k.endswith("_rgb"))
+    if not torch.isfinite(loss):
+        raise RunError(f"loss became {float(loss)} at step {state.step + 1}; the last good checkpoint is kept. "
+                       f"Lower --lr (now {config.lr}) or check the data")
+    state.optimizer.zero_grad(set_to_none=True)
+    loss.backward()
+    state.optimizer.step()
+    return float(loss.detach()), float(mse.detach())
+
+
+def _write_config(run: Path, config: TrainConfig, dataset: Dataset) -> None:
+    atomic_write_json(run / "config.json", {
+        "train": asdict(config),
+        "model": describe(config.model_config),
+        "dataset": {"format": dataset.format, "near": dataset.near, "far": dataset.far,
+                    "aabb": dataset.aabb.tolist(), "splits": {k: len(v) for k, v in dataset.splits.items()},
+                    "resolution": list(dataset.split("train").images.shape[1:3][::-1])},
+        "torch": torch.__version__,
+    })
+
+
+def train(config: TrainConfig, run: Path, resume: bool = False, overwrite: bool = False,
+          show_progress: bool = True) -> dict:
+    """Train (or resume) into ``run``; returns a summary (steps, seconds, last PSNR, rays/s)."""
+    run = Path(run)
+    config.validate()
+    if resume:
+        saved = read_run_config(run)
+        config = TrainConfig(**{**asdict(saved), "steps": config.steps, "max_minutes": config.max_minutes})
+    elif run.exists() and any(run.iterdir()):
+        prepare_output_dir(run, overwrite)  # raises unless --overwrite
+    dataset = load_dataset(Path(config.data), config.downscale, config.background)
+    device = resolve_device(config.device)
+    state = _init_state(config, dataset, device, run, resume)
+    run.mkdir(parents=True, exist_ok=True)
+    if not resume:
+        (run / LOG).unlink(missing_ok=True)
+        _write_config(run, config, dataset)
+    return _loop(state, config, dataset, device, run, show_progress)
+
+
+def _loop(state: TrainState, config: TrainConfig, dataset: Dataset, device: torch.device, run: Path,
+          show_progress: bool) -> dict:
+    limit = math.inf if config.max_minutes is None else config.max_minutes * 60
+    start_step, start_seconds, clock = state.step, state.seconds, time.perf_counter()
+    bar = progress(range(state.step, config.steps), f"train {config.model}", enabled=show_progress,
+                   total=config.steps, initial=state.step)
+    psnr, log = float("nan"), open(run / LOG, "a")
+    try:
+        for _ in bar:
+            loss, mse = _train_step(state, config, dataset, device)
+            state.step += 1
+            state.seconds = start_seconds + time.perf_counter() - clock
+            if state.step % config.log_every == 0 or state.step == config.steps:
+                psnr = mse_to_psnr(mse)
+                log.write(json.dumps({"step": state.step, "seconds": round(state.seconds, 3), "loss": loss,
+                                      "psnr": psnr, "lr": learning_rate(config, state.step)}) + "\n")
+                log.flush()
+                bar.set_postfix_str(f"PSNR {psnr:.2f} dB")
+            if state.step % config.checkpoint_every == 0:
+                save_checkpoint(run, state.checkpoint())
+            if state.seconds >= limit:
+                break
+    except KeyboardInterrupt:
+        save_checkpoint(run, state.checkpoint())
+        raise
+    finally:
+        log.close()
+        bar.close()
+    save_checkpoint(run, state.checkpoint())
+    rays = (state.step - start_step) * config.batch_rays
+    elapsed = state.seconds - start_seconds
+    return {"run": str(run), "step": state.step, "seconds": round(state.seconds, 1), "last_psnr": psnr,
+            "rays_per_second": round(rays / elapsed, 1) if elapsed > 0 else None}
