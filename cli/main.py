@@ -9,8 +9,9 @@ import argparse
 import sys
 
 from cli import commands
-from geometry.errors import InputError
+from geometry.errors import InputError, RunError
 
+EXIT_RUN_FAILED = 1
 EXIT_BAD_INPUT = 2
 EXIT_INTERRUPTED = 130
 
@@ -36,8 +37,12 @@ def main(argv: list[str] | None = None) -> int:
     except (FileNotFoundError, NotADirectoryError, IsADirectoryError, PermissionError) as error:
         print(f"vidnerf {args.command}: error: {error.strerror or error}: {error.filename}", file=sys.stderr)
         return EXIT_BAD_INPUT
+    except RunError as error:
+        print(f"vidnerf {args.command}: error: {error}", file=sys.stderr)
+        return EXIT_RUN_FAILED
     except KeyboardInterrupt:
-        print(f"vidnerf {args.command}: interrupted", file=sys.stderr)
+        saved = " (checkpoint saved; continue with --resume)" if args.command == "train" else ""
+        print(f"vidnerf {args.command}: interrupted{saved}", file=sys.stderr)
         return EXIT_INTERRUPTED
     if message:
         print(message)

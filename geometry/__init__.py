@@ -26,7 +26,7 @@ from geometry.conventions import (
     rigid_inverse,
 )
 from geometry.encoding import encoded_size, positional_encoding
-from geometry.errors import InputError
+from geometry.errors import InputError, RunError
 from geometry.paths import OrbitSpec, look_at, orbit, orbit_from_cameras, spiral
 from geometry.poses import Sim3, absolute_trajectory_error, rotation_error_deg, umeyama
 from geometry.rays import RayBundle, image_rays, pixel_grid, rays_from_pixels, sample_pixels

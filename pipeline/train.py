@@ -113,7 +113,8 @@ class TrainState:
 
     def checkpoint(self) -> dict:
         return {"step": self.step, "seconds": self.seconds, "model": self.model.state_dict(),
-                "optimizer": self.optimizer.state_dict(), "generator": self.generator.get_state()}
+                "optimizer": self.optimizer.state_dict(), "generator": self.generator.get_state(),
+                "torch_rng": torch.get_rng_state()}  # stratified sampling draws from torch's global generator
 
 
 def _init_state(config: TrainConfig, dataset: Dataset, device: torch.device, run: Path, resume: bool) -> TrainState:
@@ -127,6 +128,8 @@ def _init_state(config: TrainConfig, dataset: Dataset, device: torch.device, run
         model.load_state_dict(saved["model"])
         optimizer.load_state_dict(saved["optimizer"])
         generator.set_state(saved["generator"].cpu())
+        if "torch_rng" in saved:
+            torch.set_rng_state(saved["torch_rng"].cpu())
         state.step, state.seconds = int(saved["step"]), float(saved["seconds"])
     return state
 
@@ -140,7 +143,7 @@ def _train_step(state: TrainState, config: TrainConfig, dataset: Dataset, device
     mse = torch.mean((out.rgb - target) ** 2)
     loss = mse + sum(torch.mean((v - target) ** 2) for k, v in out.extras.items() if k.endswith("_rgb"))
     if not torch.isfinite(loss):
-        raise RunError(f"loss became {float(loss)} at step {state.step + 1}; the last good checkpoint is kept. "
+        raise RunError(f"loss became {float(loss.detach())} at step {state.step + 1}; the last good checkpoint is kept. "
                        f"Lower --lr (now {config.lr}) or check the data")
     state.optimizer.zero_grad(set_to_none=True)
     loss.backward()

@@ -1,0 +1,143 @@
+"""Loaders round-trip and match hand-checked rays; training resumes exactly and refuses broken state."""
+
+from __future__ import annotations
+
+import json
+import math
+from pathlib import Path
+
+import imageio.v3 as iio
+import numpy as np
+import pytest
+import torch
+
+from cli.main import main
+from geometry import InputError, RunError, image_rays
+from pipeline.datasets import load_dataset
+from pipeline.synthetic import SyntheticConfig, render_synthetic_video, write_synthetic_video
+from pipeline.train import TrainConfig, train
+
+SHARED = Path(__file__).resolve().parents[1] / ".." / "shared" / "data"
+LEGO = SHARED / "nerf_synthetic" / "lego"
+
+
+@pytest.fixture(scope="module")
+def synthetic_scene(tmp_path_factory) -> Path:
+    out = tmp_path_factory.mktemp("scene") / "scene"
+    video = render_synthetic_video(SyntheticConfig(num_frames=8, width=32, height=24, dynamic=False), False)
+    write_synthetic_video(video, out)
+    return out
+
+
+def test_nerfstudio_loader_round_trips_what_the_synthetic_writer_wrote(synthetic_scene):
+    video_frames = np.stack([iio.imread(p) for p in sorted((synthetic_scene / "images").glob("*.png"))])
+    data = load_dataset(synthetic_scene)
+    meta = json.loads((synthetic_scene / "transforms.json").read_text())
+    assert data.format == "nerfstudio" and len(data.split("train")) + len(data.split("test")) == 8
+    train_split = data.split("train")
+    names = [f"frame_{i:05d}" for i in range(8) if i % 8 != 7]
+    assert train_split.names == names
+    np.testing.assert_array_equal(train_split.images.numpy(), video_frames[[int(n[-5:]) for n in names]])
+    assert float(train_split.cameras.K[0, 0, 0]) == pytest.approx(meta["fl_x"])
+
+
+def test_downscale_halves_cameras_and_images(synthetic_scene):
+    full, half = load_dataset(synthetic_scene), load_dataset(synthetic_scene, downscale=2)
+    assert half.split("train").images.shape[1:3] == (12, 16)
+    torch.testing.assert_close(half.split("train").cameras.K[0, 0, 0], full.split("train").cameras.K[0, 0, 0] / 2)
+
+
+@pytest.mark.skipif(not LEGO.exists(), reason="../shared/data/nerf_synthetic/lego is absent")
+def test_blender_loader_reproduces_a_hand_checked_ray_of_lego_frame_0():
+    data = load_dataset(LEGO)
+    cameras = data.split("train").cameras
+    # focal = 0.5 * 400 / tan(0.5 * 0.6911112070083618) = 555.5555...
+    assert float(cameras.K[0, 0, 0]) == pytest.approx(555.5555, rel=1e-5)
+    # Pixel (200, 200)'s centre is (200.5, 200.5): half a pixel right and down of the principal point (200, 200).
+    # In OpenCV camera axes its direction is (0.5 / f, 0.5 / f, 1); in OpenGL axes (0.5 / f, -0.5 / f, -1); in
+    # world space R_gl @ that, with R_gl the rotation of frame 0's transform_matrix.
+    f = 0.5 * 400 / math.tan(0.5 * 0.6911112070083618)
+    R_gl = torch.tensor([[-0.9999021887779236, 0.004192245192825794, -0.013345719315111637],
+                         [-0.013988681137561798, -0.2996590733528137, 0.95394366979599],
+                         [-4.656612873077393e-10, 0.9540371894836426, 0.29968830943107605]], dtype=torch.float64)
+    expected = R_gl @ torch.tensor([0.5 / f, -0.5 / f, -1.0], dtype=torch.float64)
+    ray = image_rays(cameras, 0, data.near, data.far)[200, 200]
+    torch.testing.assert_close(ray.directions.double(), expected, atol=1e-6, rtol=0)
+    torch.testing.assert_close(ray.origins, torch.tensor([-0.05379832163453102, 3.845470428466797, 1.2080823183059692]))
+    assert data.split("train").images.dtype == torch.uint8 and data.split("train").images.shape[-1] == 4
+
+
+def test_missing_frame_image_is_named_in_the_error(synthetic_scene, tmp_path):
+    broken = tmp_path / "broken"
+    broken.mkdir()
+    meta = json.loads((synthetic_scene / "transforms.json").read_text())
+    (broken / "transforms.json").write_text(json.dumps(meta))
+    with pytest.raises(InputError, match=r"frame 0 .*does not exist"):
+        load_dataset(broken)
+    with pytest.raises(InputError, match="is not a dataset"):
+        load_dataset(tmp_path)
+
+
+def _config(scene: Path, **kw) -> TrainConfig:
+    base = dict(data=str(scene), preset="tiny", steps=12, batch_rays=64, log_every=1, checkpoint_every=4,
+                model_overrides={"num_coarse": 8, "num_fine": 8})
+    return TrainConfig(**{**base, **kw})
+
+
+def test_ctrl_c_saves_and_resume_continues_the_step_count_and_loss_curve_exactly(synthetic_scene, tmp_path,
+                                                                                 monkeypatch):
+    train(_config(synthetic_scene), tmp_path / "straight", show_progress=False)
+    import pipeline.train as trainer
+
+    original, calls = trainer.sample_batch, []
+
+    def interrupted_at_step_7(*args, **kwargs):
+        calls.append(1)
+        if len(calls) == 7:
+            raise KeyboardInterrupt
+        return original(*args, **kwargs)
+
+    monkeypatch.setattr(trainer, "sample_batch", interrupted_at_step_7)
+    with pytest.raises(KeyboardInterrupt):
+        train(_config(synthetic_scene), tmp_path / "split", show_progress=False)
+    monkeypatch.setattr(trainer, "sample_batch", original)
+    train(_config(synthetic_scene), tmp_path / "split", resume=True, show_progress=False)
+    read = lambda p: [json.loads(line) for line in (p / "train_log.jsonl").read_text().splitlines()]  # noqa: E731
+    straight, split = read(tmp_path / "straight"), read(tmp_path / "split")
+    assert [r["step"] for r in split] == list(range(1, 13))
+    assert [r["loss"] for r in split] == pytest.approx([r["loss"] for r in straight], rel=1e-5)
+
+
+def test_corrupted_checkpoint_is_refused_with_a_clear_error(synthetic_scene, tmp_path, capsys):
+    run = tmp_path / "run"
+    train(_config(synthetic_scene, steps=2), run, show_progress=False)
+    data = (run / "checkpoint.pt").read_bytes()
+    (run / "checkpoint.pt").write_bytes(data[: len(data) // 2])
+    assert main(["train", "--data", str(synthetic_scene), "--out", str(run), "--resume", "--steps", "4",
+                 "--quiet"]) == 2
+    assert "corrupt" in capsys.readouterr().err
+
+
+def test_nan_loss_stops_and_keeps_the_last_good_checkpoint(synthetic_scene, tmp_path, monkeypatch):
+    run = tmp_path / "run"
+    train(_config(synthetic_scene, steps=4), run, show_progress=False)
+    good = (run / "checkpoint.pt").read_bytes()
+    import pipeline.train as trainer
+
+    original = trainer.sample_batch
+
+    def poisoned(*args, **kwargs):
+        rays, colors = original(*args, **kwargs)
+        return rays, colors * math.nan
+
+    monkeypatch.setattr(trainer, "sample_batch", poisoned)
+    with pytest.raises(RunError, match="loss became nan at step 5"):
+        train(_config(synthetic_scene, steps=8), run, resume=True, show_progress=False)
+    assert (run / "checkpoint.pt").read_bytes() == good
+
+
+def test_existing_run_is_not_overwritten_without_a_flag(synthetic_scene, tmp_path, capsys):
+    run = tmp_path / "run"
+    train(_config(synthetic_scene, steps=1), run, show_progress=False)
+    assert main(["train", "--data", str(synthetic_scene), "--out", str(run), "--quiet"]) == 2
+    assert "--overwrite" in capsys.readouterr().err
