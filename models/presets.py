@@ -1,51 +1,81 @@
 """Named models and presets: ``build_model(ModelConfig, aabb)`` returns a renderer over radiance fields.
 
-Presets trade quality for CPU budget; each is a plain set of values saved in a run's ``config.json``.
+Each preset is a plain set of values (saved in a run's ``config.json``): the field's configuration, the
+sampler's, and the training defaults (learning rates, rays per batch) that suit it.
 """
 
 from __future__ import annotations
 
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, fields
 
 from torch import Tensor, nn
 
 from geometry.errors import InputError
+from models.fast import FastField, FastFieldConfig
 from models.nerf import NeRFField, NeRFFieldConfig
-from models.rendering import HierarchicalRenderer
+from models.occupancy import OccupancyGrid
+from models.rendering import HierarchicalRenderer, OccupancyRenderer
 
-NERF_PRESETS = {
-    # Mildenhall et al. 2020: 8x256, L = 10 / 4, 64 coarse + 128 fine samples.
-    "paper": dict(field=dict(width=256, depth=8, skip=4), num_coarse=64, num_fine=128),
-    # CPU budgets: narrower and shallower, fewer samples.
-    "small": dict(field=dict(width=128, depth=6, skip=3), num_coarse=48, num_fine=64),
-    "tiny": dict(field=dict(width=64, depth=4, skip=2), num_coarse=32, num_fine=32),
+PRESETS = {
+    "nerf": {
+        # Mildenhall et al. 2020: 8x256, L = 10 / 4, 64 coarse + 128 fine samples, lr 5e-4 -> 5e-5.
+        "paper": dict(field=dict(width=256, depth=8, skip=4), num_coarse=64, num_fine=128,
+                      lr=5e-4, lr_final=5e-5, batch_rays=1024),
+        # CPU budgets: narrower and shallower, fewer samples.
+        "small": dict(field=dict(width=128, depth=6, skip=3), num_coarse=48, num_fine=64,
+                      lr=5e-4, lr_final=5e-5, batch_rays=1024),
+        "tiny": dict(field=dict(width=64, depth=4, skip=2), num_coarse=32, num_fine=32,
+                     lr=1e-3, lr_final=1e-4, batch_rays=1024),
+    },
+    "fast": {
+        "default": dict(field=dict(resolutions=(128, 256, 512), channels=12, hidden=64), grid_resolution=128,
+                        steps_per_cell=2.0, tv_weight=1e-4, lr=1e-2, lr_final=1e-3, batch_rays=4096,
+                        target_samples=2**17),
+        "small": dict(field=dict(resolutions=(64, 128), channels=8, hidden=32), grid_resolution=64,
+                      steps_per_cell=2.0, tv_weight=1e-4, lr=1e-2, lr_final=1e-3, batch_rays=2048,
+                      target_samples=2**15),
+    },
 }
+FIELD_CONFIGS = {"nerf": NeRFFieldConfig, "fast": FastFieldConfig}
+DEFAULT_PRESET = {"nerf": "paper", "fast": "default"}
 
 
 @dataclass(frozen=True)
 class ModelConfig:
     name: str = "nerf"
-    preset: str = "paper"
-    overrides: dict = field(default_factory=dict)  # field values that replace the preset's
+    preset: str | None = None  # None: the model's default preset
+    overrides: dict = field(default_factory=dict)  # values that replace the preset's (field or sampler keys)
 
     def resolved(self) -> dict:
-        presets = {"nerf": NERF_PRESETS}.get(self.name)
-        if presets is None:
-            raise InputError(f"unknown model {self.name!r}; choose one of: nerf")
-        if self.preset not in presets:
-            raise InputError(f"unknown preset {self.preset!r} for {self.name}; choose one of: {', '.join(presets)}")
-        values = {**presets[self.preset], "field": {**presets[self.preset]["field"]}}
+        if self.name not in PRESETS:
+            raise InputError(f"unknown model {self.name!r}; choose one of: {', '.join(PRESETS)}")
+        presets = PRESETS[self.name]
+        preset = self.preset or DEFAULT_PRESET[self.name]
+        if preset not in presets:
+            raise InputError(f"unknown preset {preset!r} for {self.name}; choose one of: {', '.join(presets)}")
+        values = {**presets[preset], "field": {**presets[preset]["field"]}}
+        field_keys = {f.name for f in fields(FIELD_CONFIGS[self.name])}
         for key, value in self.overrides.items():
-            (values["field"] if key in NeRFFieldConfig.__dataclass_fields__ else values)[key] = value
+            if key in field_keys:
+                values["field"][key] = value
+            elif key in values:
+                values[key] = value
+            else:
+                raise InputError(f"{self.name} has no setting {key!r}")
         return values
 
 
 def build_model(config: ModelConfig, aabb: Tensor) -> nn.Module:
     values = config.resolved()
-    field_config = NeRFFieldConfig(**values["field"])
-    coarse = NeRFField(field_config, aabb)
-    fine = NeRFField(field_config, aabb) if values["num_fine"] > 0 else None
-    return HierarchicalRenderer(coarse, fine, values["num_coarse"], values["num_fine"])
+    if config.name == "nerf":
+        field_config = NeRFFieldConfig(**values["field"])
+        coarse = NeRFField(field_config, aabb)
+        fine = NeRFField(field_config, aabb) if values["num_fine"] > 0 else None
+        return HierarchicalRenderer(coarse, fine, values["num_coarse"], values["num_fine"])
+    field_config = FastFieldConfig(**{**values["field"], "resolutions": tuple(values["field"]["resolutions"])})
+    grid = OccupancyGrid(aabb, values["grid_resolution"])
+    return OccupancyRenderer(FastField(field_config, aabb), grid, values["steps_per_cell"],
+                             regularization_weight=values["tv_weight"])
 
 
 def describe(config: ModelConfig) -> dict:

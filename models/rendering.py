@@ -81,3 +81,65 @@ def render_chunked(renderer: nn.Module, rays: RayBundle, chunk: int, background:
             parts.append(renderer(flat[start:start + chunk], randomized=False, background=background))
     cat = lambda name: torch.cat([getattr(p, name) for p in parts]).reshape(*shape, -1)  # noqa: E731
     return RenderOutput(cat("rgb"), cat("depth"), cat("opacity"))
+
+
+def ray_box_interval(rays: RayBundle, aabb: Tensor) -> tuple[Tensor, Tensor]:
+    """Entry and exit ``t [R, 1]`` of rays in the box ``aabb [2, 3]`` (slab method), clipped to near/far;
+    rays that miss get ``t_enter >= t_exit``."""
+    inverse = 1.0 / torch.where(rays.directions.abs() < 1e-12, torch.full_like(rays.directions, 1e-12),
+                                rays.directions)
+    t0 = (aabb[0] - rays.origins) * inverse
+    t1 = (aabb[1] - rays.origins) * inverse
+    t_enter = torch.minimum(t0, t1).amax(dim=-1, keepdim=True).maximum(rays.near)
+    t_exit = torch.maximum(t0, t1).amin(dim=-1, keepdim=True).minimum(rays.far)
+    return t_enter, t_exit
+
+
+class OccupancyRenderer(nn.Module):
+    """March equal world-space steps through the scene box; evaluate the field only in occupied cells.
+
+    Samples live in a dense ``[R, S]`` layout (S = the box diagonal over the step) so compositing is the
+    same vectorised code as everywhere else; unoccupied or outside samples simply have zero density.
+    """
+
+    def __init__(self, field: RadianceField, grid, steps_per_cell: float = 2.0, update_every: int = 16,
+                 probe_fraction: float = 0.125, regularization_weight: float = 0.0):
+        super().__init__()
+        self.field, self.grid = field, grid
+        self.step_size = float(grid.cell_size.min()) / steps_per_cell
+        diagonal = float((grid.aabb[1] - grid.aabb[0]).norm())
+        self.max_samples = int(diagonal / self.step_size) + 1
+        self.update_every, self.probe_fraction = update_every, probe_fraction
+        self.regularization_weight = regularization_weight
+
+    def before_step(self, step: int) -> None:
+        """Refresh the occupancy grid every ``update_every`` steps, probing a random share of its cells."""
+        if step % self.update_every == 0:
+            self.grid.update(lambda p: self.field.density(p), self.step_size, self.probe_fraction)
+
+    def regularization(self) -> Tensor | None:
+        if self.regularization_weight == 0 or not hasattr(self.field, "regularization"):
+            return None
+        return self.regularization_weight * self.field.regularization()
+
+    def forward(self, rays: RayBundle, randomized: bool, background: Tensor | None = None,
+                generator: torch.Generator | None = None) -> RenderOutput:
+        t_enter, t_exit = ray_box_interval(rays, self.grid.aabb)
+        dt = self.step_size / rays.directions.norm(dim=-1, keepdim=True)  # world step -> ray parameter step
+        offset = torch.rand_like(t_enter) if randomized else torch.full_like(t_enter, 0.5)
+        steps = torch.arange(self.max_samples, device=t_enter.device, dtype=t_enter.dtype)
+        t = t_enter + (steps + offset) * dt  # [R, S]
+        positions = rays.points(t)
+        active = (t < t_exit) & self.grid.query(positions)
+        density = torch.zeros(t.shape, device=t.device)
+        rgb = torch.zeros(*t.shape, 3, device=t.device)
+        if active.any():
+            viewdirs = rays.viewdirs[:, None, :].expand_as(positions)
+            times = None if rays.times is None else rays.times[:, None, :].expand(*t.shape, 1)[active]
+            out = self.field(positions[active], viewdirs[active], times)
+            density = density.masked_scatter(active, out.density.float())
+            rgb = rgb.masked_scatter(active[..., None], out.rgb.float())
+        weights, _, _ = weights_from_density(density, deltas_from_t(t, rays.directions))
+        extras = {"samples_per_ray": active.sum(dim=-1, keepdim=True).float()}
+        return RenderOutput(composite_rgb(weights, rgb, background), composite_depth(weights, t),
+                            accumulate(weights), extras)

@@ -21,7 +21,8 @@ from pipeline.io import atomic_write_json, prepare_output_dir, staged_dir
 from pipeline.progress import progress
 
 GROUND_HALF_SIZE = 3.0
-SKY = (0.62, 0.74, 0.90)
+SKY = (1.0, 1.0, 1.0)  # white, so a bounded field composited over white reproduces it exactly
+SCENE_AABB = ((-3.0, -3.0, -0.05), (3.0, 3.0, 1.6))  # ground square and every sphere, moving one included
 LIGHT = (0.4, 0.3, 1.0)
 
 
@@ -171,6 +172,7 @@ def transforms_payload(cameras: Cameras, file_paths: list[str], times) -> dict:
         "fl_x": float(K[0, 0]), "fl_y": float(K[1, 1]), "cx": float(K[0, 2]), "cy": float(K[1, 2]),
         "w": int(cameras.width[0]), "h": int(cameras.height[0]),
         "k1": 0.0, "k2": 0.0, "p1": 0.0, "p2": 0.0,
+        "aabb": [list(SCENE_AABB[0]), list(SCENE_AABB[1])],
         "frames": [
             {"file_path": path, "transform_matrix": c2w_gl[i].tolist(), "time": float(times[i]), "frame_index": i}
             for i, path in enumerate(file_paths)

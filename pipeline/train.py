@@ -18,7 +18,7 @@ from pathlib import Path
 import torch
 
 from geometry.errors import InputError, RunError
-from models.presets import ModelConfig, build_model, describe
+from models.presets import DEFAULT_PRESET, ModelConfig, build_model, describe
 from pipeline.datasets import Dataset, load_dataset, sample_batch
 from pipeline.io import atomic_write_bytes, atomic_write_json, prepare_output_dir
 from pipeline.metrics import mse_to_psnr
@@ -32,21 +32,31 @@ LOG = "train_log.jsonl"
 class TrainConfig:
     data: str
     model: str = "nerf"
-    preset: str = "paper"
+    preset: str | None = None  # None: the model's default preset
     model_overrides: dict = field(default_factory=dict)
     steps: int = 20000
     max_minutes: float | None = None
-    batch_rays: int = 1024
-    lr: float = 5e-4
-    lr_final: float = 5e-5  # exponential decay from lr to lr_final over `steps`
+    batch_rays: int | None = None  # None: the preset's
+    lr: float | None = None  # None: the preset's
+    lr_final: float | None = None  # exponential decay from lr to lr_final over `steps`; None: the preset's
     seed: int = 0
     device: str = "auto"
     downscale: int = 1
     background: str = "auto"
+    target_samples: int | None = None  # occupancy models: rays per batch adapt to this many samples; preset's
     log_every: int = 25
     checkpoint_every: int = 500
 
+    def with_preset_defaults(self) -> "TrainConfig":
+        """The same config with every ``None`` filled from the model preset (what config.json records)."""
+        values = self.model_config.resolved()
+        filled = {k: values.get(k) for k in ("batch_rays", "lr", "lr_final", "target_samples") if getattr(self, k) is None}
+        preset = self.preset or DEFAULT_PRESET.get(self.model)
+        return TrainConfig(**{**asdict(self), **filled, "preset": preset})
+
     def validate(self) -> None:
+        if None in (self.batch_rays, self.lr, self.lr_final):
+            raise InputError("internal: call with_preset_defaults() before validate()")
         if self.steps < 1 or self.batch_rays < 1 or self.log_every < 1 or self.checkpoint_every < 1:
             raise InputError("--steps, --batch-rays and the log/checkpoint intervals must be at least 1")
         if not (self.lr > 0 and self.lr_final > 0):
@@ -110,11 +120,13 @@ class TrainState:
     generator: torch.Generator
     step: int = 0
     seconds: float = 0.0
+    batch_rays: int = 0  # rays in the next batch (adapts when the config has target_samples)
 
     def checkpoint(self) -> dict:
         return {"step": self.step, "seconds": self.seconds, "model": self.model.state_dict(),
                 "optimizer": self.optimizer.state_dict(), "generator": self.generator.get_state(),
-                "torch_rng": torch.get_rng_state()}  # stratified sampling draws from torch's global generator
+                # stratified sampling draws from torch's global generator: restore it too
+                "torch_rng": torch.get_rng_state(), "batch_rays": self.batch_rays}
 
 
 def _init_state(config: TrainConfig, dataset: Dataset, device: torch.device, run: Path, resume: bool) -> TrainState:
@@ -122,7 +134,7 @@ def _init_state(config: TrainConfig, dataset: Dataset, device: torch.device, run
     model = build_model(config.model_config, dataset.aabb).to(device)
     optimizer = torch.optim.Adam(model.parameters(), lr=config.lr)
     generator = torch.Generator().manual_seed(config.seed)
-    state = TrainState(model, optimizer, generator)
+    state = TrainState(model, optimizer, generator, batch_rays=config.batch_rays)
     if resume:
         saved = load_checkpoint(run, device)
         model.load_state_dict(saved["model"])
@@ -131,23 +143,34 @@ def _init_state(config: TrainConfig, dataset: Dataset, device: torch.device, run
         if "torch_rng" in saved:
             torch.set_rng_state(saved["torch_rng"].cpu())
         state.step, state.seconds = int(saved["step"]), float(saved["seconds"])
+        state.batch_rays = int(saved.get("batch_rays", config.batch_rays))
     return state
 
 
 def _train_step(state: TrainState, config: TrainConfig, dataset: Dataset, device: torch.device) -> tuple[float, float]:
-    rays, target = sample_batch(dataset.split("train"), dataset, config.batch_rays, state.generator)
+    rays, target = sample_batch(dataset.split("train"), dataset, state.batch_rays, state.generator)
     rays, target = rays.map(lambda t: t.to(device)), target.to(device)
     for group in state.optimizer.param_groups:
         group["lr"] = learning_rate(config, state.step)
-    out = state.model(rays, randomized=True, background=dataset.background.to(device), generator=None)
+    model = state.model
+    if hasattr(model, "before_step"):  # e.g. occupancy-grid refresh
+        model.before_step(state.step)
+    out = model(rays, randomized=True, background=dataset.background.to(device), generator=None)
     mse = torch.mean((out.rgb - target) ** 2)
     loss = mse + sum(torch.mean((v - target) ** 2) for k, v in out.extras.items() if k.endswith("_rgb"))
+    regularization = model.regularization() if hasattr(model, "regularization") else None
+    if regularization is not None:
+        loss = loss + regularization
     if not torch.isfinite(loss):
         raise RunError(f"loss became {float(loss.detach())} at step {state.step + 1}; the last good checkpoint is kept. "
                        f"Lower --lr (now {config.lr}) or check the data")
     state.optimizer.zero_grad(set_to_none=True)
     loss.backward()
     state.optimizer.step()
+    if config.target_samples and "samples_per_ray" in out.extras:
+        # Constant work per step (instant-ngp's trick): many rays once empty space is skipped, few before.
+        per_ray = max(float(out.extras["samples_per_ray"].mean()), 1.0)
+        state.batch_rays = int(min(max(config.target_samples / per_ray, 256), 8 * config.batch_rays))
     return float(loss.detach()), float(mse.detach())
 
 
@@ -166,11 +189,12 @@ def train(config: TrainConfig, run: Path, resume: bool = False, overwrite: bool 
           show_progress: bool = True) -> dict:
     """Train (or resume) into ``run``; returns a summary (steps, seconds, last PSNR, rays/s)."""
     run = Path(run)
-    config.validate()
     if resume:
         saved = read_run_config(run)
         config = TrainConfig(**{**asdict(saved), "steps": config.steps, "max_minutes": config.max_minutes})
-    elif run.exists() and any(run.iterdir()):
+    config = config.with_preset_defaults()
+    config.validate()
+    if not resume and run.exists() and any(run.iterdir()):
         prepare_output_dir(run, overwrite)  # raises unless --overwrite
     dataset = load_dataset(Path(config.data), config.downscale, config.background)
     device = resolve_device(config.device)
@@ -185,19 +209,21 @@ def train(config: TrainConfig, run: Path, resume: bool = False, overwrite: bool 
 def _loop(state: TrainState, config: TrainConfig, dataset: Dataset, device: torch.device, run: Path,
           show_progress: bool) -> dict:
     limit = math.inf if config.max_minutes is None else config.max_minutes * 60
-    start_step, start_seconds, clock = state.step, state.seconds, time.perf_counter()
+    start_step, start_seconds, clock, rays_seen = state.step, state.seconds, time.perf_counter(), 0
     bar = progress(range(state.step, config.steps), f"train {config.model}", enabled=show_progress,
                    total=config.steps, initial=state.step)
     psnr, log = float("nan"), open(run / LOG, "a")
     try:
         for _ in bar:
+            rays_seen += state.batch_rays
             loss, mse = _train_step(state, config, dataset, device)
             state.step += 1
             state.seconds = start_seconds + time.perf_counter() - clock
             if state.step % config.log_every == 0 or state.step == config.steps:
                 psnr = mse_to_psnr(mse)
                 log.write(json.dumps({"step": state.step, "seconds": round(state.seconds, 3), "loss": loss,
-                                      "psnr": psnr, "lr": learning_rate(config, state.step)}) + "\n")
+                                      "psnr": psnr, "lr": learning_rate(config, state.step),
+                                      "batch_rays": state.batch_rays}) + "\n")
                 log.flush()
                 bar.set_postfix_str(f"PSNR {psnr:.2f} dB")
             if state.step % config.checkpoint_every == 0:
@@ -211,7 +237,7 @@ def _loop(state: TrainState, config: TrainConfig, dataset: Dataset, device: torc
         log.close()
         bar.close()
     save_checkpoint(run, state.checkpoint())
-    rays = (state.step - start_step) * config.batch_rays
+    rays = rays_seen
     elapsed = state.seconds - start_seconds
     return {"run": str(run), "step": state.step, "seconds": round(state.seconds, 1), "last_psnr": psnr,
             "rays_per_second": round(rays / elapsed, 1) if elapsed > 0 else None}

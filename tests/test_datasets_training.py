@@ -79,7 +79,7 @@ def test_missing_frame_image_is_named_in_the_error(synthetic_scene, tmp_path):
 
 
 def _config(scene: Path, **kw) -> TrainConfig:
-    base = dict(data=str(scene), preset="tiny", steps=12, batch_rays=64, log_every=1, checkpoint_every=4,
+    base = dict(data=str(scene), model="nerf", preset="tiny", steps=12, batch_rays=64, log_every=1, checkpoint_every=4,
                 model_overrides={"num_coarse": 8, "num_fine": 8})
     return TrainConfig(**{**base, **kw})
 
@@ -139,5 +139,5 @@ def test_nan_loss_stops_and_keeps_the_last_good_checkpoint(synthetic_scene, tmp_
 def test_existing_run_is_not_overwritten_without_a_flag(synthetic_scene, tmp_path, capsys):
     run = tmp_path / "run"
     train(_config(synthetic_scene, steps=1), run, show_progress=False)
-    assert main(["train", "--data", str(synthetic_scene), "--out", str(run), "--quiet"]) == 2
+    assert main(["train", "--data", str(synthetic_scene), "--model", "nerf", "--out", str(run), "--quiet"]) == 2
     assert "--overwrite" in capsys.readouterr().err

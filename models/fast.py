@@ -1,0 +1,56 @@
+"""``fast``: the CPU-first static field. Multi-resolution tri-plane features, a tiny density MLP and a tiny
+colour MLP conditioned on the view direction; rendered by marching through an occupancy grid.
+
+density = exp(raw) (instant-ngp's activation, clamped for safety); colour = sigmoid(MLP(features, gamma_2(d))).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+from torch import Tensor, nn
+
+from models.encodings import PositionalEncoding
+from models.field import FieldOutput, RadianceField
+from models.mlp import MLP
+from models.nerf import normalize_to_box
+from models.planes import TriPlaneEncoding
+
+
+@dataclass(frozen=True)
+class FastFieldConfig:
+    resolutions: tuple[int, ...] = (128, 256, 512)
+    channels: int = 12
+    hidden: int = 64
+    geometry_features: int = 15
+    direction_frequencies: int = 2
+
+
+class FastField(RadianceField):
+    def __init__(self, config: FastFieldConfig, aabb: Tensor):
+        super().__init__()
+        self.config = config
+        self.register_buffer("aabb", aabb.clone().float())
+        self.encoding = TriPlaneEncoding(tuple(config.resolutions), config.channels)
+        self.density_mlp = MLP(self.encoding.out_dim, 1 + config.geometry_features, config.hidden, depth=1)
+        self.direction_encoding = PositionalEncoding(3, config.direction_frequencies, include_input=True)
+        self.color_mlp = MLP(config.geometry_features + self.direction_encoding.out_dim, 3, config.hidden, depth=2)
+
+    def _geometry(self, positions: Tensor) -> tuple[Tensor, Tensor]:
+        shape = positions.shape[:-1]
+        features = self.encoding(normalize_to_box(positions.reshape(-1, 3), self.aabb))
+        raw = self.density_mlp(features).float()
+        density = torch.exp(raw[:, 0].clamp(max=15.0))
+        return density.reshape(shape), raw[:, 1:].reshape(*shape, -1)
+
+    def forward(self, positions: Tensor, viewdirs: Tensor, times: Tensor | None = None) -> FieldOutput:
+        density, geometry = self._geometry(positions)
+        rgb = torch.sigmoid(self.color_mlp(torch.cat([geometry, self.direction_encoding(viewdirs)], dim=-1)).float())
+        return FieldOutput(density=density, rgb=rgb)
+
+    def density(self, positions: Tensor, times: Tensor | None = None) -> Tensor:
+        return self._geometry(positions)[0]
+
+    def regularization(self) -> Tensor:
+        return self.encoding.total_variation()
