@@ -16,9 +16,12 @@ from torch import Tensor, nn
 
 
 class OccupancyGrid(nn.Module):
-    def __init__(self, aabb: Tensor, resolution: int = 64, decay: float = 0.95, threshold: float = 0.01):
+    def __init__(self, aabb: Tensor, resolution: int = 64, decay: float = 0.95, threshold: float = 0.01,
+                 dilate: bool = False):
+        """``dilate``: also mark the 26 neighbours of occupied cells, so rays that graze a cell's thin sliver of
+        content (which random probes may miss) are still sampled; exact rims for about twice the samples."""
         super().__init__()
-        self.resolution, self.decay, self.threshold = resolution, decay, threshold
+        self.resolution, self.decay, self.threshold, self.dilate = resolution, decay, threshold, dilate
         self.register_buffer("aabb", aabb.clone().float())
         # EMA of probed densities; -1 marks a cell never probed, which counts as occupied
         self.register_buffer("density", torch.full((resolution,) * 3, -1.0))
@@ -56,7 +59,10 @@ class OccupancyGrid(nn.Module):
         current[flat] = torch.where(old < 0, probed, (old * self.decay).maximum(probed))
         known = self.density >= 0
         alpha = 1 - torch.exp(-self.density.clamp(min=0) * step_size)
-        self.occupied = ~known | (alpha > min(self.threshold, float(alpha[known].mean())))
+        occupied = ~known | (alpha > min(self.threshold, float(alpha[known].mean())))
+        if self.dilate:
+            occupied = torch.nn.functional.max_pool3d(occupied[None, None].float(), 3, stride=1, padding=1)[0, 0] > 0
+        self.occupied = occupied
 
     def occupied_fraction(self) -> float:
         return float(self.occupied.float().mean())

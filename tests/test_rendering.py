@@ -1,0 +1,87 @@
+"""Renderers on analytic fields: depth of a known surface, and the occupancy fast path against a dense reference."""
+
+from __future__ import annotations
+
+import pytest
+import torch
+
+from geometry import Cameras, RayBundle, image_rays, look_at
+from models.field import FieldOutput, RadianceField
+from models.occupancy import OccupancyGrid
+from models.rendering import HierarchicalRenderer, OccupancyRenderer, ray_box_interval, render_chunked
+
+AABB = torch.tensor([[-1.5, -1.5, -1.5], [1.5, 1.5, 1.5]])
+
+
+class Ball(RadianceField):
+    """Density ``sigma`` inside a ball of radius ``r`` at the origin, colour from position (view-independent)."""
+
+    def __init__(self, radius: float = 1.0, sigma: float = 200.0):
+        super().__init__()
+        self.radius, self.sigma = radius, sigma
+
+    def forward(self, positions, viewdirs, times=None) -> FieldOutput:
+        inside = positions.norm(dim=-1) < self.radius
+        return FieldOutput(density=inside.float() * self.sigma, rgb=(positions.clamp(-1, 1) + 1) / 2)
+
+
+def _camera(distance: float = 4.0, size: int = 16) -> Cameras:
+    c2w = look_at(torch.tensor([0.0, 0.0, -distance]), torch.zeros(3), torch.tensor([0.0, -1.0, 0.0]))
+    return Cameras.from_params(20.0, 20.0, size / 2, size / 2, size, size, c2w)
+
+
+def test_hierarchical_renderer_finds_the_ball_surface_depth():
+    cameras = _camera()
+    rays = image_rays(cameras, 0, near=2.0, far=6.0)
+    centre = rays.reshape(-1)[torch.tensor([8 * 16 + 8])]  # pixel (8, 8): nearly the optical axis
+    coarse_only = HierarchicalRenderer(Ball(), None, 64, 0)
+    both = HierarchicalRenderer(Ball(), Ball(), 64, 128)
+    # the surface is at z-depth ~3 (4 - radius); a dense ball (sigma 200) stops the ray within ~0.01
+    for renderer, tolerance in ((coarse_only, 4.0 / 64), (both, 0.02)):
+        out = renderer(centre, randomized=False)
+        assert abs(float(out.depth) - 3.0) < tolerance
+        assert float(out.opacity) == pytest.approx(1.0, abs=1e-4)
+
+
+def test_ray_box_interval_by_hand():
+    o = torch.tensor([[0.0, 0.0, -4.0]])
+    d = torch.tensor([[0.0, 0.0, 2.0]])  # |d| = 2: t counts half world units
+    one = torch.ones(1, 1)
+    rays = RayBundle(o, d, d / 2, one * 0.1, one * 10)
+    t_in, t_out = ray_box_interval(rays, AABB)
+    assert float(t_in) == pytest.approx(1.25) and float(t_out) == pytest.approx(2.75)  # z = -1.5 and 1.5
+
+
+def test_occupancy_grid_marks_exactly_the_cells_the_ball_touches():
+    grid = OccupancyGrid(AABB, resolution=12, threshold=0.01)
+    ball = Ball(radius=0.7)
+    for _ in range(8):  # random probe points: a few rounds reach most of each cell
+        grid.update(lambda p: ball.density(p), step_size=0.05, fraction=1.0)
+    centres = AABB[0] + (torch.stack(torch.meshgrid(*[torch.arange(12)] * 3, indexing="ij"), -1) + 0.5) * 0.25
+    far_from_ball = centres.norm(dim=-1) > 0.7 + 0.25 * 3**0.5 / 2  # no point of the cell is inside the ball
+    deep_inside = centres.norm(dim=-1) < 0.7 - 0.25 * 3**0.5 / 2
+    assert not grid.occupied[far_from_ball].any() and grid.occupied[deep_inside].all()
+    assert not grid.query(torch.tensor([[2.0, 0.0, 0.0]])).any()  # outside the box
+
+
+def test_occupancy_renderer_matches_a_dense_reference_on_an_analytic_field():
+    cameras = _camera(size=12)
+    rays = image_rays(cameras, 0, near=2.0, far=6.0)
+    ball = Ball(radius=1.0, sigma=5.0)  # semi-transparent: the integral matters, not just the surface
+    background = torch.ones(3)
+    reference = render_chunked(HierarchicalRenderer(ball, None, 2048, 0), rays, 4096, background)
+    errors = {}
+    for dilate in (True, False):
+        grid = OccupancyGrid(AABB, resolution=32, dilate=dilate)
+        fast = OccupancyRenderer(ball, grid, steps_per_cell=8.0)
+        for _ in range(4):
+            grid.update(lambda p: ball.density(p), fast.step_size, fraction=1.0)
+        out = render_chunked(fast, rays, 4096, background)
+        errors[dilate] = (out.rgb - reference.rgb).abs()
+        # it skipped work: far fewer field queries than a dense march through the whole box
+        samples = fast(rays.reshape(-1), randomized=False).extras["samples_per_ray"]
+        assert float(samples.mean()) < 0.5 * fast.max_samples
+    # conservative (dilated) skipping matches the reference everywhere; plain skipping may miss grazing rims
+    # (a few pixels whose ray crosses only a sliver of a cell) but nowhere else
+    assert errors[True].max() < 0.02
+    assert float((errors[False] > 0.02).float().mean()) < 0.1
