@@ -29,12 +29,13 @@ def add_synth(sub) -> None:
 def add_demo(sub) -> None:
     p = sub.add_parser("demo", help="the product's main flow on the embedded synthetic video (no arguments needed)")
     p.add_argument("--out", type=Path, default=Path("runs/demo"))
+    p.add_argument("--minutes", type=float, default=2.0, help="training time")
     p.add_argument("--quiet", action="store_true")
 
     def run(args: argparse.Namespace) -> str:
         from pipeline.demo import run_demo
 
-        return run_demo(args.out, show_progress=not args.quiet)
+        return run_demo(args.out, show_progress=not args.quiet, minutes=args.minutes)
 
     p.set_defaults(run=run)
 

@@ -83,3 +83,15 @@ def test_existing_output_is_refused_without_overwrite(tmp_path, capsys):
     assert main(["synth", "--out", str(out), "--frames", "2", "--width", "16", "--height", "16", "--quiet"]) == 2
     assert "--overwrite" in capsys.readouterr().err
     assert (out / "keep.txt").read_text() == "user data"
+
+
+def test_demo_runs_the_whole_flow_and_says_where_the_video_is(tmp_path):
+    from pipeline.demo import run_demo
+
+    config = SyntheticConfig(num_frames=16, width=32, height=24, dynamic=False)
+    message = run_demo(tmp_path / "demo", show_progress=False, minutes=0.05, video_config=config, orbit_frames=4)
+    assert str(tmp_path / "demo" / "run" / "orbit.mp4") in message
+    assert (tmp_path / "demo" / "run" / "orbit.mp4").stat().st_size > 0
+    metrics = json.loads((tmp_path / "demo" / "run" / "eval" / "test" / "metrics.json").read_text())
+    assert metrics["num_images"] == 2 and {"psnr", "ssim", "per_image", "resolution"} <= metrics.keys()
+    assert (tmp_path / "demo" / "run" / "orbit_depth.mp4").exists()
