@@ -25,6 +25,7 @@ from torch import Tensor
 
 from geometry import Cameras, InputError, RayBundle, opengl_to_opencv_c2w, orbit_from_cameras, rays_from_pixels
 from geometry.rays import sample_pixels
+from pipeline.images import read_image
 
 BACKGROUNDS = {"white": (1.0, 1.0, 1.0), "black": (0.0, 0.0, 0.0)}
 # "auto": what the literature composites Blender RGBA over, and what the tiny npz has baked into its RGB.
@@ -101,14 +102,7 @@ def _read_json(path: Path) -> dict:
 
 
 def _read_image(path: Path, frame: str) -> np.ndarray:
-    import imageio.v3 as iio
-
-    if not path.exists():
-        raise InputError(f"frame {frame}: image {path} does not exist")
-    try:
-        image = np.asarray(iio.imread(path))
-    except Exception as error:  # imageio raises many types for undecodable files
-        raise InputError(f"frame {frame}: {path} is not a readable image ({type(error).__name__})") from None
+    image = read_image(path, f"frame {frame}")
     if image.ndim == 2:
         image = np.repeat(image[..., None], 3, axis=-1)
     if image.dtype == np.uint16:

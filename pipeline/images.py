@@ -33,17 +33,24 @@ def resolve_image(spec: str) -> Path:
     return path
 
 
+def read_image(path: Path, label: str) -> np.ndarray:
+    """Decode an image file as stored (any dtype, 2-D or with channels); ``label`` names it in errors."""
+    import imageio.v3 as iio
+
+    if not Path(path).exists():
+        raise InputError(f"{label}: image {path} does not exist")
+    try:
+        return np.asarray(iio.imread(path))
+    except Exception as error:  # imageio raises many types for undecodable files
+        raise InputError(f"{label}: {path} is not a readable image ({type(error).__name__}); use a PNG or JPEG") from None
+
+
 def load_rgb(spec: str, size: int | None = None) -> Tensor:
     """Image as float ``[H, W, 3]`` in [0, 1]; grey becomes RGB, alpha is composited on white; resized so the
     longer side is ``size`` pixels (area filter when shrinking, cubic when enlarging)."""
     import cv2
-    import imageio.v3 as iio
 
-    path = resolve_image(spec)
-    try:
-        image = np.asarray(iio.imread(path))
-    except Exception as error:  # imageio raises many types for undecodable files
-        raise InputError(f"{spec} is not a readable image ({type(error).__name__}); use a PNG or JPEG") from None
+    image = read_image(resolve_image(spec), spec)
     if image.ndim == 3 and image.shape[0] == 1:
         image = image[0]
     if image.ndim not in (2, 3) or image.size == 0:
