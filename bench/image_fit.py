@@ -42,7 +42,7 @@ def main() -> None:
     parser = argparse.ArgumentParser()
     parser.add_argument("--image", default="skimage:astronaut")
     parser.add_argument("--steps", type=int, default=2000)
-    parser.add_argument("--frequencies", type=int, nargs="+", default=[7, 8])
+    parser.add_argument("--frequencies", type=int, nargs="+", default=[6, 7])
     parser.add_argument("--out", type=Path, default=Path("bench/results/image_fit.json"))
     args = parser.parse_args()
     base = ImageFitConfig(image=args.image, size=512, layers=4, width=256, steps=args.steps, protocol="holdout")
@@ -51,7 +51,7 @@ def main() -> None:
     precision_steps = min(300, args.steps)
     for precision in ("fp32", "bf16"):
         name = f"precision-{precision}-{precision_steps}steps"
-        results["runs"][name] = run(ImageFitConfig(**{**asdict(base), "steps": precision_steps, "frequencies": 8,
+        results["runs"][name] = run(ImageFitConfig(**{**asdict(base), "steps": precision_steps, "frequencies": 7,
                                                       "precision": precision}))
         print(name, results["runs"][name]["psnr_test"], results["runs"][name]["train_seconds"], flush=True)
         atomic_write_json(args.out, results)
