@@ -3,6 +3,8 @@
 from __future__ import annotations
 
 import json
+import re
+import shutil
 import math
 from pathlib import Path
 
@@ -141,3 +143,23 @@ def test_existing_run_is_not_overwritten_without_a_flag(synthetic_scene, tmp_pat
     train(_config(synthetic_scene, steps=1), run, show_progress=False)
     assert main(["train", "--data", str(synthetic_scene), "--model", "nerf", "--out", str(run), "--quiet"]) == 2
     assert "--overwrite" in capsys.readouterr().err
+
+
+@pytest.mark.parametrize("edit, message", [
+    (lambda m: m.update(fl_x=0.0), "focal lengths must be positive"),
+    (lambda m: m["frames"][0]["transform_matrix"][0].__setitem__(0, 3.0), "not a rigid transform"),
+    (lambda m: m.update(near=5.0, far=1.0), "near"),
+    (lambda m: m["frames"][1].update(time=1.5), r"times must lie in \[0, 1\]"),
+])
+def test_bad_cameras_in_a_dataset_give_a_one_line_error_from_the_cli(synthetic_scene, tmp_path, capsys, edit,
+                                                                      message):
+    broken = tmp_path / "broken"
+
+    shutil.copytree(synthetic_scene, broken)
+    meta = json.loads((broken / "transforms.json").read_text())
+    edit(meta)
+    (broken / "transforms.json").write_text(json.dumps(meta))
+    assert main(["train", "--data", str(broken), "--out", str(tmp_path / "run"), "--quiet"]) == 2
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1 and re.search(message, err), err
+    assert not (tmp_path / "run").exists()
