@@ -7,6 +7,7 @@ extra tensors a loss needs (e.g. a deformation). Renderers, the trainer and the 
 
 from __future__ import annotations
 
+from abc import ABC, abstractmethod
 from dataclasses import dataclass, field
 
 from torch import Tensor, nn
@@ -19,15 +20,17 @@ class FieldOutput:
     extras: dict[str, Tensor] = field(default_factory=dict)
 
 
-class RadianceField(nn.Module):
-    """Subclasses implement :meth:`forward`; :meth:`density` defaults to it with a dummy direction."""
+class RadianceField(nn.Module, ABC):
+    """Subclasses implement :meth:`forward`; :meth:`density` defaults to it with an arbitrary direction."""
 
     uses_time: bool = False
 
+    @abstractmethod
     def forward(self, positions: Tensor, viewdirs: Tensor, times: Tensor | None = None) -> FieldOutput:
-        raise NotImplementedError
+        """``positions [..., 3]``, unit ``viewdirs [..., 3]``, ``times [..., 1]`` or None -> :class:`FieldOutput`."""
 
     def density(self, positions: Tensor, times: Tensor | None = None) -> Tensor:
-        """Density only ``[...]`` (occupancy-grid updates); fields with a cheaper path override this."""
-        viewdirs = positions.new_zeros(positions.shape).select(-1, 0).unsqueeze(-1).expand_as(positions)
+        """Density only ``[...]`` (occupancy-grid updates); density never depends on the view direction, so
+        any direction will do. Fields with a cheaper density-only path override this."""
+        viewdirs = positions.new_tensor([0.0, 0.0, 1.0]).expand_as(positions)
         return self.forward(positions, viewdirs, times).density
