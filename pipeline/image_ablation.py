@@ -123,8 +123,10 @@ def _analysis(spec: str, runs: dict, longest_side: int) -> list[str]:
     pe = {L: f"pe-L{L}" for L in FREQUENCIES}
     best_test_L = max(FREQUENCIES, key=lambda L: test[pe[L]])
     best_memo_L = max(FREQUENCIES, key=lambda L: memo[pe[L]])
+    gain = memo[pe[best_memo_L]] - memo["none"]
+    verdict = "the encoding is what makes the fit possible" if gain > 3 else "the encoding helps only a little here"
     lines = [
-        f"- **Encoding matters most.** Without an encoding the MLP reaches {memo['none']:.2f} dB even when it "
+        f"- **Encoding** ({verdict}). Without an encoding the MLP reaches {memo['none']:.2f} dB even when it "
         f"sees every pixel; the best positional encoding memorises to {memo[pe[best_memo_L]]:.2f} dB "
         f"(L={best_memo_L}, {memo[pe[best_memo_L]] - memo['none']:+.2f} dB) and generalises to held-out pixels at "
         f"{test[pe[best_test_L]]:.2f} dB (L={best_test_L}) against {test['none']:.2f} dB without encoding.",
@@ -211,7 +213,9 @@ def write_report(images: list[str], out: Path) -> Path:
         f"images resized to {c['size']} px on the longer side, coordinates of pixel centres scaled so the longer side "
         "spans [-1, 1], sigmoid output, MSE loss. Protocol `all` trains and scores on every pixel; protocol "
         "`holdout` trains on even rows and columns and scores only the other three quarters of the pixels (stricter "
-        "than Tancik et al.'s published protocol, which scores the full image). `layers` counts hidden layers.", "",
+        "than Tancik et al.'s published protocol, which scores the full image). `layers` counts hidden layers.",
+        "", "Seconds are training time on this 2-core CPU while other jobs shared it: compare them within this "
+        "report only roughly, and see `bench/image_fit.py` for clean timings.", "",
     ]
     from pipeline.io import atomic_write_bytes
 
