@@ -113,6 +113,22 @@ def read_run_config(run: Path) -> TrainConfig:
         raise InputError(f"{path} is not a vidnerf run config ({error})") from None
 
 
+RUN_ARTIFACTS = ("config.json", LOG, CHECKPOINT, "eval", "orbit.mp4", "orbit_depth.mp4", "orbit.json",
+                 "orbit_frame0.png")
+
+
+def clear_run(run: Path) -> None:
+    """Remove what an earlier run wrote into ``run`` (and nothing else the user keeps there)."""
+    import shutil
+
+    for name in RUN_ARTIFACTS:
+        path = run / name
+        if path.is_dir():
+            shutil.rmtree(path)
+        elif path.exists():
+            path.unlink()
+
+
 @dataclass
 class TrainState:
     model: torch.nn.Module
@@ -199,9 +215,10 @@ def train(config: TrainConfig, run: Path, resume: bool = False, overwrite: bool 
     dataset = load_dataset(Path(config.data), config.downscale, config.background)
     device = resolve_device(config.device)
     state = _init_state(config, dataset, device, run, resume)
+    if not resume and run.exists():
+        clear_run(run)  # only after the data and model loaded: a failed start keeps the old run
     run.mkdir(parents=True, exist_ok=True)
     if not resume:
-        (run / LOG).unlink(missing_ok=True)
         _write_config(run, config, dataset)
     return _loop(state, config, dataset, device, run, show_progress)
 
