@@ -1,0 +1,60 @@
+"""Benchmark: static NeRF on the shared lego (400x400) on this machine -> bench/results/static_<model>.json.
+
+Trains ``--model`` for ``--minutes`` of training time, evaluates the test split (every ``--every``-th view;
+1 = all 200), and records training rays/s, peak resident memory and rendering seconds per image.
+
+    .venv/bin/python bench/static_nerf.py --model fast --minutes 10
+    .venv/bin/python bench/static_nerf.py --model nerf --preset small --minutes 60 --every 8
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import resource
+import time
+from pathlib import Path
+
+import torch
+
+from pipeline.evaluate import evaluate
+from pipeline.io import atomic_write_json
+from pipeline.train import TrainConfig, train
+
+LEGO = Path(__file__).resolve().parents[1] / ".." / "shared" / "data" / "nerf_synthetic" / "lego"
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser()
+    parser.add_argument("--model", default="fast")
+    parser.add_argument("--preset", default=None)
+    parser.add_argument("--minutes", type=float, default=10.0)
+    parser.add_argument("--every", type=int, default=1)
+    parser.add_argument("--data", type=Path, default=LEGO)
+    parser.add_argument("--run", type=Path, default=None)
+    args = parser.parse_args()
+    run = args.run or Path("runs") / f"bench_lego_{args.model}_{args.minutes:g}min"
+    config = TrainConfig(data=str(args.data), model=args.model, preset=args.preset, steps=10**6,
+                         max_minutes=args.minutes)
+    start = time.perf_counter()
+    summary = train(config, run, overwrite=True)
+    metrics = evaluate(run, "test", every=args.every)
+    log = [json.loads(line) for line in (run / "train_log.jsonl").read_text().splitlines()]
+    result = {
+        "model": args.model, "preset": json.loads((run / "config.json").read_text())["train"]["preset"],
+        "train_minutes": args.minutes, "steps": summary["step"], "train_seconds": summary["seconds"],
+        "train_rays_per_second": summary["rays_per_second"],
+        "test_psnr": metrics["psnr"], "test_ssim": metrics["ssim"], "test_images": metrics["num_images"],
+        "test_every": args.every, "render_seconds_per_image": metrics["seconds_per_image"],
+        "peak_memory_gb": round(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1e6, 2),
+        "wall_seconds": round(time.perf_counter() - start, 1),
+        "psnr_curve": [{"seconds": r["seconds"], "psnr": r["psnr"]} for r in log[:: max(1, len(log) // 50)]],
+        "torch": torch.__version__, "threads": torch.get_num_threads(),
+    }
+    out = Path("bench/results") / f"static_{args.model}_{args.minutes:g}min.json"
+    atomic_write_json(out, result)
+    print(json.dumps({k: v for k, v in result.items() if k != "psnr_curve"}, indent=2))
+
+
+if __name__ == "__main__":
+    main()
