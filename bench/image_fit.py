@@ -2,7 +2,8 @@
 
 512x512 natural photograph (scikit-image's astronaut), 4x256 ReLU MLP, 2000 full-batch Adam steps, trained on
 even rows/columns, PSNR on the held-out pixels. Published (DIV2K, Tancik et al. 2020): positional encoding
-24.95 dB, no encoding 19.32 dB. Also times bf16 against fp32 matmuls on a short run.
+24.95 dB, Gaussian Fourier features 25.57 dB, no encoding 19.32 dB. Also times bf16 against fp32 matmuls on a
+short run. L = 7 because the held-out protocol's training grid (2-pixel spacing) has its Nyquist limit at L = 8.
 
     .venv/bin/python bench/image_fit.py [--steps 2000] [--quick]
 """
@@ -42,7 +43,7 @@ def main() -> None:
     parser = argparse.ArgumentParser()
     parser.add_argument("--image", default="skimage:astronaut")
     parser.add_argument("--steps", type=int, default=2000)
-    parser.add_argument("--frequencies", type=int, nargs="+", default=[6, 7])
+    parser.add_argument("--frequencies", type=int, nargs="+", default=[7])
     parser.add_argument("--out", type=Path, default=Path("bench/results/image_fit.json"))
     args = parser.parse_args()
     base = ImageFitConfig(image=args.image, size=512, layers=4, width=256, steps=args.steps, protocol="holdout")
@@ -55,7 +56,8 @@ def main() -> None:
                                                       "precision": precision}))
         print(name, results["runs"][name]["psnr_test"], results["runs"][name]["train_seconds"], flush=True)
         atomic_write_json(args.out, results)
-    variants = {"none": {"encoding": "none"}, **{f"pe-L{L}": {"frequencies": L} for L in args.frequencies}}
+    variants = {"none": {"encoding": "none"}, **{f"pe-L{L}": {"frequencies": L} for L in args.frequencies},
+                "gauss": {"encoding": "gauss"}}
     for name, overrides in variants.items():
         results["runs"][name] = run(ImageFitConfig(**{**asdict(base), **overrides}))
         print(name, results["runs"][name]["psnr_test"], results["runs"][name]["train_seconds"], flush=True)
