@@ -1,7 +1,9 @@
 """``fast``: the CPU-first static field. Multi-resolution tri-plane features, a tiny density MLP and a tiny
 colour MLP conditioned on the view direction; rendered by marching through an occupancy grid.
 
-density = exp(raw) (instant-ngp's activation, clamped for safety); colour = sigmoid(MLP(features, gamma_2(d))).
+density = exp(raw + density_bias) (instant-ngp's activation, clamped for safety); the negative bias starts the
+field nearly transparent, so the occupancy grid prunes empty space from the first updates on instead of
+marching every cell until the field has learnt it. colour = sigmoid(MLP(features, gamma_2(d))).
 """
 
 from __future__ import annotations
@@ -25,6 +27,7 @@ class FastFieldConfig:
     hidden: int = 64
     geometry_features: int = 15
     direction_frequencies: int = 2
+    density_bias: float = -1.0
 
 
 class FastField(RadianceField):
@@ -41,7 +44,7 @@ class FastField(RadianceField):
         shape = positions.shape[:-1]
         features = self.encoding(normalize_to_box(positions.reshape(-1, 3), self.aabb))
         raw = self.density_mlp(features).float()
-        density = torch.exp(raw[:, 0].clamp(max=15.0))
+        density = torch.exp((raw[:, 0] + self.config.density_bias).clamp(max=15.0))
         return density.reshape(shape), raw[:, 1:].reshape(*shape, -1)
 
     def forward(self, positions: Tensor, viewdirs: Tensor, times: Tensor | None = None) -> FieldOutput:

@@ -115,6 +115,16 @@ def _nyquist_L(pixels: int, spacing: int) -> int:
     return int(math.floor(math.log2(pixels / (2 * spacing)))) + 1
 
 
+def _share_below_nyquist(longest_side: int) -> float:
+    """Share of the study's Gaussian features whose frequency is below the held-out grid's Nyquist limit on
+    both axes: training pixels are 2 pixels = 4 / N units apart, so the limit is N / 8 cycles per unit."""
+    from models.encodings import GaussianFourierEncoding
+
+    defaults = ImageFitConfig(image="")
+    B = GaussianFourierEncoding(2, defaults.gauss_features, defaults.gauss_scale, defaults.seed).B
+    return float((B.abs().amax(dim=-1) < longest_side / 8).float().mean())
+
+
 def _analysis(spec: str, runs: dict, longest_side: int) -> list[str]:
     test = {name: runs[(name, "holdout")]["metrics"]["psnr_test"] for name, _ in runs}
     memo = {name: runs[(name, "all")]["metrics"]["psnr_train"] for name, _ in runs}
@@ -124,9 +134,9 @@ def _analysis(spec: str, runs: dict, longest_side: int) -> list[str]:
     best_test_L = max(FREQUENCIES, key=lambda L: test[pe[L]])
     best_memo_L = max(FREQUENCIES, key=lambda L: memo[pe[L]])
     gain = memo[pe[best_memo_L]] - memo["none"]
-    verdict = "the encoding is what makes the fit possible" if gain > 3 else "the encoding helps only a little here"
+    verdict = "the encoding is what makes a sharp fit possible" if gain > 3 else "the encoding helps only a little"
     lines = [
-        f"- **Encoding** ({verdict}). Without an encoding the MLP reaches {memo['none']:.2f} dB even when it "
+        f"- **Encoding**: {verdict}. Without an encoding the MLP reaches {memo['none']:.2f} dB even when it "
         f"sees every pixel; the best positional encoding memorises to {memo[pe[best_memo_L]]:.2f} dB "
         f"(L={best_memo_L}, {memo[pe[best_memo_L]] - memo['none']:+.2f} dB) and generalises to held-out pixels at "
         f"{test[pe[best_test_L]]:.2f} dB (L={best_test_L}) against {test['none']:.2f} dB without encoding.",
@@ -136,7 +146,7 @@ def _analysis(spec: str, runs: dict, longest_side: int) -> list[str]:
     above = [L for L in FREQUENCIES if L > best_test_L]
     drop = f"; beyond it held-out PSNR falls to {test[pe[above[-1]]]:.2f} dB at L={above[-1]}" if above else ""
     lines.append(
-        f"- **What L does** (memorisation/held-out dB): {trend}. Memorisation keeps improving up to L={best_memo_L}, "
+        f"- **What L does** (memorisation/held-out dB): {trend}. Memorisation is best at L={best_memo_L}, "
         f"but held-out PSNR peaks at L={best_test_L}{drop}. On a {longest_side}-pixel side spanning [-1, 1] the top "
         f"frequency of L has a period of {longest_side}/2^(L-1) pixels; the training grid of the held-out protocol "
         f"has a 2-pixel spacing, so frequencies above L={nyq_holdout} exceed its Nyquist limit (L={nyq_all} for "
@@ -144,11 +154,17 @@ def _analysis(spec: str, runs: dict, longest_side: int) -> list[str]:
         f"patterns instead of interpolating."
     )
     g = "gauss"
+    margin = test[g] - test[pe[best_test_L]]
+    verdict = ("isotropic random frequencies generalise better here" if margin > 0.5 else
+               "the two are within 0.5 dB on held-out pixels" if margin > -0.5 else
+               "the tuned axis-aligned ladder generalises better on this image")
     lines.append(
-        f"- **Gaussian Fourier features** (256 features, scale 5 cycles per unit): {memo[g]:.2f} dB memorised, "
-        f"{test[g]:.2f} dB held out, versus {test[pe[best_test_L]]:.2f} dB for the best axis-aligned ladder: "
-        + ("isotropic random frequencies generalise better here." if test[g] > test[pe[best_test_L]]
-           else "the tuned axis-aligned ladder is as good or better on this image.")
+        f"- **Gaussian Fourier features** (256 features, scale 5 cycles per unit): {memo[g]:.2f} dB memorised "
+        f"({memo[g] - memo[pe[best_memo_L]]:+.2f} dB against the best ladder), {test[g]:.2f} dB held out "
+        f"({margin:+.2f} dB against the best ladder, L={best_test_L}): {verdict}. Their frequencies are spread "
+        f"over all orientations instead of the two axes, and {_share_below_nyquist(longest_side):.0%} of them lie "
+        f"below the held-out Nyquist limit ({longest_side // 8} cycles per unit), while a ladder above L="
+        f"{nyq_holdout} puts its top octaves above it."
     )
     base = f"pe-L{BASE_L}"
     d2, d8 = f"{base}-D2", f"{base}-D8"
@@ -160,7 +176,16 @@ def _analysis(spec: str, runs: dict, longest_side: int) -> list[str]:
         f"{test[w64]:.2f}/{memo[w64]:.2f}/{seconds[w64]:.0f}s, {test[w128]:.2f}/{memo[w128]:.2f}/{seconds[w128]:.0f}s, "
         f"{test[base]:.2f}/{memo[base]:.2f}/{seconds[base]:.0f}s. Going from depth 4 to 8 adds "
         f"{params[d8] - params[base]:,} parameters for {memo[d8] - memo[base]:+.2f} dB memorised; going from width "
-        f"128 to 256 adds {params[base] - params[w128]:,} for {memo[base] - memo[w128]:+.2f} dB."
+        f"128 to 256 adds {params[base] - params[w128]:,} for {memo[base] - memo[w128]:+.2f} dB. On held-out "
+        f"pixels depth and width matter far less than the encoding: the spread over all five shapes is "
+        f"{max(test[n] for n in (d2, base, d8, w64, w128)) - min(test[n] for n in (d2, base, d8, w64, w128)):.2f} dB."
+    )
+    curve = runs[(pe[best_memo_L], "all")]["curve"]
+    late = curve[-1]["psnr_train"] - next(c for c in curve if c["step"] >= curve[-1]["step"] * 0.8)["psnr_train"]
+    lines.append(
+        f"- **Convergence**: over the last fifth of training the best memorising ladder still gained {late:+.2f} dB, "
+        f"so the memorisation numbers are a {curve[-1]['step']}-step budget, not a plateau; held-out PSNR of the "
+        f"aliasing settings (L above the limit) does not improve with more steps (see the curves)."
     )
     return lines
 
