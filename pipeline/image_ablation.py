@@ -211,9 +211,13 @@ def write_report(images: list[str], out: Path) -> Path:
                 f"{a['metrics']['psnr_train']:.2f} | {h['metrics']['psnr_train']:.2f} | {h['metrics']['psnr_test']:.2f} | "
                 f"{a['metrics']['seconds']:.0f} / {h['metrics']['seconds']:.0f} |")
         sweep = ["none"] + [f"pe-L{L}" for L in FREQUENCIES] + ["gauss"]
-        target = load_rgb(cfg["image"], cfg["size"])
-        grid_rows = [[target] + [_read_png(runs[(n, p)]["dir"] / "reconstruction.png") for n in sweep] for p in PROTOCOLS]
-        _montage(out / f"{slug}_grid.jpg", grid_rows, tile=112)
+        pngs = [[runs[(n, p)]["dir"] / "reconstruction.png" for n in sweep] for p in PROTOCOLS]
+        if all(path.exists() for row in pngs for path in row):
+            target = load_rgb(cfg["image"], cfg["size"])
+            _montage(out / f"{slug}_grid.jpg", [[target] + [_read_png(p) for p in row] for row in pngs], tile=112)
+        elif not (out / f"{slug}_grid.jpg").exists():
+            raise InputError(f"the reconstructions of {slug} are not on disk (git keeps only the runs' JSON); "
+                             f"re-run the study to rebuild its figure grid")
         for protocol, key in (("all", "psnr_train"), ("holdout", "psnr_test")):
             lines = {n: ([c["step"] for c in runs[(n, protocol)]["curve"]], [c[key] for c in runs[(n, protocol)]["curve"]])
                      for n in sweep}
