@@ -38,7 +38,7 @@ class TrainConfig:
     max_minutes: float | None = None
     batch_rays: int | None = None  # None: the preset's
     lr: float | None = None  # None: the preset's
-    lr_final: float | None = None  # exponential decay from lr to lr_final over `steps`; None: the preset's
+    lr_final: float | None = None  # decay from lr to lr_final over the steps or --max-minutes; None: preset
     seed: int = 0
     device: str = "auto"
     downscale: int = 1
@@ -78,8 +78,15 @@ def resolve_device(name: str) -> torch.device:
     return torch.device("cuda" if name == "cuda" or (name == "auto" and torch.cuda.is_available()) else "cpu")
 
 
-def learning_rate(config: TrainConfig, step: int) -> float:
-    return config.lr * (config.lr_final / config.lr) ** min(1.0, step / config.steps)
+def training_progress(config: TrainConfig, step: int, seconds: float) -> float:
+    """How far training is, in [0, 1]: by steps, or by time when --max-minutes would end it first."""
+    by_time = seconds / (60 * config.max_minutes) if config.max_minutes else 0.0
+    return min(1.0, max(step / config.steps, by_time))
+
+
+def learning_rate(config: TrainConfig, progress: float) -> float:
+    """Exponential decay from ``lr`` to ``lr_final`` over training (``progress`` in [0, 1])."""
+    return config.lr * (config.lr_final / config.lr) ** progress
 
 
 def save_checkpoint(run: Path, state: dict) -> None:
@@ -167,7 +174,7 @@ def _train_step(state: TrainState, config: TrainConfig, dataset: Dataset, device
     rays, target = sample_batch(dataset.split("train"), dataset, state.batch_rays, state.generator)
     rays, target = rays.map(lambda t: t.to(device)), target.to(device)
     for group in state.optimizer.param_groups:
-        group["lr"] = learning_rate(config, state.step)
+        group["lr"] = learning_rate(config, training_progress(config, state.step, state.seconds))
     model = state.model
     if hasattr(model, "before_step"):  # e.g. occupancy-grid refresh
         model.before_step(state.step)
@@ -239,7 +246,7 @@ def _loop(state: TrainState, config: TrainConfig, dataset: Dataset, device: torc
             if state.step % config.log_every == 0 or state.step == config.steps:
                 psnr = mse_to_psnr(mse)
                 log.write(json.dumps({"step": state.step, "seconds": round(state.seconds, 3), "loss": loss,
-                                      "psnr": psnr, "lr": learning_rate(config, state.step),
+                                      "psnr": psnr, "lr": state.optimizer.param_groups[0]["lr"],
                                       "batch_rays": state.batch_rays}) + "\n")
                 log.flush()
                 bar.set_postfix_str(f"PSNR {psnr:.2f} dB")
