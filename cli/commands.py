@@ -48,7 +48,8 @@ def add_fit_image(sub) -> None:
     p.add_argument("image", help="image path, or skimage:NAME for a photo shipped with scikit-image")
     p.add_argument("--out", type=Path, required=True)
     p.add_argument("--encoding", choices=["none", "pe", "gauss"], default="pe")
-    p.add_argument("--frequencies", "-L", type=int, default=10, help="L for --encoding pe")
+    p.add_argument("--frequencies", "-L", type=int, default=7,
+                   help="L for --encoding pe (7 suits 512 px; halve the size, subtract 1)")
     p.add_argument("--layers", type=int, default=4, help="hidden layers")
     p.add_argument("--width", type=int, default=256)
     p.add_argument("--steps", type=int, default=2000)

@@ -37,7 +37,7 @@ PRECISIONS = ("fp32", "bf16")
 class ImageFitConfig:
     image: str
     encoding: str = "pe"  # none | pe | gauss
-    frequencies: int = 10  # L for pe
+    frequencies: int = 7  # L for pe; 7 is the best held-out L at 512 px (Nyquist limit 8, see the report)
     layers: int = 4  # hidden layers
     width: int = 256
     steps: int = 2000
