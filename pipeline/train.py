@@ -249,7 +249,8 @@ def _loop(state: TrainState, config: TrainConfig, dataset: Dataset, device: torc
                                       "psnr": psnr, "lr": state.optimizer.param_groups[0]["lr"],
                                       "batch_rays": state.batch_rays}) + "\n")
                 log.flush()
-                bar.set_postfix_str(f"PSNR {psnr:.2f} dB")
+                budget = f", {(limit - state.seconds) / 60:.1f} min of budget left" if math.isfinite(limit) else ""
+                bar.set_postfix_str(f"PSNR {psnr:.2f} dB{budget}")
             if state.step % config.checkpoint_every == 0:
                 save_checkpoint(run, state.checkpoint())
             if state.seconds >= limit:
