@@ -32,7 +32,7 @@ BACKGROUNDS = {"white": (1.0, 1.0, 1.0), "black": (0.0, 0.0, 0.0)}
 AUTO_BACKGROUND = {"blender": "white", "nerfstudio": "white", "npz": "black"}
 BLENDER_NEAR_FAR = (2.0, 6.0)  # the NeRF-synthetic / D-NeRF convention
 BLENDER_AABB = ((-1.5, -1.5, -1.5), (1.5, 1.5, 1.5))
-NPZ_TEST_EVERY = 8  # the tiny npz has no splits: every 8th frame is held out as test
+HOLDOUT_EVERY = 8  # datasets without splits (npz, plain transforms.json): every 8th frame is test
 
 
 @dataclass
@@ -152,7 +152,7 @@ def _frame_times(frames: list[dict], where: str) -> Tensor | None:
     return times
 
 
-def _stack_split(images: list[np.ndarray], names: list[str], where: str) -> Tensor:
+def _stack_split(images: list[np.ndarray], where: str) -> Tensor:
     shapes = {im.shape for im in images}
     if len(shapes) != 1:
         raise InputError(f"{where}: all images must share one size and channel count, got {sorted(shapes)}")
@@ -179,7 +179,7 @@ def _load_blender(root: Path, downscale: int) -> tuple[dict[str, Split], float, 
             images.append(_downscale(_read_image(path, f"{i} ({meta_path.name})"), downscale))
             c2w.append(opengl_to_opencv_c2w(_frame_matrix(frame, where)))
             names.append(Path(rel).stem)
-        stack = _stack_split(images, names, str(meta_path))
+        stack = _stack_split(images, str(meta_path))
         height, width = stack.shape[1:3]
         focal = 0.5 * width / math.tan(0.5 * float(meta["camera_angle_x"]))  # from the (downscaled) width
         cameras = Cameras.from_params(focal, focal, width / 2, height / 2, width, height, torch.stack(c2w).float())
@@ -225,7 +225,7 @@ def _load_nerfstudio(root: Path, downscale: int) -> tuple[dict[str, Split], floa
         names.append(Path(rel).stem)
         intrinsics.append(intr)
     s = 1.0 / downscale
-    stack = _stack_split(images, names, str(meta_path))
+    stack = _stack_split(images, str(meta_path))
     height, width = stack.shape[1:3]
     fx, fy, cx, cy = (torch.tensor([float(d[k]) * s for d in intrinsics]) for k in ("fl_x", "fl_y", "cx", "cy"))
     dist = torch.tensor([d["dist"] for d in intrinsics])
@@ -254,7 +254,7 @@ def _split_by_list(meta: dict, cameras: Cameras, images: Tensor, times, names, m
                     raise InputError(f"{meta_path}: {key}_filenames lists unknown frame {unknown[0]}")
                 chosen[key] = torch.tensor([index[Path(f).stem] for f in files])
     else:
-        test = torch.arange(n) % NPZ_TEST_EVERY == NPZ_TEST_EVERY - 1 if n >= NPZ_TEST_EVERY else torch.zeros(n, dtype=bool)
+        test = torch.arange(n) % HOLDOUT_EVERY == HOLDOUT_EVERY - 1 if n >= HOLDOUT_EVERY else torch.zeros(n, dtype=bool)
         chosen = {"train": (~test).nonzero()[:, 0]}
         if test.any():
             chosen["test"] = test.nonzero()[:, 0]
