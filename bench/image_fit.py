@@ -11,7 +11,6 @@ short run. L = 7 because the held-out protocol's training grid (2-pixel spacing)
 from __future__ import annotations
 
 import argparse
-import json
 import platform
 import time
 from dataclasses import asdict

@@ -11,12 +11,11 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import torch
-from torch import Tensor, nn
+from torch import Tensor
 
 from models.encodings import PositionalEncoding
-from models.field import FieldOutput, RadianceField
+from models.field import FieldOutput, RadianceField, normalize_to_box
 from models.mlp import MLP
-from models.nerf import normalize_to_box
 from models.planes import TriPlaneEncoding
 
 

@@ -13,6 +13,11 @@ from dataclasses import dataclass, field
 from torch import Tensor, nn
 
 
+def normalize_to_box(positions: Tensor, aabb: Tensor) -> Tensor:
+    """Map world positions in the scene box ``aabb [2, 3]`` to [-1, 1]^3 (the encodings' input range)."""
+    return (positions - aabb[0]) / (aabb[1] - aabb[0]) * 2 - 1
+
+
 @dataclass
 class FieldOutput:
     density: Tensor  # [...]
@@ -22,8 +27,6 @@ class FieldOutput:
 
 class RadianceField(nn.Module, ABC):
     """Subclasses implement :meth:`forward`; :meth:`density` defaults to it with an arbitrary direction."""
-
-    uses_time: bool = False
 
     @abstractmethod
     def forward(self, positions: Tensor, viewdirs: Tensor, times: Tensor | None = None) -> FieldOutput:

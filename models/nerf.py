@@ -15,7 +15,7 @@ import torch
 from torch import Tensor, nn
 
 from models.encodings import PositionalEncoding
-from models.field import FieldOutput, RadianceField
+from models.field import FieldOutput, RadianceField, normalize_to_box
 from models.mlp import MLP
 
 
@@ -27,11 +27,6 @@ class NeRFFieldConfig:
     depth: int = 8
     skip: int = 4
     density_activation: str = "relu"  # relu (the paper) | softplus
-
-
-def normalize_to_box(positions: Tensor, aabb: Tensor) -> Tensor:
-    """Map the box ``aabb [2, 3]`` to [-1, 1]^3."""
-    return (positions - aabb[0]) / (aabb[1] - aabb[0]) * 2 - 1
 
 
 class NeRFField(RadianceField):

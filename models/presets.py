@@ -29,11 +29,11 @@ PRESETS = {
     },
     "fast": {
         "default": dict(field=dict(resolutions=(128, 256, 512), channels=12, hidden=64), grid_resolution=64,
-                        steps_per_cell=4.0, update_every=16, probe_fraction=1.0, tv_weight=1e-4, lr=1e-2, lr_final=1e-3, batch_rays=4096,
-                        target_samples=2**17),
+                        steps_per_cell=4.0, update_every=16, probe_fraction=1.0, tv_weight=1e-4,
+                        lr=1e-2, lr_final=1e-3, batch_rays=4096, target_samples=2**17),
         "small": dict(field=dict(resolutions=(64, 128), channels=8, hidden=32), grid_resolution=32,
-                      steps_per_cell=4.0, update_every=16, probe_fraction=1.0, tv_weight=1e-4, lr=1e-2, lr_final=1e-3, batch_rays=2048,
-                      target_samples=2**15),
+                      steps_per_cell=4.0, update_every=16, probe_fraction=1.0, tv_weight=1e-4,
+                      lr=1e-2, lr_final=1e-3, batch_rays=2048, target_samples=2**15),
     },
 }
 FIELD_CONFIGS = {"nerf": NeRFFieldConfig, "fast": FastFieldConfig}
@@ -46,11 +46,15 @@ class ModelConfig:
     preset: str | None = None  # None: the model's default preset
     overrides: dict = field(default_factory=dict)  # values that replace the preset's (field or sampler keys)
 
+    @property
+    def preset_name(self) -> str:
+        return self.preset or DEFAULT_PRESET.get(self.name, "")
+
     def resolved(self) -> dict:
         if self.name not in PRESETS:
             raise InputError(f"unknown model {self.name!r}; choose one of: {', '.join(PRESETS)}")
         presets = PRESETS[self.name]
-        preset = self.preset or DEFAULT_PRESET[self.name]
+        preset = self.preset_name
         if preset not in presets:
             raise InputError(f"unknown preset {preset!r} for {self.name}; choose one of: {', '.join(presets)}")
         values = {**presets[preset], "field": {**presets[preset]["field"]}}

@@ -36,17 +36,28 @@ class RenderOutput:
     extras: dict[str, Tensor] = field(default_factory=dict)  # e.g. coarse_rgb [R, 3]; losses use them
 
 
-def render_samples(field: RadianceField, rays: RayBundle, t: Tensor, background: Tensor | None
-                   ) -> tuple[RenderOutput, Tensor]:
-    """Query ``field`` at ``t [R, S]`` along ``rays [R]``; returns the composite and the weights ``[R, S]``."""
+def composite_samples(density: Tensor, rgb: Tensor, t: Tensor, rays: RayBundle, background: Tensor | None,
+                      extras: dict[str, Tensor]) -> tuple[RenderOutput, Tensor]:
+    """Composite ``density [R, S]`` and ``rgb [R, S, 3]`` at ``t [R, S]``; returns the output and weights."""
+    weights, _, _ = weights_from_density(density, deltas_from_t(t, rays.directions))
+    result = RenderOutput(composite_rgb(weights, rgb, background), composite_depth(weights, t),
+                          accumulate(weights), extras)
+    return result, weights
+
+
+def sample_inputs(rays: RayBundle, t: Tensor) -> tuple[Tensor, Tensor, Tensor | None]:
+    """Positions ``[R, S, 3]``, view directions ``[R, S, 3]`` and times ``[R, S, 1]`` (or None) of samples."""
     positions = rays.points(t)
     viewdirs = rays.viewdirs[:, None, :].expand_as(positions)
     times = None if rays.times is None else rays.times[:, None, :].expand(*t.shape, 1)
-    out = field(positions, viewdirs, times)
-    weights, _, _ = weights_from_density(out.density, deltas_from_t(t, rays.directions))
-    result = RenderOutput(composite_rgb(weights, out.rgb, background), composite_depth(weights, t),
-                          accumulate(weights), dict(out.extras))
-    return result, weights
+    return positions, viewdirs, times
+
+
+def render_samples(field: RadianceField, rays: RayBundle, t: Tensor, background: Tensor | None
+                   ) -> tuple[RenderOutput, Tensor]:
+    """Query ``field`` at ``t [R, S]`` along ``rays [R]``; returns the composite and the weights ``[R, S]``."""
+    out = field(*sample_inputs(rays, t))
+    return composite_samples(out.density, out.rgb, t, rays, background, dict(out.extras))
 
 
 class HierarchicalRenderer(nn.Module):
@@ -115,7 +126,7 @@ class OccupancyRenderer(nn.Module):
     def before_step(self, step: int) -> None:
         """Refresh the occupancy grid every ``update_every`` steps, probing a random share of its cells."""
         if step % self.update_every == 0:
-            self.grid.update(lambda p: self.field.density(p), self.step_size, self.probe_fraction)
+            self.grid.update(self.field.density, self.step_size, self.probe_fraction)
 
     def regularization(self) -> Tensor | None:
         if self.regularization_weight == 0 or not hasattr(self.field, "regularization"):
@@ -129,17 +140,13 @@ class OccupancyRenderer(nn.Module):
         offset = torch.rand_like(t_enter) if randomized else torch.full_like(t_enter, 0.5)
         steps = torch.arange(self.max_samples, device=t_enter.device, dtype=t_enter.dtype)
         t = t_enter + (steps + offset) * dt  # [R, S]
-        positions = rays.points(t)
+        positions, viewdirs, times = sample_inputs(rays, t)
         active = (t < t_exit) & self.grid.query(positions)
         density = torch.zeros(t.shape, device=t.device)
         rgb = torch.zeros(*t.shape, 3, device=t.device)
         if active.any():
-            viewdirs = rays.viewdirs[:, None, :].expand_as(positions)
-            times = None if rays.times is None else rays.times[:, None, :].expand(*t.shape, 1)[active]
-            out = self.field(positions[active], viewdirs[active], times)
+            out = self.field(positions[active], viewdirs[active], None if times is None else times[active])
             density = density.masked_scatter(active, out.density.float())
             rgb = rgb.masked_scatter(active[..., None], out.rgb.float())
-        weights, _, _ = weights_from_density(density, deltas_from_t(t, rays.directions))
         extras = {"samples_per_ray": active.sum(dim=-1, keepdim=True).float()}
-        return RenderOutput(composite_rgb(weights, rgb, background), composite_depth(weights, t),
-                            accumulate(weights), extras)
+        return composite_samples(density, rgb, t, rays, background, extras)[0]

@@ -18,7 +18,7 @@ from pathlib import Path
 import torch
 
 from geometry.errors import InputError, RunError
-from models.presets import DEFAULT_PRESET, ModelConfig, build_model, describe
+from models.presets import ModelConfig, build_model, describe
 from pipeline.datasets import Dataset, load_dataset, sample_batch
 from pipeline.io import atomic_write_bytes, atomic_write_json, prepare_output_dir
 from pipeline.metrics import mse_to_psnr
@@ -50,9 +50,9 @@ class TrainConfig:
     def with_preset_defaults(self) -> "TrainConfig":
         """The same config with every ``None`` filled from the model preset (what config.json records)."""
         values = self.model_config.resolved()
-        filled = {k: values.get(k) for k in ("batch_rays", "lr", "lr_final", "target_samples") if getattr(self, k) is None}
-        preset = self.preset or DEFAULT_PRESET.get(self.model)
-        return TrainConfig(**{**asdict(self), **filled, "preset": preset})
+        keys = ("batch_rays", "lr", "lr_final", "target_samples")
+        filled = {k: values.get(k) for k in keys if getattr(self, k) is None}
+        return TrainConfig(**{**asdict(self), **filled, "preset": self.model_config.preset_name})
 
     def validate(self) -> None:
         if None in (self.batch_rays, self.lr, self.lr_final):
@@ -67,7 +67,7 @@ class TrainConfig:
             raise InputError(f"--device must be auto, cpu or cuda, got {self.device!r}")
         if self.device == "cuda" and not torch.cuda.is_available():
             raise InputError("--device cuda was asked for but no CUDA GPU is available; use --device auto or cpu")
-        ModelConfig(self.model, self.preset, dict(self.model_overrides)).resolved()
+        self.model_config.resolved()
 
     @property
     def model_config(self) -> ModelConfig:
@@ -101,7 +101,7 @@ def load_checkpoint(run: Path, device: torch.device) -> dict:
         raise InputError(f"{run} has no {CHECKPOINT} to resume or evaluate; train first")
     try:
         state = torch.load(path, map_location=device, weights_only=True)
-        missing = {"step", "seconds", "model", "optimizer", "generator"} - set(state)
+        missing = {"step", "seconds", "model", "optimizer", "generator", "torch_rng", "batch_rays"} - set(state)
     except Exception as error:  # torch raises many types for truncated or foreign files
         raise InputError(f"{path} is corrupt or not a vidnerf checkpoint ({type(error).__name__}); "
                          f"restore a good copy or train again without --resume") from None
@@ -163,10 +163,9 @@ def _init_state(config: TrainConfig, dataset: Dataset, device: torch.device, run
         model.load_state_dict(saved["model"])
         optimizer.load_state_dict(saved["optimizer"])
         generator.set_state(saved["generator"].cpu())
-        if "torch_rng" in saved:
-            torch.set_rng_state(saved["torch_rng"].cpu())
+        torch.set_rng_state(saved["torch_rng"].cpu())
         state.step, state.seconds = int(saved["step"]), float(saved["seconds"])
-        state.batch_rays = int(saved.get("batch_rays", config.batch_rays))
+        state.batch_rays = int(saved["batch_rays"])
     return state
 
 
@@ -233,7 +232,7 @@ def train(config: TrainConfig, run: Path, resume: bool = False, overwrite: bool 
 def _loop(state: TrainState, config: TrainConfig, dataset: Dataset, device: torch.device, run: Path,
           show_progress: bool) -> dict:
     limit = math.inf if config.max_minutes is None else config.max_minutes * 60
-    start_step, start_seconds, clock, rays_seen = state.step, state.seconds, time.perf_counter(), 0
+    start_seconds, clock, rays_seen = state.seconds, time.perf_counter(), 0
     bar = progress(range(state.step, config.steps), f"train {config.model}", enabled=show_progress,
                    total=config.steps, initial=state.step)
     psnr, log = float("nan"), open(run / LOG, "a")
