@@ -17,11 +17,19 @@ from pathlib import Path
 
 import torch
 
-from pipeline.evaluate import evaluate
+from pipeline.evaluate import OrbitConfig, evaluate, render_orbit
 from pipeline.io import atomic_write_json
 from pipeline.train import TrainConfig, train
 
-LEGO = Path(__file__).resolve().parents[1] / ".." / "shared" / "data" / "nerf_synthetic" / "lego"
+ROOT = Path(__file__).resolve().parents[1]
+LEGO = ROOT / ".." / "shared" / "data" / "nerf_synthetic" / "lego"
+
+
+def _relative(path: Path) -> str:
+    """``path`` relative to the repository root (the report finds runs and data from there)."""
+    import os
+
+    return os.path.relpath(Path(path).resolve(), ROOT)
 
 
 def main() -> None:
@@ -30,28 +38,46 @@ def main() -> None:
     parser.add_argument("--preset", default=None)
     parser.add_argument("--minutes", type=float, default=10.0)
     parser.add_argument("--every", type=int, default=1)
+    parser.add_argument("--snapshot-minutes", type=float, default=None,
+                        help="also evaluate the same run after this many minutes (the lr schedule spans --minutes)")
     parser.add_argument("--data", type=Path, default=LEGO)
+    parser.add_argument("--downscale", type=int, default=1, help="1 = 400x400 lego")
+    parser.add_argument("--orbit-frames", type=int, default=0, help="also render an orbit video of this many frames")
     parser.add_argument("--run", type=Path, default=None)
     args = parser.parse_args()
-    run = args.run or Path("runs") / f"bench_lego_{args.model}_{args.minutes:g}min"
-    config = TrainConfig(data=str(args.data), model=args.model, preset=args.preset, steps=10**6,
-                         max_minutes=args.minutes)
+    run = args.run or ROOT / "runs" / f"bench_lego_{args.model}_{args.minutes:g}min"
+    config = TrainConfig(data=str(args.data), model=args.model, preset=args.preset, steps=10**7,
+                         max_minutes=args.snapshot_minutes or args.minutes, schedule_minutes=args.minutes,
+                         downscale=args.downscale)
     start = time.perf_counter()
     summary = train(config, run, overwrite=True)
+    snapshots = []
+    if args.snapshot_minutes:  # evaluate, then resume exactly where it stopped, on the same lr schedule
+        early = evaluate(run, "test", every=args.every)
+        snapshots.append({"train_minutes": args.snapshot_minutes, "steps": summary["step"],
+                          "test_psnr": early["psnr"], "test_ssim": early["ssim"]})
+        resumed = train(TrainConfig(data=str(args.data), model=args.model, steps=10**7, max_minutes=args.minutes),
+                        run, resume=True)
+        rays = summary["rays_per_second"] * summary["seconds"] + resumed["rays_per_second"] * (
+            resumed["seconds"] - summary["seconds"])
+        summary = {**resumed, "rays_per_second": round(rays / resumed["seconds"], 1)}
     metrics = evaluate(run, "test", every=args.every)
+    if args.orbit_frames:
+        render_orbit(run, OrbitConfig(frames=args.orbit_frames))
     log = [json.loads(line) for line in (run / "train_log.jsonl").read_text().splitlines()]
     result = {
         "model": args.model, "preset": json.loads((run / "config.json").read_text())["train"]["preset"],
+        "data": _relative(args.data), "run": _relative(run), "resolution": metrics["resolution"],
         "train_minutes": args.minutes, "steps": summary["step"], "train_seconds": summary["seconds"],
         "train_rays_per_second": summary["rays_per_second"],
         "test_psnr": metrics["psnr"], "test_ssim": metrics["ssim"], "test_images": metrics["num_images"],
         "test_every": args.every, "render_seconds_per_image": metrics["seconds_per_image"],
         "peak_memory_gb": round(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1e6, 2),
-        "wall_seconds": round(time.perf_counter() - start, 1),
+        "wall_seconds": round(time.perf_counter() - start, 1), "snapshots": snapshots,
         "psnr_curve": [{"seconds": r["seconds"], "psnr": r["psnr"]} for r in log[:: max(1, len(log) // 50)]],
         "torch": torch.__version__, "threads": torch.get_num_threads(),
     }
-    out = Path("bench/results") / f"static_{args.model}_{args.minutes:g}min.json"
+    out = ROOT / "bench" / "results" / f"static_{args.model}_{args.minutes:g}min.json"
     atomic_write_json(out, result)
     print(json.dumps({k: v for k, v in result.items() if k != "psnr_curve"}, indent=2))
 

@@ -104,6 +104,30 @@ def add_ablate_image(sub) -> None:
 REGISTRY.append(add_ablate_image)
 
 
+def add_study_static(sub) -> None:
+    p = sub.add_parser("study-static", help="run the static NeRF ablations on lego and write the report")
+    p.add_argument("--data", type=Path, default=Path("../shared/data/nerf_synthetic/lego"))
+    p.add_argument("--out", type=Path, default=Path("reports/static_nerf"))
+    p.add_argument("--minutes", type=float, default=2.0, help="training budget of each ablation run")
+    p.add_argument("--downscale", type=int, default=4, help="4: lego at 100x100")
+    p.add_argument("--every", type=int, default=8, help="evaluate every K-th test view")
+    p.add_argument("--only", nargs="*", default=None, help="run only these ablations")
+    p.add_argument("--report-only", action="store_true", help="regenerate README.md from existing runs")
+    p.add_argument("--quiet", action="store_true")
+
+    def run(args: argparse.Namespace) -> str:
+        from pipeline.static_study import run_study, write_report
+
+        if args.report_only:
+            return f"wrote {write_report(args.out)}"
+        return f"wrote {run_study(args.data, args.out, args.minutes, args.downscale, args.every, args.only, not args.quiet)}"
+
+    p.set_defaults(run=run)
+
+
+REGISTRY.append(add_study_static)
+
+
 def add_train(sub) -> None:
     p = sub.add_parser("train", help="train a radiance field on a posed dataset (Blender, nerfstudio, npz)")
     p.add_argument("--data", required=True, help="dataset folder or .npz")

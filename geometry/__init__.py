@@ -12,6 +12,10 @@ from geometry.compositing import (
     composite_depth,
     composite_rgb,
     deltas_from_t,
+    packed_accumulate,
+    packed_transmittance,
+    packed_weights,
+    segment_starts,
     transmittance_from_density,
     weights_from_density,
 )

@@ -64,3 +64,35 @@ def composite_rgb(weights: Tensor, rgb: Tensor, background: Tensor | float | Non
 def composite_depth(weights: Tensor, t: Tensor) -> Tensor:
     """Expected depth ``D = sum_i w_i t_i`` as ``[..., 1]`` (not normalised by opacity)."""
     return accumulate(weights, t[..., None])
+
+
+# Packed samples: a flat list of ``M`` samples sorted by ray, ``ray_ids [M]`` naming each one's ray (the
+# layout of nerfacc and instant-ngp). Rays keep only the samples that matter, so no work is spent on padding.
+
+
+def segment_starts(ray_ids: Tensor) -> Tensor:
+    """Index ``[M]`` of the first sample of each sample's ray, for ``ray_ids [M]`` sorted ascending."""
+    index = torch.arange(ray_ids.shape[0], device=ray_ids.device)
+    first = torch.ones_like(ray_ids, dtype=torch.bool)
+    first[1:] = ray_ids[1:] != ray_ids[:-1]
+    return torch.where(first, index, torch.zeros_like(index)).cummax(dim=0).values
+
+
+def packed_transmittance(optical_depth: Tensor, ray_ids: Tensor) -> Tensor:
+    """``T_i = exp(-sum_{j<i, same ray} sigma_j delta_j)`` for packed ``optical_depth [M]`` (``T = 1`` at a
+    ray's first sample). One running sum over all rays, in float64 so differences stay exact."""
+    running = optical_depth.double().cumsum(dim=0) - optical_depth.double()  # exclusive, over all rays
+    return torch.exp(-(running - running[segment_starts(ray_ids)])).to(optical_depth.dtype)
+
+
+def packed_weights(sigma: Tensor, deltas: Tensor, ray_ids: Tensor) -> tuple[Tensor, Tensor, Tensor]:
+    """``(weights, transmittance, alpha)`` of packed samples, each ``[M]``."""
+    alpha = alpha_from_density(sigma, deltas)
+    transmittance = packed_transmittance(sigma * deltas, ray_ids)
+    return transmittance * alpha, transmittance, alpha
+
+
+def packed_accumulate(weights: Tensor, ray_ids: Tensor, num_rays: int, values: Tensor | None = None) -> Tensor:
+    """Per-ray ``sum_i w_i v_i`` -> ``[num_rays, C]`` (``values [M, C]``); without values the opacity ``[R, 1]``."""
+    src = weights[:, None] if values is None else weights[:, None] * values
+    return torch.zeros(num_rays, src.shape[1], dtype=src.dtype, device=src.device).index_add(0, ray_ids, src)

@@ -21,12 +21,13 @@ from models.planes import TriPlaneEncoding
 
 @dataclass(frozen=True)
 class FastFieldConfig:
-    resolutions: tuple[int, ...] = (128, 256, 512)
-    channels: int = 12
+    resolutions: tuple[int, ...] = (32, 64, 128, 256, 512)
+    channels: int = 8
     hidden: int = 64
     geometry_features: int = 15
     direction_frequencies: int = 2
     density_bias: float = -1.0
+    precision: str = "fp32"  # "bf16": MLP matmuls under bfloat16 autocast (weights stay float32)
 
 
 class FastField(RadianceField):
@@ -39,16 +40,22 @@ class FastField(RadianceField):
         self.direction_encoding = PositionalEncoding(3, config.direction_frequencies, include_input=True)
         self.color_mlp = MLP(config.geometry_features + self.direction_encoding.out_dim, 3, config.hidden, depth=2)
 
+    def _autocast(self, like: Tensor) -> torch.autocast:
+        return torch.autocast(like.device.type, dtype=torch.bfloat16, enabled=self.config.precision == "bf16")
+
     def _geometry(self, positions: Tensor) -> tuple[Tensor, Tensor]:
         shape = positions.shape[:-1]
         features = self.encoding(normalize_to_box(positions.reshape(-1, 3), self.aabb))
-        raw = self.density_mlp(features).float()
+        with self._autocast(positions):
+            raw = self.density_mlp(features).float()
         density = torch.exp((raw[:, 0] + self.config.density_bias).clamp(max=15.0))
-        return density.reshape(shape), raw[:, 1:].reshape(*shape, -1)
+        return density.reshape(shape), raw[:, 1:].reshape(*shape, raw.shape[-1] - 1)
 
     def forward(self, positions: Tensor, viewdirs: Tensor, times: Tensor | None = None) -> FieldOutput:
         density, geometry = self._geometry(positions)
-        rgb = torch.sigmoid(self.color_mlp(torch.cat([geometry, self.direction_encoding(viewdirs)], dim=-1)).float())
+        with self._autocast(positions):
+            raw = self.color_mlp(torch.cat([geometry, self.direction_encoding(viewdirs)], dim=-1))
+        rgb = torch.sigmoid(raw.float())
         return FieldOutput(density=density, rgb=rgb)
 
     def density(self, positions: Tensor, times: Tensor | None = None) -> Tensor:

@@ -26,6 +26,7 @@ class OccupancyGrid(nn.Module):
         # EMA of probed densities; -1 marks a cell never probed, which counts as occupied
         self.register_buffer("density", torch.full((resolution,) * 3, -1.0))
         self.register_buffer("occupied", torch.ones((resolution,) * 3, dtype=torch.bool))  # all, until probed
+        self.register_buffer("occupied_aabb", aabb.clone().float())  # the box around the occupied cells
 
     @property
     def cell_size(self) -> Tensor:  # [3]
@@ -63,6 +64,15 @@ class OccupancyGrid(nn.Module):
         if self.dilate:
             occupied = torch.nn.functional.max_pool3d(occupied[None, None].float(), 3, stride=1, padding=1)[0, 0] > 0
         self.occupied = occupied
+        self.occupied_aabb = self.bounds(occupied)
+
+    def bounds(self, occupied: Tensor) -> Tensor:
+        """``[2, 3]`` box around the ``occupied`` cells (a zero-size box at the centre when none is)."""
+        cells = occupied.nonzero()
+        if cells.shape[0] == 0:
+            centre = self.aabb.mean(dim=0)
+            return torch.stack([centre, centre])
+        return self.aabb[0] + torch.stack([cells.amin(dim=0), cells.amax(dim=0) + 1]).float() * self.cell_size
 
     def occupied_fraction(self) -> float:
         return float(self.occupied.float().mean())

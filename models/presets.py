@@ -28,11 +28,13 @@ PRESETS = {
                      lr=1e-3, lr_final=1e-4, batch_rays=1024),
     },
     "fast": {
-        "default": dict(field=dict(resolutions=(128, 256, 512), channels=12, hidden=64), grid_resolution=64,
-                        steps_per_cell=4.0, update_every=16, probe_fraction=1.0, tv_weight=1e-4,
-                        lr=1e-2, lr_final=1e-3, batch_rays=4096, target_samples=2**17),
+        "default": dict(field=dict(resolutions=(32, 64, 128, 256, 512), channels=8, hidden=64), grid_resolution=64,
+                        steps_per_cell=4.0, update_every=16, probe_fraction=1.0, tv_weight=0.0, occupancy=True,
+                        early_stop=1e-4,
+                        lr=2e-2, lr_final=2e-3, batch_rays=4096, target_samples=2**17),
         "small": dict(field=dict(resolutions=(64, 128), channels=8, hidden=32), grid_resolution=32,
-                      steps_per_cell=4.0, update_every=16, probe_fraction=1.0, tv_weight=1e-4,
+                      steps_per_cell=4.0, update_every=16, probe_fraction=1.0, tv_weight=1e-4, occupancy=True,
+                      early_stop=1e-4,
                       lr=1e-2, lr_final=1e-3, batch_rays=2048, target_samples=2**15),
     },
 }
@@ -78,9 +80,11 @@ def build_model(config: ModelConfig, aabb: Tensor) -> nn.Module:
         return HierarchicalRenderer(coarse, fine, values["num_coarse"], values["num_fine"])
     field_config = FastFieldConfig(**{**values["field"], "resolutions": tuple(values["field"]["resolutions"])})
     grid = OccupancyGrid(aabb, values["grid_resolution"])
+    # occupancy=False (an ablation): the grid is never probed, so every cell stays occupied
     return OccupancyRenderer(FastField(field_config, aabb), grid, values["steps_per_cell"],
-                             update_every=values["update_every"], probe_fraction=values["probe_fraction"],
-                             regularization_weight=values["tv_weight"])
+                             update_every=values["update_every"] if values["occupancy"] else 0,
+                             probe_fraction=values["probe_fraction"], regularization_weight=values["tv_weight"],
+                             early_stop=values["early_stop"])
 
 
 def describe(config: ModelConfig) -> dict:

@@ -8,6 +8,7 @@ Chunking for images of any size is :func:`render_chunked`.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field
 
 import torch
@@ -21,6 +22,8 @@ from geometry import (
     deltas_from_t,
     merge_samples,
     midpoints_to_bins,
+    packed_accumulate,
+    packed_weights,
     sample_pdf,
     stratified_t,
     weights_from_density,
@@ -90,7 +93,7 @@ def render_chunked(renderer: nn.Module, rays: RayBundle, chunk: int, background:
     with torch.no_grad():
         for start in range(0, flat.shape[0], chunk):
             parts.append(renderer(flat[start:start + chunk], randomized=False, background=background))
-    cat = lambda name: torch.cat([getattr(p, name) for p in parts]).reshape(*shape, -1)  # noqa: E731
+    cat = lambda name: torch.cat([getattr(p, name) for p in parts]).reshape(*shape, -1)
     return RenderOutput(cat("rgb"), cat("depth"), cat("opacity"))
 
 
@@ -109,23 +112,26 @@ def ray_box_interval(rays: RayBundle, aabb: Tensor) -> tuple[Tensor, Tensor]:
 class OccupancyRenderer(nn.Module):
     """March equal world-space steps through the scene box; evaluate the field only in occupied cells.
 
-    Samples live in a dense ``[R, S]`` layout (S = the box diagonal over the step) so compositing is the
-    same vectorised code as everywhere else; unoccupied or outside samples simply have zero density.
+    Samples are packed (a flat list sorted by ray, see :func:`geometry.packed_weights`), so empty space costs
+    nothing past the grid lookup. With ``early_stop > 0`` a first pass without gradients evaluates only the
+    density and drops samples behind which the ray is already opaque (transmittance below ``early_stop``,
+    nerfacc's ``early_stop_eps``); the full field, with gradients when training, runs on the rest.
     """
 
     def __init__(self, field: RadianceField, grid, steps_per_cell: float = 2.0, update_every: int = 16,
-                 probe_fraction: float = 0.125, regularization_weight: float = 0.0):
+                 probe_fraction: float = 0.125, regularization_weight: float = 0.0, early_stop: float = 1e-4,
+                 segment: int = 32):
         super().__init__()
         self.field, self.grid = field, grid
         self.step_size = float(grid.cell_size.min()) / steps_per_cell
         diagonal = float((grid.aabb[1] - grid.aabb[0]).norm())
         self.max_samples = int(diagonal / self.step_size) + 1
         self.update_every, self.probe_fraction = update_every, probe_fraction
-        self.regularization_weight = regularization_weight
+        self.regularization_weight, self.early_stop, self.segment = regularization_weight, early_stop, segment
 
     def before_step(self, step: int) -> None:
-        """Refresh the occupancy grid every ``update_every`` steps, probing a random share of its cells."""
-        if step % self.update_every == 0:
+        """Refresh the occupancy grid every ``update_every`` steps (never if 0), probing a share of its cells."""
+        if self.update_every and step % self.update_every == 0:
             self.grid.update(self.field.density, self.step_size, self.probe_fraction)
 
     def regularization(self) -> Tensor | None:
@@ -133,20 +139,77 @@ class OccupancyRenderer(nn.Module):
             return None
         return self.regularization_weight * self.field.regularization()
 
+    def march(self, rays: RayBundle, randomized: bool) -> tuple[Tensor, Tensor, Tensor | None]:
+        """Packed samples in occupied cells, ``ray_ids [M]`` (sorted by ray, then along it) and ``t [M]``, and
+        with ``early_stop > 0`` their densities ``[M]`` from a pass without gradients.
+
+        Rays march ``segment`` steps at a time; with ``early_stop`` a ray stops marching once its
+        transmittance falls below it, so the inside of a solid object is never sampled."""
+        t_enter, t_exit = ray_box_interval(rays, self.grid.occupied_aabb)  # nothing to sample outside it
+        dt = (self.step_size / rays.directions.norm(dim=-1, keepdim=True))[:, 0]  # world step -> ray parameter
+        t_enter, t_exit = t_enter[:, 0], t_exit[:, 0]
+        offset = torch.rand_like(t_enter) if randomized else torch.full_like(t_enter, 0.5)
+        span = ((t_exit - t_enter) / dt).clamp(min=0)
+        total = min(int(span.max().ceil()) if span.numel() else 0, self.max_samples)
+        alive = (span > 0).nonzero()[:, 0]
+        optical_depth = torch.zeros_like(t_enter, dtype=torch.float64)
+        stop_depth = -math.log(self.early_stop) if self.early_stop > 0 else math.inf
+        ids, ts, sigmas = [], [], []
+        for start in range(0, total, self.segment):
+            steps = torch.arange(start, min(start + self.segment, total), device=dt.device, dtype=dt.dtype)
+            t = t_enter[alive, None] + (steps + offset[alive, None]) * dt[alive, None]  # [A, K]
+            points = rays.origins[alive, None] + t[..., None] * rays.directions[alive, None]
+            active = (t < t_exit[alive, None]) & self.grid.query(points)
+            rows = active.nonzero()[:, 0]
+            ids.append(alive[rows])
+            ts.append(t[active])
+            if self.early_stop > 0:
+                with torch.no_grad():
+                    times = None if rays.times is None else rays.times[alive[rows]]
+                    sigma = self.field.density(points[active], times).float()
+                sigmas.append(sigma)
+                optical_depth.index_add_(0, alive[rows], (sigma * self.step_size).double())
+            more = t_enter[alive] + (start + len(steps)) * dt[alive] < t_exit[alive]
+            alive = alive[more & (optical_depth[alive] < stop_depth)]
+            if alive.numel() == 0:
+                break
+        ray_ids, t = torch.cat(ids) if ids else t_enter.new_zeros(0, dtype=torch.long), \
+            torch.cat(ts) if ts else t_enter.new_zeros(0)
+        order = torch.sort(ray_ids, stable=True).indices  # segments were appended in order along each ray
+        ray_ids, t = ray_ids[order], t[order]
+        sigma = (torch.cat(sigmas)[order] if sigmas else t) if self.early_stop > 0 else None
+        return ray_ids, t, sigma
+
+    def _inputs(self, rays: RayBundle, ray_ids: Tensor, t: Tensor) -> tuple[Tensor, Tensor, Tensor | None]:
+        positions = rays.origins[ray_ids] + t[:, None] * rays.directions[ray_ids]
+        times = None if rays.times is None else rays.times[ray_ids]
+        return positions, rays.viewdirs[ray_ids], times
+
     def forward(self, rays: RayBundle, randomized: bool, background: Tensor | None = None,
                 generator: torch.Generator | None = None) -> RenderOutput:
-        t_enter, t_exit = ray_box_interval(rays, self.grid.aabb)
-        dt = self.step_size / rays.directions.norm(dim=-1, keepdim=True)  # world step -> ray parameter step
-        offset = torch.rand_like(t_enter) if randomized else torch.full_like(t_enter, 0.5)
-        steps = torch.arange(self.max_samples, device=t_enter.device, dtype=t_enter.dtype)
-        t = t_enter + (steps + offset) * dt  # [R, S]
-        positions, viewdirs, times = sample_inputs(rays, t)
-        active = (t < t_exit) & self.grid.query(positions)
-        density = torch.zeros(t.shape, device=t.device)
-        rgb = torch.zeros(*t.shape, 3, device=t.device)
-        if active.any():
-            out = self.field(positions[active], viewdirs[active], None if times is None else times[active])
-            density = density.masked_scatter(active, out.density.float())
-            rgb = rgb.masked_scatter(active[..., None], out.rgb.float())
-        extras = {"samples_per_ray": active.sum(dim=-1, keepdim=True).float()}
-        return composite_samples(density, rgb, t, rays, background, extras)[0]
+        num_rays = rays.shape[0]
+        ray_ids, t, sigma = self.march(rays, randomized)
+        marched = ray_ids.shape[0]
+        if sigma is not None:
+            weights, transmittance, _ = packed_weights(sigma, torch.full_like(t, self.step_size), ray_ids)
+        if sigma is None or torch.is_grad_enabled():
+            # training: the full field with gradients, on every sample the ray still sees (T > early_stop)
+            if sigma is not None:
+                keep = transmittance > self.early_stop
+                ray_ids, t = ray_ids[keep], t[keep]
+            out = self.field(*self._inputs(rays, ray_ids, t))
+            weights, _, _ = packed_weights(out.density.float(), torch.full_like(t, self.step_size), ray_ids)
+            rgb = packed_accumulate(weights, ray_ids, num_rays, out.rgb.float())
+            counts = torch.bincount(ray_ids, minlength=num_rays)
+        else:  # rendering: colour only where a sample contributes; the weights are the first pass's
+            keep = weights > self.early_stop
+            out = self.field(*self._inputs(rays, ray_ids[keep], t[keep]))
+            rgb = packed_accumulate(weights[keep], ray_ids[keep], num_rays, out.rgb.float())
+            counts = torch.bincount(ray_ids[keep], minlength=num_rays)
+        opacity = packed_accumulate(weights, ray_ids, num_rays)
+        if background is not None:
+            rgb = rgb + (1.0 - opacity) * background.to(rgb)
+        depth = packed_accumulate(weights, ray_ids, num_rays, t[:, None])
+        extras = {"samples_per_ray": counts.float()[:, None],
+                  "marched_per_ray": torch.full((num_rays, 1), marched / max(num_rays, 1), device=t.device)}
+        return RenderOutput(rgb, depth, opacity, extras)

@@ -153,7 +153,8 @@ def fit_image(config: ImageFitConfig, show_progress: bool = True) -> FitResult:
     return FitResult(config, target, reconstruction.reshape(height, width, 3), metrics, curve)
 
 
-def plot_curves(path: Path, lines: dict[str, tuple[list, list]], ylabel: str = "PSNR (dB)", title: str = "") -> None:
+def plot_curves(path: Path, lines: dict[str, tuple[list, list]], ylabel: str = "PSNR (dB)", title: str = "",
+                xlabel: str = "step") -> None:
     """One line per ``name: (steps, values)``, written atomically as PNG."""
     import io
 
@@ -167,7 +168,7 @@ def plot_curves(path: Path, lines: dict[str, tuple[list, list]], ylabel: str = "
     fig, ax = plt.subplots(figsize=(5, 3.2), dpi=100)
     for name, (xs, ys) in lines.items():
         ax.plot(xs, ys, label=name, linewidth=1.2)
-    ax.set_xlabel("step")
+    ax.set_xlabel(xlabel)
     ax.set_ylabel(ylabel)
     ax.set_title(title, fontsize=9)
     ax.grid(alpha=0.3)

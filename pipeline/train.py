@@ -46,6 +46,7 @@ class TrainConfig:
     target_samples: int | None = None  # occupancy models: rays per batch adapt to this many samples; preset's
     log_every: int = 25
     checkpoint_every: int = 500
+    schedule_minutes: float | None = None  # the lr decays over this many minutes (None: --max-minutes or steps)
 
     def with_preset_defaults(self) -> "TrainConfig":
         """The same config with every ``None`` filled from the model preset (what config.json records)."""
@@ -61,8 +62,9 @@ class TrainConfig:
             raise InputError("--steps, --batch-rays and the log/checkpoint intervals must be at least 1")
         if not (self.lr > 0 and self.lr_final > 0):
             raise InputError(f"learning rates must be positive, got lr={self.lr} lr_final={self.lr_final}")
-        if self.max_minutes is not None and not self.max_minutes > 0:
-            raise InputError(f"--max-minutes must be positive, got {self.max_minutes}")
+        for name in ("max_minutes", "schedule_minutes"):
+            if getattr(self, name) is not None and not getattr(self, name) > 0:
+                raise InputError(f"--{name.replace('_', '-')} must be positive, got {getattr(self, name)}")
         if self.device not in ("auto", "cpu", "cuda"):
             raise InputError(f"--device must be auto, cpu or cuda, got {self.device!r}")
         if self.device == "cuda" and not torch.cuda.is_available():
@@ -79,8 +81,10 @@ def resolve_device(name: str) -> torch.device:
 
 
 def training_progress(config: TrainConfig, step: int, seconds: float) -> float:
-    """How far training is, in [0, 1]: by steps, or by time when --max-minutes would end it first."""
-    by_time = seconds / (60 * config.max_minutes) if config.max_minutes else 0.0
+    """How far training is, in [0, 1]: by steps, or by time when --max-minutes (or an explicit
+    ``schedule_minutes``, so a run can stop early and be resumed on the same schedule) would end it first."""
+    minutes = config.schedule_minutes or config.max_minutes
+    by_time = seconds / (60 * minutes) if minutes else 0.0
     return min(1.0, max(step / config.steps, by_time))
 
 

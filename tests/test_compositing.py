@@ -13,6 +13,9 @@ from geometry import (
     composite_depth,
     composite_rgb,
     deltas_from_t,
+    packed_accumulate,
+    packed_weights,
+    segment_starts,
     weights_from_density,
 )
 
@@ -85,3 +88,37 @@ def test_empty_ray_composites_to_background():
     weights, _, _ = weights_from_density(torch.zeros(8), deltas_from_t(t))
     color = composite_rgb(weights, torch.rand(8, 3), background=torch.tensor([0.2, 0.4, 0.6]))
     torch.testing.assert_close(color, torch.tensor([0.2, 0.4, 0.6]))
+
+
+def test_segment_starts_point_at_each_rays_first_sample():
+    ray_ids = torch.tensor([0, 0, 0, 2, 2, 5])
+    assert segment_starts(ray_ids).tolist() == [0, 0, 0, 3, 3, 5]
+
+
+def test_packed_compositing_matches_the_dense_layout_ray_by_ray():
+    """Rays of different lengths (one empty) packed into one list give the dense per-ray weights, colour and
+    depth, and the same gradients, even when earlier rays are opaque (large running sums)."""
+    generator = torch.Generator().manual_seed(0)
+    lengths = [5, 0, 1, 7, 3]
+    sigma = [torch.rand(n, generator=generator) * 10 ** torch.randint(-2, 4, (n,), generator=generator) for n in lengths]
+    deltas = [torch.rand(n, generator=generator) * 0.1 for n in lengths]
+    rgb = [torch.rand(n, 3, generator=generator) for n in lengths]
+    ray_ids = torch.cat([torch.full((n,), i) for i, n in enumerate(lengths)])
+    flat_sigma = torch.cat(sigma).requires_grad_()
+    weights, transmittance, _ = packed_weights(flat_sigma, torch.cat(deltas), ray_ids)
+    color = packed_accumulate(weights, ray_ids, len(lengths), torch.cat(rgb))
+    opacity = packed_accumulate(weights, ray_ids, len(lengths))
+    color.sum().backward()
+    offset = 0
+    for i, n in enumerate(lengths):
+        s = sigma[i].clone().requires_grad_()
+        w, tr, _ = weights_from_density(s, deltas[i])
+        dense_color = accumulate(w, rgb[i]) if n else torch.zeros(3)
+        torch.testing.assert_close(weights[offset:offset + n], w, atol=1e-6, rtol=1e-5)
+        torch.testing.assert_close(transmittance[offset:offset + n], tr, atol=1e-6, rtol=1e-5)
+        torch.testing.assert_close(color[i].detach(), dense_color.detach(), atol=1e-6, rtol=1e-5)
+        torch.testing.assert_close(opacity[i, 0].detach(), w.sum().detach(), atol=1e-6, rtol=1e-5)
+        if n:
+            dense_color.sum().backward()
+            torch.testing.assert_close(flat_sigma.grad[offset:offset + n], s.grad, atol=1e-6, rtol=1e-4)
+        offset += n

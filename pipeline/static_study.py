@@ -1,0 +1,300 @@
+"""``vidnerf study-static``: the static NeRF study of the brief's task 2, and ``reports/static_nerf/README.md``.
+
+Two kinds of measured runs feed the report:
+- the headline benchmarks of ``bench/static_nerf.py`` (``fast`` and ``nerf`` on lego at 400x400, all or every
+  K-th test view), read from ``bench/results/static_*.json`` and their run folders;
+- the ablations below: each a normal ``vidnerf train`` run folder under ``OUT/runs/<name>/`` trained for the same
+  wall-clock budget at a lower resolution, reused when it already exists with the same config (an interrupted
+  study resumes), then evaluated on the test split.
+The README is generated from those files only (``--report-only`` rebuilds it without training).
+"""
+
+from __future__ import annotations
+
+import json
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from geometry.errors import InputError
+from pipeline.evaluate import evaluate
+from pipeline.image_ablation import _montage, _read_png
+from pipeline.image_fit import plot_curves
+from pipeline.io import atomic_write_bytes
+from pipeline.train import TrainConfig, train
+
+
+@dataclass(frozen=True)
+class Ablation:
+    name: str
+    model: str
+    question: str
+    preset: str | None = None
+    model_overrides: dict = field(default_factory=dict)
+    train_overrides: dict = field(default_factory=dict)
+
+
+NERF_BASE = "nerf-small"
+FAST_BASE = "fast"
+ABLATIONS = (
+    Ablation(NERF_BASE, "nerf", "baseline: 6x128, skip at 3, PE L = 10 / 4, 48 coarse + 64 fine samples", "small"),
+    Ablation("nerf-no-pe", "nerf", "positional encoding off (raw x, d)", "small",
+             {"position_frequencies": 0, "direction_frequencies": 0}),
+    Ablation("nerf-L5", "nerf", "PE with L = 5 on positions", "small", {"position_frequencies": 5}),
+    Ablation("nerf-L15", "nerf", "PE with L = 15 on positions", "small", {"position_frequencies": 15}),
+    Ablation("nerf-no-hierarchical", "nerf", "one pass of 112 stratified samples (same count, no fine pass)",
+             "small", {"num_coarse": 112, "num_fine": 0}),
+    Ablation("nerf-half-samples", "nerf", "half the samples: 24 coarse + 32 fine", "small",
+             {"num_coarse": 24, "num_fine": 32}),
+    Ablation("nerf-4x64", "nerf", "narrower and shallower: 4x64, skip at 2", "small",
+             {"width": 64, "depth": 4, "skip": 2}),
+    Ablation("nerf-8x256", "nerf", "the paper's 8x256, skip at 4", "small", {"width": 256, "depth": 8, "skip": 4}),
+    Ablation("nerf-constant-lr", "nerf", "constant learning rate (no decay)", "small", {},
+             {"lr": 5e-4, "lr_final": 5e-4}),
+    Ablation(FAST_BASE, "fast", "baseline: tri-planes + occupancy grid + early ray termination", "default"),
+    Ablation("fast-no-occupancy", "fast", "occupancy grid off (every cell sampled)", "default", {"occupancy": False}),
+    Ablation("fast-no-early-stop", "fast", "early ray termination off", "default", {"early_stop": 0.0}),
+    Ablation("fast-constant-lr", "fast", "constant learning rate (no decay)", "default", {},
+             {"lr": 2e-2, "lr_final": 2e-2}),
+)
+
+
+def _config(ablation: Ablation, data: Path, minutes: float, downscale: int) -> TrainConfig:
+    return TrainConfig(data=str(data), model=ablation.model, preset=ablation.preset, steps=10**7, max_minutes=minutes,
+                       downscale=downscale, seed=0, model_overrides=dict(ablation.model_overrides),
+                       **ablation.train_overrides).with_preset_defaults()
+
+
+def _existing(run: Path, config: TrainConfig) -> bool:
+    try:
+        saved = json.loads((run / "config.json").read_text())["train"]
+        return saved == json.loads(json.dumps(asdict(config))) and (run / "eval" / "test" / "metrics.json").exists()
+    except (OSError, json.JSONDecodeError, KeyError):
+        return False
+
+
+def run_study(data: Path, out: Path, minutes: float, downscale: int, every: int, only: list[str] | None = None,
+              show_progress: bool = True) -> Path:
+    names = {a.name for a in ABLATIONS}
+    unknown = set(only or ()) - names
+    if unknown:
+        raise InputError(f"unknown ablation(s) {sorted(unknown)}; choose from {sorted(names)}")
+    for ablation in ABLATIONS:
+        if only and ablation.name not in only:
+            continue
+        run = Path(out) / "runs" / ablation.name
+        config = _config(ablation, data, minutes, downscale)
+        if _existing(run, config):
+            continue
+        train(config, run, overwrite=True, show_progress=show_progress)
+        evaluate(run, "test", every=every, show_progress=show_progress)
+    return write_report(Path(out))
+
+
+# ------------------------------------------------------------------------------------------------- report
+
+
+def _read_json(path: Path) -> dict:
+    try:
+        return json.loads(path.read_text())
+    except (OSError, json.JSONDecodeError) as error:
+        raise InputError(f"cannot read {path} ({error}); produce it first (see the report's header)") from None
+
+
+def _log(run: Path) -> list[dict]:
+    return [json.loads(line) for line in (run / "train_log.jsonl").read_text().splitlines() if line.strip()]
+
+
+def _ablation_rows(out: Path) -> tuple[list[str], dict[str, dict]]:
+    results = {}
+    for ablation in ABLATIONS:
+        run = out / "runs" / ablation.name
+        metrics = _read_json(run / "eval" / "test" / "metrics.json")
+        log = _log(run)
+        config = _read_json(run / "config.json")
+        seconds = log[-1]["seconds"]
+        rays = sum(entry["batch_rays"] for entry in log) * config["train"]["log_every"]  # rays drawn, approx.
+        results[ablation.name] = {"ablation": ablation, "metrics": metrics, "steps": log[-1]["step"],
+                                  "seconds": seconds, "train_psnr": log[-1]["psnr"], "rays_per_second": rays / seconds,
+                                  "log": log, "config": config}
+    rows = ["| run | what changes | test PSNR | SSIM | steps | rays/s (approx.) | last train PSNR | render s/img |",
+            "|---|---|---|---|---|---|---|---|"]
+    for name, r in results.items():
+        m = r["metrics"]
+        rows.append(f"| `{name}` | {r['ablation'].question} | {m['psnr']:.2f} | {m['ssim']:.3f} | {r['steps']} | "
+                    f"{r['rays_per_second']:,.0f} | {r['train_psnr']:.2f} | {m['seconds_per_image']:.2f} |")
+    return rows, results
+
+
+def _delta(results: dict, name: str, base: str) -> float:
+    return results[name]["metrics"]["psnr"] - results[base]["metrics"]["psnr"]
+
+
+def _ablation_analysis(results: dict) -> list[str]:
+    d = lambda name, base=NERF_BASE: _delta(results, name, base)  # noqa: E731
+    p = lambda name: results[name]["metrics"]["psnr"]  # noqa: E731
+    steps = lambda name: results[name]["steps"]  # noqa: E731
+    lines = [
+        f"- **Positional encoding.** Without it the vanilla model reaches {p('nerf-no-pe'):.2f} dB against "
+        f"{p(NERF_BASE):.2f} dB with L = 10 ({d('nerf-no-pe'):+.2f} dB): raw coordinates cannot express the "
+        f"high-frequency texture and edges (spectral bias, as in the image-fitting study). L = 5 gives "
+        f"{p('nerf-L5'):.2f} dB ({d('nerf-L5'):+.2f}) and L = 15 {p('nerf-L15'):.2f} dB ({d('nerf-L15'):+.2f}); "
+        + ("at this short budget and low resolution the lower band is enough or better"
+           if d('nerf-L5') >= 0 else "the full L = 10 band pays off even at this budget")
+        + (", and the extra octaves of L = 15 " + ("cost" if d('nerf-L15') < 0 else "do not cost") + " accuracy."),
+        f"- **Hierarchical sampling.** One pass of 112 stratified samples scores {p('nerf-no-hierarchical'):.2f} dB "
+        f"({d('nerf-no-hierarchical'):+.2f} dB against coarse + fine with the same sample count); "
+        + ("the fine pass concentrates samples at the surface, which a single uniform pass cannot."
+           if d('nerf-no-hierarchical') < 0 else
+           "at this budget the single network trains more steps per second "
+           f"({steps('nerf-no-hierarchical')} against {steps(NERF_BASE)}), which outweighs better-placed samples."),
+        f"- **Samples per ray.** Halving them (24 + 32) gives {p('nerf-half-samples'):.2f} dB "
+        f"({d('nerf-half-samples'):+.2f} dB) with {steps('nerf-half-samples')} steps instead of {steps(NERF_BASE)}: "
+        + ("under a fixed wall-clock budget more, coarser steps win."
+           if d('nerf-half-samples') > 0 else "the coarser sampling costs more than the extra steps give."),
+        f"- **Width and depth.** 4x64 reaches {p('nerf-4x64'):.2f} dB ({d('nerf-4x64'):+.2f}, "
+        f"{steps('nerf-4x64')} steps) and the paper's 8x256 {p('nerf-8x256'):.2f} dB ({d('nerf-8x256'):+.2f}, "
+        f"{steps('nerf-8x256')} steps): on a CPU budget the network's cost per step decides as much as its capacity.",
+        f"- **Learning-rate schedule.** A constant rate gives {p('nerf-constant-lr'):.2f} dB for `nerf` "
+        f"({d('nerf-constant-lr'):+.2f}) and {p('fast-constant-lr'):.2f} dB for `fast` "
+        f"({_delta(results, 'fast-constant-lr', FAST_BASE):+.2f}); the decay to a tenth over the budget "
+        + ("helps both." if d('nerf-constant-lr') < 0 and _delta(results, 'fast-constant-lr', FAST_BASE) < 0
+           else "matters less than expected at this budget."),
+        f"- **Occupancy grid and early termination (`fast`).** Without the grid `fast` takes "
+        f"{steps('fast-no-occupancy')} steps in the budget instead of {steps(FAST_BASE)} and scores "
+        f"{p('fast-no-occupancy'):.2f} dB ({_delta(results, 'fast-no-occupancy', FAST_BASE):+.2f}); without early "
+        f"ray termination {steps('fast-no-early-stop')} steps, {p('fast-no-early-stop'):.2f} dB "
+        f"({_delta(results, 'fast-no-early-stop', FAST_BASE):+.2f}); rendering costs "
+        f"{results['fast-no-occupancy']['metrics']['seconds_per_image']:.2f} / "
+        f"{results['fast-no-early-stop']['metrics']['seconds_per_image']:.2f} s per image against "
+        f"{results[FAST_BASE]['metrics']['seconds_per_image']:.2f} s.",
+        f"- **`fast` against `nerf` at the same budget and resolution:** {p(FAST_BASE):.2f} dB against "
+        f"{p(NERF_BASE):.2f} dB ({_delta(results, FAST_BASE, NERF_BASE):+.2f} dB).",
+    ]
+    return lines
+
+
+def _benchmarks(root: Path) -> list[dict]:
+    found = []
+    for path in sorted((root / "bench" / "results").glob("static_*min.json")):
+        result = _read_json(path)
+        result["file"] = path.relative_to(root).as_posix()
+        found.append(result)
+    return found
+
+
+def _benchmark_rows(benchmarks: list[dict]) -> list[str]:
+    rows = ["| model (preset) | resolution | training | steps | rays/s | test PSNR | SSIM | test views | render s/img "
+            "| peak memory |", "|---|---|---|---|---|---|---|---|---|---|"]
+    for b in benchmarks:
+        res = "x".join(str(v) for v in b.get("resolution", ["?"]))
+        rows.append(f"| `{b['model']}` ({b['preset']}) | {res} | {b['train_minutes']:g} min | {b['steps']} | "
+                    f"{b['train_rays_per_second']:,.0f} | {b['test_psnr']:.2f} | {b['test_ssim']:.3f} | "
+                    f"{b['test_images']} (every {b['test_every']}) | {b['render_seconds_per_image']:.2f} | "
+                    f"{b['peak_memory_gb']:.1f} GB |")
+    return rows
+
+
+def _curves(out: Path, benchmarks: list[dict], results: dict) -> None:
+    lines = {f"{b['model']} {b['train_minutes']:g} min": ([c["seconds"] / 60 for c in b["psnr_curve"]],
+                                                          [c["psnr"] for c in b["psnr_curve"]]) for b in benchmarks}
+    plot_curves(out / "psnr_vs_time_lego400.png", lines, ylabel="training-batch PSNR (dB)", xlabel="minutes",
+                title="lego 400x400, this 2-core CPU")
+    lines = {name: ([e["seconds"] / 60 for e in results[name]["log"]], [e["psnr"] for e in results[name]["log"]])
+             for name in (NERF_BASE, "nerf-no-hierarchical", "nerf-no-pe", FAST_BASE, "fast-no-occupancy")}
+    plot_curves(out / "psnr_vs_time_ablations.png", lines, ylabel="training-batch PSNR (dB)", xlabel="minutes",
+                title="ablations (lower resolution)")
+
+
+def _renders(out: Path, root: Path, benchmarks: list[dict], views: tuple[str, ...] = ("r_0", "r_50", "r_100")) -> bool:
+    """Montage: per view, ground truth | each benchmark's RGB | its depth. False if the images are not on disk."""
+    rows = []
+    for view in views:
+        row = []
+        for b in benchmarks:
+            eval_dir = root / b["run"] / "eval" / "test"
+            if not (eval_dir / f"{view}_rgb.png").exists():
+                return False
+            if not row:
+                gt = root / b["data"] / "test" / f"{view}.png"
+                if not gt.exists():
+                    return False
+                import imageio.v3 as iio
+                rgba = np.asarray(iio.imread(gt)).astype(np.float32) / 255.0
+                rgb = rgba[..., :3] * rgba[..., 3:] + (1 - rgba[..., 3:]) if rgba.shape[-1] == 4 else rgba
+                row.append(torch.from_numpy(rgb))
+            row += [_read_png(eval_dir / f"{view}_rgb.png"), _read_png(eval_dir / f"{view}_depth.png")]
+        rows.append(row)
+    _montage(out / "renders.jpg", rows, tile=200)
+    return True
+
+
+def _orbit_strip(out: Path, root: Path, benchmarks: list[dict], frames: int = 6) -> bool:
+    import imageio.v3 as iio
+
+    for b in benchmarks:
+        video = root / b["run"] / "orbit.mp4"
+        if b["model"] == "fast" and video.exists():
+            all_frames = iio.imread(video)
+            pick = np.linspace(0, len(all_frames) - 1, frames + 1)[:-1].round().astype(int)
+            strip = [torch.from_numpy(all_frames[i].astype(np.float32) / 255.0) for i in pick]
+            _montage(out / "orbit_strip.jpg", [strip], tile=160)
+            return True
+    return False
+
+
+def write_report(out: Path, root: Path | None = None) -> Path:
+    out = Path(out)
+    root = Path(root) if root else Path(__file__).resolve().parents[1]
+    rows, results = _ablation_rows(out)
+    benchmarks = _benchmarks(root)
+    _curves(out, benchmarks, results)
+    have_renders = _renders(out, root, benchmarks) or (out / "renders.jpg").exists()
+    have_strip = _orbit_strip(out, root, benchmarks) or (out / "orbit_strip.jpg").exists()
+    any_ablation = next(iter(results.values()))
+    cfg = any_ablation["config"]
+    res = "x".join(str(v) for v in cfg["dataset"]["resolution"])
+    minutes = cfg["train"]["max_minutes"]
+    every = any_ablation["metrics"]["every"]
+    fast_b = [b for b in benchmarks if b["model"] == "fast"]
+    nerf_b = [b for b in benchmarks if b["model"] == "nerf"]
+    headline = []
+    if fast_b:
+        f = fast_b[0]
+        headline.append(
+            f"- `fast` after {f['train_minutes']:g} minutes: **{f['test_psnr']:.2f} dB** test PSNR (SSIM "
+            f"{f['test_ssim']:.3f}) on {f['test_images']} test views, {f['train_rays_per_second']:,.0f} training rays/s "
+            f"(nerfstudio's nerfacto: about 470 rays/s on this CPU), {f['render_seconds_per_image']:.2f} s to render a "
+            f"view, {f['peak_memory_gb']:.1f} GB peak memory. The brief's bar is 28 dB (goal 30+): "
+            + ("met." if f["test_psnr"] >= 28 else f"**not met**, {28 - f['test_psnr']:.1f} dB short."))
+    for n in nerf_b:
+        headline.append(f"- `nerf` ({n['preset']}) after {n['train_minutes']:g} minutes: {n['test_psnr']:.2f} dB "
+                        f"(every {n['test_every']}-th test view), {n['train_rays_per_second']:,.0f} rays/s.")
+    text = [
+        "# Static NeRF on lego: vanilla `nerf` against `fast`, and ablations", "",
+        "Generated by `vidnerf study-static --out reports/static_nerf` (add `--report-only` to rebuild it from the "
+        "files) from the ablation runs in `runs/` (their `config.json`, `train_log.jsonl`, `eval/test/metrics.json`) "
+        "and the benchmark results " + ", ".join(f"`{b['file']}`" for b in benchmarks) + " written by "
+        "`bench/static_nerf.py`. All timings are wall-clock on this 2-core CPU without a GPU.", "",
+        "## Headline: lego, this CPU", "", *headline, "", *_benchmark_rows(benchmarks), "",
+        "![psnr vs time](psnr_vs_time_lego400.png)", "",
+        "PSNR curves are the training batches' (random rays of training views), logged every few steps; the table's "
+        "test PSNR is on held-out test views.", "",
+    ]
+    if have_renders:
+        text += ["Test views r_0, r_50, r_100: ground truth, then for each benchmark its render and its depth "
+                 "(turbo colours, near = blue).", "", "![renders](renders.jpg)", ""]
+    if have_strip:
+        text += ["Frames of `fast`'s 360-degree orbit (`vidnerf render-orbit`; the camera circles the training "
+                 "cameras' centre at their mean radius and height):", "", "![orbit](orbit_strip.jpg)", ""]
+    text += [
+        f"## Ablations ({res}, {minutes:g} minutes of training each, test PSNR on every {every}-th test view)", "",
+        "Each row is one `vidnerf train` run changing one thing against its baseline (`nerf-small` or `fast`); "
+        "at a fixed wall-clock budget a change that makes steps slower also means fewer steps.", "",
+        *rows, "", "![ablation curves](psnr_vs_time_ablations.png)", "",
+        "## Analysis", "", *_ablation_analysis(results), "",
+    ]
+    atomic_write_bytes(out / "README.md", "\n".join(text).encode())
+    return out / "README.md"
