@@ -108,7 +108,8 @@ def add_study_static(sub) -> None:
     p = sub.add_parser("study-static", help="run the static NeRF ablations on lego and write the report")
     p.add_argument("--data", type=Path, default=Path("../shared/data/nerf_synthetic/lego"))
     p.add_argument("--out", type=Path, default=Path("reports/static_nerf"))
-    p.add_argument("--minutes", type=float, default=2.0, help="training budget of each ablation run")
+    p.add_argument("--minutes", type=float, default=5.0, help="training budget of each nerf ablation run")
+    p.add_argument("--fast-minutes", type=float, default=2.0, help="training budget of each fast ablation run")
     p.add_argument("--downscale", type=int, default=4, help="4: lego at 100x100")
     p.add_argument("--every", type=int, default=8, help="evaluate every K-th test view")
     p.add_argument("--only", nargs="*", default=None, help="run only these ablations")
@@ -120,7 +121,8 @@ def add_study_static(sub) -> None:
 
         if args.report_only:
             return f"wrote {write_report(args.out)}"
-        return f"wrote {run_study(args.data, args.out, args.minutes, args.downscale, args.every, args.only, not args.quiet)}"
+        minutes = {"nerf": args.minutes, "fast": args.fast_minutes}
+        return f"wrote {run_study(args.data, args.out, minutes, args.downscale, args.every, args.only, not args.quiet)}"
 
     p.set_defaults(run=run)
 

@@ -38,31 +38,35 @@ class Ablation:
 
 NERF_BASE = "nerf-small"
 FAST_BASE = "fast"
+# The ablations run at a quarter of lego's resolution (100x100): fast's finest plane is scaled with it (128
+# cells, about a pixel's footprint) so the baseline is the model as it should be configured there.
+FAST_PLANES = {"resolutions": (16, 32, 64, 128)}
 ABLATIONS = (
     Ablation(NERF_BASE, "nerf", "baseline: 6x128, skip at 3, PE L = 10 / 4, 48 coarse + 64 fine samples", "small"),
     Ablation("nerf-no-pe", "nerf", "positional encoding off (raw x, d)", "small",
              {"position_frequencies": 0, "direction_frequencies": 0}),
     Ablation("nerf-L5", "nerf", "PE with L = 5 on positions", "small", {"position_frequencies": 5}),
-    Ablation("nerf-L15", "nerf", "PE with L = 15 on positions", "small", {"position_frequencies": 15}),
     Ablation("nerf-no-hierarchical", "nerf", "one pass of 112 stratified samples (same count, no fine pass)",
              "small", {"num_coarse": 112, "num_fine": 0}),
     Ablation("nerf-half-samples", "nerf", "half the samples: 24 coarse + 32 fine", "small",
              {"num_coarse": 24, "num_fine": 32}),
     Ablation("nerf-4x64", "nerf", "narrower and shallower: 4x64, skip at 2", "small",
              {"width": 64, "depth": 4, "skip": 2}),
-    Ablation("nerf-8x256", "nerf", "the paper's 8x256, skip at 4", "small", {"width": 256, "depth": 8, "skip": 4}),
     Ablation("nerf-constant-lr", "nerf", "constant learning rate (no decay)", "small", {},
              {"lr": 5e-4, "lr_final": 5e-4}),
-    Ablation(FAST_BASE, "fast", "baseline: tri-planes + occupancy grid + early ray termination", "default"),
-    Ablation("fast-no-occupancy", "fast", "occupancy grid off (every cell sampled)", "default", {"occupancy": False}),
-    Ablation("fast-no-early-stop", "fast", "early ray termination off", "default", {"early_stop": 0.0}),
-    Ablation("fast-constant-lr", "fast", "constant learning rate (no decay)", "default", {},
+    Ablation(FAST_BASE, "fast", "baseline: tri-planes (16-128) + occupancy grid + early ray termination", "default",
+             FAST_PLANES),
+    Ablation("fast-no-occupancy", "fast", "occupancy grid off (every cell sampled)", "default",
+             {**FAST_PLANES, "occupancy": False}),
+    Ablation("fast-no-early-stop", "fast", "early ray termination off", "default", {**FAST_PLANES, "early_stop": 0.0}),
+    Ablation("fast-constant-lr", "fast", "constant learning rate (no decay)", "default", FAST_PLANES,
              {"lr": 2e-2, "lr_final": 2e-2}),
 )
 
 
-def _config(ablation: Ablation, data: Path, minutes: float, downscale: int) -> TrainConfig:
-    return TrainConfig(data=str(data), model=ablation.model, preset=ablation.preset, steps=10**7, max_minutes=minutes,
+def _config(ablation: Ablation, data: Path, minutes: dict[str, float], downscale: int) -> TrainConfig:
+    return TrainConfig(data=str(data), model=ablation.model, preset=ablation.preset, steps=10**7,
+                       max_minutes=minutes[ablation.model],
                        downscale=downscale, seed=0, model_overrides=dict(ablation.model_overrides),
                        **ablation.train_overrides).with_preset_defaults()
 
@@ -75,8 +79,9 @@ def _existing(run: Path, config: TrainConfig) -> bool:
         return False
 
 
-def run_study(data: Path, out: Path, minutes: float, downscale: int, every: int, only: list[str] | None = None,
-              show_progress: bool = True) -> Path:
+def run_study(data: Path, out: Path, minutes: dict[str, float], downscale: int, every: int,
+              only: list[str] | None = None, show_progress: bool = True) -> Path:
+    """``minutes``: training budget per model name (``{"nerf": 5, "fast": 2}``)."""
     names = {a.name for a in ABLATIONS}
     unknown = set(only or ()) - names
     if unknown:
@@ -113,6 +118,8 @@ def _ablation_rows(out: Path) -> tuple[list[str], dict[str, dict]]:
         run = out / "runs" / ablation.name
         metrics = _read_json(run / "eval" / "test" / "metrics.json")
         log = _log(run)
+        if not log:
+            raise InputError(f"{run} logged no step; train it for longer than one log interval")
         config = _read_json(run / "config.json")
         seconds = log[-1]["seconds"]
         rays = sum(entry["batch_rays"] for entry in log) * config["train"]["log_every"]  # rays drawn, approx.
@@ -138,12 +145,13 @@ def _ablation_analysis(results: dict) -> list[str]:
     steps = lambda name: results[name]["steps"]  # noqa: E731
     lines = [
         f"- **Positional encoding.** Without it the vanilla model reaches {p('nerf-no-pe'):.2f} dB against "
-        f"{p(NERF_BASE):.2f} dB with L = 10 ({d('nerf-no-pe'):+.2f} dB): raw coordinates cannot express the "
-        f"high-frequency texture and edges (spectral bias, as in the image-fitting study). L = 5 gives "
-        f"{p('nerf-L5'):.2f} dB ({d('nerf-L5'):+.2f}) and L = 15 {p('nerf-L15'):.2f} dB ({d('nerf-L15'):+.2f}); "
-        + ("at this short budget and low resolution the lower band is enough or better"
-           if d('nerf-L5') >= 0 else "the full L = 10 band pays off even at this budget")
-        + (", and the extra octaves of L = 15 " + ("cost" if d('nerf-L15') < 0 else "do not cost") + " accuracy."),
+        f"{p(NERF_BASE):.2f} dB with L = 10 ({d('nerf-no-pe'):+.2f} dB)"
+        + (": raw coordinates cannot express the high-frequency texture and edges (spectral bias, as in the "
+           "image-fitting study)." if d('nerf-no-pe') < 0 else
+           ": at this budget the encoding has not yet paid off, the network is still fitting the coarse shape.")
+        + f" L = 5 gives {p('nerf-L5'):.2f} dB ({d('nerf-L5'):+.2f}); "
+        + ("at this short budget and low resolution the lower band is enough or better."
+           if d('nerf-L5') >= 0 else "the full L = 10 band pays off even at this budget."),
         f"- **Hierarchical sampling.** One pass of 112 stratified samples scores {p('nerf-no-hierarchical'):.2f} dB "
         f"({d('nerf-no-hierarchical'):+.2f} dB against coarse + fine with the same sample count); "
         + ("the fine pass concentrates samples at the surface, which a single uniform pass cannot."
@@ -154,9 +162,10 @@ def _ablation_analysis(results: dict) -> list[str]:
         f"({d('nerf-half-samples'):+.2f} dB) with {steps('nerf-half-samples')} steps instead of {steps(NERF_BASE)}: "
         + ("under a fixed wall-clock budget more, coarser steps win."
            if d('nerf-half-samples') > 0 else "the coarser sampling costs more than the extra steps give."),
-        f"- **Width and depth.** 4x64 reaches {p('nerf-4x64'):.2f} dB ({d('nerf-4x64'):+.2f}, "
-        f"{steps('nerf-4x64')} steps) and the paper's 8x256 {p('nerf-8x256'):.2f} dB ({d('nerf-8x256'):+.2f}, "
-        f"{steps('nerf-8x256')} steps): on a CPU budget the network's cost per step decides as much as its capacity.",
+        f"- **Width and depth.** 4x64 reaches {p('nerf-4x64'):.2f} dB ({d('nerf-4x64'):+.2f} against 6x128) in "
+        f"{steps('nerf-4x64')} steps against {steps(NERF_BASE)}: on a CPU budget the network's cost per step "
+        "decides as much as its capacity. (The paper's 8x256 was not run: at this budget it manages too few steps "
+        "to say anything; its cost shows in the 60-minute `nerf` benchmark's preset choice.)",
         f"- **Learning-rate schedule.** A constant rate gives {p('nerf-constant-lr'):.2f} dB for `nerf` "
         f"({d('nerf-constant-lr'):+.2f}) and {p('fast-constant-lr'):.2f} dB for `fast` "
         f"({_delta(results, 'fast-constant-lr', FAST_BASE):+.2f}); the decay to a tenth over the budget "
@@ -256,7 +265,8 @@ def write_report(out: Path, root: Path | None = None) -> Path:
     any_ablation = next(iter(results.values()))
     cfg = any_ablation["config"]
     res = "x".join(str(v) for v in cfg["dataset"]["resolution"])
-    minutes = cfg["train"]["max_minutes"]
+    minutes = {r["ablation"].model: r["config"]["train"]["max_minutes"] for r in results.values()}
+    threads = sorted({r["config"].get("threads", 0) for r in results.values()})
     every = any_ablation["metrics"]["every"]
     fast_b = [b for b in benchmarks if b["model"] == "fast"]
     nerf_b = [b for b in benchmarks if b["model"] == "nerf"]
@@ -290,9 +300,12 @@ def write_report(out: Path, root: Path | None = None) -> Path:
         text += ["Frames of `fast`'s 360-degree orbit (`vidnerf render-orbit`; the camera circles the training "
                  "cameras' centre at their mean radius and height):", "", "![orbit](orbit_strip.jpg)", ""]
     text += [
-        f"## Ablations ({res}, {minutes:g} minutes of training each, test PSNR on every {every}-th test view)", "",
+        f"## Ablations ({res}; training budget per run: " + ", ".join(f"`{m}` {v:g} min" for m, v in minutes.items())
+        + f"; test PSNR on every {every}-th test view)", "",
         "Each row is one `vidnerf train` run changing one thing against its baseline (`nerf-small` or `fast`); "
-        "at a fixed wall-clock budget a change that makes steps slower also means fewer steps.", "",
+        "at a fixed wall-clock budget a change that makes steps slower also means fewer steps. Torch threads per "
+        f"run: {', '.join(map(str, threads))} (the study ran beside the 60-minute `nerf` benchmark, one core each).",
+        "",
         *rows, "", "![ablation curves](psnr_vs_time_ablations.png)", "",
         "## Analysis", "", *_ablation_analysis(results), "",
     ]

@@ -207,7 +207,7 @@ def _write_config(run: Path, config: TrainConfig, dataset: Dataset) -> None:
         "dataset": {"format": dataset.format, "near": dataset.near, "far": dataset.far,
                     "aabb": dataset.aabb.tolist(), "splits": {k: len(v) for k, v in dataset.splits.items()},
                     "resolution": list(dataset.split("train").images.shape[1:3][::-1])},
-        "torch": torch.__version__,
+        "torch": torch.__version__, "threads": torch.get_num_threads(),
     })
 
 

@@ -163,3 +163,18 @@ def test_bad_cameras_in_a_dataset_give_a_one_line_error_from_the_cli(synthetic_s
     err = capsys.readouterr().err.strip()
     assert len(err.splitlines()) == 1 and re.search(message, err), err
     assert not (tmp_path / "run").exists()
+
+
+def test_learning_rate_decays_over_the_budget_or_an_explicit_schedule():
+    from pipeline.train import learning_rate, training_progress
+
+    by_steps = TrainConfig(data="x", steps=100, lr=1e-2, lr_final=1e-3)
+    assert training_progress(by_steps, 50, 1e6) == 0.5  # no time budget: steps decide
+    timed = TrainConfig(data="x", steps=10**6, max_minutes=10, lr=1e-2, lr_final=1e-3)
+    assert training_progress(timed, 10, 300.0) == pytest.approx(0.5)
+    assert learning_rate(timed, 0.5) == pytest.approx(1e-2 * 0.1**0.5) and learning_rate(timed, 1.0) == pytest.approx(1e-3)
+    # a run that stops at 10 minutes of a 60-minute schedule has only decayed a sixth of the way
+    early = TrainConfig(data="x", steps=10**6, max_minutes=10, schedule_minutes=60, lr=1e-2, lr_final=1e-3)
+    assert training_progress(early, 10, 600.0) == pytest.approx(1 / 6)
+    with pytest.raises(InputError, match="schedule-minutes"):
+        TrainConfig(data="x", schedule_minutes=0, lr=1e-2, lr_final=1e-3, batch_rays=8).validate()
