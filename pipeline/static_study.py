@@ -36,24 +36,28 @@ class Ablation:
     train_overrides: dict = field(default_factory=dict)
 
 
-NERF_BASE = "nerf-small"
+NERF_BASE = "nerf-tiny"
 FAST_BASE = "fast"
-# The ablations run at a quarter of lego's resolution (100x100): fast's finest plane is scaled with it (128
-# cells, about a pixel's footprint) so the baseline is the model as it should be configured there.
+# The ablations run at a quarter of lego's resolution (100x100) on one core. `nerf` ablates around its `tiny`
+# preset with 512-ray batches: `small` manages only about 100 steps of 1,024 rays in 5 minutes on one core,
+# too early in training for any comparison to mean something. fast's finest plane is scaled with the
+# resolution (128 cells, about a pixel's footprint) so its baseline is the model as it should be set up there.
+NERF_BATCH = {"batch_rays": 512}
 FAST_PLANES = {"resolutions": (16, 32, 64, 128)}
 ABLATIONS = (
-    Ablation(NERF_BASE, "nerf", "baseline: 6x128, skip at 3, PE L = 10 / 4, 48 coarse + 64 fine samples", "small"),
-    Ablation("nerf-no-pe", "nerf", "positional encoding off (raw x, d)", "small",
-             {"position_frequencies": 0, "direction_frequencies": 0}),
-    Ablation("nerf-L5", "nerf", "PE with L = 5 on positions", "small", {"position_frequencies": 5}),
-    Ablation("nerf-no-hierarchical", "nerf", "one pass of 112 stratified samples (same count, no fine pass)",
-             "small", {"num_coarse": 112, "num_fine": 0}),
-    Ablation("nerf-half-samples", "nerf", "half the samples: 24 coarse + 32 fine", "small",
-             {"num_coarse": 24, "num_fine": 32}),
-    Ablation("nerf-4x64", "nerf", "narrower and shallower: 4x64, skip at 2", "small",
-             {"width": 64, "depth": 4, "skip": 2}),
-    Ablation("nerf-constant-lr", "nerf", "constant learning rate (no decay)", "small", {},
-             {"lr": 5e-4, "lr_final": 5e-4}),
+    Ablation(NERF_BASE, "nerf", "baseline: 4x64, skip at 2, PE L = 10 / 4, 32 coarse + 32 fine samples", "tiny",
+             {}, NERF_BATCH),
+    Ablation("nerf-no-pe", "nerf", "positional encoding off (raw x, d)", "tiny",
+             {"position_frequencies": 0, "direction_frequencies": 0}, NERF_BATCH),
+    Ablation("nerf-L5", "nerf", "PE with L = 5 on positions", "tiny", {"position_frequencies": 5}, NERF_BATCH),
+    Ablation("nerf-no-hierarchical", "nerf", "one pass of 64 stratified samples (same count, no fine pass)",
+             "tiny", {"num_coarse": 64, "num_fine": 0}, NERF_BATCH),
+    Ablation("nerf-half-samples", "nerf", "half the samples: 16 coarse + 16 fine", "tiny",
+             {"num_coarse": 16, "num_fine": 16}, NERF_BATCH),
+    Ablation("nerf-6x128", "nerf", "wider and deeper: 6x128, skip at 3", "tiny", {"width": 128, "depth": 6, "skip": 3},
+             NERF_BATCH),
+    Ablation("nerf-constant-lr", "nerf", "constant learning rate (no decay)", "tiny", {},
+             {**NERF_BATCH, "lr": 1e-3, "lr_final": 1e-3}),
     Ablation(FAST_BASE, "fast", "baseline: tri-planes (16-128) + occupancy grid + early ray termination", "default",
              FAST_PLANES),
     Ablation("fast-no-occupancy", "fast", "occupancy grid off (every cell sampled)", "default",
@@ -152,20 +156,20 @@ def _ablation_analysis(results: dict) -> list[str]:
         + f" L = 5 gives {p('nerf-L5'):.2f} dB ({d('nerf-L5'):+.2f}); "
         + ("at this short budget and low resolution the lower band is enough or better."
            if d('nerf-L5') >= 0 else "the full L = 10 band pays off even at this budget."),
-        f"- **Hierarchical sampling.** One pass of 112 stratified samples scores {p('nerf-no-hierarchical'):.2f} dB "
+        f"- **Hierarchical sampling.** One pass of 64 stratified samples scores {p('nerf-no-hierarchical'):.2f} dB "
         f"({d('nerf-no-hierarchical'):+.2f} dB against coarse + fine with the same sample count); "
         + ("the fine pass concentrates samples at the surface, which a single uniform pass cannot."
            if d('nerf-no-hierarchical') < 0 else
            "at this budget the single network trains more steps per second "
            f"({steps('nerf-no-hierarchical')} against {steps(NERF_BASE)}), which outweighs better-placed samples."),
-        f"- **Samples per ray.** Halving them (24 + 32) gives {p('nerf-half-samples'):.2f} dB "
+        f"- **Samples per ray.** Halving them (16 + 16) gives {p('nerf-half-samples'):.2f} dB "
         f"({d('nerf-half-samples'):+.2f} dB) with {steps('nerf-half-samples')} steps instead of {steps(NERF_BASE)}: "
         + ("under a fixed wall-clock budget more, coarser steps win."
            if d('nerf-half-samples') > 0 else "the coarser sampling costs more than the extra steps give."),
-        f"- **Width and depth.** 4x64 reaches {p('nerf-4x64'):.2f} dB ({d('nerf-4x64'):+.2f} against 6x128) in "
-        f"{steps('nerf-4x64')} steps against {steps(NERF_BASE)}: on a CPU budget the network's cost per step "
+        f"- **Width and depth.** 6x128 reaches {p('nerf-6x128'):.2f} dB ({d('nerf-6x128'):+.2f} against 4x64) in "
+        f"{steps('nerf-6x128')} steps against {steps(NERF_BASE)}: on a CPU budget the network's cost per step "
         "decides as much as its capacity. (The paper's 8x256 was not run: at this budget it manages too few steps "
-        "to say anything; its cost shows in the 60-minute `nerf` benchmark's preset choice.)",
+        "to say anything.)",
         f"- **Learning-rate schedule.** A constant rate gives {p('nerf-constant-lr'):.2f} dB for `nerf` "
         f"({d('nerf-constant-lr'):+.2f}) and {p('fast-constant-lr'):.2f} dB for `fast` "
         f"({_delta(results, 'fast-constant-lr', FAST_BASE):+.2f}); the decay to a tenth over the budget "
@@ -199,6 +203,10 @@ def _benchmark_rows(benchmarks: list[dict]) -> list[str]:
             "| peak memory |", "|---|---|---|---|---|---|---|---|---|---|"]
     for b in benchmarks:
         res = "x".join(str(v) for v in b.get("resolution", ["?"]))
+        for snap in b.get("snapshots", []):
+            rows.append(f"| `{b['model']}` ({b['preset']}) | {res} | {snap['train_minutes']:g} min (same run) | "
+                        f"{snap['steps']} | | {snap['test_psnr']:.2f} | {snap['test_ssim']:.3f} | "
+                        f"{b['test_images']} (every {b['test_every']}) | | |")
         rows.append(f"| `{b['model']}` ({b['preset']}) | {res} | {b['train_minutes']:g} min | {b['steps']} | "
                     f"{b['train_rays_per_second']:,.0f} | {b['test_psnr']:.2f} | {b['test_ssim']:.3f} | "
                     f"{b['test_images']} (every {b['test_every']}) | {b['render_seconds_per_image']:.2f} | "
@@ -280,8 +288,17 @@ def write_report(out: Path, root: Path | None = None) -> Path:
             f"view, {f['peak_memory_gb']:.1f} GB peak memory. The brief's bar is 28 dB (goal 30+): "
             + ("met." if f["test_psnr"] >= 28 else f"**not met**, {28 - f['test_psnr']:.1f} dB short."))
     for n in nerf_b:
-        headline.append(f"- `nerf` ({n['preset']}) after {n['train_minutes']:g} minutes: {n['test_psnr']:.2f} dB "
-                        f"(every {n['test_every']}-th test view), {n['train_rays_per_second']:,.0f} rays/s.")
+        res = "x".join(str(v) for v in n["resolution"])
+        early = "".join(f"{s['test_psnr']:.2f} dB after {s['train_minutes']:g} minutes and " for s in n["snapshots"])
+        headline.append(f"- `nerf` ({n['preset']}, {res}, {n['threads']} thread(s)): {early}{n['test_psnr']:.2f} dB "
+                        f"after {n['train_minutes']:g} (every {n['test_every']}-th test view), "
+                        f"{n['train_rays_per_second']:,.0f} rays/s.")
+        if fast_b:
+            f = fast_b[0]
+            headline.append(f"- `fast` trains {f['train_rays_per_second'] / n['train_rays_per_second']:.0f}x more rays per second "
+                            f"({f['threads']} threads against {n['threads']}), and after {f['train_minutes']:g} minutes it is "
+                            f"{f['test_psnr'] - n['test_psnr']:+.1f} dB against `nerf`'s {n['train_minutes']:g}-minute "
+                            "result (at a lower resolution for `nerf`, which makes its task easier).")
     text = [
         "# Static NeRF on lego: vanilla `nerf` against `fast`, and ablations", "",
         "Generated by `vidnerf study-static --out reports/static_nerf` (add `--report-only` to rebuild it from the "
@@ -302,7 +319,7 @@ def write_report(out: Path, root: Path | None = None) -> Path:
     text += [
         f"## Ablations ({res}; training budget per run: " + ", ".join(f"`{m}` {v:g} min" for m, v in minutes.items())
         + f"; test PSNR on every {every}-th test view)", "",
-        "Each row is one `vidnerf train` run changing one thing against its baseline (`nerf-small` or `fast`); "
+        "Each row is one `vidnerf train` run changing one thing against its baseline (`nerf-tiny` or `fast`); "
         "at a fixed wall-clock budget a change that makes steps slower also means fewer steps. Torch threads per "
         f"run: {', '.join(map(str, threads))} (the study ran beside the 60-minute `nerf` benchmark, one core each).",
         "",

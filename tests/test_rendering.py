@@ -85,3 +85,28 @@ def test_occupancy_renderer_matches_a_dense_reference_on_an_analytic_field():
     # (a few pixels whose ray crosses only a sliver of a cell) but nowhere else
     assert errors[True].max() < 0.02
     assert float((errors[False] > 0.02).float().mean()) < 0.1
+
+
+@pytest.mark.parametrize("sigma", [5.0, 200.0])
+def test_early_termination_changes_the_image_by_less_than_its_threshold(sigma):
+    """The training path (field on every sample with T > eps) and the rendering path (colour only where the
+    weight > eps) agree with marching without early termination, for a soft and a nearly opaque ball."""
+    rays = image_rays(_camera(size=12), 0, near=2.0, far=6.0).reshape(-1)
+    ball = Ball(radius=1.0, sigma=sigma)
+    background = torch.ones(3)
+    outputs = {}
+    for name, early_stop in (("off", 0.0), ("on", 1e-4)):
+        grid = OccupancyGrid(AABB, resolution=16, dilate=True)
+        renderer = OccupancyRenderer(ball, grid, steps_per_cell=8.0, early_stop=early_stop)
+        grid.update(lambda p: ball.density(p), renderer.step_size, fraction=1.0)
+        with torch.enable_grad():
+            outputs[name, "train"] = renderer(rays, randomized=False, background=background)
+        with torch.no_grad():
+            outputs[name, "render"] = renderer(rays, randomized=False, background=background)
+    reference = outputs["off", "render"]
+    for key, out in outputs.items():
+        assert (out.rgb - reference.rgb).abs().max() < 2e-3, key
+        assert (out.opacity - reference.opacity).abs().max() < 1e-3, key
+    if sigma == 200.0:  # opaque: termination skips the inside of the ball
+        marched = {k: float(outputs[k, "train"].extras["marched_per_ray"][0]) for k in ("off", "on")}
+        assert marched["on"] < 0.6 * marched["off"]  # measured: 36 against 71 samples per ray
