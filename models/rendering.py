@@ -3,6 +3,8 @@
 - :func:`render_samples`: composite one set of samples ``t [R, S]`` (the shared core);
 - :class:`HierarchicalRenderer`: NeRF's coarse pass on stratified samples, then a fine pass on the union of
   the coarse samples and importance samples drawn from the coarse weights (Sec. 5.2);
+- :class:`OccupancyRenderer`: equal steps through an occupancy grid's occupied cells, packed samples, early
+  ray termination (the ``fast`` model's renderer).
 Chunking for images of any size is :func:`render_chunked`.
 """
 
@@ -115,7 +117,8 @@ class OccupancyRenderer(nn.Module):
     Samples are packed (a flat list sorted by ray, see :func:`geometry.packed_weights`), so empty space costs
     nothing past the grid lookup. With ``early_stop > 0`` a first pass without gradients evaluates only the
     density and drops samples behind which the ray is already opaque (transmittance below ``early_stop``,
-    nerfacc's ``early_stop_eps``); the full field, with gradients when training, runs on the rest.
+    nerfacc's ``early_stop_eps``). Training then runs the full field, with gradients, on the rest; rendering
+    keeps the first pass's weights and runs the field only where a weight exceeds ``early_stop`` (for colour).
     """
 
     def __init__(self, field: RadianceField, grid, steps_per_cell: float = 2.0, update_every: int = 16,
