@@ -50,6 +50,14 @@ ABLATIONS = (
     Ablation("nerf-no-pe", "nerf", "positional encoding off (raw x, d)", "tiny",
              {"position_frequencies": 0, "direction_frequencies": 0}, NERF_BATCH),
     Ablation("nerf-L5", "nerf", "PE with L = 5 on positions", "tiny", {"position_frequencies": 5}, NERF_BATCH),
+    # ReLU density (the paper's) can die at the start (zero density everywhere has zero gradient); the same
+    # encoding comparison with softplus density, which cannot:
+    Ablation("nerf-tiny-softplus", "nerf", "baseline with softplus density", "tiny",
+             {"density_activation": "softplus"}, NERF_BATCH),
+    Ablation("nerf-no-pe-softplus", "nerf", "softplus density, positional encoding off", "tiny",
+             {"density_activation": "softplus", "position_frequencies": 0, "direction_frequencies": 0}, NERF_BATCH),
+    Ablation("nerf-L5-softplus", "nerf", "softplus density, PE with L = 5", "tiny",
+             {"density_activation": "softplus", "position_frequencies": 5}, NERF_BATCH),
     Ablation("nerf-no-hierarchical", "nerf", "one pass of 64 stratified samples (same count, no fine pass)",
              "tiny", {"num_coarse": 64, "num_fine": 0}, NERF_BATCH),
     Ablation("nerf-half-samples", "nerf", "half the samples: 16 coarse + 16 fine", "tiny",
@@ -143,19 +151,46 @@ def _delta(results: dict, name: str, base: str) -> float:
     return results[name]["metrics"]["psnr"] - results[base]["metrics"]["psnr"]
 
 
+def _stuck(results: dict, name: str) -> bool:
+    """The run's training PSNR never rose 2 dB above where it started."""
+    psnrs = [entry["psnr"] for entry in results[name]["log"]]
+    return max(psnrs) - psnrs[0] < 2.0
+
+
+def _psnr_range(results: dict, name: str) -> str:
+    psnrs = [entry["psnr"] for entry in results[name]["log"]]
+    return f"{min(psnrs):.1f} to {max(psnrs):.1f} dB over {results[name]['steps']} steps"
+
+
+def _encoding_line(results: dict, suffix: str, label: str) -> str:
+    base, none, low = f"{NERF_BASE}{suffix}", f"nerf-no-pe{suffix}", f"nerf-L5{suffix}"
+    p = {name: results[name]["metrics"]["psnr"] for name in (base, none, low)}
+
+    def verdict(name: str) -> str:
+        if _stuck(results, name):
+            return (f"never left its initial state (training PSNR {_psnr_range(results, name)}: the density died, "
+                    "zero everywhere, and the render is the empty white background)")
+        return f"reaches {p[name]:.2f} dB ({p[name] - p[base]:+.2f})"
+
+    line = (f"- **Positional encoding ({label}).** Baseline L = 10: {p[base]:.2f} dB"
+            + (" (itself stuck)" if _stuck(results, base) else "") + f". Without encoding the model "
+            f"{verdict(none)}; with L = 5 it {verdict(low)}.")
+    if not _stuck(results, none) and not _stuck(results, base) and p[none] < p[base]:
+        line += (" Raw coordinates cannot express the texture and edges (spectral bias, as in the image-fitting "
+                 "study).")
+    if not _stuck(results, low) and not _stuck(results, base):
+        line += (" The lower band is enough at 100x100 and this budget." if p[low] >= p[base] else
+                 " The full L = 10 band pays off even at this budget.")
+    return line
+
+
 def _ablation_analysis(results: dict) -> list[str]:
     d = lambda name, base=NERF_BASE: _delta(results, name, base)  # noqa: E731
     p = lambda name: results[name]["metrics"]["psnr"]  # noqa: E731
     steps = lambda name: results[name]["steps"]  # noqa: E731
     lines = [
-        f"- **Positional encoding.** Without it the vanilla model reaches {p('nerf-no-pe'):.2f} dB against "
-        f"{p(NERF_BASE):.2f} dB with L = 10 ({d('nerf-no-pe'):+.2f} dB)"
-        + (": raw coordinates cannot express the high-frequency texture and edges (spectral bias, as in the "
-           "image-fitting study)." if d('nerf-no-pe') < 0 else
-           ": at this budget the encoding has not yet paid off, the network is still fitting the coarse shape.")
-        + f" L = 5 gives {p('nerf-L5'):.2f} dB ({d('nerf-L5'):+.2f}); "
-        + ("at this short budget and low resolution the lower band is enough or better."
-           if d('nerf-L5') >= 0 else "the full L = 10 band pays off even at this budget."),
+        _encoding_line(results, "", "ReLU density, the paper's"),
+        _encoding_line(results, "-softplus", "softplus density"),
         f"- **Hierarchical sampling.** One pass of 64 stratified samples scores {p('nerf-no-hierarchical'):.2f} dB "
         f"({d('nerf-no-hierarchical'):+.2f} dB against coarse + fine with the same sample count); "
         + ("the fine pass concentrates samples at the surface, which a single uniform pass cannot."
