@@ -184,6 +184,44 @@ def _encoding_line(results: dict, suffix: str, label: str) -> str:
     return line
 
 
+def _minutes(results: dict, name: str) -> float:
+    return results[name]["config"]["train"]["max_minutes"]
+
+
+def _schedule_line(results: dict) -> str:
+    nerf, fast = _delta(results, "nerf-constant-lr", NERF_BASE), _delta(results, "fast-constant-lr", FAST_BASE)
+    line = (f"- **Learning-rate schedule.** A constant rate instead of the decay to a tenth over the budget: "
+            f"{results['nerf-constant-lr']['metrics']['psnr']:.2f} dB for `nerf` ({nerf:+.2f}) and "
+            f"{results['fast-constant-lr']['metrics']['psnr']:.2f} dB for `fast` ({fast:+.2f}). ")
+    if nerf > 0 and fast > 0:
+        return line + ("At budgets this short the decay lowers the rate before either model has converged, so "
+                       "the constant rate wins; decay pays when a run is long enough to reach its plateau.")
+    if nerf < 0 and fast < 0:
+        return line + "The decay helps both: the late, small steps refine what the large ones found."
+    return line + "The schedule matters differently for the two models at this budget."
+
+
+def _fast_line(results: dict) -> str:
+    def rays(name: str) -> str:
+        return f"{results[name]['rays_per_second']:,.0f}"
+
+    base, grid, stop = (results[n]["metrics"] for n in (FAST_BASE, "fast-no-occupancy", "fast-no-early-stop"))
+    d_grid, d_stop = _delta(results, "fast-no-occupancy", FAST_BASE), _delta(results, "fast-no-early-stop", FAST_BASE)
+    line = (f"- **Occupancy grid (`fast`).** Without it every cell is sampled: {rays('fast-no-occupancy')} training "
+            f"rays/s instead of {rays(FAST_BASE)} (batches shrink to keep the per-step sample budget), "
+            f"{grid['psnr']:.2f} dB ({d_grid:+.2f}), and {grid['seconds_per_image']:.2f} s to render a view against "
+            f"{base['seconds_per_image']:.2f} s. **Early ray termination:** without it {rays('fast-no-early-stop')} "
+            f"rays/s, {stop['psnr']:.2f} dB ({d_stop:+.2f}), {stop['seconds_per_image']:.2f} s per view; ")
+    if d_stop >= 0:
+        line += ("at this resolution and this early in training the density-only pass costs more than it saves: "
+                 "the field is still soft, so few samples lie behind an opaque point. It stays on by default because "
+                 "it bounds the work once a solid scene's density is sharp; whether it pays in the 10-minute 400x400 "
+                 "benchmark was not measured.")
+    else:
+        line += "skipping the samples behind opaque points pays for its extra density pass."
+    return line
+
+
 def _ablation_analysis(results: dict) -> list[str]:
     d = lambda name, base=NERF_BASE: _delta(results, name, base)  # noqa: E731
     p = lambda name: results[name]["metrics"]["psnr"]  # noqa: E731
@@ -205,21 +243,13 @@ def _ablation_analysis(results: dict) -> list[str]:
         f"{steps('nerf-6x128')} steps against {steps(NERF_BASE)}: on a CPU budget the network's cost per step "
         "decides as much as its capacity. (The paper's 8x256 was not run: at this budget it manages too few steps "
         "to say anything.)",
-        f"- **Learning-rate schedule.** A constant rate gives {p('nerf-constant-lr'):.2f} dB for `nerf` "
-        f"({d('nerf-constant-lr'):+.2f}) and {p('fast-constant-lr'):.2f} dB for `fast` "
-        f"({_delta(results, 'fast-constant-lr', FAST_BASE):+.2f}); the decay to a tenth over the budget "
-        + ("helps both." if d('nerf-constant-lr') < 0 and _delta(results, 'fast-constant-lr', FAST_BASE) < 0
-           else "matters less than expected at this budget."),
-        f"- **Occupancy grid and early termination (`fast`).** Without the grid `fast` takes "
-        f"{steps('fast-no-occupancy')} steps in the budget instead of {steps(FAST_BASE)} and scores "
-        f"{p('fast-no-occupancy'):.2f} dB ({_delta(results, 'fast-no-occupancy', FAST_BASE):+.2f}); without early "
-        f"ray termination {steps('fast-no-early-stop')} steps, {p('fast-no-early-stop'):.2f} dB "
-        f"({_delta(results, 'fast-no-early-stop', FAST_BASE):+.2f}); rendering costs "
-        f"{results['fast-no-occupancy']['metrics']['seconds_per_image']:.2f} / "
-        f"{results['fast-no-early-stop']['metrics']['seconds_per_image']:.2f} s per image against "
-        f"{results[FAST_BASE]['metrics']['seconds_per_image']:.2f} s.",
-        f"- **`fast` against `nerf` at the same budget and resolution:** {p(FAST_BASE):.2f} dB against "
-        f"{p(NERF_BASE):.2f} dB ({_delta(results, FAST_BASE, NERF_BASE):+.2f} dB).",
+        _schedule_line(results),
+        _fast_line(results),
+        f"- **`fast` against `nerf`:** `fast` after {_minutes(results, FAST_BASE):g} minutes scores {p(FAST_BASE):.2f} "
+        f"dB, `nerf` after {_minutes(results, NERF_BASE):g} minutes {p(NERF_BASE):.2f} dB "
+        f"({_delta(results, FAST_BASE, NERF_BASE):+.2f} dB for `fast` in less time); `fast` renders a view in "
+        f"{results[FAST_BASE]['metrics']['seconds_per_image']:.2f} s against "
+        f"{results[NERF_BASE]['metrics']['seconds_per_image']:.2f} s.",
     ]
     return lines
 
