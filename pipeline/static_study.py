@@ -283,7 +283,7 @@ def _curves(out: Path, benchmarks: list[dict], results: dict) -> None:
     lines = {f"{b['model']} {b['train_minutes']:g} min": ([c["seconds"] / 60 for c in b["psnr_curve"]],
                                                           [c["psnr"] for c in b["psnr_curve"]]) for b in benchmarks}
     plot_curves(out / "psnr_vs_time_lego400.png", lines, ylabel="training-batch PSNR (dB)", xlabel="minutes",
-                title="lego 400x400, this 2-core CPU")
+                title="lego (resolutions in the table), this 2-core CPU")
     lines = {name: ([e["seconds"] / 60 for e in results[name]["log"]], [e["psnr"] for e in results[name]["log"]])
              for name in (NERF_BASE, "nerf-no-hierarchical", "nerf-no-pe", FAST_BASE, "fast-no-occupancy")}
     plot_curves(out / "psnr_vs_time_ablations.png", lines, ylabel="training-batch PSNR (dB)", xlabel="minutes",
@@ -353,9 +353,9 @@ def write_report(out: Path, root: Path | None = None) -> Path:
             f"view, {f['peak_memory_gb']:.1f} GB peak memory. The brief's bar is 28 dB (goal 30+): "
             + ("met." if f["test_psnr"] >= 28 else f"**not met**, {28 - f['test_psnr']:.1f} dB short."))
     for n in nerf_b:
-        res = "x".join(str(v) for v in n["resolution"])
+        nerf_res = "x".join(str(v) for v in n["resolution"])
         early = "".join(f"{s['test_psnr']:.2f} dB after {s['train_minutes']:g} minutes and " for s in n["snapshots"])
-        headline.append(f"- `nerf` ({n['preset']}, {res}, {n['threads']} thread(s)): {early}{n['test_psnr']:.2f} dB "
+        headline.append(f"- `nerf` ({n['preset']}, {nerf_res}, {n['threads']} thread(s)): {early}{n['test_psnr']:.2f} dB "
                         f"after {n['train_minutes']:g} (every {n['test_every']}-th test view), "
                         f"{n['train_rays_per_second']:,.0f} rays/s.")
         if fast_b:
