@@ -13,12 +13,10 @@ import math
 from dataclasses import asdict, dataclass, replace
 from pathlib import Path
 
-import numpy as np
-import torch
 
 from geometry.errors import InputError
 from pipeline.image_fit import PROTOCOLS, ImageFitConfig, fit_image, plot_curves, write_fit
-from pipeline.images import load_rgb, save_rgb
+from pipeline.images import load_rgb, read_float_rgb, save_montage
 
 FREQUENCIES = (2, 4, 6, 8, 10, 12)
 DEPTHS = (2, 4, 8)
@@ -85,28 +83,6 @@ def _load_runs(out: Path, spec: str) -> dict[tuple[str, str], dict]:
                 "curve": json.loads((run_dir / "curve.json").read_text()),
             }
     return runs
-
-
-def _montage(path: Path, rows: list[list[torch.Tensor]], tile: int) -> None:
-    import cv2
-
-    def fit_tile(image: torch.Tensor) -> np.ndarray:
-        array = image.numpy()
-        h, w = array.shape[:2]
-        scale = tile / max(h, w)
-        array = cv2.resize(array, (max(1, round(w * scale)), max(1, round(h * scale))), interpolation=cv2.INTER_AREA)
-        canvas = np.ones((tile, tile, 3), dtype=np.float32)
-        canvas[: array.shape[0], : array.shape[1]] = array
-        return canvas
-
-    grid = np.concatenate([np.concatenate([fit_tile(i) for i in row], axis=1) for row in rows], axis=0)
-    save_rgb(path, torch.from_numpy(grid))
-
-
-def _read_png(path: Path) -> torch.Tensor:
-    import imageio.v3 as iio
-
-    return torch.from_numpy(np.asarray(iio.imread(path)).astype(np.float32) / 255.0)
 
 
 def _nyquist_L(pixels: int, spacing: int) -> int:
@@ -214,7 +190,7 @@ def write_report(images: list[str], out: Path) -> Path:
         pngs = [[runs[(n, p)]["dir"] / "reconstruction.png" for n in sweep] for p in PROTOCOLS]
         if all(path.exists() for row in pngs for path in row):
             target = load_rgb(cfg["image"], cfg["size"])
-            _montage(out / f"{slug}_grid.jpg", [[target] + [_read_png(p) for p in row] for row in pngs], tile=112)
+            save_montage(out / f"{slug}_grid.jpg", [[target] + [read_float_rgb(p) for p in row] for row in pngs], tile=112)
         elif not (out / f"{slug}_grid.jpg").exists():
             raise InputError(f"the reconstructions of {slug} are not on disk (git keeps only the runs' JSON); "
                              f"re-run the study to rebuild its figure grid")

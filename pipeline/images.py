@@ -87,3 +87,25 @@ def save_rgb(path: Path, image: Tensor) -> None:
     extension = Path(path).suffix.lower()
     kwargs = {"quality": 85} if extension in (".jpg", ".jpeg") else {}
     atomic_write_bytes(Path(path), iio.imwrite("<bytes>", array, extension=extension, **kwargs))
+
+
+def read_float_rgb(path: Path) -> Tensor:
+    """An 8-bit image file as float ``[H, W, C]`` in [0, 1] (channels as stored)."""
+    return torch.from_numpy(read_image(path, "image").astype(np.float32) / 255.0)
+
+
+def save_montage(path: Path, rows: list[list[Tensor]], tile: int) -> None:
+    """Rows of ``[H, W, 3]`` images, each fitted into a ``tile`` x ``tile`` white square, saved as one image."""
+    import cv2
+
+    def fit_tile(image: Tensor) -> np.ndarray:
+        array = image.numpy()
+        h, w = array.shape[:2]
+        scale = tile / max(h, w)
+        array = cv2.resize(array, (max(1, round(w * scale)), max(1, round(h * scale))), interpolation=cv2.INTER_AREA)
+        canvas = np.ones((tile, tile, 3), dtype=np.float32)
+        canvas[: array.shape[0], : array.shape[1]] = array
+        return canvas
+
+    grid = np.concatenate([np.concatenate([fit_tile(i) for i in row], axis=1) for row in rows], axis=0)
+    save_rgb(path, torch.from_numpy(grid))

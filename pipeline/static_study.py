@@ -20,8 +20,9 @@ import torch
 
 from geometry.errors import InputError
 from pipeline.evaluate import evaluate
-from pipeline.image_ablation import _montage, _read_png
+from pipeline.datasets import composite_over
 from pipeline.image_fit import plot_curves
+from pipeline.images import read_float_rgb, save_montage
 from pipeline.io import atomic_write_bytes
 from pipeline.train import TrainConfig, train
 
@@ -303,13 +304,10 @@ def _renders(out: Path, root: Path, benchmarks: list[dict], views: tuple[str, ..
                 gt = root / b["data"] / "test" / f"{view}.png"
                 if not gt.exists():
                     return False
-                import imageio.v3 as iio
-                rgba = np.asarray(iio.imread(gt)).astype(np.float32) / 255.0
-                rgb = rgba[..., :3] * rgba[..., 3:] + (1 - rgba[..., 3:]) if rgba.shape[-1] == 4 else rgba
-                row.append(torch.from_numpy(rgb))
-            row += [_read_png(eval_dir / f"{view}_rgb.png"), _read_png(eval_dir / f"{view}_depth.png")]
+                row.append(composite_over(read_float_rgb(gt), torch.ones(3)))  # Blender RGBA over white
+            row += [read_float_rgb(eval_dir / f"{view}_rgb.png"), read_float_rgb(eval_dir / f"{view}_depth.png")]
         rows.append(row)
-    _montage(out / "renders.jpg", rows, tile=200)
+    save_montage(out / "renders.jpg", rows, tile=200)
     return True
 
 
@@ -322,7 +320,7 @@ def _orbit_strip(out: Path, root: Path, benchmarks: list[dict], frames: int = 6)
             all_frames = iio.imread(video)
             pick = np.linspace(0, len(all_frames) - 1, frames + 1)[:-1].round().astype(int)
             strip = [torch.from_numpy(all_frames[i].astype(np.float32) / 255.0) for i in pick]
-            _montage(out / "orbit_strip.jpg", [strip], tile=160)
+            save_montage(out / "orbit_strip.jpg", [strip], tile=160)
             return True
     return False
 
