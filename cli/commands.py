@@ -40,7 +40,47 @@ def add_demo(sub) -> None:
     p.set_defaults(run=run)
 
 
-REGISTRY = [add_synth, add_demo]
+def add_ingest(sub) -> None:
+    p = sub.add_parser("ingest", help="video or image folder -> posed dataset (frames, pycolmap SfM, normalisation)")
+    p.add_argument("source", type=Path, metavar="INPUT", help="a video file (mp4, mov, avi, ...) or a folder of images")
+    p.add_argument("--out", type=Path, required=True, help="dataset folder to create")
+    p.add_argument("--max-frames", type=int, default=150, help="frames to keep, spread evenly in time")
+    p.add_argument("--fps", type=float, default=None, help="videos: consider at most this many frames per second")
+    p.add_argument("--max-size", type=int, default=1024, help="long side of the SfM and dataset images, in pixels")
+    p.add_argument("--masks", default=None,
+                   help="folder of per-frame masks whose non-zero pixels (moving objects) are kept out of SfM; "
+                        "named by frame number (00012.png) or like the source images")
+    p.add_argument("--camera-model", default="SIMPLE_RADIAL",
+                   help="SIMPLE_RADIAL (default: one focal, one radial term), OPENCV (fx, fy, k1 k2 p1 p2: wide or "
+                        "unusual lenses), PINHOLE, SIMPLE_PINHOLE")
+    p.add_argument("--matcher", default="auto", help="auto (sequential for videos and large folders), sequential, "
+                                                     "exhaustive")
+    p.add_argument("--mapper", default="incremental", help="incremental (default) or global")
+    p.add_argument("--max-features", type=int, default=4096, help="SIFT features per image")
+    p.add_argument("--overwrite", action="store_true", help="replace a non-empty --out")
+    p.add_argument("--quiet", action="store_true")
+
+    def run(args: argparse.Namespace) -> str:
+        import sys
+
+        from pipeline.ingest import IngestConfig, ingest
+        from pipeline.sfm import SfmConfig
+
+        sfm = SfmConfig(camera_model=args.camera_model, matcher=args.matcher, mapper=args.mapper,
+                        max_features=args.max_features)
+        config = IngestConfig(max_frames=args.max_frames, fps=args.fps, max_size=args.max_size,
+                              masks=None if args.masks is None else str(args.masks), sfm=sfm)
+        report = ingest(args.source, args.out, config, overwrite=args.overwrite, show_progress=not args.quiet)
+        for warning in report["warnings"]:
+            print(f"vidnerf ingest: warning: {warning}", file=sys.stderr)
+        return (f"{args.out}: {report['frames_registered']}/{report['frames_extracted']} frames registered, "
+                f"{report['num_points3D']} points, reprojection error {report['mean_reprojection_error']:.2f} px, "
+                f"{report['seconds']['total']:.0f} s; train with: vidnerf train --data {args.out} --out runs/NAME")
+
+    p.set_defaults(run=run)
+
+
+REGISTRY = [add_synth, add_ingest, add_demo]
 
 
 def add_fit_image(sub) -> None:

@@ -32,6 +32,13 @@ from geometry.conventions import (
 from geometry.encoding import encoded_size, positional_encoding
 from geometry.errors import InputError, RunError
 from geometry.paths import OrbitSpec, look_at, orbit, orbit_from_cameras, spiral
-from geometry.poses import Sim3, absolute_trajectory_error, rotation_error_deg, umeyama
+from geometry.poses import (
+    Sim3,
+    TrajectoryComparison,
+    absolute_trajectory_error,
+    compare_trajectories,
+    rotation_error_deg,
+    umeyama,
+)
 from geometry.rays import RayBundle, image_rays, pixel_grid, rays_from_pixels, sample_pixels
 from geometry.sampling import merge_samples, midpoints_to_bins, sample_pdf, stratified_t

@@ -72,3 +72,38 @@ def rotation_error_deg(rotation_a: Tensor, rotation_b: Tensor) -> Tensor:
     skew = relative - relative.transpose(-1, -2)
     sin = torch.stack([skew[..., 2, 1], skew[..., 0, 2], skew[..., 1, 0]], dim=-1).norm(dim=-1) / 2
     return torch.rad2deg(torch.atan2(sin, cos))
+
+
+@dataclass(frozen=True)
+class TrajectoryComparison:
+    alignment: Sim3  # estimated world -> reference world
+    rotation_deg: Tensor  # [N] per-camera orientation error after alignment
+    position_error: Tensor  # [N] per-camera position error after alignment, in reference units
+    extent: float  # the reference trajectory's extent: the largest distance between two of its cameras
+
+    def summary(self) -> dict:
+        relative = self.position_error / self.extent
+        return {"cameras": int(self.rotation_deg.numel()),
+                "rotation_median_deg": float(self.rotation_deg.median()),
+                "rotation_max_deg": float(self.rotation_deg.max()),
+                "position_median_fraction_of_extent": float(relative.median()),
+                "position_max_fraction_of_extent": float(relative.max()),
+                "extent": self.extent, "scale": self.alignment.scale}
+
+
+def compare_trajectories(estimated_c2w: Tensor, reference_c2w: Tensor) -> TrajectoryComparison:
+    """Align ``estimated_c2w [N, 4, 4]`` onto ``reference_c2w [N, 4, 4]`` (same camera axes) with the Sim(3)
+    that best maps camera centres onto each other, then measure every camera's orientation and position error."""
+    if estimated_c2w.shape != reference_c2w.shape or estimated_c2w.shape[1:] != (4, 4):
+        raise InputError(f"comparing trajectories needs two [N, 4, 4] pose sets, got {tuple(estimated_c2w.shape)} "
+                         f"and {tuple(reference_c2w.shape)}")
+    alignment = umeyama(estimated_c2w[:, :3, 3].double(), reference_c2w[:, :3, 3].double())
+    aligned = alignment.apply_c2w(estimated_c2w.double())
+    reference = reference_c2w.double()
+    extent = float(torch.cdist(reference[:, :3, 3], reference[:, :3, 3]).max())
+    if extent <= 0:
+        raise InputError("the reference cameras do not move; a trajectory comparison needs a moving camera")
+    return TrajectoryComparison(alignment=alignment,
+                                rotation_deg=rotation_error_deg(aligned[:, :3, :3], reference[:, :3, :3]),
+                                position_error=(aligned[:, :3, 3] - reference[:, :3, 3]).norm(dim=-1),
+                                extent=extent)

@@ -1,53 +1,93 @@
-"""Frames out of a video for structure from motion: about ``max_frames`` spread evenly in time, the sharpest
-of each stretch (variance of the Laplacian, so motion-blurred frames are passed over), near-duplicates of the
-previous kept frame dropped (a camera that paused adds nothing but matching time), resized for SfM.
+"""Frames out of a video or an image folder for structure from motion: about ``max_frames`` spread evenly in
+time, the sharpest of each stretch (variance of the Laplacian, so motion-blurred frames are passed over),
+near-duplicates of the previous kept frame dropped (a camera that paused adds nothing but matching time),
+resized for SfM.
 
-Pure functions over arrays, plus the OpenCV reader; ``vidnerf ingest`` composes them.
+Videos are streamed twice (a scan that keeps only a sharpness score and a 64-pixel thumbnail per frame, then a
+decode of the chosen frames), so a long 4K clip never sits in memory. Selection is pure functions over arrays.
 """
 
 from __future__ import annotations
 
+from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 
 from geometry.errors import InputError
+from pipeline.progress import progress
 
 VIDEO_SUFFIXES = (".mp4", ".mov", ".avi", ".mkv", ".m4v", ".webm")
+IMAGE_SUFFIXES = (".jpg", ".jpeg", ".png", ".bmp", ".tif", ".tiff", ".webp")
+THUMB_SIZE = 64
 
 
 @dataclass(frozen=True)
-class VideoFrames:
-    images: list[np.ndarray]  # RGB uint8 [H, W, 3], every frame of the clip
-    fps: float
+class FrameScan:
+    scores: np.ndarray  # [N] sharpness of every candidate frame
+    thumbs: list[np.ndarray]  # [N] grey float32 thumbnails, long side THUMB_SIZE
+    indices: list[int]  # [N] the candidates' frame numbers in the source (every `stride`-th for videos)
+    num_source_frames: int  # frames in the whole video or folder
+    fps: float | None  # None for an image folder
+    width: int
+    height: int
 
-    @property
-    def timestamps(self) -> np.ndarray:  # [N] seconds
-        return np.arange(len(self.images)) / self.fps
+
+def list_images(folder: Path) -> list[Path]:
+    """The folder's images in name order; one-line error when there are none."""
+    images = sorted(p for p in Path(folder).iterdir() if p.is_file() and p.suffix.lower() in IMAGE_SUFFIXES)
+    if not images:
+        raise InputError(f"{folder} contains no images ({', '.join(IMAGE_SUFFIXES)})")
+    return images
 
 
-def read_video(path: Path) -> VideoFrames:
-    """Decode every frame of ``path`` with OpenCV (FFmpeg backend); one-line errors for what cannot be read."""
+def _open_video(path: Path):
     import cv2
 
-    path = Path(path)
     if not path.is_file():
         raise InputError(f"video not found: {path}")
     capture = cv2.VideoCapture(str(path))
     if not capture.isOpened():
+        capture.release()
         raise InputError(f"cannot open {path} as a video; use an mp4, mov or avi that FFmpeg can decode")
+    return capture
+
+
+def video_fps(path: Path) -> float:
+    import cv2
+
+    capture = _open_video(Path(path))
     fps = capture.get(cv2.CAP_PROP_FPS) or 0.0
-    images = []
-    while True:
-        ok, bgr = capture.read()
-        if not ok:
-            break
-        images.append(cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB))
     capture.release()
-    if not images:
-        raise InputError(f"{path} has no decodable frames")
-    return VideoFrames(images, fps if fps > 0 else 30.0)
+    return fps if fps > 0 else 30.0
+
+
+def iter_frames(source: Path, wanted: set[int] | None = None) -> Iterator[tuple[int, np.ndarray]]:
+    """``(frame number, RGB uint8 [H, W, 3])`` for the frames of a video or an image folder, in order; only the
+    ``wanted`` ones are decoded (a video still steps over the others)."""
+    import cv2
+
+    source = Path(source)
+    if source.is_dir():
+        from pipeline.images import read_rgb8
+
+        for i, path in enumerate(list_images(source)):
+            if wanted is None or i in wanted:
+                yield i, read_rgb8(path)
+        return
+    capture = _open_video(source)
+    try:
+        index = 0
+        while capture.grab():
+            if wanted is None or index in wanted:
+                ok, bgr = capture.retrieve()
+                if not ok:
+                    raise InputError(f"{source}: frame {index} cannot be decoded; the file may be truncated")
+                yield index, cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB)
+            index += 1
+    finally:
+        capture.release()
 
 
 def sharpness(image: np.ndarray) -> float:
@@ -56,6 +96,41 @@ def sharpness(image: np.ndarray) -> float:
 
     grey = cv2.cvtColor(image, cv2.COLOR_RGB2GRAY) if image.ndim == 3 else image
     return float(cv2.Laplacian(grey, cv2.CV_64F).var())
+
+
+def thumbnail(image: np.ndarray) -> np.ndarray:
+    """Grey float32 thumbnail with long side ``THUMB_SIZE``, for comparing frames."""
+    import cv2
+
+    grey = cv2.cvtColor(image, cv2.COLOR_RGB2GRAY) if image.ndim == 3 else image
+    scale = THUMB_SIZE / max(grey.shape)
+    size = (max(1, round(grey.shape[1] * scale)), max(1, round(grey.shape[0] * scale)))
+    return cv2.resize(grey, size, interpolation=cv2.INTER_AREA).astype(np.float32)
+
+
+def scan_frames(source: Path, stride: int = 1, show_progress: bool = True) -> FrameScan:
+    """Score every ``stride``-th frame of ``source`` (video file or image folder) without keeping it."""
+    source = Path(source)
+    if stride < 1:
+        raise InputError(f"frame stride must be at least 1, got {stride}")
+    fps = None if source.is_dir() else video_fps(source)
+    scores, thumbs, indices, size, count = [], [], [], None, 0
+    frames = iter_frames(source)
+    for index, image in progress(frames, f"frames: scan {source.name}", enabled=show_progress):
+        count = index + 1
+        if index % stride:
+            continue
+        if size is None:
+            size = image.shape[:2]
+        elif image.shape[:2] != size:
+            raise InputError(f"{source}: frame {index} is {image.shape[1]}x{image.shape[0]} but the first is "
+                             f"{size[1]}x{size[0]}; all frames must share one camera and size")
+        scores.append(sharpness(image))
+        thumbs.append(thumbnail(image))
+        indices.append(index)
+    if not indices:
+        raise InputError(f"{source} has no decodable frames")
+    return FrameScan(np.array(scores), thumbs, indices, count, fps, int(size[1]), int(size[0]))
 
 
 def pick_sharpest(scores: np.ndarray, count: int) -> list[int]:
@@ -68,25 +143,22 @@ def pick_sharpest(scores: np.ndarray, count: int) -> list[int]:
     return [int(lo + np.argmax(scores[lo:hi])) for lo, hi in zip(edges[:-1], edges[1:]) if hi > lo]
 
 
-def drop_near_duplicates(images: list[np.ndarray], indices: list[int], threshold: float = 2.0) -> list[int]:
-    """Drop a frame whose mean absolute difference to the last kept one (grey, 64 px thumbnails, in 0..255)
-    is below ``threshold``: the camera did not move between them."""
-    import cv2
-
-    def thumb(i: int) -> np.ndarray:
-        grey = cv2.cvtColor(images[i], cv2.COLOR_RGB2GRAY)
-        scale = 64 / max(grey.shape)
-        size = (max(1, round(grey.shape[1] * scale)), max(1, round(grey.shape[0] * scale)))
-        return cv2.resize(grey, size, interpolation=cv2.INTER_AREA).astype(np.float32)
-
-    kept = [indices[0]] if indices else []
-    last = thumb(indices[0]) if indices else None
-    for i in indices[1:]:
-        current = thumb(i)
-        if float(np.abs(current - last).mean()) >= threshold:
+def drop_near_duplicates(thumbs: list[np.ndarray], positions: list[int], threshold: float = 0.3) -> list[int]:
+    """Drop a frame whose mean absolute thumbnail difference (grey, 0..255) to the last kept one is below
+    ``threshold``: the camera did not move between them."""
+    kept = positions[:1]
+    for i in positions[1:]:
+        if float(np.abs(thumbs[i] - thumbs[kept[-1]]).mean()) >= threshold:
             kept.append(i)
-            last = current
     return kept
+
+
+def select_frames(scores: np.ndarray, thumbs: list[np.ndarray], max_frames: int,
+                  duplicate_threshold: float = 0.3) -> list[int]:
+    """Positions (into ``scores``) of the frames to keep, in time order."""
+    if max_frames < 2:
+        raise InputError(f"--max-frames must be at least 2, got {max_frames}")
+    return drop_near_duplicates(thumbs, pick_sharpest(scores, max_frames), duplicate_threshold)
 
 
 def resize_long_side(image: np.ndarray, max_size: int) -> np.ndarray:
@@ -98,11 +170,3 @@ def resize_long_side(image: np.ndarray, max_size: int) -> np.ndarray:
     if scale >= 1:
         return image
     return cv2.resize(image, (max(1, round(w * scale)), max(1, round(h * scale))), interpolation=cv2.INTER_AREA)
-
-
-def select_frames(images: list[np.ndarray], max_frames: int, duplicate_threshold: float = 2.0) -> list[int]:
-    """Indices of the frames to keep, in time order."""
-    if max_frames < 2:
-        raise InputError(f"--max-frames must be at least 2, got {max_frames}")
-    scores = np.array([sharpness(image) for image in images])
-    return drop_near_duplicates(images, pick_sharpest(scores, max_frames), duplicate_threshold)

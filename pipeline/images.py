@@ -45,6 +45,18 @@ def read_image(path: Path, label: str) -> np.ndarray:
         raise InputError(f"{label}: {path} is not a readable image ({type(error).__name__}); use a PNG or JPEG") from None
 
 
+def read_rgb8(path: Path) -> np.ndarray:
+    """An image file as 8-bit RGB ``[H, W, 3]``: grey is repeated, 16-bit is scaled, alpha is dropped."""
+    image = read_image(path, "image")
+    if image.ndim == 2:
+        image = np.repeat(image[..., None], 3, axis=-1)
+    if image.dtype == np.uint16:
+        image = (image // 257).astype(np.uint8)
+    if image.dtype != np.uint8 or image.ndim != 3 or image.shape[-1] not in (3, 4):
+        raise InputError(f"{path} must be an 8-bit or 16-bit grey, RGB or RGBA image, got {image.dtype} {image.shape}")
+    return np.ascontiguousarray(image[..., :3])
+
+
 def load_rgb(spec: str, size: int | None = None) -> Tensor:
     """Image as float ``[H, W, 3]`` in [0, 1]; grey becomes RGB, alpha is composited on white; resized so the
     longer side is ``size`` pixels (area filter when shrinking, cubic when enlarging)."""

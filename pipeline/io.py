@@ -69,3 +69,25 @@ def staged_dir(out: Path, overwrite: bool = False):
     except BaseException:
         shutil.rmtree(tmp, ignore_errors=True)
         raise
+
+
+def write_ply(path: Path, xyz, rgb) -> None:
+    """A binary little-endian PLY point cloud (``xyz [P, 3]`` float, ``rgb [P, 3]`` uint8), atomically;
+    readable by open3d, MeshLab and COLMAP."""
+    import numpy as np
+
+    xyz = np.asarray(xyz, dtype="<f4").reshape(-1, 3)
+    rgb = np.asarray(rgb, dtype=np.uint8).reshape(-1, 3)
+    if len(xyz) != len(rgb):
+        raise InputError(f"point cloud needs one colour per point, got {len(xyz)} points and {len(rgb)} colours")
+    vertex = np.empty(len(xyz), dtype=[("x", "<f4"), ("y", "<f4"), ("z", "<f4"),
+                                       ("red", "u1"), ("green", "u1"), ("blue", "u1")])
+    for i, axis in enumerate("xyz"):
+        vertex[axis] = xyz[:, i]
+    for i, channel in enumerate(("red", "green", "blue")):
+        vertex[channel] = rgb[:, i]
+    header = ("ply\nformat binary_little_endian 1.0\n"
+              f"element vertex {len(xyz)}\n"
+              "property float x\nproperty float y\nproperty float z\n"
+              "property uchar red\nproperty uchar green\nproperty uchar blue\nend_header\n")
+    atomic_write_bytes(path, header.encode() + vertex.tobytes())

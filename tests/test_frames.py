@@ -9,11 +9,13 @@ import pytest
 from geometry import InputError
 from pipeline.frames import (
     drop_near_duplicates,
+    iter_frames,
     pick_sharpest,
-    read_video,
     resize_long_side,
+    scan_frames,
     select_frames,
     sharpness,
+    thumbnail,
 )
 
 
@@ -43,7 +45,8 @@ def test_select_frames_passes_over_blurred_frames_and_a_pause():
         frames[i] = cv2.GaussianBlur(frames[i], (0, 0), 2.5)
     for i in range(30, 40):  # the camera stops: ten identical frames
         frames[i] = frames[30].copy()
-    chosen = select_frames(frames, max_frames=20)
+    scores = np.array([sharpness(f) for f in frames])
+    chosen = select_frames(scores, [thumbnail(f) for f in frames], max_frames=20)
     assert not set(chosen) & blurred
     assert chosen == sorted(chosen) and len(chosen) == len(set(chosen))
     assert sum(i >= 30 for i in chosen) == 1  # the pause contributes one frame
@@ -51,9 +54,12 @@ def test_select_frames_passes_over_blurred_frames_and_a_pause():
 
 
 def test_near_duplicates_are_measured_against_the_last_kept_frame():
-    frames = [_textured(0), _textured(0), _textured(1), _textured(8)]
-    assert drop_near_duplicates(frames, [0, 1, 2, 3], threshold=2.0)[0] == 0
-    assert 1 not in drop_near_duplicates(frames, [0, 1, 2, 3], threshold=2.0)
+    thumbs = [thumbnail(f) for f in (_textured(0), _textured(0), _textured(1), _textured(8))]
+    assert drop_near_duplicates(thumbs, [0, 1, 2, 3], threshold=0.3) == [0, 2, 3]
+    # frame 2 moved one pixel from frame 0: a duplicate under a loose threshold, and then frame 3 is compared
+    # with frame 0 (the last kept), not with the dropped frame 2
+    loose = float(np.abs(thumbs[2] - thumbs[0]).mean()) + 1e-3
+    assert drop_near_duplicates(thumbs, [0, 1, 2, 3], threshold=loose) == [0, 3]
 
 
 def test_resize_long_side_never_upscales():
@@ -62,18 +68,33 @@ def test_resize_long_side_never_upscales():
     assert resize_long_side(image, 2000).shape == image.shape
 
 
-def test_video_round_trip_and_bad_inputs(tmp_path):
+def test_video_scan_round_trip_and_bad_inputs(tmp_path):
     import imageio.v3 as iio
 
     frames = np.stack([_textured(3 * i) for i in range(12)])
     iio.imwrite(tmp_path / "clip.mp4", frames, fps=12, codec="libx264", macro_block_size=1)
-    video = read_video(tmp_path / "clip.mp4")
-    assert len(video.images) == 12 and video.images[0].shape == (96, 96, 3)
-    assert video.fps == pytest.approx(12) and video.timestamps[-1] == pytest.approx(11 / 12)
+    scan = scan_frames(tmp_path / "clip.mp4", stride=5, show_progress=False)
+    assert scan.indices == [0, 5, 10] and scan.num_source_frames == 12
+    assert scan.fps == pytest.approx(12) and (scan.width, scan.height) == (96, 96)
+    decoded = dict(iter_frames(tmp_path / "clip.mp4", wanted={3, 7}))
+    assert sorted(decoded) == [3, 7] and decoded[7].shape == (96, 96, 3)
+    errors = [np.abs(decoded[7].astype(float) - frame).mean() for frame in frames]
+    assert int(np.argmin(errors)) == 7 and errors[7] < 0.5 * sorted(errors)[1]  # lossy codec, but frame 7
     with pytest.raises(InputError, match="not found"):
-        read_video(tmp_path / "missing.mp4")
+        scan_frames(tmp_path / "missing.mp4", show_progress=False)
     (tmp_path / "junk.mp4").write_bytes(b"not a video")
     with pytest.raises(InputError, match="junk.mp4"):
-        read_video(tmp_path / "junk.mp4")
+        scan_frames(tmp_path / "junk.mp4", show_progress=False)
     with pytest.raises(InputError, match="max-frames"):
-        select_frames(video.images, max_frames=1)
+        select_frames(scan.scores, scan.thumbs, max_frames=1)
+
+
+def test_image_folder_scan_refuses_mixed_sizes(tmp_path):
+    import imageio.v3 as iio
+
+    iio.imwrite(tmp_path / "a.png", _textured(0))
+    iio.imwrite(tmp_path / "b.png", _textured(0, size=64))
+    with pytest.raises(InputError, match="share one camera"):
+        scan_frames(tmp_path, show_progress=False)
+    with pytest.raises(InputError, match="no images"):
+        scan_frames(tmp_path / "empty" if (tmp_path / "empty").mkdir() is None else None, show_progress=False)
