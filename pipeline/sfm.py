@@ -81,46 +81,21 @@ def chunks(items: list, count: int) -> list[list]:
 PROGRESS_CHUNKS = 5  # each call costs ~0.3-0.8 s of set-up (apple.mp4: 10 slices made matching 6 s -> 11 s)
 
 
-def _extract(pycolmap, database: Path, image_dir: Path, names: list[str], reader, extraction, device,
-             show_progress: bool) -> None:
-    with progress(None, "sfm: extract SIFT", enabled=show_progress, total=len(names)) as bar:
-        for i, piece in enumerate(chunks(names, PROGRESS_CHUNKS)):
-            if i == 1:
-                reader.existing_camera_id = 1  # later slices share the camera the first one created
-            pycolmap.extract_features(database, image_dir, image_names=piece, camera_mode=pycolmap.CameraMode.SINGLE,
-                                      reader_options=reader, extraction_options=extraction, device=device)
-            bar.update(len(piece))
-
-
-def _match(pycolmap, database: Path, work_dir: Path, pairs: list[tuple[str, str]], matching, device,
-           description: str, show_progress: bool) -> None:
-    pairing = pycolmap.ImportedPairingOptions()
-    with progress(None, description, enabled=show_progress, total=len(pairs)) as bar:
-        for i, piece in enumerate(chunks(pairs, PROGRESS_CHUNKS)):
-            pair_list = Path(work_dir) / f"pairs_{i:02d}.txt"
-            pair_list.write_text("".join(f"{a} {b}\n" for a, b in piece))
-            pairing.match_list_path = str(pair_list)
-            pycolmap.match_image_pairs(database, matching_options=matching, pairing_options=pairing, device=device)
-            bar.update(len(piece))
-
-
-def run_sfm(image_dir: Path, work_dir: Path, config: SfmConfig, is_video: bool, mask_dir: Path | None = None,
-            show_progress: bool = True) -> SfmResult:
-    """Reconstruct the images in ``image_dir`` (all one camera); ``work_dir`` receives ``database.db`` and
-    the models under ``sparse/``. Raises RunError when pycolmap fails outright."""
-    import pycolmap
-
-    config.validate()
-    pycolmap.logging.minloglevel = 2  # errors only: COLMAP's INFO stream would bury the progress bars
+def image_names(image_dir: Path) -> list[str]:
     names = sorted(p.name for p in Path(image_dir).iterdir() if p.is_file())
     if len(names) < 2:
         raise InputError(f"structure from motion needs at least 2 images, got {len(names)}")
-    database = Path(work_dir) / "database.db"
-    sparse = Path(work_dir) / "sparse"
-    sparse.mkdir(parents=True, exist_ok=True)
-    device = pycolmap.Device.cpu
-    seconds = {}
+    return names
 
+
+def extract_features(image_dir: Path, database: Path, config: SfmConfig, mask_dir: Path | None = None,
+                     show_progress: bool = True) -> None:
+    """SIFT on every image of ``image_dir`` into ``database``, one shared camera of ``config.camera_model``;
+    ``mask_dir/<image name>.png`` (COLMAP's convention: 0 = ignore) keeps features off masked pixels."""
+    import pycolmap
+
+    pycolmap.logging.minloglevel = 3  # fatal only: COLMAP logs every step, and its errors become our own one-line ones
+    names = image_names(image_dir)
     reader = pycolmap.ImageReaderOptions()
     reader.camera_model = config.camera_model
     if mask_dir is not None:
@@ -135,19 +110,53 @@ def run_sfm(image_dir: Path, work_dir: Path, config: SfmConfig, is_video: bool, 
 
         long_side = max(read_image(Path(image_dir) / names[0], "image").shape[:2])
         extraction.sift.first_octave = -1 if long_side <= SMALL_IMAGE else 0
+    with progress(None, "sfm: extract SIFT", enabled=show_progress, total=len(names)) as bar:
+        for i, piece in enumerate(chunks(names, PROGRESS_CHUNKS)):
+            if i == 1:
+                reader.existing_camera_id = 1  # later slices share the camera the first one created
+            pycolmap.extract_features(database, image_dir, image_names=piece, camera_mode=pycolmap.CameraMode.SINGLE,
+                                      reader_options=reader, extraction_options=extraction, device=pycolmap.Device.cpu)
+            bar.update(len(piece))
+
+
+def match_features(database: Path, work_dir: Path, pairs: list[tuple[str, str]], config: SfmConfig,
+                   description: str = "sfm: match", show_progress: bool = True) -> None:
+    """Match and geometrically verify the image ``pairs`` (by name) of ``database``."""
+    import pycolmap
+
+    matching = pycolmap.FeatureMatchingOptions()
+    matching.num_threads = config.num_threads
+    pairing = pycolmap.ImportedPairingOptions()
+    with progress(None, description, enabled=show_progress, total=len(pairs)) as bar:
+        for i, piece in enumerate(chunks(pairs, PROGRESS_CHUNKS)):
+            pair_list = Path(work_dir) / f"pairs_{i:02d}.txt"
+            pair_list.write_text("".join(f"{a} {b}\n" for a, b in piece))
+            pairing.match_list_path = str(pair_list)
+            pycolmap.match_image_pairs(database, matching_options=matching, pairing_options=pairing,
+                                       device=pycolmap.Device.cpu)
+            bar.update(len(piece))
+
+
+def run_sfm(image_dir: Path, work_dir: Path, config: SfmConfig, is_video: bool, mask_dir: Path | None = None,
+            show_progress: bool = True) -> SfmResult:
+    """Reconstruct the images in ``image_dir`` (all one camera); ``work_dir`` receives ``database.db`` and
+    the models under ``sparse/``. Raises RunError when pycolmap fails outright."""
+    config.validate()
+    names = image_names(image_dir)
+    database = Path(work_dir) / "database.db"
+    sparse = Path(work_dir) / "sparse"
+    sparse.mkdir(parents=True, exist_ok=True)
+    seconds = {}
     start = time.perf_counter()
-    _extract(pycolmap, database, image_dir, names, reader, extraction, device, show_progress)
+    extract_features(image_dir, database, config, mask_dir, show_progress)
     seconds["extract"] = time.perf_counter() - start
 
     matcher = config.matcher
     if matcher == "auto":
         matcher = "sequential" if is_video or len(names) > EXHAUSTIVE_UP_TO else "exhaustive"
-    matching = pycolmap.FeatureMatchingOptions()
-    matching.num_threads = config.num_threads
     pairs = sequential_pairs(names, config.overlap) if matcher == "sequential" else exhaustive_pairs(names)
     start = time.perf_counter()
-    _match(pycolmap, database, work_dir, pairs, matching, device, f"sfm: match ({matcher}, {len(pairs)} pairs)",
-           show_progress)
+    match_features(database, work_dir, pairs, config, f"sfm: match ({matcher}, {len(pairs)} pairs)", show_progress)
     seconds["match"] = time.perf_counter() - start
 
     start = time.perf_counter()

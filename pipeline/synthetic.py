@@ -126,6 +126,14 @@ def trace(rays: RayBundle, spheres: tuple[Sphere, ...]) -> tuple[Tensor, Tensor]
     return color.clamp(0, 1), t_best
 
 
+def moving_object_mask(rays: RayBundle, time: float) -> Tensor:
+    """Bool ``[...]``: where the moving sphere is what a ray sees first (its visible silhouette at ``time``)."""
+    sphere = moving_sphere(time)
+    _, t_first = trace(rays, STATIC_SPHERES + (sphere,))
+    t_sphere = _intersect_sphere(rays, sphere)
+    return torch.isfinite(t_sphere) & (t_sphere <= t_first)
+
+
 @dataclass(frozen=True)
 class SyntheticVideo:
     frames: np.ndarray  # [N, H, W, 3] uint8
