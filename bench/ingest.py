@@ -17,38 +17,13 @@ import os
 import time
 from pathlib import Path
 
-import torch
-
-from geometry import compare_trajectories, opengl_to_opencv_c2w
-from pipeline.ingest import IngestConfig, ingest
+from pipeline.ingest import IngestConfig, ingest, pose_accuracy
 from pipeline.io import atomic_write_json
 from pipeline.sfm import SfmConfig
 
 ROOT = Path(__file__).resolve().parents[1]
 DATA = ROOT / ".." / "shared" / "data"
 CAPTURES = {"apple": DATA / "videos" / "apple.mp4", "fox": DATA / "fox" / "images"}
-
-
-def compare_with_reference(dataset: Path, reference_json: Path) -> dict:
-    """Our poses and focal against a transforms.json of the same images (matched by file name)."""
-    ours, theirs = json.loads((dataset / "transforms.json").read_text()), json.loads(reference_json.read_text())
-    report = json.loads((dataset / "ingest_report.json").read_text())
-    source_names = sorted(p.name for p in (reference_json.parent / "images").iterdir())
-    by_name = {Path(f["file_path"]).name: f for f in theirs["frames"]}
-    estimated, reference = [], []
-    for frame in ours["frames"]:  # our frames are named by position in the folder
-        name = source_names[frame["frame_index"]]
-        if name in by_name:
-            estimated.append(frame["transform_matrix"])
-            reference.append(by_name[name]["transform_matrix"])
-    comparison = compare_trajectories(opengl_to_opencv_c2w(torch.tensor(estimated, dtype=torch.float64)),
-                                      opengl_to_opencv_c2w(torch.tensor(reference, dtype=torch.float64)))
-    scale = report["source_size"][0] / ours["w"]  # our images were resized for SfM
-    focal = {"ours_fl_x": ours["fl_x"] * scale, "ours_fl_y": ours["fl_y"] * scale,
-             "reference_fl_x": theirs["fl_x"], "reference_fl_y": theirs["fl_y"]}
-    focal["relative_error"] = abs(0.5 * (focal["ours_fl_x"] + focal["ours_fl_y"])
-                                  / (0.5 * (theirs["fl_x"] + theirs["fl_y"])) - 1)
-    return {**comparison.summary(), "focal": focal}
 
 
 def main() -> None:
@@ -72,7 +47,7 @@ def main() -> None:
                                            "num_models", "matcher", "mapper", "camera", "image_size", "seconds",
                                            "warnings")}}
         if name == "fox":
-            entry["against_reference"] = compare_with_reference(dataset, source.parent / "transforms.json")
+            entry["against_reference"] = pose_accuracy(dataset, source.parent / "transforms.json", by_name=True)
         results[f"{name}_{args.mapper}"] = entry
         print(json.dumps({name: entry}, indent=1))
     atomic_write_json(args.out, results)

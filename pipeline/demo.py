@@ -1,7 +1,12 @@
-"""``vidnerf demo``: the most complete real flow that exists, on data the project makes itself.
+"""``vidnerf demo``: the product's main flow end to end, on a video the project makes itself.
 
-Today: render the synthetic monocular video with its exact cameras -> train the ``fast`` model on it (with the
-ground-truth cameras, until ingestion lands) -> evaluate the held-out frames -> render a 360-degree orbit.
+Render the synthetic monocular video (a camera sweeping 300 degrees around textured spheres, one of which
+moves) -> ``ingest`` it as if it were a real video (frames, pycolmap SfM with the moving sphere masked out,
+normalisation) and score the recovered cameras against the generator's exact ones -> train the ``fast``
+model on the ingested dataset -> evaluate the held-out frames -> render a 360-degree orbit.
+
+The model is static until the dynamic models land (issue 6), so the moving sphere renders as a blur along
+its path; the rest of the scene is what the held-out PSNR measures.
 """
 
 from __future__ import annotations
@@ -9,23 +14,36 @@ from __future__ import annotations
 from pathlib import Path
 
 from pipeline.evaluate import OrbitConfig, evaluate, render_orbit
+from pipeline.ingest import IngestConfig, ingest, pose_accuracy
 from pipeline.synthetic import SyntheticConfig, make_synthetic_dataset
 from pipeline.train import TrainConfig, train
 
-DEMO_VIDEO = SyntheticConfig(num_frames=40, width=96, height=72, dynamic=False)
+DEMO_VIDEO = SyntheticConfig(num_frames=48, width=320, height=240, dynamic=True)
 DEMO_MINUTES = 2.0
+DEMO_DOWNSCALE = 2  # SfM wants 320x240 for enough SIFT features; the model trains on 160x120
 
 
 def run_demo(out: Path, show_progress: bool = True, minutes: float = DEMO_MINUTES,
-             video_config: SyntheticConfig = DEMO_VIDEO, orbit_frames: int = 60) -> str:
+             video_config: SyntheticConfig = DEMO_VIDEO, orbit_frames: int = 60,
+             downscale: int = DEMO_DOWNSCALE) -> str:
     out = Path(out)
     video = make_synthetic_dataset(video_config, out / "video", overwrite=True, show_progress=show_progress)
-    config = TrainConfig(data=str(out / "video"), model="fast", preset="small", steps=3000, max_minutes=minutes)
+    masks = out / "video" / "masks"
+    report = ingest(video, out / "data", IngestConfig(masks=str(masks) if masks.is_dir() else None),
+                    overwrite=True, show_progress=show_progress)
+    accuracy = pose_accuracy(out / "data", out / "video" / "transforms.json")
+    config = TrainConfig(data=str(out / "data"), model="fast", preset="small", steps=3000, max_minutes=minutes,
+                         downscale=downscale)
     summary = train(config, out / "run", overwrite=True, show_progress=show_progress)
     metrics = evaluate(out / "run", "test", show_progress=show_progress)
     orbit = render_orbit(out / "run", OrbitConfig(frames=orbit_frames, fps=20), show_progress=show_progress)
     return "\n".join([
         f"synthetic video: {video}",
+        f"ingested: {out / 'data'} ({report['frames_registered']}/{report['frames_extracted']} frames registered, "
+        f"{report['seconds']['total']:.0f} s; against the true cameras: median rotation error "
+        f"{accuracy['rotation_median_deg']:.2f} deg, worst position error "
+        f"{100 * accuracy['position_max_fraction_of_extent']:.2f} % of the path, focal "
+        f"{100 * accuracy['focal']['relative_error']:.2f} % off)",
         f"trained fast model: {out / 'run'} ({summary['step']} steps, {summary['seconds']} s)",
         f"held-out frames: PSNR {metrics['psnr']:.2f} dB, SSIM {metrics['ssim']:.3f}",
         f"orbit video: {orbit['orbit']} (depth: {orbit['depth']})",

@@ -10,6 +10,7 @@ is lost or blurred. Everything is built in a staging folder and moved to ``--out
 
 from __future__ import annotations
 
+import json
 import re
 import shutil
 import time
@@ -241,6 +242,36 @@ def transforms_from_reconstruction(reconstruction, frames: list[ChosenFrame], no
                 for i, name in enumerate(names)],
     )
     return payload
+
+
+def pose_accuracy(dataset: Path, reference_json: Path, by_name: bool = False) -> dict:
+    """An ingested ``dataset`` against a ``transforms.json`` of the same capture (ground truth, or another
+    tool's poses): frames matched by source frame number, or with ``by_name`` by the source image's file name
+    (for image folders); rotation / position errors after a Sim(3) alignment and the focal length's relative
+    error (ours rescaled to the source resolution)."""
+    from geometry import compare_trajectories, opengl_to_opencv_c2w
+    from pipeline.frames import list_images
+
+    ours = json.loads((Path(dataset) / "transforms.json").read_text())
+    theirs = json.loads(Path(reference_json).read_text())
+    report = json.loads((Path(dataset) / REPORT_NAME).read_text())
+    if by_name:
+        names = [p.name for p in list_images(Path(report["source"]))]
+        reference = {Path(f["file_path"]).name: f for f in theirs["frames"]}
+        key = lambda frame: names[frame["frame_index"]]  # noqa: E731
+    else:
+        reference = {f["frame_index"]: f for f in theirs["frames"]}
+        key = lambda frame: frame["frame_index"]  # noqa: E731
+    pairs = [(f["transform_matrix"], reference[key(f)]["transform_matrix"]) for f in ours["frames"]
+             if key(f) in reference]
+    if len(pairs) < 3:
+        raise InputError(f"{reference_json} shares fewer than 3 frames with {dataset}; nothing to compare")
+    estimated, truth = (opengl_to_opencv_c2w(torch.tensor(list(m), dtype=torch.float64)) for m in zip(*pairs))
+    scale = report["source_size"][0] / ours["w"]
+    ours_focal = 0.5 * (ours["fl_x"] + ours["fl_y"]) * scale
+    their_focal = 0.5 * (theirs["fl_x"] + theirs.get("fl_y", theirs["fl_x"]))
+    return {**compare_trajectories(estimated, truth).summary(),
+            "focal": {"ours": ours_focal, "reference": their_focal, "relative_error": abs(ours_focal / their_focal - 1)}}
 
 
 def ingest(source: Path, out: Path, config: IngestConfig = IngestConfig(), overwrite: bool = False,

@@ -141,6 +141,7 @@ class SyntheticVideo:
     cameras: Cameras  # OpenCV, float64
     times: np.ndarray  # [N] in [0, 1]
     config: SyntheticConfig
+    masks: np.ndarray | None = None  # [N, H, W] bool, the moving object's visible silhouette (dynamic only)
 
 
 def video_cameras(config: SyntheticConfig) -> Cameras:
@@ -159,16 +160,20 @@ def render_synthetic_video(config: SyntheticConfig, show_progress: bool = True) 
     cameras = video_cameras(config)
     times = np.linspace(0.0, 1.0, config.num_frames)
     fine = cameras.scaled(config.supersample)
-    frames, depths = [], []
+    frames, depths, masks = [], [], []
     for i in progress(range(config.num_frames), "render synthetic video", enabled=show_progress):
         spheres = STATIC_SPHERES + ((moving_sphere(float(times[i])),) if config.dynamic else ())
         color, _ = trace(image_rays(fine, i, near=1e-3, far=1e3), spheres)
         s = config.supersample  # box-filter the supersampled image down: anti-aliased edges
         color = color.reshape(config.height, s, config.width, s, 3).mean(dim=(1, 3))
-        _, depth = trace(image_rays(cameras, i, near=1e-3, far=1e3), spheres)
+        rays = image_rays(cameras, i, near=1e-3, far=1e3)
+        _, depth = trace(rays, spheres)
         frames.append((color.numpy() * 255 + 0.5).astype(np.uint8))
         depths.append(depth.float().numpy())
-    return SyntheticVideo(np.stack(frames), np.stack(depths), cameras, times, config)
+        if config.dynamic:
+            masks.append(moving_object_mask(rays, float(times[i])).numpy())
+    return SyntheticVideo(np.stack(frames), np.stack(depths), cameras, times, config,
+                          np.stack(masks) if masks else None)
 
 
 def transforms_payload(cameras: Cameras, file_paths: list[str], times) -> dict:
@@ -189,7 +194,8 @@ def transforms_payload(cameras: Cameras, file_paths: list[str], times) -> dict:
 
 
 def write_synthetic_video(video: SyntheticVideo, out: Path, overwrite: bool = False) -> Path:
-    """Write ``video.mp4``, ``images/``, ``depth.npy``, ``transforms.json`` (ground truth) and ``config.json``."""
+    """Write ``video.mp4``, ``images/``, ``depth.npy``, ``transforms.json`` (ground truth), ``config.json`` and,
+    for the dynamic variant, ``masks/`` of the moving object."""
     import imageio.v3 as iio
 
     with staged_dir(out, overwrite) as tmp:
@@ -201,6 +207,10 @@ def write_synthetic_video(video: SyntheticVideo, out: Path, overwrite: bool = Fa
         iio.imwrite(tmp / "video.mp4", video.frames, fps=video.config.fps, codec="libx264", quality=9,
                     macro_block_size=1)
         np.save(tmp / "depth.npy", video.depth)
+        if video.masks is not None:  # what `vidnerf ingest --masks` reads: non-zero = moving object
+            (tmp / "masks").mkdir()
+            for i, mask in enumerate(video.masks):
+                iio.imwrite(tmp / "masks" / f"{i:05d}.png", mask.astype(np.uint8) * 255)
         atomic_write_json(tmp / "transforms.json", transforms_payload(video.cameras, paths, video.times))
         atomic_write_json(tmp / "config.json", asdict(video.config))
     return Path(out) / "video.mp4"

@@ -12,13 +12,13 @@ import pytest
 import torch
 
 from cli.main import EXIT_BAD_INPUT, EXIT_RUN_FAILED, main
-from geometry import Cameras, compare_trajectories, image_rays, look_at, opengl_to_opencv_c2w, rays_from_pixels
+from geometry import Cameras, compare_trajectories, look_at, opengl_to_opencv_c2w, rays_from_pixels
 from geometry.normalization import normalize_scene, rotation_between
 from geometry.poses import Sim3
 from pipeline.datasets import load_dataset
 from pipeline.ingest import colmap_camera_fields, write_colmap_mask
 from pipeline.sfm import SfmConfig, extract_features
-from pipeline.synthetic import SyntheticConfig, make_synthetic_dataset, moving_object_mask, video_cameras
+from pipeline.synthetic import SyntheticConfig, make_synthetic_dataset
 
 VIDEO = SyntheticConfig(num_frames=36, width=320, height=240, supersample=1)
 
@@ -187,16 +187,13 @@ def test_ingested_rays_hit_the_same_surface_points_as_the_true_cameras(static_vi
 def test_masks_keep_a_moving_object_out_of_the_reconstruction(tmp_path):
     config = VIDEO
     make_synthetic_dataset(config, tmp_path / "video", show_progress=False)
-    truth = json.loads((tmp_path / "video" / "transforms.json").read_text())
-    masks = tmp_path / "masks"
-    masks.mkdir()
     import cv2
 
-    cameras = video_cameras(config)
-    for i, frame in enumerate(truth["frames"]):
-        mask = moving_object_mask(image_rays(cameras, i, near=1e-3, far=1e3), frame["time"]).numpy()
-        assert 0 < mask.mean() < 0.2  # the sphere, not the scene
-        cv2.imwrite(str(masks / f"{i:05d}.png"), cv2.dilate(mask.astype(np.uint8) * 255, np.ones((5, 5), np.uint8)))
+    masks = tmp_path / "video" / "masks"  # the generator's silhouettes of the moving sphere
+    for path in masks.iterdir():  # grown by 2 px: SIFT's support region reaches past the silhouette
+        mask = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
+        assert 0 < (mask > 0).mean() < 0.2  # the sphere, not the scene
+        cv2.imwrite(str(path), cv2.dilate(mask, np.ones((5, 5), np.uint8)))
     ours, _, comparison = _ingest_and_compare(tmp_path / "video", tmp_path / "data", "--masks", str(masks))
     summary = comparison.summary()
     assert summary["cameras"] == config.num_frames
