@@ -45,10 +45,13 @@ class FastField(RadianceField):
 
     def _geometry(self, positions: Tensor) -> tuple[Tensor, Tensor]:
         shape = positions.shape[:-1]
-        features = self.encoding(normalize_to_box(positions.reshape(-1, 3), self.aabb))
+        normalized = normalize_to_box(positions.reshape(-1, 3), self.aabb)
+        features = self.encoding(normalized)
         with self._autocast(positions):
             raw = self.density_mlp(features).float()
         density = torch.exp((raw[:, 0] + self.config.density_bias).clamp(max=15.0))
+        # The field is the box: outside it the planes would repeat their border, so there is nothing there.
+        density = torch.where((normalized.abs() <= 1).all(dim=-1), density, torch.zeros_like(density))
         return density.reshape(shape), raw[:, 1:].reshape(*shape, raw.shape[-1] - 1)
 
     def forward(self, positions: Tensor, viewdirs: Tensor, times: Tensor | None = None) -> FieldOutput:

@@ -13,7 +13,7 @@ from torch import Tensor, nn
 from geometry.errors import InputError
 from models.fast import FastField, FastFieldConfig
 from models.nerf import NeRFField, NeRFFieldConfig
-from models.occupancy import OccupancyGrid
+from models.occupancy import OccupancyGrid, enclosing_cube
 from models.rendering import HierarchicalRenderer, OccupancyRenderer
 
 PRESETS = {
@@ -79,7 +79,7 @@ def build_model(config: ModelConfig, aabb: Tensor) -> nn.Module:
         fine = NeRFField(field_config, aabb) if values["num_fine"] > 0 else None
         return HierarchicalRenderer(coarse, fine, values["num_coarse"], values["num_fine"])
     field_config = FastFieldConfig(**{**values["field"], "resolutions": tuple(values["field"]["resolutions"])})
-    grid = OccupancyGrid(aabb, values["grid_resolution"])
+    grid = OccupancyGrid(enclosing_cube(aabb), values["grid_resolution"])  # cells beyond the box empty at once
     # occupancy=False (an ablation): the grid is never probed, so every cell stays occupied
     return OccupancyRenderer(FastField(field_config, aabb), grid, values["steps_per_cell"],
                              update_every=values["update_every"] if values["occupancy"] else 0,

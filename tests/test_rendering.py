@@ -95,10 +95,11 @@ def test_early_termination_changes_the_image_by_less_than_its_threshold(sigma):
     ball = Ball(radius=1.0, sigma=sigma)
     background = torch.ones(3)
     outputs = {}
+    # one grid for both (its probes are random: two grids would differ at the rims, not by termination)
+    grid = OccupancyGrid(AABB, resolution=16, dilate=True)
+    grid.update(lambda p: ball.density(p), OccupancyRenderer(ball, grid, steps_per_cell=8.0).step_size, fraction=1.0)
     for name, early_stop in (("off", 0.0), ("on", 1e-4)):
-        grid = OccupancyGrid(AABB, resolution=16, dilate=True)
         renderer = OccupancyRenderer(ball, grid, steps_per_cell=8.0, early_stop=early_stop)
-        grid.update(lambda p: ball.density(p), renderer.step_size, fraction=1.0)
         with torch.enable_grad():
             outputs[name, "train"] = renderer(rays, randomized=False, background=background)
         with torch.no_grad():
