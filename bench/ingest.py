@@ -31,6 +31,9 @@ def main() -> None:
     parser.add_argument("--only", choices=sorted(CAPTURES), default=None)
     parser.add_argument("--mapper", default="incremental")
     parser.add_argument("--out", type=Path, default=ROOT / "bench" / "results" / "ingest.json")
+    parser.add_argument("--train-minutes", type=float, default=0.0,
+                        help="then train fast on the apple dataset this long and render an orbit (frames saved "
+                             "to bench/results/apple_orbit.jpg)")
     args = parser.parse_args()
     results = json.loads(args.out.read_text()) if args.out.exists() else {}
     for name, source in CAPTURES.items():
@@ -48,9 +51,40 @@ def main() -> None:
                                            "warnings")}}
         if name == "fox":
             entry["against_reference"] = pose_accuracy(dataset, source.parent / "transforms.json", by_name=True)
+        if name == "apple" and args.train_minutes > 0:
+            entry["train"] = train_and_orbit(dataset, args.train_minutes, args.out.parent / "apple_orbit.jpg")
         results[f"{name}_{args.mapper}"] = entry
         print(json.dumps({name: entry}, indent=1))
     atomic_write_json(args.out, results)
+
+
+def train_and_orbit(dataset: Path, minutes: float, strip_path: Path) -> dict:
+    """``vidnerf train --data DATASET --downscale 2 --max-minutes M`` -> held-out PSNR -> orbit -> a strip of
+    four orbit frames beside a training frame."""
+    import imageio.v3 as iio
+    import numpy as np
+
+    from pipeline.evaluate import OrbitConfig, evaluate, render_orbit
+    from pipeline.train import TrainConfig, train
+
+    run = ROOT / "runs" / f"bench_{dataset.name}"
+    summary = train(TrainConfig(data=str(dataset), model="fast", steps=10**7, max_minutes=minutes, downscale=2),
+                    run, overwrite=True)
+    metrics = evaluate(run, "test")
+    orbit = render_orbit(run, OrbitConfig(frames=48, fps=24))
+    frames = iio.imread(orbit["orbit"])
+    picks = [frames[i] for i in (0, 12, 24, 36)]
+    height = picks[0].shape[0]
+    scale = 160 / height
+    import cv2
+
+    strip = np.concatenate([cv2.resize(f, (round(f.shape[1] * scale), 160), interpolation=cv2.INTER_AREA)
+                            for f in picks], axis=1)
+    iio.imwrite(strip_path, strip, quality=85)
+    return {"run": os.path.relpath(run, ROOT), "minutes": minutes, "steps": summary["step"],
+            "rays_per_second": summary["rays_per_second"], "test_psnr": metrics["psnr"], "test_ssim": metrics["ssim"],
+            "test_images": metrics["num_images"], "resolution": metrics["resolution"],
+            "orbit": os.path.relpath(orbit["orbit"], ROOT), "orbit_strip": os.path.relpath(strip_path, ROOT)}
 
 
 if __name__ == "__main__":

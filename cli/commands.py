@@ -75,7 +75,7 @@ def add_ingest(sub) -> None:
             print(f"vidnerf ingest: warning: {warning}", file=sys.stderr)
         return (f"{args.out}: {report['frames_registered']}/{report['frames_extracted']} frames registered, "
                 f"{report['num_points3D']} points, reprojection error {report['mean_reprojection_error']:.2f} px, "
-                f"{report['seconds']['total']:.0f} s; train with: vidnerf train --data {args.out} --out runs/NAME")
+                f"{report['seconds']['total']:.0f} s; train with: vidnerf train --data {args.out}")
 
     p.set_defaults(run=run)
 
@@ -173,7 +173,7 @@ REGISTRY.append(add_study_static)
 def add_train(sub) -> None:
     p = sub.add_parser("train", help="train a radiance field on a posed dataset (Blender, nerfstudio, npz)")
     p.add_argument("--data", required=True, help="dataset folder or .npz")
-    p.add_argument("--out", type=Path, required=True, help="run folder")
+    p.add_argument("--out", type=Path, default=None, help="run folder (default: runs/<dataset name>)")
     p.add_argument("--model", default="fast", help="fast (tri-planes + occupancy grid, the CPU default) or nerf")
     p.add_argument("--preset", default=None,
                    help="nerf: paper (8x256, 64+128 samples, default), small, tiny; fast: default, small")
@@ -198,7 +198,8 @@ def add_train(sub) -> None:
                              max_minutes=args.max_minutes, batch_rays=args.batch_rays, lr=args.lr,
                              lr_final=args.lr_final, seed=args.seed, device=args.device, downscale=args.downscale,
                              background=args.background, checkpoint_every=args.checkpoint_every)
-        s = train(config, args.out, resume=args.resume, overwrite=args.overwrite, show_progress=not args.quiet)
+        out = args.out or Path("runs") / Path(args.data).resolve().stem
+        s = train(config, out, resume=args.resume, overwrite=args.overwrite, show_progress=not args.quiet)
         return (f"{s['run']}: step {s['step']}, {s['seconds']} s, last batch PSNR {s['last_psnr']:.2f} dB, "
                 f"{s['rays_per_second']} rays/s")
 
