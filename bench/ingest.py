@@ -59,21 +59,21 @@ def main() -> None:
 
 
 def train_and_orbit(dataset: Path, minutes: float, strip_path: Path) -> dict:
-    """``vidnerf train --data DATASET --downscale 2 --max-minutes M`` -> held-out PSNR -> orbit -> a strip of
-    four orbit frames beside a training frame."""
+    """``vidnerf train --data DATASET --downscale 2 --max-minutes M`` -> held-out PSNR -> an 8-frame orbit at
+    half size -> a strip of four of its frames."""
     import imageio.v3 as iio
     import numpy as np
 
     from pipeline.evaluate import OrbitConfig, evaluate, render_orbit
     from pipeline.train import TrainConfig, train
 
-    run = ROOT / "runs" / f"bench_{dataset.name}"
+    run = ROOT / "runs" / dataset.name
     summary = train(TrainConfig(data=str(dataset), model="fast", steps=10**7, max_minutes=minutes, downscale=2),
                     run, overwrite=True)
     metrics = evaluate(run, "test")
-    orbit = render_orbit(run, OrbitConfig(frames=48, fps=24))
+    orbit = render_orbit(run, OrbitConfig(frames=8, fps=8, scale=0.5))  # ~7 s a half-size frame on 2 cores
     frames = iio.imread(orbit["orbit"])
-    picks = [frames[i] for i in (0, 12, 24, 36)]
+    picks = [frames[i] for i in (0, 2, 4, 6)]
     height = picks[0].shape[0]
     scale = 160 / height
     import cv2

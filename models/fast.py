@@ -14,9 +14,9 @@ import torch
 from torch import Tensor
 
 from models.encodings import PositionalEncoding
-from models.field import FieldOutput, RadianceField, normalize_to_box
+from models.field import FieldOutput, RadianceField, normalize_to_box, require_times
 from models.mlp import MLP
-from models.planes import TriPlaneEncoding
+from models.planes import TimePlanes, TriPlaneEncoding
 
 
 @dataclass(frozen=True)
@@ -28,6 +28,7 @@ class FastFieldConfig:
     direction_frequencies: int = 2
     density_bias: float = -1.0
     precision: str = "fp32"  # "bf16": MLP matmuls under bfloat16 autocast (weights stay float32)
+    time_resolution: int | None = None  # set: dynamic, K-Planes' (x,t) (y,t) (z,t) planes with this many time cells
 
 
 class FastField(RadianceField):
@@ -36,6 +37,8 @@ class FastField(RadianceField):
         self.config = config
         self.register_buffer("aabb", aabb.clone().float())
         self.encoding = TriPlaneEncoding(tuple(config.resolutions), config.channels)
+        self.time_planes = None if config.time_resolution is None else \
+            TimePlanes(tuple(config.resolutions), config.channels, config.time_resolution)
         self.density_mlp = MLP(self.encoding.out_dim, 1 + config.geometry_features, config.hidden, depth=1)
         self.direction_encoding = PositionalEncoding(3, config.direction_frequencies, include_input=True)
         self.color_mlp = MLP(config.geometry_features + self.direction_encoding.out_dim, 3, config.hidden, depth=2)
@@ -43,10 +46,17 @@ class FastField(RadianceField):
     def _autocast(self, like: Tensor) -> torch.autocast:
         return torch.autocast(like.device.type, dtype=torch.bfloat16, enabled=self.config.precision == "bf16")
 
-    def _geometry(self, positions: Tensor) -> tuple[Tensor, Tensor]:
+    @property
+    def is_dynamic(self) -> bool:
+        return self.time_planes is not None
+
+    def _geometry(self, positions: Tensor, times: Tensor | None) -> tuple[Tensor, Tensor]:
         shape = positions.shape[:-1]
         normalized = normalize_to_box(positions.reshape(-1, 3), self.aabb)
         features = self.encoding(normalized)
+        if self.time_planes is not None:  # the six-plane product: space planes x space-time planes, per level
+            t = require_times(times, "the dynamic fast field").reshape(-1, 1).to(normalized) * 2 - 1
+            features = features * self.time_planes(normalized, t)
         with self._autocast(positions):
             raw = self.density_mlp(features).float()
         density = torch.exp((raw[:, 0] + self.config.density_bias).clamp(max=15.0))
@@ -55,14 +65,18 @@ class FastField(RadianceField):
         return density.reshape(shape), raw[:, 1:].reshape(*shape, raw.shape[-1] - 1)
 
     def forward(self, positions: Tensor, viewdirs: Tensor, times: Tensor | None = None) -> FieldOutput:
-        density, geometry = self._geometry(positions)
+        density, geometry = self._geometry(positions, times)
         with self._autocast(positions):
             raw = self.color_mlp(torch.cat([geometry, self.direction_encoding(viewdirs)], dim=-1))
         rgb = torch.sigmoid(raw.float())
         return FieldOutput(density=density, rgb=rgb)
 
     def density(self, positions: Tensor, times: Tensor | None = None) -> Tensor:
-        return self._geometry(positions)[0]
+        return self._geometry(positions, times)[0]
 
-    def regularization(self) -> Tensor:
-        return self.encoding.total_variation()
+    def regularization(self, name: str) -> Tensor:
+        if name == "tv":
+            return self.encoding.total_variation()
+        if name == "time_smoothness":
+            return self.time_planes.smoothness() if self.time_planes is not None else torch.zeros(())
+        raise KeyError(f"FastField has no regulariser {name!r}")

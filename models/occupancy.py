@@ -7,6 +7,11 @@ one random point per cell is sent through the field's density, and an exponentia
 ``1 - exp(-density * step)``, exceeds ``min(threshold, mean)``; the mean keeps the grid from emptying early in
 training, when every density is small. Rays then march in equal steps through the box and only samples in
 occupied cells are evaluated.
+
+For dynamic fields the grid is time-aware: ``time_bins`` grids, one per stretch of [0, 1], each probed at
+random times inside its stretch, so a ray at time t samples only where something is *at that time* (a
+moving object's cells are empty in the bins it has left). ``time_bins = 1`` with a dynamic field keeps the
+union over time.
 """
 
 from __future__ import annotations
@@ -24,16 +29,25 @@ def enclosing_cube(aabb: Tensor) -> Tensor:
 
 class OccupancyGrid(nn.Module):
     def __init__(self, aabb: Tensor, resolution: int = 64, decay: float = 0.95, threshold: float = 0.01,
-                 dilate: bool = False):
+                 dilate: bool = False, time_bins: int = 1):
         """``dilate``: also mark the 26 neighbours of occupied cells, so rays that graze a cell's thin sliver of
         content (which random probes may miss) are still sampled; exact rims for about twice the samples."""
         super().__init__()
         self.resolution, self.decay, self.threshold, self.dilate = resolution, decay, threshold, dilate
+        self.time_bins = time_bins
         self.register_buffer("aabb", aabb.clone().float())
-        # EMA of probed densities; -1 marks a cell never probed, which counts as occupied
-        self.register_buffer("density", torch.full((resolution,) * 3, -1.0))
-        self.register_buffer("occupied", torch.ones((resolution,) * 3, dtype=torch.bool))  # all, until probed
+        # EMA of probed densities per time bin; -1 marks a cell never probed, which counts as occupied
+        self.register_buffer("density", torch.full((time_bins,) + (resolution,) * 3, -1.0))
+        self.register_buffer("occupied", torch.ones((time_bins,) + (resolution,) * 3, dtype=torch.bool))
         self.register_buffer("occupied_aabb", aabb.clone().float())  # the box around the occupied cells
+
+    def _load_from_state_dict(self, state_dict, prefix, *args, **kwargs):
+        """Runs saved before grids had a time axis stored ``density`` / ``occupied`` as ``[R, R, R]``."""
+        for name in ("density", "occupied"):
+            key = prefix + name
+            if key in state_dict and state_dict[key].ndim == 3:
+                state_dict[key] = state_dict[key][None]
+        super()._load_from_state_dict(state_dict, prefix, *args, **kwargs)
 
     @property
     def cell_size(self) -> Tensor:  # [3]
@@ -46,22 +60,33 @@ class OccupancyGrid(nn.Module):
         index = (normalized * self.resolution).long().clamp(0, self.resolution - 1)
         return index, inside
 
-    def query(self, positions: Tensor) -> Tensor:
-        """Boolean ``[...]``: the point is inside the box and its cell is occupied."""
+    def time_bin(self, times: Tensor | None, shape: torch.Size) -> Tensor:
+        """Bin index ``shape`` of ``times [..., 1]`` (bin 0 for a static scene or a single bin)."""
+        if times is None or self.time_bins == 1:
+            return torch.zeros(shape, dtype=torch.long, device=self.occupied.device)
+        return (times[..., 0] * self.time_bins).long().clamp(0, self.time_bins - 1).expand(shape)
+
+    def query(self, positions: Tensor, times: Tensor | None = None) -> Tensor:
+        """Boolean ``[...]``: the point is inside the box and its cell is occupied (at ``times [..., 1]``)."""
         index, inside = self.cell_index(positions)
-        return inside & self.occupied[index[..., 0], index[..., 1], index[..., 2]]
+        bins = self.time_bin(times, index.shape[:-1])
+        return inside & self.occupied[bins, index[..., 0], index[..., 1], index[..., 2]]
 
     @torch.no_grad()
     def update(self, density_fn, step_size: float, fraction: float = 1.0, chunk: int = 65536) -> None:
-        """Probe ``fraction`` of the cells with ``density_fn(points [N, 3]) -> [N]`` and refresh occupancy."""
-        cells = self.resolution**3
+        """Probe ``fraction`` of the cells (of every time bin) with ``density_fn(points [N, 3], times [N, 1])
+        -> [N]`` (static fields ignore the times) and refresh occupancy."""
+        r = self.resolution
+        cells = self.time_bins * r**3
         count = max(1, int(cells * fraction))
         flat = torch.randperm(cells, device=self.density.device)[:count] if count < cells else \
             torch.arange(cells, device=self.density.device)
-        r = self.resolution
-        index = torch.stack([flat // (r * r), (flat // r) % r, flat % r], dim=-1)
+        bins, spatial = flat // r**3, flat % r**3
+        index = torch.stack([spatial // (r * r), (spatial // r) % r, spatial % r], dim=-1)
         points = self.aabb[0] + (index + torch.rand_like(index, dtype=torch.float32)) * self.cell_size
-        probed = torch.cat([density_fn(points[i:i + chunk]).float() for i in range(0, count, chunk)])
+        times = ((bins + torch.rand_like(bins, dtype=torch.float32)) / self.time_bins)[:, None]
+        probed = torch.cat([density_fn(points[i:i + chunk], times[i:i + chunk]).float()
+                            for i in range(0, count, chunk)])
         current = self.density.view(-1)
         old = current[flat]
         current[flat] = torch.where(old < 0, probed, (old * self.decay).maximum(probed))
@@ -69,12 +94,12 @@ class OccupancyGrid(nn.Module):
         alpha = 1 - torch.exp(-self.density.clamp(min=0) * step_size)
         occupied = ~known | (alpha > min(self.threshold, float(alpha[known].mean())))
         if self.dilate:
-            occupied = torch.nn.functional.max_pool3d(occupied[None, None].float(), 3, stride=1, padding=1)[0, 0] > 0
+            occupied = torch.nn.functional.max_pool3d(occupied[:, None].float(), 3, stride=1, padding=1)[:, 0] > 0
         self.occupied = occupied
-        self.occupied_aabb = self.bounds(occupied)
+        self.occupied_aabb = self.bounds(occupied.any(dim=0))
 
     def bounds(self, occupied: Tensor) -> Tensor:
-        """``[2, 3]`` box around the ``occupied`` cells (a zero-size box at the centre when none is)."""
+        """``[2, 3]`` box around the ``occupied [R, R, R]`` cells (a zero-size box at the centre when none is)."""
         cells = occupied.nonzero()
         if cells.shape[0] == 0:
             centre = self.aabb.mean(dim=0)

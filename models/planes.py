@@ -45,3 +45,36 @@ class TriPlaneEncoding(Encoding):
             tv = tv + (planes[..., 1:, :] - planes[..., :-1, :]).pow(2).mean() \
                 + (planes[..., :, 1:] - planes[..., :, :-1]).pow(2).mean()
         return tv / len(self.planes)
+
+
+class TimePlanes(Encoding):
+    """K-Planes' space-time half: for each level, planes over (x, t), (y, t), (z, t) of ``resolution`` cells
+    in space by ``time_resolution`` cells in time, initialised to 1 so that multiplied with the spatial
+    planes' features the field starts static and learns only what changes. ``forward(x [N, 3], t [N, 1])``
+    with both in [-1, 1] -> ``[N, levels * channels]``, level-aligned with :class:`TriPlaneEncoding`."""
+
+    def __init__(self, resolutions: tuple[int, ...], channels: int, time_resolution: int):
+        super().__init__()
+        self.resolutions, self.channels, self.time_resolution = tuple(resolutions), channels, time_resolution
+        self.planes = nn.ParameterList(
+            nn.Parameter(torch.ones(3, channels, time_resolution, r)) for r in resolutions)
+        self.in_dim, self.out_dim = 4, len(resolutions) * channels
+
+    def forward(self, x: Tensor, t: Tensor) -> Tensor:
+        n = x.shape[0]
+        # grid_sample's (u, v) index (width, height): space along the width, time along the height
+        coords = torch.stack([torch.cat([x[:, axis:axis + 1], t], dim=-1) for axis in range(3)]).view(3, n, 1, 2)
+        features = []
+        for planes in self.planes:
+            sampled = F.grid_sample(planes, coords.to(planes.dtype), mode="bilinear", padding_mode="border",
+                                    align_corners=True)  # [3, C, N, 1]
+            features.append(sampled[..., 0].prod(dim=0).T)
+        return torch.cat(features, dim=-1)
+
+    def smoothness(self) -> Tensor:
+        """Mean squared second difference along time (K-Planes' temporal smoothness): motion without jerks."""
+        total = 0.0
+        for planes in self.planes:
+            if planes.shape[2] >= 3:
+                total = total + (planes[:, :, 2:] - 2 * planes[:, :, 1:-1] + planes[:, :, :-2]).pow(2).mean()
+        return total / len(self.planes)

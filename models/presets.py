@@ -11,35 +11,58 @@ from dataclasses import asdict, dataclass, field, fields
 from torch import Tensor, nn
 
 from geometry.errors import InputError
+from models.dynamic import DeformationConfig, DeformationField, DeformedField
 from models.fast import FastField, FastFieldConfig
 from models.nerf import NeRFField, NeRFFieldConfig
 from models.occupancy import OccupancyGrid, enclosing_cube
 from models.rendering import HierarchicalRenderer, OccupancyRenderer
 
-PRESETS = {
-    "nerf": {
-        # Mildenhall et al. 2020: 8x256, L = 10 / 4, 64 coarse + 128 fine samples, lr 5e-4 -> 5e-5.
-        "paper": dict(field=dict(width=256, depth=8, skip=4), num_coarse=64, num_fine=128,
-                      lr=5e-4, lr_final=5e-5, batch_rays=1024),
-        # CPU budgets: narrower and shallower, fewer samples.
-        "small": dict(field=dict(width=128, depth=6, skip=3), num_coarse=48, num_fine=64,
-                      lr=5e-4, lr_final=5e-5, batch_rays=1024),
-        "tiny": dict(field=dict(width=64, depth=4, skip=2), num_coarse=32, num_fine=32,
-                     lr=1e-3, lr_final=1e-4, batch_rays=1024),
-    },
-    "fast": {
-        "default": dict(field=dict(resolutions=(32, 64, 128, 256, 512), channels=8, hidden=64), grid_resolution=64,
-                        steps_per_cell=4.0, update_every=16, probe_fraction=1.0, tv_weight=0.0, occupancy=True,
-                        early_stop=1e-4,
-                        lr=2e-2, lr_final=2e-3, batch_rays=4096, target_samples=2**17),
-        "small": dict(field=dict(resolutions=(64, 128), channels=8, hidden=32), grid_resolution=32,
-                      steps_per_cell=4.0, update_every=16, probe_fraction=1.0, tv_weight=1e-4, occupancy=True,
-                      early_stop=1e-4,
-                      lr=1e-2, lr_final=1e-3, batch_rays=2048, target_samples=2**15),
-    },
+
+def _with(preset: dict, field_values: dict | None = None, **values) -> dict:
+    """``preset`` with some field values and some top-level values replaced (presets built from presets)."""
+    return {**preset, **values, "field": {**preset["field"], **(field_values or {})}}
+
+
+NERF = {
+    # Mildenhall et al. 2020: 8x256, L = 10 / 4, 64 coarse + 128 fine samples, lr 5e-4 -> 5e-5.
+    "paper": dict(field=dict(width=256, depth=8, skip=4), num_coarse=64, num_fine=128,
+                  lr=5e-4, lr_final=5e-5, batch_rays=1024),
+    # CPU budgets: narrower and shallower, fewer samples.
+    "small": dict(field=dict(width=128, depth=6, skip=3), num_coarse=48, num_fine=64,
+                  lr=5e-4, lr_final=5e-5, batch_rays=1024),
+    "tiny": dict(field=dict(width=64, depth=4, skip=2), num_coarse=32, num_fine=32,
+                 lr=1e-3, lr_final=1e-4, batch_rays=1024),
 }
-FIELD_CONFIGS = {"nerf": NeRFFieldConfig, "fast": FastFieldConfig}
-DEFAULT_PRESET = {"nerf": "paper", "fast": "default"}
+FAST = {
+    "default": dict(field=dict(resolutions=(32, 64, 128, 256, 512), channels=8, hidden=64), grid_resolution=64,
+                    steps_per_cell=4.0, update_every=16, probe_fraction=1.0, tv_weight=0.0, occupancy=True,
+                    early_stop=1e-4, time_bins=1,
+                    lr=2e-2, lr_final=2e-3, batch_rays=4096, target_samples=2**17),
+    "small": dict(field=dict(resolutions=(64, 128), channels=8, hidden=32), grid_resolution=32,
+                  steps_per_cell=4.0, update_every=16, probe_fraction=1.0, tv_weight=1e-4, occupancy=True,
+                  early_stop=1e-4, time_bins=1,
+                  lr=1e-2, lr_final=1e-3, batch_rays=2048, target_samples=2**15),
+}
+# D-NeRF's deformation network: 8x256, skip at 4, L = 10 for x and for t (as its canonical network).
+DEFORMATION = {"paper": dict(width=256, depth=8, skip=4), "small": dict(width=128, depth=6, skip=3),
+               "tiny": dict(width=64, depth=4, skip=2)}
+
+PRESETS = {
+    "nerf": NERF,
+    # T-NeRF: NeRF's presets with gamma_t(t), L_t = 10 as D-NeRF's time encoding.
+    "tnerf": {name: _with(preset, {"time_frequencies": 10}) for name, preset in NERF.items()},
+    # D-NeRF: canonical NeRF + deformation network of the same size.
+    "dnerf": {name: _with(preset, deformation=DEFORMATION[name]) for name, preset in NERF.items()},
+    "fast": FAST,
+    # fastdyn: fast + K-Planes' space-time planes (time cells ~ a quarter of a D-NeRF scene's frames),
+    # temporal smoothness, and an occupancy grid per eighth of the clip.
+    "fastdyn": {name: _with(preset, {"time_resolution": 32}, time_bins=8, time_smoothness_weight=1e-3)
+                for name, preset in FAST.items()},
+}
+FIELD_CONFIGS = {"nerf": NeRFFieldConfig, "tnerf": NeRFFieldConfig, "dnerf": NeRFFieldConfig,
+                 "fast": FastFieldConfig, "fastdyn": FastFieldConfig}
+DEFAULT_PRESET = {"nerf": "paper", "tnerf": "paper", "dnerf": "paper", "fast": "default", "fastdyn": "default"}
+DYNAMIC_MODELS = ("tnerf", "dnerf", "fastdyn")
 
 
 @dataclass(frozen=True)
@@ -73,17 +96,26 @@ class ModelConfig:
 
 def build_model(config: ModelConfig, aabb: Tensor) -> nn.Module:
     values = config.resolved()
-    if config.name == "nerf":
+    if config.name in ("nerf", "tnerf", "dnerf"):
         field_config = NeRFFieldConfig(**values["field"])
-        coarse = NeRFField(field_config, aabb)
-        fine = NeRFField(field_config, aabb) if values["num_fine"] > 0 else None
-        return HierarchicalRenderer(coarse, fine, values["num_coarse"], values["num_fine"])
+
+        def make_field() -> nn.Module:
+            field = NeRFField(field_config, aabb)
+            if config.name == "dnerf":  # each of the coarse and fine fields has its own deformation, as D-NeRF
+                field = DeformedField(field, DeformationField(DeformationConfig(**values["deformation"]), aabb))
+            return field
+
+        fine = make_field() if values["num_fine"] > 0 else None
+        return HierarchicalRenderer(make_field(), fine, values["num_coarse"], values["num_fine"])
     field_config = FastFieldConfig(**{**values["field"], "resolutions": tuple(values["field"]["resolutions"])})
-    grid = OccupancyGrid(enclosing_cube(aabb), values["grid_resolution"])  # cells beyond the box empty at once
+    # cells beyond the box are empty at once; one grid per stretch of time for a dynamic field
+    grid = OccupancyGrid(enclosing_cube(aabb), values["grid_resolution"], time_bins=values["time_bins"])
     # occupancy=False (an ablation): the grid is never probed, so every cell stays occupied
     return OccupancyRenderer(FastField(field_config, aabb), grid, values["steps_per_cell"],
                              update_every=values["update_every"] if values["occupancy"] else 0,
-                             probe_fraction=values["probe_fraction"], regularization_weight=values["tv_weight"],
+                             probe_fraction=values["probe_fraction"],
+                             regularization={"tv": values["tv_weight"],
+                                             "time_smoothness": values.get("time_smoothness_weight", 0.0)},
                              early_stop=values["early_stop"])
 
 

@@ -122,7 +122,7 @@ class OccupancyRenderer(nn.Module):
     """
 
     def __init__(self, field: RadianceField, grid, steps_per_cell: float = 2.0, update_every: int = 16,
-                 probe_fraction: float = 0.125, regularization_weight: float = 0.0, early_stop: float = 1e-4,
+                 probe_fraction: float = 0.125, regularization: dict[str, float] | None = None, early_stop: float = 1e-4,
                  segment: int = 32):
         super().__init__()
         self.field, self.grid = field, grid
@@ -130,7 +130,9 @@ class OccupancyRenderer(nn.Module):
         diagonal = float((grid.aabb[1] - grid.aabb[0]).norm())
         self.max_samples = int(diagonal / self.step_size) + 1
         self.update_every, self.probe_fraction = update_every, probe_fraction
-        self.regularization_weight, self.early_stop, self.segment = regularization_weight, early_stop, segment
+        # weights of the field's named regularisers (FastField: "tv", "time_smoothness"); zero ones are skipped
+        self.regularization_weights = {k: w for k, w in (regularization or {}).items() if w > 0}
+        self.early_stop, self.segment = early_stop, segment
 
     def before_step(self, step: int) -> None:
         """Refresh the occupancy grid every ``update_every`` steps (never if 0), probing a share of its cells."""
@@ -138,9 +140,9 @@ class OccupancyRenderer(nn.Module):
             self.grid.update(self.field.density, self.step_size, self.probe_fraction)
 
     def regularization(self) -> Tensor | None:
-        if self.regularization_weight == 0 or not hasattr(self.field, "regularization"):
+        if not self.regularization_weights or not hasattr(self.field, "regularization"):
             return None
-        return self.regularization_weight * self.field.regularization()
+        return sum(w * self.field.regularization(name) for name, w in self.regularization_weights.items())
 
     def march(self, rays: RayBundle, randomized: bool) -> tuple[Tensor, Tensor, Tensor | None]:
         """Packed samples in occupied cells, ``ray_ids [M]`` (sorted by ray, then along it) and ``t [M]``, and
@@ -162,14 +164,15 @@ class OccupancyRenderer(nn.Module):
             steps = torch.arange(start, min(start + self.segment, total), device=dt.device, dtype=dt.dtype)
             t = t_enter[alive, None] + (steps + offset[alive, None]) * dt[alive, None]  # [A, K]
             points = rays.origins[alive, None] + t[..., None] * rays.directions[alive, None]
-            active = (t < t_exit[alive, None]) & self.grid.query(points)
+            times = None if rays.times is None else rays.times[alive, None]  # [A, 1, 1]
+            active = (t < t_exit[alive, None]) & self.grid.query(points, times)
             rows = active.nonzero()[:, 0]
             ids.append(alive[rows])
             ts.append(t[active])
             if self.early_stop > 0:
                 with torch.no_grad():
-                    times = None if rays.times is None else rays.times[alive[rows]]
-                    sigma = self.field.density(points[active], times).float()
+                    sample_times = None if rays.times is None else rays.times[alive[rows]]
+                    sigma = self.field.density(points[active], sample_times).float()
                 sigmas.append(sigma)
                 optical_depth.index_add_(0, alive[rows], (sigma * self.step_size).double())
             more = t_enter[alive] + (start + len(steps)) * dt[alive] < t_exit[alive]

@@ -63,6 +63,19 @@ def video_fps(path: Path) -> float:
     return fps if fps > 0 else 30.0
 
 
+def frame_count_estimate(source: Path) -> int | None:
+    """Frames in a folder, or the container's frame count for a video (an estimate: it can be off by a few)."""
+    import cv2
+
+    source = Path(source)
+    if source.is_dir():
+        return len(list_images(source))
+    capture = _open_video(source)
+    count = int(capture.get(cv2.CAP_PROP_FRAME_COUNT) or 0)
+    capture.release()
+    return count if count > 0 else None
+
+
 def iter_frames(source: Path, wanted: set[int] | None = None) -> Iterator[tuple[int, np.ndarray]]:
     """``(frame number, RGB uint8 [H, W, 3])`` for the frames of a video or an image folder, in order; only the
     ``wanted`` ones are decoded (a video still steps over the others)."""
@@ -116,7 +129,8 @@ def scan_frames(source: Path, stride: int = 1, show_progress: bool = True) -> Fr
     fps = None if source.is_dir() else video_fps(source)
     scores, thumbs, indices, size, count = [], [], [], None, 0
     frames = iter_frames(source)
-    for index, image in progress(frames, f"frames: scan {source.name}", enabled=show_progress):
+    total = frame_count_estimate(source)
+    for index, image in progress(frames, f"frames: scan {source.name}", enabled=show_progress, total=total):
         count = index + 1
         if index % stride:
             continue

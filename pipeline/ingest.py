@@ -207,7 +207,7 @@ def _write_masks(mask_folder: Path, source: Path, frames: list[ChosenFrame], out
     return [f"{len(missing)} of {len(frames)} frames have no mask and are used unmasked"] if missing else []
 
 
-def _outcome(sfm: SfmResult, num_frames: int, config: IngestConfig) -> list[str]:
+def registration_outcome(sfm: SfmResult, num_frames: int, config: IngestConfig) -> list[str]:
     """Warnings for a weak registration; RunError (nothing written) for a failed one."""
     registered = 0 if sfm.reconstruction is None else sfm.reconstruction.num_reg_images()
     fraction = registered / num_frames
@@ -299,7 +299,7 @@ def ingest(source: Path, out: Path, config: IngestConfig = IngestConfig(), overw
         sfm = run_sfm(images_dir, work, config.sfm, is_video=source.is_file(), mask_dir=mask_dir,
                       show_progress=show_progress)
         seconds.update(sfm.seconds)
-        warnings += _outcome(sfm, len(frames), config)
+        warnings += registration_outcome(sfm, len(frames), config)
 
         start_write = time.perf_counter()
         rec = sfm.reconstruction

@@ -18,7 +18,7 @@ from pathlib import Path
 import torch
 
 from geometry.errors import InputError, RunError
-from models.presets import ModelConfig, build_model, describe
+from models.presets import DYNAMIC_MODELS, ModelConfig, build_model, describe
 from pipeline.datasets import Dataset, load_dataset, sample_batch
 from pipeline.io import atomic_write_bytes, atomic_write_json, prepare_output_dir
 from pipeline.metrics import mse_to_psnr
@@ -223,6 +223,9 @@ def train(config: TrainConfig, run: Path, resume: bool = False, overwrite: bool 
     if not resume and run.exists() and any(run.iterdir()):
         prepare_output_dir(run, overwrite)  # raises unless --overwrite
     dataset = load_dataset(Path(config.data), config.downscale, config.background)
+    if config.model in DYNAMIC_MODELS and not dataset.has_times:
+        raise InputError(f"--model {config.model} is dynamic but {config.data} has no frame times; train a static "
+                         f"model (--model fast or nerf) or give every frame a 'time' in [0, 1]")
     device = resolve_device(config.device)
     state = _init_state(config, dataset, device, run, resume)
     if not resume and run.exists():

@@ -12,12 +12,12 @@ import pytest
 import torch
 
 from cli.main import EXIT_BAD_INPUT, EXIT_RUN_FAILED, main
-from geometry import Cameras, compare_trajectories, look_at, opengl_to_opencv_c2w, rays_from_pixels
+from geometry import Cameras, RunError, compare_trajectories, look_at, opengl_to_opencv_c2w, rays_from_pixels
 from geometry.normalization import normalize_scene, rotation_between
 from geometry.poses import Sim3
 from pipeline.datasets import load_dataset
-from pipeline.ingest import colmap_camera_fields, write_colmap_mask
-from pipeline.sfm import SfmConfig, extract_features
+from pipeline.ingest import IngestConfig, colmap_camera_fields, registration_outcome, write_colmap_mask
+from pipeline.sfm import SfmConfig, SfmResult, extract_features
 from pipeline.synthetic import SyntheticConfig, make_synthetic_dataset
 
 VIDEO = SyntheticConfig(num_frames=36, width=320, height=240, supersample=1)
@@ -115,6 +115,26 @@ def test_user_masks_become_colmap_masks(tmp_path):
     colmap = cv2.imread(str(tmp_path / "frame.jpg.png"), cv2.IMREAD_UNCHANGED)
     assert colmap.shape == (120, 160)
     assert (colmap[20:60, 40:80] == 0).all() and (colmap[:20] == 255).all() and (colmap[:, 80:] == 255).all()
+
+
+class _Model:
+    def __init__(self, registered: int):
+        self.registered = registered
+
+    def num_reg_images(self) -> int:
+        return self.registered
+
+
+@pytest.mark.parametrize("registered,outcome", [(50, "ok"), (39, "warn"), (20, "warn"), (19, "fail"), (None, "fail")])
+def test_registration_below_80_percent_warns_and_below_40_fails(registered, outcome):
+    config = IngestConfig()
+    sfm = SfmResult(None if registered is None else _Model(registered), 0 if registered is None else 1, "sequential")
+    if outcome == "fail":
+        with pytest.raises(RunError, match="parallax"):
+            registration_outcome(sfm, 50, config)
+        return
+    warnings = registration_outcome(sfm, 50, config)
+    assert (outcome == "warn") == any("registered" in w and "--masks" in w for w in warnings)
 
 
 # ------------------------------------------------------------------------------------- the whole pipeline

@@ -56,11 +56,11 @@ def test_occupancy_grid_marks_exactly_the_cells_the_ball_touches():
     grid = OccupancyGrid(AABB, resolution=12, threshold=0.01)
     ball = Ball(radius=0.7)
     for _ in range(8):  # random probe points: a few rounds reach most of each cell
-        grid.update(lambda p: ball.density(p), step_size=0.05, fraction=1.0)
+        grid.update(lambda p, t: ball.density(p), step_size=0.05, fraction=1.0)
     centres = AABB[0] + (torch.stack(torch.meshgrid(*[torch.arange(12)] * 3, indexing="ij"), -1) + 0.5) * 0.25
     far_from_ball = centres.norm(dim=-1) > 0.7 + 0.25 * 3**0.5 / 2  # no point of the cell is inside the ball
     deep_inside = centres.norm(dim=-1) < 0.7 - 0.25 * 3**0.5 / 2
-    assert not grid.occupied[far_from_ball].any() and grid.occupied[deep_inside].all()
+    assert not grid.occupied[0][far_from_ball].any() and grid.occupied[0][deep_inside].all()
     assert not grid.query(torch.tensor([[2.0, 0.0, 0.0]])).any()  # outside the box
 
 
@@ -75,7 +75,7 @@ def test_occupancy_renderer_matches_a_dense_reference_on_an_analytic_field():
         grid = OccupancyGrid(AABB, resolution=32, dilate=dilate)
         fast = OccupancyRenderer(ball, grid, steps_per_cell=8.0)
         for _ in range(4):
-            grid.update(lambda p: ball.density(p), fast.step_size, fraction=1.0)
+            grid.update(lambda p, t: ball.density(p), fast.step_size, fraction=1.0)
         out = render_chunked(fast, rays, 4096, background)
         errors[dilate] = (out.rgb - reference.rgb).abs()
         # it skipped work: far fewer field queries than a dense march through the whole box
@@ -97,7 +97,7 @@ def test_early_termination_changes_the_image_by_less_than_its_threshold(sigma):
     outputs = {}
     # one grid for both (its probes are random: two grids would differ at the rims, not by termination)
     grid = OccupancyGrid(AABB, resolution=16, dilate=True)
-    grid.update(lambda p: ball.density(p), OccupancyRenderer(ball, grid, steps_per_cell=8.0).step_size, fraction=1.0)
+    grid.update(lambda p, t: ball.density(p), OccupancyRenderer(ball, grid, steps_per_cell=8.0).step_size, fraction=1.0)
     for name, early_stop in (("off", 0.0), ("on", 1e-4)):
         renderer = OccupancyRenderer(ball, grid, steps_per_cell=8.0, early_stop=early_stop)
         with torch.enable_grad():
@@ -111,3 +111,12 @@ def test_early_termination_changes_the_image_by_less_than_its_threshold(sigma):
     if sigma == 200.0:  # opaque: termination skips the inside of the ball
         marched = {k: float(outputs[k, "train"].extras["marched_per_ray"][0]) for k in ("off", "on")}
         assert marched["on"] < 0.6 * marched["off"]  # measured: 36 against 71 samples per ray
+
+
+def test_grids_saved_before_the_time_axis_still_load():
+    grid = OccupancyGrid(AABB, resolution=8)
+    old = {k: (v[0] if k in ("density", "occupied") else v) for k, v in grid.state_dict().items()}  # [R, R, R]
+    old["occupied"][2:5] = False
+    fresh = OccupancyGrid(AABB, resolution=8)
+    fresh.load_state_dict(old)
+    assert fresh.occupied.shape == (1, 8, 8, 8) and not fresh.occupied[0, 3].any() and fresh.occupied[0, 6].all()

@@ -1,0 +1,110 @@
+"""Dynamic models on a tiny synthetic moving scene: a ball that slides along x while one camera circles it
+(monocular: every frame is a new view at a new time). Held-out frames are novel views at novel times."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+import torch
+
+from geometry import Cameras, InputError, RayBundle, image_rays, look_at, opencv_to_opengl_c2w
+from models.dynamic import DeformationConfig, DeformationField
+from models.presets import ModelConfig, build_model
+from pipeline.evaluate import evaluate
+from pipeline.train import TrainConfig, train
+
+SIZE, FRAMES, FOCAL = 24, 48, 30.0
+RADIUS = 0.4
+
+
+def ball_center(t: float) -> torch.Tensor:
+    return torch.tensor([-0.6 + 1.2 * t, 0.0, 0.0], dtype=torch.float64)
+
+
+def render_ball(rays: RayBundle, t: float) -> torch.Tensor:
+    """Exact colour ``[..., 3]``: the ball's normal as colour where a ray hits it, black elsewhere."""
+    d = torch.nn.functional.normalize(rays.directions.double(), dim=-1)
+    oc = rays.origins.double() - ball_center(t)
+    b = (oc * d).sum(-1)
+    disc = b * b - ((oc * oc).sum(-1) - RADIUS**2)
+    hit = disc > 0
+    s = -b - disc.clamp(min=0).sqrt()
+    normal = (oc + s[..., None] * d) / RADIUS
+    return torch.where(hit[..., None], 0.5 + 0.45 * normal, torch.zeros_like(normal)).float()
+
+
+def _cameras() -> Cameras:
+    angles = torch.linspace(0, 2 * math.pi, FRAMES + 1, dtype=torch.float64)[:-1]
+    eyes = torch.stack([2.5 * angles.cos(), 2.5 * angles.sin(), 0.8 + 0.3 * torch.sin(3 * angles)], dim=-1)
+    c2w = look_at(eyes, torch.zeros_like(eyes), torch.tensor([0.0, 0.0, 1.0], dtype=torch.float64).expand_as(eyes))
+    return Cameras.from_params(FOCAL, FOCAL, SIZE / 2, SIZE / 2, SIZE, SIZE, c2w)
+
+
+@pytest.fixture(scope="module")
+def moving_ball(tmp_path_factory) -> str:
+    """The scene as a tiny-D-NeRF-style ``.npz`` (images, OpenGL poses, times, focal): every 8th frame held out."""
+    cameras = _cameras()
+    times = np.linspace(0, 1, FRAMES)
+    images = np.stack([render_ball(image_rays(cameras, i, 0.1, 10.0), float(times[i])).numpy() for i in range(FRAMES)])
+    path = tmp_path_factory.mktemp("ball") / "ball.npz"
+    np.savez(path, images=images.astype(np.float32), poses=opencv_to_opengl_c2w(cameras.c2w.double()).numpy(),
+             times=times.astype(np.float32), focal=FOCAL)
+    return str(path)
+
+
+def _train_and_score(data: str, tmp_path, model: str, preset: str, steps: int, **overrides) -> tuple[float, float]:
+    """Held-out PSNR before training (step 0) and after ``steps``."""
+    run = tmp_path / model
+    config = TrainConfig(data=data, model=model, preset=preset, steps=steps, seed=0, log_every=50,
+                         checkpoint_every=10**6, **overrides)
+    train(TrainConfig(**{**config.__dict__, "steps": 1}), run, overwrite=True, show_progress=False)
+    before = evaluate(run, "test", show_progress=False)["psnr"]
+    train(config, run, overwrite=True, show_progress=False)
+    return before, evaluate(run, "test", show_progress=False)["psnr"]
+
+
+def test_fastdyn_learns_the_motion_and_beats_the_static_model_on_held_out_times(moving_ball, tmp_path):
+    overrides = dict(lr=2e-2, lr_final=2e-3, batch_rays=2048,
+                     model_overrides={"resolutions": (16, 32, 64), "hidden": 64, "grid_resolution": 24})
+    before, dynamic = _train_and_score(moving_ball, tmp_path, "fastdyn", "small", 200,
+                                       **{**overrides, "model_overrides": {**overrides["model_overrides"],
+                                                                           "time_resolution": 12, "time_bins": 4}})
+    _, static = _train_and_score(moving_ball, tmp_path, "fast", "small", 200, **overrides)
+    assert dynamic > before + 8, (before, dynamic)
+    assert dynamic > static + 2, (static, dynamic)  # measured: 23.3 against 20.2 dB
+
+
+def test_deformation_is_exactly_zero_at_time_zero():
+    aabb = torch.tensor([[-1.0, -1.0, -1.0], [1.0, 1.0, 1.0]])
+    deformation = DeformationField(DeformationConfig(width=32, depth=3, skip=0), aabb)
+    torch.nn.init.normal_(deformation.mlp.output.weight)  # not the zero initialisation: a trained-looking net
+    torch.nn.init.normal_(deformation.mlp.output.bias)
+    points = torch.rand(100, 3) * 2 - 1
+    at_zero = deformation(points, torch.zeros(100, 1))
+    later = deformation(points, torch.full((100, 1), 0.5))
+    assert (at_zero == 0).all() and later.abs().min() > 0
+
+
+@pytest.mark.parametrize("model", ["tnerf", "dnerf", "fastdyn"])
+def test_dynamic_models_refuse_missing_times_and_times_outside_the_clip(model):
+    renderer = build_model(ModelConfig(model, "small" if model == "fastdyn" else "tiny"),
+                           torch.tensor([[-1.0, -1.0, -1.0], [1.0, 1.0, 1.0]]))
+    rays = image_rays(_cameras().to(dtype=torch.float32), 0, 0.5, 4.0).reshape(-1)
+    with pytest.raises(InputError, match="needs a time"):
+        renderer(rays, randomized=False)
+    with pytest.raises(InputError, match=r"\[0, 1\]"):
+        renderer(rays.with_times(1.5), randomized=False)
+    out = renderer(rays.with_times(0.5), randomized=False)
+    assert out.rgb.shape == (SIZE * SIZE, 3) and torch.isfinite(out.rgb).all()
+
+
+def test_a_dataset_without_times_is_refused_by_dynamic_models(tmp_path):
+    cameras = _cameras()
+    images = np.stack([render_ball(image_rays(cameras, i, 0.1, 10.0), 0.0).numpy() for i in range(8)])
+    np.savez(tmp_path / "static.npz", images=images, poses=opencv_to_opengl_c2w(cameras.c2w[:8].double()).numpy(),
+             focal=FOCAL)
+    with pytest.raises(InputError, match="no frame times"):
+        train(TrainConfig(data=str(tmp_path / "static.npz"), model="tnerf", preset="tiny", steps=1), tmp_path / "run",
+              show_progress=False)
