@@ -20,9 +20,24 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from geometry import InputError, RunError, opencv_to_opengl_c2w, rigid3d_to_c2w
+from geometry import (
+    InputError,
+    RunError,
+    compare_trajectories,
+    opencv_to_opengl_c2w,
+    opengl_to_opencv_c2w,
+    rigid3d_to_c2w,
+)
 from geometry.normalization import SceneNormalization, normalize_scene
-from pipeline.frames import VIDEO_SUFFIXES, iter_frames, resize_long_side, scan_frames, select_frames
+from pipeline.frames import (
+    VIDEO_SUFFIXES,
+    iter_frames,
+    list_images,
+    resize_long_side,
+    scan_frames,
+    select_frames,
+    video_fps,
+)
 from pipeline.io import atomic_write_json, prepare_output_dir, staged_dir, write_ply
 from pipeline.progress import progress
 from pipeline.sfm import SfmConfig, SfmResult, run_sfm
@@ -146,8 +161,6 @@ def _choose_frames(source: Path, config: IngestConfig, show_progress: bool) -> t
         raise InputError("--fps applies to videos; an image folder is used frame by frame")
     stride = 1
     if is_video and config.fps is not None:
-        from pipeline.frames import video_fps
-
         stride = max(1, round(video_fps(source) / config.fps))
     scan = scan_frames(source, stride, show_progress)
     if scan.num_source_frames < 2:
@@ -189,8 +202,6 @@ def _write_masks(mask_folder: Path, source: Path, frames: list[ChosenFrame], out
     index = _mask_index(mask_folder)
     source_stems = None
     if source.is_dir():
-        from pipeline.frames import list_images
-
         source_stems = [p.stem for p in list_images(source)]
     out.mkdir(parents=True, exist_ok=True)
     missing = []
@@ -224,12 +235,12 @@ def registration_outcome(sfm: SfmResult, num_frames: int, config: IngestConfig) 
     return warnings
 
 
-def transforms_from_reconstruction(reconstruction, frames: list[ChosenFrame], norm: SceneNormalization) -> dict:
-    """The nerfstudio ``transforms.json`` payload of the registered frames, in the normalised world."""
-    names, c2w = registered_poses(reconstruction)
+def transforms_payload(camera, names: list[str], c2w: torch.Tensor, frames: list[ChosenFrame],
+                       norm: SceneNormalization) -> dict:
+    """The nerfstudio ``transforms.json`` payload of the registered frames ``names`` with OpenCV ``c2w
+    [N, 4, 4]`` from COLMAP, in the normalised world."""
     c2w_gl = opencv_to_opengl_c2w(norm.transform.apply_c2w(c2w))
     by_name = {f.name: f for f in frames}
-    camera = reconstruction.cameras[next(iter(reconstruction.cameras))]
     payload = colmap_camera_fields(camera)
     payload.update(
         aabb=norm.aabb.tolist(), near=norm.near, far=norm.far,
@@ -249,9 +260,6 @@ def pose_accuracy(dataset: Path, reference_json: Path, by_name: bool = False) ->
     tool's poses): frames matched by source frame number, or with ``by_name`` by the source image's file name
     (for image folders); rotation / position errors after a Sim(3) alignment and the focal length's relative
     error (ours rescaled to the source resolution)."""
-    from geometry import compare_trajectories, opengl_to_opencv_c2w
-    from pipeline.frames import list_images
-
     ours = json.loads((Path(dataset) / "transforms.json").read_text())
     theirs = json.loads(Path(reference_json).read_text())
     report = json.loads((Path(dataset) / REPORT_NAME).read_text())
@@ -303,10 +311,11 @@ def ingest(source: Path, out: Path, config: IngestConfig = IngestConfig(), overw
 
         start_write = time.perf_counter()
         rec = sfm.reconstruction
+        camera = rec.cameras[next(iter(rec.cameras))]  # the one shared camera
         names, c2w = registered_poses(rec)
         xyz, rgb, tracks = sparse_points(rec)
         norm = normalize_scene(c2w, torch.from_numpy(xyz))
-        atomic_write_json(tmp / "transforms.json", transforms_from_reconstruction(rec, frames, norm))
+        atomic_write_json(tmp / "transforms.json", transforms_payload(camera, names, c2w, frames, norm))
         (tmp / "sparse" / "0").mkdir(parents=True)
         rec.write(str(tmp / "sparse" / "0"))
         write_ply(tmp / "points3D.ply", norm.transform.apply_points(torch.from_numpy(xyz)).numpy(), rgb)
@@ -325,8 +334,7 @@ def ingest(source: Path, out: Path, config: IngestConfig = IngestConfig(), overw
             "num_points3D": int(rec.num_points3D()),
             "num_models": sfm.num_models, "matcher": sfm.matcher, "mapper": config.sfm.mapper,
             "image_size": list(size),
-            "camera": {"model": rec.cameras[next(iter(rec.cameras))].model.name,
-                       "params": [float(v) for v in rec.cameras[next(iter(rec.cameras))].params]},
+            "camera": {"model": camera.model.name, "params": [float(v) for v in camera.params]},
             "undistortion": "kept: rays are generated through the OPENCV distortion; images are not resampled",
             "seconds": {k: round(v, 3) for k, v in seconds.items()},
             "warnings": warnings, "unregistered": unregistered,
