@@ -78,6 +78,8 @@ class OccupancyGrid(nn.Module):
         -> [N]`` (static fields ignore the times) and refresh occupancy."""
         r = self.resolution
         cells = self.time_bins * r**3
+        if bool((self.density < 0).any()):
+            fraction = 1.0  # the first refresh probes every cell: an unprobed cell counts as occupied
         count = max(1, int(cells * fraction))
         flat = torch.randperm(cells, device=self.density.device)[:count] if count < cells else \
             torch.arange(cells, device=self.density.device)

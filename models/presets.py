@@ -56,7 +56,8 @@ PRESETS = {
     "fast": FAST,
     # fastdyn: fast + K-Planes' space-time planes (time cells ~ a quarter of a D-NeRF scene's frames),
     # temporal smoothness, and an occupancy grid per eighth of the clip.
-    "fastdyn": {name: _with(preset, {"time_resolution": 32}, time_bins=8, time_smoothness_weight=1e-3)
+    "fastdyn": {name: _with(preset, {"time_resolution": 32}, time_bins=8, time_smoothness_weight=1e-3,
+                            probe_fraction=preset["probe_fraction"] / 8)  # as many probes per refresh as fast
                 for name, preset in FAST.items()},
 }
 FIELD_CONFIGS = {"nerf": NeRFFieldConfig, "tnerf": NeRFFieldConfig, "dnerf": NeRFFieldConfig,
