@@ -54,10 +54,11 @@ PRESETS = {
     # D-NeRF: canonical NeRF + deformation network of the same size.
     "dnerf": {name: _with(preset, deformation=DEFORMATION[name]) for name, preset in NERF.items()},
     "fast": FAST,
-    # fastdyn: fast + K-Planes' space-time planes (time cells ~ a quarter of a D-NeRF scene's frames),
-    # temporal smoothness, and an occupancy grid per eighth of the clip.
-    "fastdyn": {name: _with(preset, {"time_resolution": 32}, time_bins=8, time_smoothness_weight=1e-3,
-                            probe_fraction=preset["probe_fraction"] / 8)  # as many probes per refresh as fast
+    # fastdyn: fast + K-Planes' space-time planes (time cells ~ a quarter of a D-NeRF scene's frames) and
+    # temporal smoothness. One occupancy grid, the union over time: with a grid per eighth of the clip, each
+    # refreshed an eighth as often, stale early densities lingered and rays took 2-3x the samples (bouncingballs,
+    # 1 minute: batches of 644-805 rays against 1,101-2,945); time_bins stays a setting to tune.
+    "fastdyn": {name: _with(preset, {"time_resolution": 32}, time_smoothness_weight=1e-3)
                 for name, preset in FAST.items()},
 }
 FIELD_CONFIGS = {"nerf": NeRFFieldConfig, "tnerf": NeRFFieldConfig, "dnerf": NeRFFieldConfig,
