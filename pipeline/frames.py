@@ -76,9 +76,9 @@ def frame_count_estimate(source: Path) -> int | None:
     return count if count > 0 else None
 
 
-def iter_frames(source: Path, wanted: set[int] | None = None) -> Iterator[tuple[int, np.ndarray]]:
+def iter_frames(source: Path, wanted: set[int] | None = None, stride: int = 1) -> Iterator[tuple[int, np.ndarray]]:
     """``(frame number, RGB uint8 [H, W, 3])`` for the frames of a video or an image folder, in order; only the
-    ``wanted`` ones are decoded (a video still steps over the others)."""
+    ``wanted`` ones (and only every ``stride``-th) are decoded (a video still steps over the others)."""
     import cv2
 
     source = Path(source)
@@ -86,14 +86,14 @@ def iter_frames(source: Path, wanted: set[int] | None = None) -> Iterator[tuple[
         from pipeline.images import read_rgb8
 
         for i, path in enumerate(list_images(source)):
-            if wanted is None or i in wanted:
+            if (wanted is None or i in wanted) and i % stride == 0:
                 yield i, read_rgb8(path)
         return
     capture = _open_video(source)
     try:
         index = 0
         while capture.grab():
-            if wanted is None or index in wanted:
+            if (wanted is None or index in wanted) and index % stride == 0:
                 ok, bgr = capture.retrieve()
                 if not ok:
                     raise InputError(f"{source}: frame {index} cannot be decoded; the file may be truncated")
@@ -127,13 +127,11 @@ def scan_frames(source: Path, stride: int = 1, show_progress: bool = True) -> Fr
     if stride < 1:
         raise InputError(f"frame stride must be at least 1, got {stride}")
     fps = None if source.is_dir() else video_fps(source)
-    scores, thumbs, indices, size, count = [], [], [], None, 0
-    frames = iter_frames(source)
+    scores, thumbs, indices, size = [], [], [], None
     total = frame_count_estimate(source)
-    for index, image in progress(frames, f"frames: scan {source.name}", enabled=show_progress, total=total):
-        count = index + 1
-        if index % stride:
-            continue
+    frames = iter_frames(source, stride=stride)  # frames between the strides are stepped over, not decoded
+    for index, image in progress(frames, f"frames: scan {source.name}", enabled=show_progress,
+                                 total=None if total is None else -(-total // stride)):
         if size is None:
             size = image.shape[:2]
         elif image.shape[:2] != size:
@@ -144,7 +142,21 @@ def scan_frames(source: Path, stride: int = 1, show_progress: bool = True) -> Fr
         indices.append(index)
     if not indices:
         raise InputError(f"{source} has no decodable frames")
+    if source.is_dir():
+        count = total
+    else:  # the frames after the last decoded one count too: they stretch the clip's time
+        count = indices[-1] + 1 if stride == 1 else _count_video_frames(source, indices[-1] + 1)
     return FrameScan(np.array(scores), thumbs, indices, count, fps, int(size[1]), int(size[0]))
+
+
+def _count_video_frames(path: Path, at_least: int) -> int:
+    """Exact frame count of a video (the container's figure can be off): step through without decoding."""
+    capture = _open_video(path)
+    count = 0
+    while capture.grab():
+        count += 1
+    capture.release()
+    return max(count, at_least)
 
 
 def pick_sharpest(scores: np.ndarray, count: int) -> list[int]:
