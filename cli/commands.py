@@ -235,7 +235,12 @@ def add_render_orbit(sub) -> None:
     p.add_argument("--fps", type=int, default=30)
     p.add_argument("--radius", type=float, default=None, help="default: the training cameras' mean distance")
     p.add_argument("--elevation", type=float, default=None, help="degrees; default: the training cameras' mean")
-    p.add_argument("--time", type=float, default=None, help="frozen time in [0, 1] for dynamic models")
+    p.add_argument("--time", type=float, default=None,
+                   help="frozen time in [0, 1] for dynamic models (default 0); writes orbit.mp4")
+    p.add_argument("--time-sweep", action="store_true",
+                   help="dynamic models: time runs 0 -> 1 while the camera circles (orbit_sweep.mp4)")
+    p.add_argument("--fixed-camera", type=int, default=None, metavar="K",
+                   help="dynamic models: training camera K stays put while time runs 0 -> 1 (cameraK_sweep.mp4)")
     p.add_argument("--scale", type=float, default=1.0, help="resolution relative to the training images")
     p.add_argument("--device", default="auto", choices=["auto", "cpu", "cuda"])
     p.add_argument("--chunk", type=int, default=8192)
@@ -245,7 +250,8 @@ def add_render_orbit(sub) -> None:
         from pipeline.evaluate import OrbitConfig, render_orbit
 
         config = OrbitConfig(frames=args.frames, fps=args.fps, radius=args.radius, elevation_deg=args.elevation,
-                             time=args.time, scale=args.scale)
+                             time=args.time, scale=args.scale, time_sweep=args.time_sweep,
+                             fixed_camera=args.fixed_camera)
         s = render_orbit(args.run_dir, config, args.device, args.chunk, show_progress=not args.quiet)
         return f"orbit video: {s['orbit']}\ndepth video: {s['depth']}"
 

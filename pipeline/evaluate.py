@@ -15,7 +15,7 @@ import torch
 from torch import Tensor
 
 from geometry import Cameras, InputError, OrbitSpec, image_rays, orbit, orbit_from_cameras
-from models.presets import build_model
+from models.presets import DYNAMIC_MODELS, build_model
 from models.rendering import RenderOutput, render_chunked
 from pipeline.datasets import Dataset, load_dataset
 from pipeline.images import save_rgb
@@ -110,12 +110,44 @@ class OrbitConfig:
     fps: int = 30
     radius: float | None = None
     elevation_deg: float | None = None
-    time: float | None = None
+    time: float | None = None  # frozen time for dynamic models (default 0, the canonical time)
     scale: float = 1.0  # resolution relative to the training images
+    time_sweep: bool = False  # dynamic: the camera circles while time runs 0 -> 1
+    fixed_camera: int | None = None  # dynamic: training camera K stays put while time runs 0 -> 1
+
+
+def frame_times(config: OrbitConfig, dynamic: bool) -> list[float | None]:
+    """The time of each rendered frame; refuses a sweep of a static model and times outside [0, 1]."""
+    sweep = config.time_sweep or config.fixed_camera is not None
+    if config.time is not None and not 0 <= config.time <= 1:
+        raise InputError(f"--time must lie in [0, 1], got {config.time}")
+    if sweep and not dynamic:
+        raise InputError("--time-sweep and --fixed-camera need a dynamic model (fastdyn, tnerf, dnerf); this run "
+                         "is static")
+    if sweep and config.time is not None:
+        raise InputError("--time freezes time; it cannot be combined with --time-sweep or --fixed-camera")
+    if sweep:
+        return [i / max(1, config.frames - 1) for i in range(config.frames)]
+    if not dynamic:
+        return [None] * config.frames
+    return [0.0 if config.time is None else config.time] * config.frames
+
+
+def output_stem(config: OrbitConfig) -> str:
+    """``orbit`` (frozen time), ``orbit_sweep`` (time runs while circling) or ``cameraK_sweep``."""
+    if config.fixed_camera is not None:
+        return f"camera{config.fixed_camera}_sweep"
+    return "orbit_sweep" if config.time_sweep else "orbit"
 
 
 def orbit_cameras(loaded: LoadedRun, config: OrbitConfig) -> Cameras:
     train = loaded.dataset.split("train").cameras
+    if config.fixed_camera is not None:
+        if not 0 <= config.fixed_camera < len(train):
+            raise InputError(f"--fixed-camera must index a training camera, 0..{len(train) - 1}; got "
+                             f"{config.fixed_camera}")
+        train = train.scaled(config.scale) if config.scale != 1 else train
+        return train[[config.fixed_camera] * config.frames]
     spec = orbit_from_cameras(train.c2w)
     spec = OrbitSpec(spec.center, config.radius or spec.radius, spec.up,
                      spec.elevation_deg if config.elevation_deg is None else config.elevation_deg)
@@ -140,19 +172,19 @@ def render_orbit(run: Path, config: OrbitConfig, device: str = "auto", chunk: in
     if config.frames < 1 or config.fps < 1 or not config.scale > 0:
         raise InputError("--frames and --fps must be at least 1 and --scale positive")
     loaded = load_run(run, device)
-    if config.time is not None and not 0 <= config.time <= 1:
-        raise InputError(f"--time must lie in [0, 1], got {config.time}")
+    times = frame_times(config, loaded.config.model in DYNAMIC_MODELS)
     cameras = orbit_cameras(loaded, config)
     rgb_frames, depth_frames = [], []
     for i in progress(range(config.frames), "render-orbit", enabled=show_progress):
-        result = render_view(loaded, cameras, i, config.time, chunk)
+        result = render_view(loaded, cameras, i, times[i], chunk)
         to_uint8 = lambda x: (x.clamp(0, 1).numpy() * 255 + 0.5).astype(np.uint8)  # noqa: E731
         rgb_frames.append(to_uint8(result.rgb))
         depth_frames.append(to_uint8(colorize_depth(result.depth, loaded.dataset.near, loaded.dataset.far)))
-    run = Path(run)
-    _write_video(run / "orbit.mp4", rgb_frames, config.fps)
-    _write_video(run / "orbit_depth.mp4", depth_frames, config.fps)
-    save_rgb(run / "orbit_frame0.png", torch.from_numpy(rgb_frames[0].astype(np.float32) / 255))
-    summary = {"orbit": str(run / "orbit.mp4"), "depth": str(run / "orbit_depth.mp4"), **asdict(config)}
-    atomic_write_json(run / "orbit.json", summary)
+    run, stem = Path(run), output_stem(config)
+    _write_video(run / f"{stem}.mp4", rgb_frames, config.fps)
+    _write_video(run / f"{stem}_depth.mp4", depth_frames, config.fps)
+    save_rgb(run / f"{stem}_frame0.png", torch.from_numpy(rgb_frames[0].astype(np.float32) / 255))
+    summary = {"orbit": str(run / f"{stem}.mp4"), "depth": str(run / f"{stem}_depth.mp4"), "times": times,
+               **asdict(config)}
+    atomic_write_json(run / f"{stem}.json", summary)
     return summary

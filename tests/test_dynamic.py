@@ -108,3 +108,26 @@ def test_a_dataset_without_times_is_refused_by_dynamic_models(tmp_path):
     with pytest.raises(InputError, match="no frame times"):
         train(TrainConfig(data=str(tmp_path / "static.npz"), model="tnerf", preset="tiny", steps=1), tmp_path / "run",
               show_progress=False)
+
+
+def test_time_sweeps_render_from_a_trained_dynamic_run_and_are_refused_for_static_ones(moving_ball, tmp_path):
+    import json
+
+    from pipeline.evaluate import OrbitConfig, render_orbit
+
+    for model in ("fastdyn", "fast"):
+        train(TrainConfig(data=moving_ball, model=model, preset="small", steps=2, checkpoint_every=10**6),
+              tmp_path / model, show_progress=False)
+    sweep = render_orbit(tmp_path / "fastdyn", OrbitConfig(frames=3, fps=3, time_sweep=True), show_progress=False)
+    assert sweep["times"] == [0.0, 0.5, 1.0] and (tmp_path / "fastdyn" / "orbit_sweep.mp4").stat().st_size > 0
+    fixed = render_orbit(tmp_path / "fastdyn", OrbitConfig(frames=3, fps=3, fixed_camera=5), show_progress=False)
+    assert fixed["orbit"].endswith("camera5_sweep.mp4")
+    frozen = render_orbit(tmp_path / "fastdyn", OrbitConfig(frames=2, fps=2, time=0.25), show_progress=False)
+    assert frozen["times"] == [0.25, 0.25]
+    assert json.loads((tmp_path / "fastdyn" / "orbit.json").read_text())["time"] == 0.25
+    with pytest.raises(InputError, match="need a dynamic model"):
+        render_orbit(tmp_path / "fast", OrbitConfig(frames=2, time_sweep=True), show_progress=False)
+    with pytest.raises(InputError, match=r"\[0, 1\]"):
+        render_orbit(tmp_path / "fastdyn", OrbitConfig(frames=2, time=1.5), show_progress=False)
+    with pytest.raises(InputError, match="training camera"):
+        render_orbit(tmp_path / "fastdyn", OrbitConfig(frames=2, fixed_camera=999), show_progress=False)
