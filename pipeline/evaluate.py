@@ -100,6 +100,13 @@ def evaluate(run: Path, split: str = "test", every: int = 1, device: str = "auto
         "every": every, "resolution": [int(width), int(height)], "step": loaded.step,
         "seconds_per_image": round((time.perf_counter() - start) / len(per_image), 3), "per_image": per_image,
     }
+    if data.times is not None:  # dynamic data: how the error moves through the clip
+        from pipeline.image_fit import plot_curves
+
+        timed = sorted((e["time"], e["psnr"]) for e in per_image)
+        plot_curves(out / "psnr_vs_time.png", {f"{loaded.config.model} ({split})": tuple(map(list, zip(*timed)))},
+                    title=f"{split} PSNR over time", xlabel="time")
+        metrics["psnr_vs_time"] = "psnr_vs_time.png"
     atomic_write_json(out / "metrics.json", metrics)
     return metrics
 

@@ -118,6 +118,10 @@ def test_time_sweeps_render_from_a_trained_dynamic_run_and_are_refused_for_stati
     for model in ("fastdyn", "fast"):
         train(TrainConfig(data=moving_ball, model=model, preset="small", steps=2, checkpoint_every=10**6),
               tmp_path / model, show_progress=False)
+    metrics = evaluate(tmp_path / "fastdyn", "test", show_progress=False)
+    assert metrics["psnr_vs_time"] == "psnr_vs_time.png" and [e["time"] for e in metrics["per_image"]] == sorted(
+        e["time"] for e in metrics["per_image"])  # held-out frames carry their times
+    assert (tmp_path / "fastdyn" / "eval" / "test" / "psnr_vs_time.png").stat().st_size > 0
     sweep = render_orbit(tmp_path / "fastdyn", OrbitConfig(frames=3, fps=3, time_sweep=True), show_progress=False)
     assert sweep["times"] == [0.0, 0.5, 1.0] and (tmp_path / "fastdyn" / "orbit_sweep.mp4").stat().st_size > 0
     fixed = render_orbit(tmp_path / "fastdyn", OrbitConfig(frames=3, fps=3, fixed_camera=5), show_progress=False)
