@@ -46,10 +46,6 @@ class FastField(RadianceField):
     def _autocast(self, like: Tensor) -> torch.autocast:
         return torch.autocast(like.device.type, dtype=torch.bfloat16, enabled=self.config.precision == "bf16")
 
-    @property
-    def is_dynamic(self) -> bool:
-        return self.time_planes is not None
-
     def _geometry(self, positions: Tensor, times: Tensor | None) -> tuple[Tensor, Tensor]:
         shape = positions.shape[:-1]
         normalized = normalize_to_box(positions.reshape(-1, 3), self.aabb)

@@ -17,6 +17,18 @@ from models.encodings import Encoding
 PLANE_AXES = ((0, 1), (0, 2), (1, 2))
 
 
+def sample_plane_product(levels: nn.ParameterList, coords: Tensor) -> Tensor:
+    """Bilinear features of every level's planes ``[P, C, H, W]`` at ``coords [P, N, 1, 2]`` (u along W, v
+    along H, in [-1, 1], clamped at the border), multiplied across the P planes and concatenated over levels:
+    ``[N, levels * C]``."""
+    features = []
+    for planes in levels:
+        sampled = F.grid_sample(planes, coords.to(planes.dtype), mode="bilinear", padding_mode="border",
+                                align_corners=True)  # [P, C, N, 1]
+        features.append(sampled[..., 0].prod(dim=0).T)  # [N, C]
+    return torch.cat(features, dim=-1)
+
+
 class TriPlaneEncoding(Encoding):
     def __init__(self, resolutions: tuple[int, ...] = (128, 256, 512), channels: int = 12,
                  init_range: tuple[float, float] = (0.1, 0.5), axes: tuple[tuple[int, int], ...] = PLANE_AXES,
@@ -29,14 +41,8 @@ class TriPlaneEncoding(Encoding):
 
     def forward(self, x: Tensor) -> Tensor:
         """``x [N, in_dim]`` in [-1, 1] (outside is clamped to the border) -> ``[N, out_dim]``."""
-        n = x.shape[0]
-        coords = torch.stack([x[:, list(a)] for a in self.axes]).view(len(self.axes), n, 1, 2)
-        features = []
-        for planes in self.planes:
-            sampled = F.grid_sample(planes, coords.to(planes.dtype), mode="bilinear", padding_mode="border",
-                                    align_corners=True)  # [P, C, N, 1]
-            features.append(sampled[..., 0].prod(dim=0).T)  # [N, C]
-        return torch.cat(features, dim=-1)
+        coords = torch.stack([x[:, list(a)] for a in self.axes]).view(len(self.axes), x.shape[0], 1, 2)
+        return sample_plane_product(self.planes, coords)
 
     def total_variation(self) -> Tensor:
         """Mean squared difference between neighbouring plane cells (smoothness prior, K-Planes Eq. 5)."""
@@ -61,15 +67,9 @@ class TimePlanes(Encoding):
         self.in_dim, self.out_dim = 4, len(resolutions) * channels
 
     def forward(self, x: Tensor, t: Tensor) -> Tensor:
-        n = x.shape[0]
-        # grid_sample's (u, v) index (width, height): space along the width, time along the height
-        coords = torch.stack([torch.cat([x[:, axis:axis + 1], t], dim=-1) for axis in range(3)]).view(3, n, 1, 2)
-        features = []
-        for planes in self.planes:
-            sampled = F.grid_sample(planes, coords.to(planes.dtype), mode="bilinear", padding_mode="border",
-                                    align_corners=True)  # [3, C, N, 1]
-            features.append(sampled[..., 0].prod(dim=0).T)
-        return torch.cat(features, dim=-1)
+        # space along the planes' width, time along their height
+        coords = torch.stack([torch.cat([x[:, axis:axis + 1], t], dim=-1) for axis in range(3)])
+        return sample_plane_product(self.planes, coords.view(3, x.shape[0], 1, 2))
 
     def smoothness(self) -> Tensor:
         """Mean squared second difference along time (K-Planes' temporal smoothness): motion without jerks."""
