@@ -170,6 +170,21 @@ def add_study_static(sub) -> None:
 REGISTRY.append(add_study_static)
 
 
+def add_report_dynamic(sub) -> None:
+    p = sub.add_parser("report-dynamic", help="write reports/dynamic/README.md from the dynamic benchmark results")
+    p.add_argument("--out", type=Path, default=Path("reports/dynamic"))
+
+    def run(args: argparse.Namespace) -> str:
+        from pipeline.dynamic_report import write_report
+
+        return f"wrote {write_report(args.out)}"
+
+    p.set_defaults(run=run)
+
+
+REGISTRY.append(add_report_dynamic)
+
+
 def add_train(sub) -> None:
     p = sub.add_parser("train", help="train a radiance field on a posed dataset (Blender, nerfstudio, npz)")
     p.add_argument("--data", required=True, help="dataset folder or .npz")
@@ -189,6 +204,9 @@ def add_train(sub) -> None:
     p.add_argument("--device", default="auto", choices=["auto", "cpu", "cuda"])
     p.add_argument("--downscale", type=int, default=1)
     p.add_argument("--background", default="auto", choices=["auto", "white", "black"])
+    p.add_argument("--holdout-times", type=int, default=0, metavar="K",
+                   help="dynamic data: hold every K-th training frame (in time order) out of training, as the "
+                        "split 'heldout_times' (time interpolation: vidnerf eval RUN --split heldout_times)")
     p.add_argument("--checkpoint-every", type=int, default=500)
     p.add_argument("--resume", action="store_true", help="continue the run in --out from its checkpoint")
     p.add_argument("--overwrite", action="store_true", help="replace an existing run in --out")
@@ -200,7 +218,8 @@ def add_train(sub) -> None:
         config = TrainConfig(data=args.data, model=args.model, preset=args.preset, steps=args.steps,
                              max_minutes=args.max_minutes, batch_rays=args.batch_rays, lr=args.lr,
                              lr_final=args.lr_final, seed=args.seed, device=args.device, downscale=args.downscale,
-                             background=args.background, checkpoint_every=args.checkpoint_every)
+                             background=args.background, checkpoint_every=args.checkpoint_every,
+                             holdout_times=args.holdout_times)
         out = args.out or Path("runs") / Path(args.data).resolve().stem
         s = train(config, out, resume=args.resume, overwrite=args.overwrite, show_progress=not args.quiet)
         return (f"{s['run']}: step {s['step']}, {s['seconds']} s, last batch PSNR {s['last_psnr']:.2f} dB, "
@@ -241,6 +260,8 @@ def add_render_orbit(sub) -> None:
                    help="dynamic models: time runs 0 -> 1 while the camera circles (orbit_sweep.mp4)")
     p.add_argument("--fixed-camera", type=int, default=None, metavar="K",
                    help="dynamic models: training camera K stays put while time runs 0 -> 1 (cameraK_sweep.mp4)")
+    p.add_argument("--canonical", action="store_true",
+                   help="dnerf: render the canonical scene itself, no deformation (orbit_canonical.mp4)")
     p.add_argument("--scale", type=float, default=1.0, help="resolution relative to the training images")
     p.add_argument("--device", default="auto", choices=["auto", "cpu", "cuda"])
     p.add_argument("--chunk", type=int, default=8192)
@@ -251,9 +272,10 @@ def add_render_orbit(sub) -> None:
 
         config = OrbitConfig(frames=args.frames, fps=args.fps, radius=args.radius, elevation_deg=args.elevation,
                              time=args.time, scale=args.scale, time_sweep=args.time_sweep,
-                             fixed_camera=args.fixed_camera)
+                             fixed_camera=args.fixed_camera, canonical=args.canonical)
         s = render_orbit(args.run_dir, config, args.device, args.chunk, show_progress=not args.quiet)
-        return f"orbit video: {s['orbit']}\ndepth video: {s['depth']}"
+        deformation = f"\ndeformation video: {s['deformation']}" if "deformation" in s else ""
+        return f"orbit video: {s['orbit']}\ndepth video: {s['depth']}{deformation}"
 
     p.set_defaults(run=run)
 

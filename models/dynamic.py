@@ -15,9 +15,11 @@ from dataclasses import dataclass
 import torch
 from torch import Tensor, nn
 
+from geometry.errors import InputError
 from models.encodings import PositionalEncoding
 from models.field import FieldOutput, RadianceField, encode_time, normalize_to_box, require_times
 from models.mlp import MLP
+from models.rendering import HierarchicalRenderer
 
 
 @dataclass(frozen=True)
@@ -71,3 +73,13 @@ class DeformedField(RadianceField):
     def density(self, positions: Tensor, times: Tensor | None = None) -> Tensor:
         offset = self.deformation(positions, require_times(times, "dnerf"))
         return self.canonical.density(positions + offset)
+
+
+def canonical_renderer(renderer: HierarchicalRenderer) -> HierarchicalRenderer:
+    """The same renderer (shared weights) over the canonical fields of a deformation model: the scene as the
+    canonical space holds it, with no deformation at all (for D-NeRF, by construction, the scene at t = 0)."""
+    fields = [renderer.coarse] + ([renderer.fine] if renderer.fine is not None else [])
+    if not all(isinstance(f, DeformedField) for f in fields):
+        raise InputError("only deformation models (dnerf) have a canonical scene to render")
+    fine = renderer.fine.canonical if renderer.fine is not None else None
+    return HierarchicalRenderer(renderer.coarse.canonical, fine, renderer.num_coarse, renderer.num_fine)

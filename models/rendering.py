@@ -45,6 +45,8 @@ def composite_samples(density: Tensor, rgb: Tensor, t: Tensor, rays: RayBundle, 
                       extras: dict[str, Tensor]) -> tuple[RenderOutput, Tensor]:
     """Composite ``density [R, S]`` and ``rgb [R, S, 3]`` at ``t [R, S]``; returns the output and weights."""
     weights, _, _ = weights_from_density(density, deltas_from_t(t, rays.directions))
+    if "deformation" in extras:  # per-sample offsets [R, S, 3] -> the expected displacement a pixel sees [R, 1]
+        extras["deformation_magnitude"] = (weights * extras["deformation"].norm(dim=-1)).sum(-1, keepdim=True)
     result = RenderOutput(composite_rgb(weights, rgb, background), composite_depth(weights, t),
                           accumulate(weights), extras)
     return result, weights
@@ -88,15 +90,18 @@ class HierarchicalRenderer(nn.Module):
 
 def render_chunked(renderer: nn.Module, rays: RayBundle, chunk: int, background: Tensor | None = None
                    ) -> RenderOutput:
-    """Render rays of any batch shape ``[...]`` without gradients, ``chunk`` rays at a time (bounded memory)."""
+    """Render rays of any batch shape ``[...]`` without gradients, ``chunk`` rays at a time (bounded memory).
+    Per-ray extras ``[R, k]`` (e.g. ``deformation_magnitude``) come back in ``extras`` shaped ``[..., k]``."""
     shape = rays.shape
     flat = rays.reshape(-1)
     parts = []
     with torch.no_grad():
         for start in range(0, flat.shape[0], chunk):
             parts.append(renderer(flat[start:start + chunk], randomized=False, background=background))
-    cat = lambda name: torch.cat([getattr(p, name) for p in parts]).reshape(*shape, -1)
-    return RenderOutput(cat("rgb"), cat("depth"), cat("opacity"))
+    cat = lambda tensors: torch.cat(tensors).reshape(*shape, -1)  # noqa: E731
+    per_ray = [k for k, v in parts[0].extras.items() if v.ndim == 2] if parts else []
+    return RenderOutput(cat([p.rgb for p in parts]), cat([p.depth for p in parts]), cat([p.opacity for p in parts]),
+                        {k: cat([p.extras[k] for p in parts]) for k in per_ray})
 
 
 def ray_box_interval(rays: RayBundle, aabb: Tensor) -> tuple[Tensor, Tensor]:

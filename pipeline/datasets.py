@@ -45,6 +45,10 @@ class Split:
     def __len__(self) -> int:
         return len(self.cameras)
 
+    @property
+    def has_alpha(self) -> bool:
+        return self.images.shape[-1] == 4
+
     def colors(self, index: int, background: Tensor) -> Tensor:
         """Float RGB ``[H, W, 3]`` of image ``index`` composited over ``background [3]``."""
         return composite_over(self.images[index].float() / 255.0, background)
@@ -302,8 +306,28 @@ def detect_format(path: Path) -> tuple[str, Path]:
                      f"(nerfstudio / vidnerf ingest) or a .npz (tiny D-NeRF)")
 
 
-def load_dataset(path: Path, downscale: int = 1, background: str = "auto") -> Dataset:
-    """Load any supported dataset; ``downscale`` is an integer factor, ``background`` auto, white or black."""
+HELD_OUT_TIMES = "heldout_times"
+
+
+def hold_out_times(splits: dict[str, Split], every: int) -> dict[str, Split]:
+    """Move every ``every``-th training frame, in time order, to a ``heldout_times`` split: the
+    time-interpolation check (train on the other times, score the model on these unseen ones)."""
+    train = splits["train"]
+    if train.times is None:
+        raise InputError("--holdout-times needs a dynamic dataset (frames with a 'time'); this one has none")
+    if every < 2 or len(train) < 2 * every:
+        raise InputError(f"--holdout-times must be at least 2 and leave frames to train on; got {every} for "
+                         f"{len(train)} training frames")
+    order = torch.argsort(train.times, stable=True)
+    held = torch.arange(len(order)) % every == every // 2  # away from the clip's first and last time
+    pick = lambda idx: Split(train.cameras[idx], train.images[idx], train.times[idx],  # noqa: E731
+                             [train.names[i] for i in idx.tolist()])
+    return {**splits, "train": pick(order[~held]), HELD_OUT_TIMES: pick(order[held])}
+
+
+def load_dataset(path: Path, downscale: int = 1, background: str = "auto", holdout_times: int = 0) -> Dataset:
+    """Load any supported dataset; ``downscale`` is an integer factor, ``background`` auto, white or black;
+    ``holdout_times`` > 0 moves every such training frame (in time order) to a ``heldout_times`` split."""
     if downscale < 1 or int(downscale) != downscale:
         raise InputError(f"--downscale must be a whole number >= 1, got {downscale}")
     if background not in BACKGROUNDS and background != "auto":
@@ -314,4 +338,6 @@ def load_dataset(path: Path, downscale: int = 1, background: str = "auto") -> Da
     splits, near, far, aabb = loader(root, int(downscale))
     if not near < far:
         raise InputError(f"{root}: near ({near}) must be below far ({far})")
+    if holdout_times:
+        splits = hold_out_times(splits, int(holdout_times))
     return Dataset(kind, Path(path), splits, near, far, aabb, torch.tensor(BACKGROUNDS[background]))

@@ -15,6 +15,7 @@ import torch
 from torch import Tensor
 
 from geometry import Cameras, InputError, OrbitSpec, image_rays, orbit, orbit_from_cameras
+from models.dynamic import canonical_renderer
 from models.presets import DYNAMIC_MODELS, build_model
 from models.rendering import RenderOutput, render_chunked
 from pipeline.datasets import Dataset, load_dataset
@@ -38,7 +39,7 @@ class LoadedRun:
 
 def load_run(run: Path, device: str = "auto") -> LoadedRun:
     config = read_run_config(run)
-    dataset = load_dataset(Path(config.data), config.downscale, config.background)
+    dataset = load_dataset(Path(config.data), config.downscale, config.background, config.holdout_times)
     dev = resolve_device(device)
     model = build_model(config.model_config, dataset.aabb).to(dev)
     state = load_checkpoint(Path(run), dev)
@@ -48,15 +49,18 @@ def load_run(run: Path, device: str = "auto") -> LoadedRun:
 
 
 def render_view(loaded: LoadedRun, cameras: Cameras, index: int, time_value: float | None = None,
-                chunk: int = DEFAULT_CHUNK) -> RenderOutput:
+                chunk: int = DEFAULT_CHUNK, canonical: bool = False) -> RenderOutput:
+    """One view at ``time_value``; ``canonical``: a deformation model's canonical scene (no deformation)."""
     ds = loaded.dataset
     rays = image_rays(cameras, index, ds.near, ds.far, time_value).map(lambda t: t.to(loaded.device))
-    out = render_chunked(loaded.model, rays, chunk, ds.background.to(loaded.device))
-    return RenderOutput(out.rgb.cpu(), out.depth.cpu(), out.opacity.cpu())
+    renderer = canonical_renderer(loaded.model) if canonical else loaded.model
+    out = render_chunked(renderer, rays, chunk, ds.background.to(loaded.device))
+    return RenderOutput(out.rgb.cpu(), out.depth.cpu(), out.opacity.cpu(), {k: v.cpu() for k, v in out.extras.items()})
 
 
 def colorize_depth(depth: Tensor, near: float, far: float) -> Tensor:
-    """``[H, W, 1]`` z-depth -> ``[H, W, 3]`` turbo colours (near = blue, far = red)."""
+    """``[H, W, 1]`` values (z-depth, a deformation's size) -> ``[H, W, 3]`` turbo colours (near = blue,
+    far = red)."""
     from matplotlib import colormaps
 
     normalized = ((depth[..., 0] - near) / (far - near)).clamp(0, 1).numpy()
@@ -121,6 +125,7 @@ class OrbitConfig:
     scale: float = 1.0  # resolution relative to the training images
     time_sweep: bool = False  # dynamic: the camera circles while time runs 0 -> 1
     fixed_camera: int | None = None  # dynamic: training camera K stays put while time runs 0 -> 1
+    canonical: bool = False  # deformation models: the canonical scene itself, no deformation applied
 
 
 def frame_times(config: OrbitConfig, dynamic: bool) -> list[float | None]:
@@ -133,6 +138,9 @@ def frame_times(config: OrbitConfig, dynamic: bool) -> list[float | None]:
                          "is static")
     if sweep and config.time is not None:
         raise InputError("--time freezes time; it cannot be combined with --time-sweep or --fixed-camera")
+    if config.canonical and (sweep or config.time is not None):
+        raise InputError("--canonical renders the canonical scene, which has no time; drop --time, --time-sweep "
+                         "and --fixed-camera")
     if sweep:
         return [i / max(1, config.frames - 1) for i in range(config.frames)]
     if not dynamic:
@@ -141,7 +149,10 @@ def frame_times(config: OrbitConfig, dynamic: bool) -> list[float | None]:
 
 
 def output_stem(config: OrbitConfig) -> str:
-    """``orbit`` (frozen time), ``orbit_sweep`` (time runs while circling) or ``cameraK_sweep``."""
+    """``orbit`` (frozen time), ``orbit_sweep`` (time runs while circling), ``cameraK_sweep`` or
+    ``orbit_canonical``."""
+    if config.canonical:
+        return "orbit_canonical"
     if config.fixed_camera is not None:
         return f"camera{config.fixed_camera}_sweep"
     return "orbit_sweep" if config.time_sweep else "orbit"
@@ -174,24 +185,40 @@ def _write_video(path: Path, frames: list[np.ndarray], fps: int) -> None:
     tmp.replace(path)
 
 
+def _write_deformation(run: Path, stem: str, magnitudes: list[Tensor], fps: int) -> dict:
+    """``{stem}_deformation.mp4`` (+ frame-0 PNG): |dx| per pixel (weights-averaged, world units), turbo from 0
+    to the largest value in the video (recorded in the summary as ``deformation_max``)."""
+    top = max(float(m.max()) for m in magnitudes) or 1.0
+    frames = [(colorize_depth(m, 0.0, top).numpy() * 255 + 0.5).astype(np.uint8) for m in magnitudes]
+    _write_video(run / f"{stem}_deformation.mp4", frames, fps)
+    save_rgb(run / f"{stem}_deformation_frame0.png", torch.from_numpy(frames[0].astype(np.float32) / 255))
+    return {"deformation": str(run / f"{stem}_deformation.mp4"), "deformation_max": top}
+
+
 def render_orbit(run: Path, config: OrbitConfig, device: str = "auto", chunk: int = DEFAULT_CHUNK,
                  show_progress: bool = True) -> dict:
     if config.frames < 1 or config.fps < 1 or not config.scale > 0:
         raise InputError("--frames and --fps must be at least 1 and --scale positive")
     loaded = load_run(run, device)
     times = frame_times(config, loaded.config.model in DYNAMIC_MODELS)
+    if config.canonical and loaded.config.model != "dnerf":
+        raise InputError(f"--canonical needs a deformation model (dnerf); this run is {loaded.config.model}")
     cameras = orbit_cameras(loaded, config)
-    rgb_frames, depth_frames = [], []
+    to_uint8 = lambda x: (x.clamp(0, 1).numpy() * 255 + 0.5).astype(np.uint8)  # noqa: E731
+    rgb_frames, depth_frames, deformation = [], [], []
     for i in progress(range(config.frames), "render-orbit", enabled=show_progress):
-        result = render_view(loaded, cameras, i, times[i], chunk)
-        to_uint8 = lambda x: (x.clamp(0, 1).numpy() * 255 + 0.5).astype(np.uint8)  # noqa: E731
+        result = render_view(loaded, cameras, i, times[i], chunk, canonical=config.canonical)
         rgb_frames.append(to_uint8(result.rgb))
         depth_frames.append(to_uint8(colorize_depth(result.depth, loaded.dataset.near, loaded.dataset.far)))
+        if "deformation_magnitude" in result.extras:
+            deformation.append(result.extras["deformation_magnitude"])
     run, stem = Path(run), output_stem(config)
     _write_video(run / f"{stem}.mp4", rgb_frames, config.fps)
     _write_video(run / f"{stem}_depth.mp4", depth_frames, config.fps)
     save_rgb(run / f"{stem}_frame0.png", torch.from_numpy(rgb_frames[0].astype(np.float32) / 255))
     summary = {"orbit": str(run / f"{stem}.mp4"), "depth": str(run / f"{stem}_depth.mp4"), "times": times,
                **asdict(config)}
+    if deformation:  # deformation models: how far each pixel's surface moved from the canonical scene
+        summary.update(_write_deformation(run, stem, deformation, config.fps))
     atomic_write_json(run / f"{stem}.json", summary)
     return summary

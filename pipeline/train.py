@@ -16,6 +16,7 @@ from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
 import torch
+from torch import Tensor
 
 from geometry.errors import InputError, RunError
 from models.presets import DYNAMIC_MODELS, ModelConfig, build_model, describe
@@ -43,6 +44,11 @@ class TrainConfig:
     device: str = "auto"
     downscale: int = 1
     background: str = "auto"
+    # RGBA data: each training ray is composited over its own random colour (instant-ngp's trick), so the
+    # field cannot explain the background with free "background-coloured fog", which the occupancy grid then
+    # could not prune. Evaluation keeps the fixed --background.
+    random_background: bool = True
+    holdout_times: int = 0  # > 0: every such training frame (in time order) is held out, see hold_out_times
     target_samples: int | None = None  # occupancy models: rays per batch adapt to this many samples; preset's
     log_every: int = 25
     checkpoint_every: int = 500
@@ -173,15 +179,23 @@ def _init_state(config: TrainConfig, dataset: Dataset, device: torch.device, run
     return state
 
 
+def training_background(config: TrainConfig, dataset: Dataset, num_rays: int, generator: torch.Generator) -> Tensor:
+    """``[R, 3]`` random colours for RGBA data with ``random_background``, else the dataset's ``[3]``."""
+    if config.random_background and dataset.split("train").has_alpha:
+        return torch.rand(num_rays, 3, generator=generator)
+    return dataset.background
+
+
 def _train_step(state: TrainState, config: TrainConfig, dataset: Dataset, device: torch.device) -> tuple[float, float]:
-    rays, target = sample_batch(dataset.split("train"), dataset, state.batch_rays, state.generator)
-    rays, target = rays.map(lambda t: t.to(device)), target.to(device)
+    background = training_background(config, dataset, state.batch_rays, state.generator)
+    rays, target = sample_batch(dataset.split("train"), dataset, state.batch_rays, state.generator, background)
+    rays, target, background = rays.map(lambda t: t.to(device)), target.to(device), background.to(device)
     for group in state.optimizer.param_groups:
         group["lr"] = learning_rate(config, training_progress(config, state.step, state.seconds))
     model = state.model
     if hasattr(model, "before_step"):  # e.g. occupancy-grid refresh
         model.before_step(state.step)
-    out = model(rays, randomized=True, background=dataset.background.to(device), generator=None)
+    out = model(rays, randomized=True, background=background, generator=None)
     mse = torch.mean((out.rgb - target) ** 2)
     loss = mse + sum(torch.mean((v - target) ** 2) for k, v in out.extras.items() if k.endswith("_rgb"))
     regularization = model.regularization() if hasattr(model, "regularization") else None
@@ -222,7 +236,7 @@ def train(config: TrainConfig, run: Path, resume: bool = False, overwrite: bool 
     config.validate()
     if not resume and run.exists() and any(run.iterdir()):
         prepare_output_dir(run, overwrite)  # raises unless --overwrite
-    dataset = load_dataset(Path(config.data), config.downscale, config.background)
+    dataset = load_dataset(Path(config.data), config.downscale, config.background, config.holdout_times)
     if config.model in DYNAMIC_MODELS and not dataset.has_times:
         raise InputError(f"--model {config.model} is dynamic but {config.data} has no frame times; train a static "
                          f"model (--model fast or nerf) or give every frame a 'time' in [0, 1]")
@@ -240,23 +254,29 @@ def _loop(state: TrainState, config: TrainConfig, dataset: Dataset, device: torc
           show_progress: bool) -> dict:
     limit = math.inf if config.max_minutes is None else config.max_minutes * 60
     start_seconds, clock, rays_seen = state.seconds, time.perf_counter(), 0
-    bar = progress(range(state.step, config.steps), f"train {config.model}", enabled=show_progress,
-                   total=config.steps, initial=state.step)
+    # The bar counts whichever ends the run first: steps, or seconds of the --max-minutes budget (its ETA then
+    # is the budget's, not that of 10^7 steps).
+    by_time = math.isfinite(limit) and (config.steps - state.step) * 0.01 > limit - state.seconds
+    bar = progress(None, f"train {config.model}", enabled=show_progress,
+                   total=round(limit) if by_time else config.steps,
+                   initial=round(state.seconds) if by_time else state.step)
+    if by_time:
+        bar.unit = "s"
     psnr, log = float("nan"), open(run / LOG, "a")
     try:
-        for _ in bar:
+        while state.step < config.steps:
             rays_seen += state.batch_rays
             loss, mse = _train_step(state, config, dataset, device)
             state.step += 1
             state.seconds = start_seconds + time.perf_counter() - clock
+            bar.update(int(min(state.seconds, limit)) - bar.n if by_time else 1)
             if state.step % config.log_every == 0 or state.step == config.steps:
                 psnr = mse_to_psnr(mse)
                 log.write(json.dumps({"step": state.step, "seconds": round(state.seconds, 3), "loss": loss,
                                       "psnr": psnr, "lr": state.optimizer.param_groups[0]["lr"],
                                       "batch_rays": state.batch_rays}) + "\n")
                 log.flush()
-                budget = f", {(limit - state.seconds) / 60:.1f} min of budget left" if math.isfinite(limit) else ""
-                bar.set_postfix_str(f"PSNR {psnr:.2f} dB{budget}")
+                bar.set_postfix_str(f"step {state.step}, PSNR {psnr:.2f} dB")
             if state.step % config.checkpoint_every == 0:
                 save_checkpoint(run, state.checkpoint())
             if state.seconds >= limit:

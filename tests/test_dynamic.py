@@ -23,8 +23,8 @@ def ball_center(t: float) -> torch.Tensor:
     return torch.tensor([-0.6 + 1.2 * t, 0.0, 0.0], dtype=torch.float64)
 
 
-def render_ball(rays: RayBundle, t: float) -> torch.Tensor:
-    """Exact colour ``[..., 3]``: the ball's normal as colour where a ray hits it, black elsewhere."""
+def render_ball(rays: RayBundle, t: float, background: float = 0.0) -> torch.Tensor:
+    """Exact colour ``[..., 3]``: the ball's normal as colour where a ray hits it, ``background`` elsewhere."""
     d = torch.nn.functional.normalize(rays.directions.double(), dim=-1)
     oc = rays.origins.double() - ball_center(t)
     b = (oc * d).sum(-1)
@@ -32,7 +32,7 @@ def render_ball(rays: RayBundle, t: float) -> torch.Tensor:
     hit = disc > 0
     s = -b - disc.clamp(min=0).sqrt()
     normal = (oc + s[..., None] * d) / RADIUS
-    return torch.where(hit[..., None], 0.5 + 0.45 * normal, torch.zeros_like(normal)).float()
+    return torch.where(hit[..., None], 0.5 + 0.45 * normal, torch.full_like(normal, background)).float()
 
 
 def _cameras() -> Cameras:
@@ -42,16 +42,28 @@ def _cameras() -> Cameras:
     return Cameras.from_params(FOCAL, FOCAL, SIZE / 2, SIZE / 2, SIZE, SIZE, c2w)
 
 
-@pytest.fixture(scope="module")
-def moving_ball(tmp_path_factory) -> str:
+def _write_scene(folder, background: float = 0.0) -> str:
     """The scene as a tiny-D-NeRF-style ``.npz`` (images, OpenGL poses, times, focal): every 8th frame held out."""
     cameras = _cameras()
     times = np.linspace(0, 1, FRAMES)
-    images = np.stack([render_ball(image_rays(cameras, i, 0.1, 10.0), float(times[i])).numpy() for i in range(FRAMES)])
-    path = tmp_path_factory.mktemp("ball") / "ball.npz"
+    images = np.stack([render_ball(image_rays(cameras, i, 0.1, 10.0), float(times[i]), background).numpy()
+                       for i in range(FRAMES)])
+    path = folder / "ball.npz"
     np.savez(path, images=images.astype(np.float32), poses=opencv_to_opengl_c2w(cameras.c2w.double()).numpy(),
              times=times.astype(np.float32), focal=FOCAL)
     return str(path)
+
+
+@pytest.fixture(scope="module")
+def moving_ball(tmp_path_factory) -> str:
+    return _write_scene(tmp_path_factory.mktemp("ball"))
+
+
+@pytest.fixture(scope="module")
+def moving_ball_white(tmp_path_factory) -> str:
+    """The same scene on white: the MLP models' test (on black, a ReLU NeRF this small and this early in training
+    can settle on "everything is background" and stay there)."""
+    return _write_scene(tmp_path_factory.mktemp("ball_white"), background=1.0)
 
 
 def _train_and_score(data: str, tmp_path, model: str, preset: str, steps: int, **overrides) -> tuple[float, float]:
@@ -74,6 +86,26 @@ def test_fastdyn_learns_the_motion_and_beats_the_static_model_on_held_out_times(
     _, static = _train_and_score(moving_ball, tmp_path, "fast", "small", 200, **overrides)
     assert dynamic > before + 8, (before, dynamic)
     assert dynamic > static + 2, (static, dynamic)  # measured: 23.3 against 20.2 dB
+
+
+MLP_STEPS = 300
+MLP_SETTINGS = dict(background="white", lr=2e-3, lr_final=2e-4, batch_rays=512,
+                    model_overrides={"num_coarse": 24, "num_fine": 24, "density_activation": "softplus"})
+
+
+@pytest.fixture(scope="module")
+def static_nerf_psnr(moving_ball_white, tmp_path_factory) -> float:
+    """A static NeRF of the same size on the same frames: the bar the dynamic MLPs must clear."""
+    return _train_and_score(moving_ball_white, tmp_path_factory.mktemp("nerf"), "nerf", "tiny", MLP_STEPS,
+                            **MLP_SETTINGS)[1]
+
+
+@pytest.mark.parametrize("model", ["tnerf", "dnerf"])
+def test_mlp_dynamic_models_learn_and_beat_a_static_nerf_on_held_out_times(moving_ball_white, static_nerf_psnr,
+                                                                          tmp_path, model):
+    before, after = _train_and_score(moving_ball_white, tmp_path, model, "tiny", MLP_STEPS, **MLP_SETTINGS)
+    assert after > before + 4, (before, after)
+    assert after > static_nerf_psnr + 0.5, (static_nerf_psnr, after)
 
 
 def test_deformation_is_exactly_zero_at_time_zero():
@@ -135,3 +167,63 @@ def test_time_sweeps_render_from_a_trained_dynamic_run_and_are_refused_for_stati
         render_orbit(tmp_path / "fastdyn", OrbitConfig(frames=2, time=1.5), show_progress=False)
     with pytest.raises(InputError, match="training camera"):
         render_orbit(tmp_path / "fastdyn", OrbitConfig(frames=2, fixed_camera=999), show_progress=False)
+
+
+def test_holding_out_times_moves_every_kth_training_time_out_of_training(moving_ball, tmp_path):
+    from pipeline.datasets import HELD_OUT_TIMES, load_dataset
+
+    full = load_dataset(moving_ball)
+    held = load_dataset(moving_ball, holdout_times=4)
+    train_times, held_times = held.split("train").times, held.split(HELD_OUT_TIMES).times
+    assert len(train_times) + len(held_times) == len(full.split("train"))
+    assert len(held_times) == len(full.split("train")) // 4
+    assert not set(train_times.tolist()) & set(held_times.tolist())  # the held-out times are never trained on
+    # each held-out time lies strictly between trained ones: interpolation, not extrapolation
+    assert train_times.min() < held_times.min() and held_times.max() < train_times.max()
+    assert torch.equal(held.split("test").times, full.split("test").times)  # the test split is untouched
+    with pytest.raises(InputError, match="at least 2"):
+        load_dataset(moving_ball, holdout_times=1)
+    train(TrainConfig(data=moving_ball, model="fastdyn", preset="small", steps=2, holdout_times=4,
+                      checkpoint_every=10**6), tmp_path / "run", show_progress=False)
+    metrics = evaluate(tmp_path / "run", HELD_OUT_TIMES, show_progress=False)
+    assert metrics["num_images"] == len(held_times)
+
+
+def test_random_training_backgrounds_only_for_rgba_data(moving_ball):
+    from pipeline.datasets import load_dataset
+    from pipeline.train import training_background
+
+    rgb = load_dataset(moving_ball)  # the npz is RGB: its background is baked into the pixels
+    generator = torch.Generator().manual_seed(0)
+    assert torch.equal(training_background(TrainConfig(data=moving_ball), rgb, 16, generator), rgb.background)
+    rgba = load_dataset(moving_ball)
+    split = rgba.splits["train"]
+    split.images = torch.cat([split.images, torch.full_like(split.images[..., :1], 255)], dim=-1)
+    colours = training_background(TrainConfig(data=moving_ball), rgba, 16, generator)
+    assert colours.shape == (16, 3) and colours.std() > 0.1
+    fixed = training_background(TrainConfig(data=moving_ball, random_background=False), rgba, 16, generator)
+    assert torch.equal(fixed, rgba.background)
+
+
+def test_dnerf_renders_its_canonical_scene_and_the_deformation_size(tmp_path):
+    """The canonical render equals the render at t = 0 (dx = 0 there); the composited |dx| matches the
+    offset the deformation network gives at the surface."""
+    from models.dynamic import canonical_renderer
+    from models.rendering import render_chunked
+
+    torch.manual_seed(0)
+    renderer = build_model(ModelConfig("dnerf", "tiny"), torch.tensor([[-1.0, -1.0, -1.0], [1.0, 1.0, 1.0]]))
+    for field in (renderer.coarse, renderer.fine):  # a deformation that moves every point by exactly 0.1 along z
+        torch.nn.init.zeros_(field.deformation.mlp.output.weight)
+        field.deformation.mlp.output.bias.data = torch.tensor([0.0, 0.0, 0.1])
+    rays = image_rays(_cameras().to(dtype=torch.float32), 0, 0.5, 4.0).reshape(-1)
+    background = torch.ones(3)
+    canonical = render_chunked(canonical_renderer(renderer), rays, 1024, background)
+    at_zero = render_chunked(renderer, rays.with_times(0.0), 1024, background)
+    later = render_chunked(renderer, rays.with_times(0.5), 1024, background)
+    assert torch.allclose(canonical.rgb, at_zero.rgb, atol=1e-6)
+    assert torch.equal(at_zero.extras["deformation_magnitude"], torch.zeros_like(at_zero.opacity))
+    # 0.1 in box units (half-extent 1) times each ray's opacity: sum_i w_i |dx_i| = 0.1 * sum_i w_i
+    assert torch.allclose(later.extras["deformation_magnitude"], 0.1 * later.opacity, atol=1e-5)
+    with pytest.raises(InputError, match="deformation models"):
+        canonical_renderer(build_model(ModelConfig("tnerf", "tiny"), torch.tensor([[-1.0] * 3, [1.0] * 3])))
