@@ -25,7 +25,10 @@ def sample_plane_product(levels: nn.ParameterList, coords: Tensor) -> Tensor:
     for planes in levels:
         sampled = F.grid_sample(planes, coords.to(planes.dtype), mode="bilinear", padding_mode="border",
                                 align_corners=True)  # [P, C, N, 1]
-        features.append(sampled[..., 0].prod(dim=0).T)  # [N, C]
+        product = sampled[0, ..., 0]
+        for plane in sampled[1:, ..., 0]:  # explicit products: prod()'s backward tests every input for zero
+            product = product * plane
+        features.append(product.T)  # [N, C]
     return torch.cat(features, dim=-1)
 
 
