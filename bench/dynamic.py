@@ -1,0 +1,115 @@
+"""Benchmark: dynamic models on the shared D-NeRF scenes (400x400) -> bench/results/dynamic/<model>_<scene>.json.
+
+Each (model, scene) trains for ``--minutes`` of training time, then renders the scene's evaluation split (``test``:
+novel views at novel times; ``val`` for lego, whose test scene is known to differ) and records PSNR, SSIM,
+training rays/s, peak resident memory and rendering seconds per frame. Every pair runs in its own process, so
+peak memory is that run's. Pairs with a result file are skipped (``--force`` reruns them), so an interrupted
+benchmark resumes where it stopped.
+
+    .venv/bin/python bench/dynamic.py --models fastdyn --minutes 15
+    .venv/bin/python bench/dynamic.py --models tnerf,dnerf --scenes hook,standup --minutes 15 --every 4
+    .venv/bin/python bench/dynamic.py --models fastdyn --scenes hook --minutes 5 --holdout-times 10 --tag interp
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import resource
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import torch
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+from pipeline.evaluate import evaluate  # noqa: E402
+from pipeline.io import atomic_write_json  # noqa: E402
+from pipeline.train import TrainConfig, train  # noqa: E402
+
+DNERF = ROOT / ".." / "shared" / "data" / "dnerf"
+SCENES = ("bouncingballs", "hellwarrior", "hook", "jumpingjacks", "lego", "standup")
+EVAL_SPLIT = {"lego": "val"}  # the community scores D-NeRF lego on val
+RESULTS = ROOT / "bench" / "results" / "dynamic"
+
+
+def result_path(model: str, scene: str, tag: str) -> Path:
+    return RESULTS / f"{model}_{scene}{'_' + tag if tag else ''}.json"
+
+
+def run_one(args: argparse.Namespace, model: str, scene: str) -> dict:
+    """Train and evaluate one pair in this process; returns the result record."""
+    name = f"{model}_{scene}{'_' + args.tag if args.tag else ''}"
+    run = ROOT / "runs" / "bench_dynamic" / name
+    overrides = json.loads(args.overrides) if args.overrides else {}
+    config = TrainConfig(data=str(DNERF / scene), model=model, preset=args.preset, steps=10**7,
+                         max_minutes=args.minutes, downscale=args.downscale, holdout_times=args.holdout_times,
+                         model_overrides=overrides)
+    start = time.perf_counter()
+    summary = train(config, run, overwrite=True)
+    split = EVAL_SPLIT.get(scene, "test")
+    metrics = evaluate(run, split, every=args.every)
+    record = {
+        "model": model, "scene": scene, "tag": args.tag, "overrides": overrides,
+        "preset": json.loads((run / "config.json").read_text())["train"]["preset"],
+        "run": os.path.relpath(run, ROOT), "split": split, "resolution": metrics["resolution"],
+        "train_minutes": args.minutes, "steps": summary["step"], "train_seconds": summary["seconds"],
+        "train_rays_per_second": summary["rays_per_second"],
+        "psnr": metrics["psnr"], "ssim": metrics["ssim"], "eval_images": metrics["num_images"], "every": args.every,
+        "render_seconds_per_image": metrics["seconds_per_image"],
+        "per_image": metrics["per_image"],
+    }
+    if args.holdout_times:  # the time-interpolation check: frames at training times never seen
+        held = evaluate(run, "heldout_times", every=1)
+        record.update(holdout_times=args.holdout_times, heldout_times_psnr=held["psnr"],
+                      heldout_times_ssim=held["ssim"], heldout_times_images=held["num_images"],
+                      heldout_per_image=held["per_image"])
+    log = [json.loads(line) for line in (run / "train_log.jsonl").read_text().splitlines()]
+    record.update(
+        peak_memory_gb=round(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1e6, 2),  # Linux: kB
+        wall_seconds=round(time.perf_counter() - start, 1),
+        psnr_curve=[{"seconds": r["seconds"], "psnr": r["psnr"]} for r in log[:: max(1, len(log) // 50)]],
+        torch=torch.__version__, threads=torch.get_num_threads())
+    return record
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--models", default="fastdyn", help="comma-separated: fastdyn, tnerf, dnerf, fast")
+    parser.add_argument("--scenes", default=",".join(SCENES))
+    parser.add_argument("--minutes", type=float, default=15.0)
+    parser.add_argument("--preset", default=None)
+    parser.add_argument("--every", type=int, default=1, help="render every k-th view of the split (1: all 20)")
+    parser.add_argument("--downscale", type=int, default=1, help="1 = 400x400")
+    parser.add_argument("--holdout-times", type=int, default=0, help="also score every k-th training time, held out")
+    parser.add_argument("--overrides", default="", help='JSON model overrides, e.g. \'{"time_resolution": 16}\'')
+    parser.add_argument("--tag", default="", help="suffix of the result file (ablations, variants)")
+    parser.add_argument("--force", action="store_true", help="rerun pairs that already have a result")
+    parser.add_argument("--single", nargs=2, metavar=("MODEL", "SCENE"), help=argparse.SUPPRESS)
+    args = parser.parse_args()
+    if args.single:
+        model, scene = args.single
+        record = run_one(args, model, scene)
+        atomic_write_json(result_path(model, scene, args.tag), record)
+        print(json.dumps({k: v for k, v in record.items() if k not in ("psnr_curve", "per_image",
+                                                                         "heldout_per_image")}, indent=2))
+        return
+    RESULTS.mkdir(parents=True, exist_ok=True)
+    passthrough = [a for a in sys.argv[1:] if a != "--force"]
+    for scene in args.scenes.split(","):
+        if not (DNERF / scene).exists():
+            raise SystemExit(f"error: no D-NeRF scene {scene!r} under {DNERF}")
+        for model in args.models.split(","):
+            if result_path(model, scene, args.tag).exists() and not args.force:
+                print(f"skip {model} {scene}: {result_path(model, scene, args.tag).name} exists (--force reruns)")
+                continue
+            print(f"== {model} on {scene} ({args.minutes:g} min)", flush=True)
+            subprocess.run([sys.executable, __file__, *passthrough, "--single", model, scene], check=True)
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,256 @@
+"""``vidnerf report-dynamic``: ``reports/dynamic/README.md`` from the measured dynamic runs.
+
+Inputs, all written by the benchmarks (nothing here trains):
+- ``bench/results/dynamic/<model>_<scene>[_<tag>].json`` from ``bench/dynamic.py``: the D-NeRF scenes (no tag:
+  the headline runs; ``interp``: time-interpolation runs; ``abl-*``: the new model's ablations);
+- ``bench/results/dynamic_video.json`` from ``bench/dynamic_video.py`` (the real monocular video).
+Figures (renders beside ground truth at several times, orbits, PSNR over time) are rebuilt from the run folders
+when they are on disk and kept otherwise, so the README can be regenerated from a fresh clone.
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from geometry.errors import InputError
+from pipeline.datasets import composite_over
+from pipeline.image_fit import plot_curves
+from pipeline.images import read_float_rgb, save_montage
+from pipeline.io import atomic_write_bytes
+
+SCENES = ("bouncingballs", "hellwarrior", "hook", "jumpingjacks", "lego", "standup")
+# Pumarola et al. 2021, Table 1 (400x400): T-NeRF and D-NeRF PSNR / SSIM
+PUBLISHED = {"bouncingballs": (37.81, 38.93), "hellwarrior": (23.19, 25.02), "hook": (27.21, 29.25),
+             "jumpingjacks": (32.01, 32.80), "lego": (23.82, 21.64), "standup": (31.24, 32.79)}
+MODELS = ("fastdyn", "tnerf", "dnerf")
+NEW_MODEL = "fastdyn"
+TARGET, GOAL = 29.0, 30.5
+
+
+def load_results(root: Path) -> list[dict]:
+    results = []
+    for path in sorted((root / "bench" / "results" / "dynamic").glob("*.json")):
+        try:
+            record = json.loads(path.read_text())
+        except (OSError, json.JSONDecodeError) as error:
+            raise InputError(f"cannot read {path} ({error}); rerun the benchmark that wrote it") from None
+        record["file"] = path.relative_to(root).as_posix()
+        results.append(record)
+    return results
+
+
+def _pick(results: list[dict], model: str, scene: str, tag: str = "") -> dict | None:
+    return next((r for r in results if r["model"] == model and r["scene"] == scene and r.get("tag", "") == tag), None)
+
+
+def _cell(record: dict | None) -> str:
+    return f"{record['psnr']:.2f} / {record['ssim']:.3f}" if record else "-"
+
+
+def headline_rows(results: list[dict]) -> tuple[list[str], dict[str, float]]:
+    """Per-scene PSNR / SSIM of each model beside the published numbers; the averages over the six scenes."""
+    models = [m for m in MODELS if any(_pick(results, m, s) for s in SCENES)]
+    rows = ["| scene (split) | " + " | ".join(f"`{m}` PSNR / SSIM" for m in models)
+            + " | published T-NeRF / D-NeRF PSNR |", "|---" * (len(models) + 2) + "|"]
+    averages = {}
+    for scene in SCENES:
+        picks = [_pick(results, m, scene) for m in models]
+        split = next((p["split"] for p in picks if p), "test")
+        rows.append(f"| {scene} ({split}) | " + " | ".join(_cell(p) for p in picks)
+                    + f" | {PUBLISHED[scene][0]:.2f} / {PUBLISHED[scene][1]:.2f} |")
+    for model in models:
+        done = [_pick(results, model, s) for s in SCENES]
+        if all(done):
+            averages[model] = float(np.mean([d["psnr"] for d in done]))
+    pub = [float(np.mean([PUBLISHED[s][i] for s in SCENES])) for i in (0, 1)]
+    rows.append("| **average of the six** | " + " | ".join(
+        f"**{averages[m]:.2f}**" if m in averages else "(not all scenes)" for m in models)
+        + f" | {pub[0]:.2f} / {pub[1]:.2f} |")
+    return rows, averages
+
+
+def speed_rows(results: list[dict]) -> list[str]:
+    rows = ["| model (preset) | scene | training | steps | rays/s | threads | render s / frame | peak memory |",
+            "|---|---|---|---|---|---|---|---|"]
+    for r in results:
+        if r.get("tag"):
+            continue
+        rows.append(f"| `{r['model']}` ({r['preset']}) | {r['scene']} | {r['train_minutes']:g} min | {r['steps']} | "
+                    f"{r['train_rays_per_second']:,.0f} | {r['threads']} | {r['render_seconds_per_image']:.2f} | "
+                    f"{r['peak_memory_gb']:.1f} GB |")
+    return rows
+
+
+def interpolation_rows(results: list[dict]) -> list[str]:
+    runs = [r for r in results if r.get("holdout_times")]
+    if not runs:
+        return []
+    rows = ["| model | scene | training | held-out training times: PSNR / SSIM (frames) | test split PSNR / SSIM |",
+            "|---|---|---|---|---|"]
+    for r in runs:
+        rows.append(f"| `{r['model']}` | {r['scene']} | {r['train_minutes']:g} min, every {r['holdout_times']}-th "
+                    f"time held out | {r['heldout_times_psnr']:.2f} / {r['heldout_times_ssim']:.3f} "
+                    f"({r['heldout_times_images']}) | {r['psnr']:.2f} / {r['ssim']:.3f} |")
+    return rows
+
+
+def ablation_rows(results: list[dict]) -> list[str]:
+    runs = [r for r in results if r.get("tag", "").startswith("abl-")]
+    if not runs:
+        return []
+    rows = ["| variant | scene | overrides | steps | rays/s | PSNR | SSIM | render s / frame |",
+            "|---|---|---|---|---|---|---|---|"]
+    for r in sorted(runs, key=lambda r: (r["scene"], r["tag"] != "abl-base", r["tag"])):
+        overrides = ", ".join(f"`{k}={v}`" for k, v in r["overrides"].items()) or "(the preset)"
+        rows.append(f"| {r['tag'][4:]} (`{r['model']}`) | {r['scene']} | {overrides} | {r['steps']} | "
+                    f"{r['train_rays_per_second']:,.0f} | {r['psnr']:.2f} | {r['ssim']:.3f} | "
+                    f"{r['render_seconds_per_image']:.2f} |")
+    return rows
+
+
+# ----------------------------------------------------------------------------------------------- figures
+
+
+def psnr_over_time_figure(out: Path, results: list[dict]) -> bool:
+    lines = {}
+    for r in results:
+        if r["model"] == NEW_MODEL and not r.get("tag") and all("time" in e for e in r["per_image"]):
+            timed = sorted((e["time"], e["psnr"]) for e in r["per_image"])
+            lines[r["scene"]] = ([t for t, _ in timed], [p for _, p in timed])
+    if not lines:
+        return False
+    plot_curves(out / "psnr_vs_time.png", lines, xlabel="time", title=f"`{NEW_MODEL}`: PSNR of each evaluation view")
+    return True
+
+
+def renders_figure(out: Path, root: Path, results: list[dict], per_scene: int = 3) -> bool:
+    """Per scene: ground truth and ``fastdyn``'s render at ``per_scene`` evaluation times (early, middle, late)."""
+    rows = []
+    for scene in SCENES:
+        record = _pick(results, NEW_MODEL, scene)
+        if record is None:
+            continue
+        eval_dir = root / record["run"] / "eval" / record["split"]
+        data = root / ".." / "shared" / "data" / "dnerf" / scene / record["split"]
+        timed = sorted(record["per_image"], key=lambda e: e.get("time", 0.0))
+        chosen = [timed[i] for i in np.linspace(0, len(timed) - 1, per_scene).round().astype(int)]
+        row = []
+        for entry in chosen:
+            render, truth = eval_dir / f"{entry['name']}_rgb.png", data / f"{entry['name']}.png"
+            if not (render.exists() and truth.exists()):
+                return False
+            row += [composite_over(read_float_rgb(truth), torch.ones(3)), read_float_rgb(render)]
+        rows.append(row)
+    if not rows:
+        return False
+    save_montage(out / "renders.jpg", rows, tile=128)
+    return True
+
+
+def video_strip(out: Path, name: str, video: Path, frames: int = 6) -> bool:
+    import imageio.v3 as iio
+
+    if not video.exists():
+        return False
+    all_frames = iio.imread(video)
+    pick = np.linspace(0, len(all_frames) - 1, frames).round().astype(int)
+    save_montage(out / name, [[torch.from_numpy(all_frames[i].astype(np.float32) / 255.0) for i in pick]], tile=140)
+    return True
+
+
+# ------------------------------------------------------------------------------------------------ README
+
+
+def _fmt(value: float | None, digits: int = 2) -> str:
+    return "-" if value is None else f"{value:.{digits}f}"
+
+
+def headline_text(results: list[dict], averages: dict[str, float]) -> list[str]:
+    lines = []
+    runs = [_pick(results, NEW_MODEL, s) for s in SCENES]
+    done = [r for r in runs if r]
+    if done:
+        minutes = sorted({r["train_minutes"] for r in done})
+        mean = float(np.mean([r["psnr"] for r in done]))
+        where = "the six scenes" if len(done) == len(SCENES) else f"{len(done)} of the six scenes"
+        verdict = ("meets the 29 dB bar" + (" and the 30.5 dB goal" if mean >= GOAL else "")) if mean >= TARGET else \
+            f"is **{TARGET - mean:.1f} dB short of the 29 dB bar**"
+        lines.append(f"- `{NEW_MODEL}` after {'/'.join(f'{m:g}' for m in minutes)} minutes of training per scene: "
+                     f"**{mean:.2f} dB** average PSNR over {where}; it {verdict}.")
+    for model in ("tnerf", "dnerf"):
+        picks = [r for r in (_pick(results, model, s) for s in SCENES) if r]
+        if picks and done:
+            pairs = [(p, _pick(results, NEW_MODEL, p["scene"])) for p in picks]
+            pairs = [(p, f) for p, f in pairs if f]
+            if pairs:
+                gap = float(np.mean([f["psnr"] - p["psnr"] for p, f in pairs]))
+                lines.append(f"- `{model}` at the same budget on {', '.join(p['scene'] for p, _ in pairs)}: "
+                             f"`{NEW_MODEL}` is {gap:+.2f} dB against it on average, training "
+                             f"{np.mean([f['train_rays_per_second'] / p['train_rays_per_second'] for p, f in pairs]):.0f}x "
+                             f"more rays per second.")
+    return lines
+
+
+def write_report(out: Path, root: Path | None = None) -> Path:
+    out = Path(out)
+    root = Path(root) if root else Path(__file__).resolve().parents[1]
+    results = load_results(root)
+    if not results:
+        raise InputError("no dynamic results under bench/results/dynamic; run bench/dynamic.py first")
+    out.mkdir(parents=True, exist_ok=True)
+    rows, averages = headline_rows(results)
+    have_curve = psnr_over_time_figure(out, results) or (out / "psnr_vs_time.png").exists()
+    have_renders = renders_figure(out, root, results) or (out / "renders.jpg").exists()
+    video_path = root / "bench" / "results" / "dynamic_video.json"
+    video = json.loads(video_path.read_text()) if video_path.exists() else None
+    text = [
+        "# Dynamic scenes: `tnerf`, `dnerf` and the new `fastdyn` on the D-NeRF scenes", "",
+        "Generated by `vidnerf report-dynamic` from the result files of `bench/dynamic.py` ("
+        + ", ".join(sorted({f"`{r['file'].rsplit('/', 1)[0]}/`" for r in results}))
+        + ") and `bench/dynamic_video.py`. All timings are wall-clock on this 2-core CPU without a GPU; each "
+        "result file records its command's settings, the torch version and thread count.", "",
+        "## Headline", "", *headline_text(results, averages), "", *rows, "",
+        "Published numbers: Pumarola et al. 2021, Table 1 (400x400, about a day of GPU training each). "
+        "lego is scored on `val` (its test scene is known to differ).", "",
+        "### Speed and memory", "", *speed_rows(results), "",
+    ]
+    if have_renders:
+        text += ["Evaluation views at an early, a middle and a late time, each ground truth then `fastdyn`'s render:",
+                 "", "![renders](renders.jpg)", ""]
+    if have_curve:
+        text += ["PSNR of each evaluation view against its time (`fastdyn`):", "", "![psnr vs time](psnr_vs_time.png)",
+                 ""]
+    interpolation = interpolation_rows(results)
+    if interpolation:
+        text += ["## Time interpolation", "",
+                 "Every k-th training frame (in time order) is held out of training (`vidnerf train --holdout-times "
+                 "k`) and scored afterwards (`vidnerf eval RUN --split heldout_times`): those frames are at times the "
+                 "model never saw, between times it did.", "", *interpolation, ""]
+    ablations = ablation_rows(results)
+    if ablations:
+        text += ["## Ablations of `fastdyn`", "", *ablations, ""]
+    if video:
+        text += video_section(out, root, video)
+    atomic_write_bytes(out / "README.md", "\n".join(text).encode())
+    return out / "README.md"
+
+
+def video_section(out: Path, root: Path, video: dict) -> list[str]:
+    text = ["## A real monocular video", ""]
+    for key, name in (("orbit", "video_orbit.jpg"), ("sweep", "video_sweep.jpg")):
+        if key in video:
+            video_strip(out, name, root / video[key])
+    ingest = video.get("ingest", {})
+    text.append(f"`{video.get('source', '?')}`: {ingest.get('registered', '?')} of {ingest.get('frames', '?')} frames "
+                f"registered by `vidnerf ingest`; `{video.get('model', NEW_MODEL)}` trained for "
+                f"{video.get('train_minutes', '?')} minutes; held-out frames: PSNR {_fmt(video.get('psnr'))}, SSIM "
+                f"{_fmt(video.get('ssim'), 3)}.")
+    text.append("")
+    for name, caption in (("video_orbit.jpg", "frozen-time orbit (t = 0)"), ("video_sweep.jpg", "time sweep")):
+        if (out / name).exists():
+            text += [f"{caption}:", "", f"![{caption}]({name})", ""]
+    return text
