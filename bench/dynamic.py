@@ -9,6 +9,10 @@ benchmark resumes where it stopped.
     .venv/bin/python bench/dynamic.py --models fastdyn --minutes 15
     .venv/bin/python bench/dynamic.py --models tnerf,dnerf --scenes hook,standup --minutes 15 --every 4
     .venv/bin/python bench/dynamic.py --models fastdyn --scenes hook --minutes 5 --holdout-times 10 --tag interp
+    .venv/bin/python bench/dynamic.py --ablations --scenes standup --minutes 5 --downscale 2 --every 2 --holdout-times 10
+
+With ``--holdout-times`` every ablation also scores the held-out training times: what each component does for
+time interpolation, not only for the test views.
 """
 
 from __future__ import annotations
@@ -27,7 +31,8 @@ import torch
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from pipeline.evaluate import evaluate  # noqa: E402
+from pipeline.datasets import load_dataset  # noqa: E402
+from pipeline.evaluate import camera_motion, evaluate  # noqa: E402
 from pipeline.io import atomic_write_json  # noqa: E402
 from pipeline.train import TrainConfig, train  # noqa: E402
 
@@ -35,6 +40,18 @@ DNERF = ROOT / ".." / "shared" / "data" / "dnerf"
 SCENES = ("bouncingballs", "hellwarrior", "hook", "jumpingjacks", "lego", "standup")
 EVAL_SPLIT = {"lego": "val"}  # the community scores D-NeRF lego on val
 RESULTS = ROOT / "bench" / "results" / "dynamic"
+# fastdyn's components, each switched off (or changed) alone: tag -> (model, model overrides, train overrides)
+ABLATIONS = {
+    "abl-base": ("fastdyn", {}, {}),
+    "abl-no-time-planes": ("fast", {}, {}),  # the static field: what the space-time planes add
+    "abl-no-smoothness": ("fastdyn", {"time_smoothness_weight": 0.0}, {}),
+    "abl-time-resolution-16": ("fastdyn", {"time_resolution": 16}, {}),
+    "abl-time-bins-4": ("fastdyn", {"time_bins": 4}, {}),  # a time-aware occupancy grid, four stretches
+    "abl-no-occupancy": ("fastdyn", {"occupancy": False}, {}),
+    "abl-no-early-stop": ("fastdyn", {"early_stop": 0.0}, {}),
+    "abl-white-background": ("fastdyn", {}, {"random_background": False}),
+    "abl-2e17-samples": ("fastdyn", {"target_samples": 2**17}, {}),
+}
 
 
 def result_path(model: str, scene: str, tag: str) -> Path:
@@ -46,22 +63,23 @@ def run_one(args: argparse.Namespace, model: str, scene: str) -> dict:
     name = f"{model}_{scene}{'_' + args.tag if args.tag else ''}"
     run = ROOT / "runs" / "bench_dynamic" / name
     overrides = json.loads(args.overrides) if args.overrides else {}
+    train_overrides = json.loads(args.train_overrides) if args.train_overrides else {}
     config = TrainConfig(data=str(DNERF / scene), model=model, preset=args.preset, steps=10**7,
                          max_minutes=args.minutes, downscale=args.downscale, holdout_times=args.holdout_times,
-                         model_overrides=overrides)
+                         model_overrides=overrides, **train_overrides)
     start = time.perf_counter()
     summary = train(config, run, overwrite=True)
     split = EVAL_SPLIT.get(scene, "test")
     metrics = evaluate(run, split, every=args.every)
     record = {
-        "model": model, "scene": scene, "tag": args.tag, "overrides": overrides,
+        "model": model, "scene": scene, "tag": args.tag, "overrides": {**overrides, **train_overrides},
         "preset": json.loads((run / "config.json").read_text())["train"]["preset"],
         "run": os.path.relpath(run, ROOT), "split": split, "resolution": metrics["resolution"],
         "train_minutes": args.minutes, "steps": summary["step"], "train_seconds": summary["seconds"],
         "train_rays_per_second": summary["rays_per_second"],
         "psnr": metrics["psnr"], "ssim": metrics["ssim"], "eval_images": metrics["num_images"], "every": args.every,
         "render_seconds_per_image": metrics["seconds_per_image"],
-        "per_image": metrics["per_image"],
+        "per_image": metrics["per_image"], **camera_motion(load_dataset(DNERF / scene, args.downscale)),
     }
     if args.holdout_times:  # the time-interpolation check: frames at training times never seen
         held = evaluate(run, "heldout_times", every=1)
@@ -87,7 +105,10 @@ def main() -> None:
     parser.add_argument("--downscale", type=int, default=1, help="1 = 400x400")
     parser.add_argument("--holdout-times", type=int, default=0, help="also score every k-th training time, held out")
     parser.add_argument("--overrides", default="", help='JSON model overrides, e.g. \'{"time_resolution": 16}\'')
+    parser.add_argument("--train-overrides", default="",
+                        help='JSON TrainConfig values, e.g. \'{"random_background": false}\'')
     parser.add_argument("--tag", default="", help="suffix of the result file (ablations, variants)")
+    parser.add_argument("--ablations", action="store_true", help="run fastdyn's ablations (ABLATIONS) instead")
     parser.add_argument("--force", action="store_true", help="rerun pairs that already have a result")
     parser.add_argument("--single", nargs=2, metavar=("MODEL", "SCENE"), help=argparse.SUPPRESS)
     args = parser.parse_args()
@@ -99,16 +120,23 @@ def main() -> None:
                                                                          "heldout_per_image")}, indent=2))
         return
     RESULTS.mkdir(parents=True, exist_ok=True)
-    passthrough = [a for a in sys.argv[1:] if a != "--force"]
+    passthrough = [a for a in sys.argv[1:] if a not in ("--force", "--ablations")]
+    jobs = [(model, {"--tag": args.tag}) for model in args.models.split(",")]
+    if args.ablations:
+        jobs = [(model, {"--tag": tag, "--overrides": json.dumps(model_values),
+                         "--train-overrides": json.dumps(train_values)})
+                for tag, (model, model_values, train_values) in ABLATIONS.items()]
     for scene in args.scenes.split(","):
         if not (DNERF / scene).exists():
             raise SystemExit(f"error: no D-NeRF scene {scene!r} under {DNERF}")
-        for model in args.models.split(","):
-            if result_path(model, scene, args.tag).exists() and not args.force:
-                print(f"skip {model} {scene}: {result_path(model, scene, args.tag).name} exists (--force reruns)")
+        for model, extra in jobs:
+            path = result_path(model, scene, extra["--tag"])
+            if path.exists() and not args.force:
+                print(f"skip {model} {scene}: {path.name} exists (--force reruns)")
                 continue
-            print(f"== {model} on {scene} ({args.minutes:g} min)", flush=True)
-            subprocess.run([sys.executable, __file__, *passthrough, "--single", model, scene], check=True)
+            print(f"== {model} {extra['--tag']} on {scene} ({args.minutes:g} min)", flush=True)
+            options = [item for key, value in extra.items() for item in (key, value)]
+            subprocess.run([sys.executable, __file__, *passthrough, *options, "--single", model, scene], check=True)
 
 
 if __name__ == "__main__":

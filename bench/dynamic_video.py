@@ -18,7 +18,8 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from pipeline.evaluate import OrbitConfig, evaluate, render_orbit  # noqa: E402
+from pipeline.datasets import load_dataset  # noqa: E402
+from pipeline.evaluate import OrbitConfig, camera_motion, evaluate, render_orbit  # noqa: E402
 from pipeline.ingest import IngestConfig, ingest  # noqa: E402
 from pipeline.io import atomic_write_json  # noqa: E402
 from pipeline.train import TrainConfig, train  # noqa: E402
@@ -55,7 +56,7 @@ def main() -> None:
         "psnr": metrics["psnr"], "ssim": metrics["ssim"], "eval_images": metrics["num_images"],
         "resolution": metrics["resolution"], "render_seconds_per_image": metrics["seconds_per_image"],
         "per_image": metrics["per_image"], "orbit": rel(orbit["orbit"]), "sweep": rel(sweep["orbit"]),
-        "wall_seconds": round(time.perf_counter() - start, 1),
+        "wall_seconds": round(time.perf_counter() - start, 1), **camera_motion(load_dataset(dataset)),
     }
     atomic_write_json(args.out, result)
     print(json.dumps({k: v for k, v in result.items() if k != "per_image"}, indent=2))

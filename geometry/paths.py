@@ -114,3 +114,14 @@ def orbit_from_cameras(c2w: Tensor) -> OrbitSpec:
     distances = offsets.norm(dim=-1)
     elevation = torch.rad2deg(torch.asin((offsets @ up / distances).clamp(-1, 1))).mean()
     return OrbitSpec(center=center.float(), radius=float(distances.mean()), up=up.float(), elevation_deg=float(elevation))
+
+
+def angular_steps_deg(c2w: Tensor, center: Tensor) -> Tensor:
+    """Angle ``[N-1]`` (degrees) between consecutive cameras ``c2w [N, 4, 4]`` as seen from ``center [3]``.
+
+    In time order it measures how much new parallax each frame brings of a subject at ``center``: large for the
+    "teleporting" cameras of the D-NeRF / HyperNeRF captures, small for a real handheld video (DyCheck, Gao et
+    al. 2022, whose effective multi-view factor is this angle relative to the subject's own motion)."""
+    rays = _normalize(c2w[:, :3, 3] - center.to(c2w))
+    cosine = (rays[1:] * rays[:-1]).sum(-1).clamp(-1.0, 1.0)
+    return torch.rad2deg(torch.acos(cosine))

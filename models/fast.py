@@ -4,6 +4,15 @@ colour MLP conditioned on the view direction; rendered by marching through an oc
 density = exp(raw + density_bias) (instant-ngp's activation, clamped for safety); the negative bias starts the
 field nearly transparent, so the occupancy grid prunes empty space from the first updates on instead of
 marching every cell until the field has learnt it. colour = sigmoid(MLP(features, gamma_2(d))).
+
+``fastdyn`` is the same field with ``time_resolution`` set: each level's three space planes are multiplied by
+three space-time planes (x,t), (y,t), (z,t) (K-Planes' factorisation), which start at exactly 1, so the dynamic
+field begins as the static one and its time planes learn only what changes. Why it should be fast on a CPU:
+the work per sample is a dozen bilinear lookups and two tiny MLPs (no 8x256 MLP per sample, no deformation
+network), and the marching, occupancy grid and early termination of ``fast`` keep the samples per ray low: a
+moving object only occupies the union of the places it visits (``time_bins`` > 1 splits the grid per stretch of
+the clip). Temporal smoothness (a second difference along the time planes) ties neighbouring times together
+where a monocular video sees each time from one camera only.
 """
 
 from __future__ import annotations

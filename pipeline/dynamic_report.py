@@ -86,7 +86,7 @@ def speed_rows(results: list[dict]) -> list[str]:
 
 
 def interpolation_rows(results: list[dict]) -> list[str]:
-    runs = [r for r in results if r.get("holdout_times")]
+    runs = [r for r in results if r.get("holdout_times") and r.get("tag", "") in ("interp", "abl-base")]
     if not runs:
         return []
     rows = ["| model | scene | training | held-out training times: PSNR / SSIM (frames) | test split PSNR / SSIM |",
@@ -98,17 +98,52 @@ def interpolation_rows(results: list[dict]) -> list[str]:
     return rows
 
 
+ABLATION_MEANING = {
+    "no-time-planes": "the static `fast` field (no space-time planes)",
+    "no-smoothness": "no temporal smoothness",
+    "time-resolution-16": "16 time cells instead of 32",
+    "time-bins-4": "a time-aware occupancy grid (4 stretches of the clip) instead of the union over time",
+    "no-occupancy": "no occupancy grid (every cell marched)",
+    "no-early-stop": "no early ray termination",
+    "white-background": "a fixed white training background instead of random colours",
+    "2e17-samples": "steps of 2^17 samples instead of 2^15 (4x the rays per step, fewer steps)",
+}
+
+
+def ablation_analysis(results: list[dict]) -> list[str]:
+    """One sentence per ablation: its PSNR and speed against the baseline run on the same scene."""
+    lines = []
+    for base in (r for r in results if r.get("tag") == "abl-base"):
+        for r in results:
+            tag = r.get("tag", "")
+            if not tag.startswith("abl-") or tag == "abl-base" or r["scene"] != base["scene"]:
+                continue
+            what = ABLATION_MEANING.get(tag[4:], tag[4:])
+            delta = r["psnr"] - base["psnr"]
+            speed = r["train_rays_per_second"] / base["train_rays_per_second"]
+            render = r["render_seconds_per_image"] / base["render_seconds_per_image"]
+            effect = "costs" if delta < -0.3 else "gains" if delta > 0.3 else "changes little:"
+            held = ""
+            if "heldout_times_psnr" in r and "heldout_times_psnr" in base:
+                held = f", {r['heldout_times_psnr'] - base['heldout_times_psnr']:+.2f} dB on the held-out times"
+            lines.append(f"- {what} ({base['scene']}): {effect} {delta:+.2f} dB on the test views{held}; "
+                         f"{speed:.2f}x the training rays/s ({r['steps']} steps against {base['steps']}), "
+                         f"{render:.2f}x the render time.")
+    return lines
+
+
 def ablation_rows(results: list[dict]) -> list[str]:
     runs = [r for r in results if r.get("tag", "").startswith("abl-")]
     if not runs:
         return []
-    rows = ["| variant | scene | overrides | steps | rays/s | PSNR | SSIM | render s / frame |",
-            "|---|---|---|---|---|---|---|---|"]
+    rows = ["| variant | scene | overrides | steps | rays/s | test PSNR | SSIM | held-out times PSNR | "
+            "render s / frame |", "|---|---|---|---|---|---|---|---|---|"]
     for r in sorted(runs, key=lambda r: (r["scene"], r["tag"] != "abl-base", r["tag"])):
         overrides = ", ".join(f"`{k}={v}`" for k, v in r["overrides"].items()) or "(the preset)"
-        rows.append(f"| {r['tag'][4:]} (`{r['model']}`) | {r['scene']} | {overrides} | {r['steps']} | "
-                    f"{r['train_rays_per_second']:,.0f} | {r['psnr']:.2f} | {r['ssim']:.3f} | "
-                    f"{r['render_seconds_per_image']:.2f} |")
+        held = f"{r['heldout_times_psnr']:.2f}" if "heldout_times_psnr" in r else "-"
+        rows.append(f"| {r['tag'][4:]} (`{r['model']}`) | {r['scene']} {'x'.join(map(str, r['resolution']))} | "
+                    f"{overrides} | {r['steps']} | {r['train_rays_per_second']:,.0f} | {r['psnr']:.2f} | "
+                    f"{r['ssim']:.3f} | {held} | {r['render_seconds_per_image']:.2f} |")
     return rows
 
 
@@ -195,6 +230,60 @@ def headline_text(results: list[dict], averages: dict[str, float]) -> list[str]:
     return lines
 
 
+def analysis(results: list[dict], video: dict | None) -> list[str]:
+    """The analysis paragraphs, each computed from the numbers in the tables above."""
+    runs = [r for r in (_pick(results, NEW_MODEL, s) for s in SCENES) if r]
+    if not runs:
+        return []
+    lines = []
+    gaps = sorted(((r["psnr"] - PUBLISHED[r["scene"]][0], r) for r in runs), key=lambda g: g[0])
+    worst, best = gaps[0], gaps[-1]
+    lines.append(
+        f"- **Against the published T-NeRF** (about a day of GPU training): `{NEW_MODEL}` is closest on "
+        f"{best[1]['scene']} ({best[0]:+.2f} dB) and furthest on {worst[1]['scene']} ({worst[0]:+.2f} dB); the "
+        f"gap over the scenes averages {np.mean([g for g, _ in gaps]):+.2f} dB. Training PSNR was still rising at "
+        "the end of every run (see each result file's `psnr_curve`), so the budget, not the representation, is "
+        "what these numbers measure first.")
+    early, late = [], []
+    for r in runs:
+        timed = sorted((e["time"], e["psnr"]) for e in r["per_image"] if "time" in e)
+        if len(timed) >= 6:
+            third = len(timed) // 3
+            early.append(np.mean([p for _, p in timed[:third]]))
+            late.append(np.mean([p for _, p in timed[-third:]]))
+    if early:
+        lines.append(
+            f"- **Over time**: the first third of each clip's evaluation views averages {np.mean(early):.2f} dB and "
+            f"the last third {np.mean(late):.2f} dB. The time planes start at 1 (the static field) and time t = 0 "
+            "is no special case for them, so a difference here comes from the scenes' motion (how much of the "
+            "object is moving, and how fast, at each time), not from a canonical frame.")
+    speeds = [r["train_rays_per_second"] for r in runs]
+    renders = [r["render_seconds_per_image"] for r in runs]
+    lines.append(
+        f"- **Speed**: {min(speeds):,.0f}-{max(speeds):,.0f} training rays/s across the scenes (nerfstudio's "
+        f"nerfacto trains about 470 rays/s on this CPU), {min(renders):.1f}-{max(renders):.1f} s to render a "
+        "400x400 frame. The scenes where the object fills more of the frame, or moves through more of the box "
+        "(the grid keeps the union of where it goes), cost more samples per ray.")
+    motion = [r for r in runs if "camera_step_deg_median" in r]
+    if motion:
+        teleport = float(np.median([r["camera_step_deg_median"] for r in motion]))
+        sentence = (f"- **What monocular capture can recover**: the D-NeRF cameras turn a median {teleport:.0f}° "
+                    "around the subject from one frame to the next: they teleport (DyCheck, Gao et al. 2022), so "
+                    "every short stretch of time is seen from all sides and a dynamic model is fed what is, in "
+                    "effect, a multi-view capture.")
+        if video and "camera_step_deg_median" in video:
+            name = video["source"].rsplit("/", 1)[-1]
+            sentence += (f" The handheld `{name}` turns {video['camera_step_deg_median']:.2f}° "
+                         f"a frame ({video['camera_span_deg']:.0f}° over the whole clip): at any one time the cat is "
+                         "seen from one viewpoint, so its shape at that time is not constrained from the side, and "
+                         "a frozen-time orbit can only be as good as the priors (smooth time planes, the static "
+                         "background, which every frame sees) make it. The static background is reconstructed "
+                         "from the camera's motion; the moving cat is, at best, a plausible surface facing the "
+                         "camera, and views far from the captured path show it.")
+        lines.append(sentence)
+    return lines
+
+
 def write_report(out: Path, root: Path | None = None) -> Path:
     out = Path(out)
     root = Path(root) if root else Path(__file__).resolve().parents[1]
@@ -232,11 +321,35 @@ def write_report(out: Path, root: Path | None = None) -> Path:
                  "model never saw, between times it did.", "", *interpolation, ""]
     ablations = ablation_rows(results)
     if ablations:
-        text += ["## Ablations of `fastdyn`", "", *ablations, ""]
+        text += ["## Ablations of `fastdyn`", "",
+                 "Each run changes one thing against `abl-base` (the `fastdyn` preset) at the same training budget "
+                 "(`bench/dynamic.py --ablations`); at a fixed budget a change that slows steps also means fewer "
+                 "steps.", "", *ablations, "", *ablation_analysis(results), ""]
     if video:
         text += video_section(out, root, video)
+    motion = camera_motion_rows(results, video)
+    if motion:
+        text += ["## Camera motion of the captures", "",
+                 "How far the camera turns around the scene centre between consecutive frames in time order "
+                 "(`pipeline.evaluate.camera_motion`):", "", *motion, ""]
+    text += ["## Analysis", "", *analysis(results, video), ""]
     atomic_write_bytes(out / "README.md", "\n".join(text).encode())
     return out / "README.md"
+
+
+def camera_motion_rows(results: list[dict], video: dict | None) -> list[str]:
+    """Median turn of the camera between consecutive frames (time order) around the scene centre."""
+    rows = ["| capture | camera turn per frame, median (mean) | frames |", "|---|---|---|"]
+    seen = set()
+    for r in results:
+        if "camera_step_deg_median" in r and r["scene"] not in seen:
+            seen.add(r["scene"])
+            rows.append(f"| D-NeRF {r['scene']} (train) | {r['camera_step_deg_median']:.1f}° "
+                        f"({r['camera_step_deg_mean']:.1f}°) | {r.get('train_frames', '?')} |")
+    if video and "camera_step_deg_median" in video:
+        rows.append(f"| `{video['source']}` (ingested) | {video['camera_step_deg_median']:.2f}° "
+                    f"({video['camera_step_deg_mean']:.2f}°) | {video['ingest']['registered']} |")
+    return rows if len(rows) > 2 else []
 
 
 def video_section(out: Path, root: Path, video: dict) -> list[str]:

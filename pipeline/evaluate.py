@@ -58,6 +58,20 @@ def render_view(loaded: LoadedRun, cameras: Cameras, index: int, time_value: flo
     return RenderOutput(out.rgb.cpu(), out.depth.cpu(), out.opacity.cpu(), {k: v.cpu() for k, v in out.extras.items()})
 
 
+def camera_motion(dataset: Dataset) -> dict:
+    """How far the camera turns between consecutive training frames (in time order) around the scene box's
+    centre: the parallax a monocular capture gets per frame (DyCheck's "teleporting cameras" test)."""
+    from geometry import angular_steps_deg
+
+    train = dataset.split("train")
+    if train.times is None or len(train) < 2:
+        return {}
+    order = torch.argsort(train.times, stable=True)
+    steps = angular_steps_deg(train.cameras.c2w[order].double(), dataset.aabb.mean(dim=0).double())
+    return {"camera_step_deg_median": float(steps.median()), "camera_step_deg_mean": float(steps.mean()),
+            "camera_span_deg": float(steps.sum()), "train_frames": len(train)}
+
+
 def colorize_depth(depth: Tensor, near: float, far: float) -> Tensor:
     """``[H, W, 1]`` values (z-depth, a deformation's size) -> ``[H, W, 3]`` turbo colours (near = blue,
     far = red)."""

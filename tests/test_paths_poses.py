@@ -13,6 +13,7 @@ from geometry import (
     InputError,
     OrbitSpec,
     absolute_trajectory_error,
+    angular_steps_deg,
     check_rigid,
     look_at,
     orbit,
@@ -94,3 +95,13 @@ def test_rotation_error_of_a_known_small_rotation():
 def test_alignment_refuses_too_few_points():
     with pytest.raises(InputError, match="at least 3"):
         umeyama(torch.zeros(2, 3), torch.zeros(2, 3))
+
+
+def test_angular_steps_of_an_orbit_are_its_azimuth_spacing():
+    spec = OrbitSpec(torch.tensor([0.5, -1.0, 2.0], dtype=torch.float64), 3.0,
+                     torch.tensor([0.0, 0.0, 1.0], dtype=torch.float64), 0.0)
+    steps = angular_steps_deg(orbit(spec, 36), spec.center)  # an equatorial orbit: 10 degrees a frame
+    assert torch.allclose(steps, torch.full((35,), 10.0, dtype=torch.float64), atol=1e-6)
+    teleporting = orbit(spec, 36)[torch.tensor([0, 18, 1, 19])]  # jumps to the far side and back
+    assert torch.allclose(angular_steps_deg(teleporting, spec.center),
+                          torch.tensor([180.0, 170.0, 180.0], dtype=torch.float64), atol=1e-4)
