@@ -27,6 +27,7 @@ SCENES = ("bouncingballs", "hellwarrior", "hook", "jumpingjacks", "lego", "stand
 PUBLISHED = {"bouncingballs": (37.81, 38.93), "hellwarrior": (23.19, 25.02), "hook": (27.21, 29.25),
              "jumpingjacks": (32.01, 32.80), "lego": (23.82, 21.64), "standup": (31.24, 32.79)}
 MODELS = ("fastdyn", "tnerf", "dnerf")
+EVAL_SPLIT = {"lego": "val"}  # as bench/dynamic.py
 NEW_MODEL = "fastdyn"
 TARGET, GOAL = 29.0, 30.5
 
@@ -59,7 +60,7 @@ def headline_rows(results: list[dict]) -> tuple[list[str], dict[str, float]]:
     averages = {}
     for scene in SCENES:
         picks = [_pick(results, m, scene) for m in models]
-        split = next((p["split"] for p in picks if p), "test")
+        split = next((p["split"] for p in picks if p), EVAL_SPLIT.get(scene, "test"))
         rows.append(f"| {scene} ({split}) | " + " | ".join(_cell(p) for p in picks)
                     + f" | {PUBLISHED[scene][0]:.2f} / {PUBLISHED[scene][1]:.2f} |")
     for model in models:
@@ -211,11 +212,14 @@ def headline_text(results: list[dict], averages: dict[str, float]) -> list[str]:
     if done:
         minutes = sorted({r["train_minutes"] for r in done})
         mean = float(np.mean([r["psnr"] for r in done]))
-        where = "the six scenes" if len(done) == len(SCENES) else f"{len(done)} of the six scenes"
-        verdict = ("meets the 29 dB bar" + (" and the 30.5 dB goal" if mean >= GOAL else "")) if mean >= TARGET else \
-            f"is **{TARGET - mean:.1f} dB short of the 29 dB bar**"
+        if len(done) == len(SCENES):
+            verdict = ("it meets the 29 dB bar" + (" and the 30.5 dB goal" if mean >= GOAL else "")) \
+                if mean >= TARGET else f"it is **{TARGET - mean:.1f} dB short of the 29 dB bar**"
+            where = "the six scenes"
+        else:
+            verdict, where = "the six-scene average (the bar: 29 dB) is not measured yet", f"{len(done)} of six scenes"
         lines.append(f"- `{NEW_MODEL}` after {'/'.join(f'{m:g}' for m in minutes)} minutes of training per scene: "
-                     f"**{mean:.2f} dB** average PSNR over {where}; it {verdict}.")
+                     f"**{mean:.2f} dB** average PSNR over {where}; {verdict}.")
     for model in ("tnerf", "dnerf"):
         picks = [r for r in (_pick(results, model, s) for s in SCENES) if r]
         if picks and done:
@@ -230,6 +234,23 @@ def headline_text(results: list[dict], averages: dict[str, float]) -> list[str]:
     return lines
 
 
+def _still_rising(runs: list[dict], window: float = 0.1) -> str:
+    """Whether training PSNR still climbed over the last tenth of each run (last window against the one before)."""
+    rising = []
+    for r in runs:
+        curve = [c["psnr"] for c in r.get("psnr_curve", [])]
+        k = max(1, int(len(curve) * window))
+        if len(curve) >= 2 * k + 1:
+            rising.append((r["scene"], float(np.mean(curve[-k:]) - np.mean(curve[-2 * k:-k]))))
+    if not rising:
+        return ""
+    up = [f"{scene} {gain:+.2f} dB" for scene, gain in rising if gain > 0.1]
+    if not up:
+        return "Training PSNR had levelled off by the end of every run."
+    return (f"Training PSNR was still climbing over the last tenth of the budget on {len(up)} of {len(rising)} "
+            f"scenes ({', '.join(up)}), so these runs are budget-limited.")
+
+
 def analysis(results: list[dict], video: dict | None) -> list[str]:
     """The analysis paragraphs, each computed from the numbers in the tables above."""
     runs = [r for r in (_pick(results, NEW_MODEL, s) for s in SCENES) if r]
@@ -241,9 +262,7 @@ def analysis(results: list[dict], video: dict | None) -> list[str]:
     lines.append(
         f"- **Against the published T-NeRF** (about a day of GPU training): `{NEW_MODEL}` is closest on "
         f"{best[1]['scene']} ({best[0]:+.2f} dB) and furthest on {worst[1]['scene']} ({worst[0]:+.2f} dB); the "
-        f"gap over the scenes averages {np.mean([g for g, _ in gaps]):+.2f} dB. Training PSNR was still rising at "
-        "the end of every run (see each result file's `psnr_curve`), so the budget, not the representation, is "
-        "what these numbers measure first.")
+        f"gap over the scenes averages {np.mean([g for g, _ in gaps]):+.2f} dB. {_still_rising(runs)}")
     early, late = [], []
     for r in runs:
         timed = sorted((e["time"], e["psnr"]) for e in r["per_image"] if "time" in e)
@@ -255,15 +274,17 @@ def analysis(results: list[dict], video: dict | None) -> list[str]:
         lines.append(
             f"- **Over time**: the first third of each clip's evaluation views averages {np.mean(early):.2f} dB and "
             f"the last third {np.mean(late):.2f} dB. The time planes start at 1 (the static field) and time t = 0 "
-            "is no special case for them, so a difference here comes from the scenes' motion (how much of the "
-            "object is moving, and how fast, at each time), not from a canonical frame.")
-    speeds = [r["train_rays_per_second"] for r in runs]
+            "is no special case for them; a difference here follows the scenes' motion (how much of the object "
+            "moves, and how fast, at each time) rather than a canonical frame.")
+    slow = min(runs, key=lambda r: r["train_rays_per_second"])
+    fast = max(runs, key=lambda r: r["train_rays_per_second"])
     renders = [r["render_seconds_per_image"] for r in runs]
     lines.append(
-        f"- **Speed**: {min(speeds):,.0f}-{max(speeds):,.0f} training rays/s across the scenes (nerfstudio's "
-        f"nerfacto trains about 470 rays/s on this CPU), {min(renders):.1f}-{max(renders):.1f} s to render a "
-        "400x400 frame. The scenes where the object fills more of the frame, or moves through more of the box "
-        "(the grid keeps the union of where it goes), cost more samples per ray.")
+        f"- **Speed**: from {slow['train_rays_per_second']:,.0f} training rays/s ({slow['scene']}) to "
+        f"{fast['train_rays_per_second']:,.0f} ({fast['scene']}); nerfstudio's nerfacto trains about 470 rays/s on "
+        f"this CPU. {min(renders):.1f}-{max(renders):.1f} s to render a 400x400 frame. A step is a fixed budget "
+        "of samples, so rays/s is the inverse of the samples a ray needs: the occupancy grid keeps the union of "
+        "every place the object visits, and rays that hit a surface stop soon after it.")
     motion = [r for r in runs if "camera_step_deg_median" in r]
     if motion:
         teleport = float(np.median([r["camera_step_deg_median"] for r in motion]))
@@ -308,7 +329,8 @@ def write_report(out: Path, root: Path | None = None) -> Path:
         "### Speed and memory", "", *speed_rows(results), "",
     ]
     if have_renders:
-        text += ["Evaluation views at an early, a middle and a late time, each ground truth then `fastdyn`'s render:",
+        text += ["Evaluation views at the earliest, a middle and the latest evaluation time, one scene per row in the "
+                 "table's order; each pair is ground truth, then `fastdyn`'s render:",
                  "", "![renders](renders.jpg)", ""]
     if have_curve:
         text += ["PSNR of each evaluation view against its time (`fastdyn`):", "", "![psnr vs time](psnr_vs_time.png)",
@@ -339,9 +361,15 @@ def write_report(out: Path, root: Path | None = None) -> Path:
 
 def camera_motion_rows(results: list[dict], video: dict | None) -> list[str]:
     """Median turn of the camera between consecutive frames (time order) around the scene centre."""
+    from pipeline.datasets import load_dataset
+    from pipeline.evaluate import camera_motion
+
     rows = ["| capture | camera turn per frame, median (mean) | frames |", "|---|---|---|"]
     seen = set()
     for r in results:
+        data = Path(__file__).resolve().parents[1] / ".." / "shared" / "data" / "dnerf" / r["scene"]
+        if "camera_step_deg_median" not in r and data.exists():  # results written before it was recorded
+            r.update(camera_motion(load_dataset(data, downscale=8)))  # cameras only: any resolution will do
         if "camera_step_deg_median" in r and r["scene"] not in seen:
             seen.add(r["scene"])
             rows.append(f"| D-NeRF {r['scene']} (train) | {r['camera_step_deg_median']:.1f}° "
