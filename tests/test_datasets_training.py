@@ -178,3 +178,19 @@ def test_learning_rate_decays_over_the_budget_or_an_explicit_schedule():
     assert training_progress(early, 10, 600.0) == pytest.approx(1 / 6)
     with pytest.raises(InputError, match="schedule-minutes"):
         TrainConfig(data="x", schedule_minutes=0, lr=1e-2, lr_final=1e-3, batch_rays=8).validate()
+
+
+def test_the_fused_adam_makes_the_same_updates_as_the_default_one():
+    from pipeline.train import make_adam
+
+    torch.manual_seed(0)
+    ours = [torch.nn.Parameter(torch.randn(50, 7)) for _ in range(3)]
+    reference = [torch.nn.Parameter(p.detach().clone()) for p in ours]
+    fused, plain = make_adam(ours, 1e-2), torch.optim.Adam(reference, lr=1e-2)
+    for _ in range(20):
+        for p, q in zip(ours, reference):
+            p.grad = torch.randn_like(p)
+            q.grad = p.grad.clone()
+        fused.step()
+        plain.step()
+    assert max(float((p - q).detach().abs().max()) for p, q in zip(ours, reference)) < 1e-6
