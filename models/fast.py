@@ -38,7 +38,6 @@ class FastFieldConfig:
     density_bias: float = -1.0
     precision: str = "fp32"  # "bf16": MLP matmuls under bfloat16 autocast (weights stay float32)
     time_resolution: int | None = None  # set: dynamic, K-Planes' (x,t) (y,t) (z,t) planes with this many time cells
-    time_levels: int | None = None  # dynamic: only the coarsest this many levels get space-time planes (None: all)
 
 
 class FastField(RadianceField):
@@ -47,9 +46,8 @@ class FastField(RadianceField):
         self.config = config
         self.register_buffer("aabb", aabb.clone().float())
         self.encoding = TriPlaneEncoding(tuple(config.resolutions), config.channels)
-        levels = len(config.resolutions) if config.time_levels is None else config.time_levels
         self.time_planes = None if config.time_resolution is None else \
-            TimePlanes(tuple(config.resolutions)[:levels], config.channels, config.time_resolution)
+            TimePlanes(tuple(config.resolutions), config.channels, config.time_resolution)
         self.density_mlp = MLP(self.encoding.out_dim, 1 + config.geometry_features, config.hidden, depth=1)
         self.direction_encoding = PositionalEncoding(3, config.direction_frequencies, include_input=True)
         self.color_mlp = MLP(config.geometry_features + self.direction_encoding.out_dim, 3, config.hidden, depth=2)
@@ -63,9 +61,7 @@ class FastField(RadianceField):
         features = self.encoding(normalized)
         if self.time_planes is not None:  # the six-plane product: space planes x space-time planes, per level
             t = require_times(times, "the dynamic fast field").reshape(-1, 1).to(normalized) * 2 - 1
-            timed = self.time_planes(normalized, t)  # the coarsest levels come first
-            features = features * timed if timed.shape[-1] == features.shape[-1] else \
-                torch.cat([features[:, :timed.shape[-1]] * timed, features[:, timed.shape[-1]:]], dim=-1)
+            features = features * self.time_planes(normalized, t)
         with self._autocast(positions):
             raw = self.density_mlp(features).float()
         density = torch.exp((raw[:, 0] + self.config.density_bias).clamp(max=15.0))

@@ -265,9 +265,8 @@ def _loop(state: TrainState, config: TrainConfig, dataset: Dataset, device: torc
           show_progress: bool) -> dict:
     limit = math.inf if config.max_minutes is None else config.max_minutes * 60
     start_seconds, clock, rays_seen = state.seconds, time.perf_counter(), 0
-    # The bar counts whichever ends the run first: steps, or seconds of the --max-minutes budget (its ETA then
-    # is the budget's, not that of 10^7 steps).
-    by_time = math.isfinite(limit) and (config.steps - state.step) * 0.01 > limit - state.seconds
+    # With --max-minutes the bar counts seconds of the budget (its ETA is the budget's, not that of 10^7 steps)
+    by_time = math.isfinite(limit)
     bar = progress(None, f"train {config.model}", enabled=show_progress,
                    total=round(limit) if by_time else config.steps,
                    initial=round(state.seconds) if by_time else state.step)
