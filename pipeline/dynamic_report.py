@@ -355,6 +355,13 @@ def write_report(out: Path, root: Path | None = None) -> Path:
                  "How far the camera turns around the scene centre between consecutive frames in time order "
                  "(`pipeline.evaluate.camera_motion`):", "", *motion, ""]
     text += ["## Analysis", "", *analysis(results, video), ""]
+    missing = [f"`{m}` (`bench/dynamic.py --models {m}`)" for m in ("tnerf", "dnerf")
+               if not any(_pick(results, m, s) for s in SCENES)]
+    missing += ["the ablations (`bench/dynamic.py --ablations`)"] if not ablations else []
+    missing += ["the time-interpolation check (`--holdout-times`)"] if not interpolation else []
+    missing += ["the real video (`bench/dynamic_video.py`)"] if not video else []
+    if missing:
+        text += ["## Not measured yet", "", *(f"- {item}" for item in missing), ""]
     atomic_write_bytes(out / "README.md", "\n".join(text).encode())
     return out / "README.md"
 
