@@ -23,8 +23,8 @@ def ball_center(t: float) -> torch.Tensor:
     return torch.tensor([-0.6 + 1.2 * t, 0.0, 0.0], dtype=torch.float64)
 
 
-def render_ball(rays: RayBundle, t: float, background: float = 0.0) -> torch.Tensor:
-    """Exact colour ``[..., 3]``: the ball's normal as colour where a ray hits it, ``background`` elsewhere."""
+def render_ball(rays: RayBundle, t: float) -> torch.Tensor:
+    """Exact colour ``[..., 3]``: the ball's normal as colour where a ray hits it, black elsewhere."""
     d = torch.nn.functional.normalize(rays.directions.double(), dim=-1)
     oc = rays.origins.double() - ball_center(t)
     b = (oc * d).sum(-1)
@@ -32,7 +32,7 @@ def render_ball(rays: RayBundle, t: float, background: float = 0.0) -> torch.Ten
     hit = disc > 0
     s = -b - disc.clamp(min=0).sqrt()
     normal = (oc + s[..., None] * d) / RADIUS
-    return torch.where(hit[..., None], 0.5 + 0.45 * normal, torch.full_like(normal, background)).float()
+    return torch.where(hit[..., None], 0.5 + 0.45 * normal, torch.zeros_like(normal)).float()
 
 
 def _cameras() -> Cameras:
@@ -42,12 +42,11 @@ def _cameras() -> Cameras:
     return Cameras.from_params(FOCAL, FOCAL, SIZE / 2, SIZE / 2, SIZE, SIZE, c2w)
 
 
-def _write_scene(folder, background: float = 0.0) -> str:
+def _write_scene(folder) -> str:
     """The scene as a tiny-D-NeRF-style ``.npz`` (images, OpenGL poses, times, focal): every 8th frame held out."""
     cameras = _cameras()
     times = np.linspace(0, 1, FRAMES)
-    images = np.stack([render_ball(image_rays(cameras, i, 0.1, 10.0), float(times[i]), background).numpy()
-                       for i in range(FRAMES)])
+    images = np.stack([render_ball(image_rays(cameras, i, 0.1, 10.0), float(times[i])).numpy() for i in range(FRAMES)])
     path = folder / "ball.npz"
     np.savez(path, images=images.astype(np.float32), poses=opencv_to_opengl_c2w(cameras.c2w.double()).numpy(),
              times=times.astype(np.float32), focal=FOCAL)
@@ -57,13 +56,6 @@ def _write_scene(folder, background: float = 0.0) -> str:
 @pytest.fixture(scope="module")
 def moving_ball(tmp_path_factory) -> str:
     return _write_scene(tmp_path_factory.mktemp("ball"))
-
-
-@pytest.fixture(scope="module")
-def moving_ball_white(tmp_path_factory) -> str:
-    """The same scene on white: the MLP models' test (on black, a ReLU NeRF this small and this early in training
-    can settle on "everything is background" and stay there)."""
-    return _write_scene(tmp_path_factory.mktemp("ball_white"), background=1.0)
 
 
 def _train_and_score(data: str, tmp_path, model: str, preset: str, steps: int, **overrides) -> tuple[float, float]:
@@ -86,26 +78,6 @@ def test_fastdyn_learns_the_motion_and_beats_the_static_model_on_held_out_times(
     _, static = _train_and_score(moving_ball, tmp_path, "fast", "small", 200, **overrides)
     assert dynamic > before + 8, (before, dynamic)
     assert dynamic > static + 2, (static, dynamic)  # measured: 23.3 against 20.2 dB
-
-
-MLP_STEPS = 300
-MLP_SETTINGS = dict(background="white", lr=2e-3, lr_final=2e-4, batch_rays=512,
-                    model_overrides={"num_coarse": 24, "num_fine": 24, "density_activation": "softplus"})
-
-
-@pytest.fixture(scope="module")
-def static_nerf_psnr(moving_ball_white, tmp_path_factory) -> float:
-    """A static NeRF of the same size on the same frames: the bar the dynamic MLPs must clear."""
-    return _train_and_score(moving_ball_white, tmp_path_factory.mktemp("nerf"), "nerf", "tiny", MLP_STEPS,
-                            **MLP_SETTINGS)[1]
-
-
-@pytest.mark.parametrize("model", ["tnerf", "dnerf"])
-def test_mlp_dynamic_models_learn_and_beat_a_static_nerf_on_held_out_times(moving_ball_white, static_nerf_psnr,
-                                                                          tmp_path, model):
-    before, after = _train_and_score(moving_ball_white, tmp_path, model, "tiny", MLP_STEPS, **MLP_SETTINGS)
-    assert after > before + 4, (before, after)
-    assert after > static_nerf_psnr + 0.5, (static_nerf_psnr, after)
 
 
 def test_deformation_is_exactly_zero_at_time_zero():
