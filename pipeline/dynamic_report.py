@@ -205,6 +205,12 @@ def _fmt(value: float | None, digits: int = 2) -> str:
     return "-" if value is None else f"{value:.{digits}f}"
 
 
+def _psnr_on(record: dict, other: dict) -> float:
+    """``record``'s mean PSNR over the views ``other`` was scored on (runs may use different --every)."""
+    names = {e["name"] for e in other["per_image"]}
+    return float(np.mean([e["psnr"] for e in record["per_image"] if e["name"] in names]))
+
+
 def headline_text(results: list[dict], averages: dict[str, float]) -> list[str]:
     lines = []
     runs = [_pick(results, NEW_MODEL, s) for s in SCENES]
@@ -226,7 +232,7 @@ def headline_text(results: list[dict], averages: dict[str, float]) -> list[str]:
             pairs = [(p, _pick(results, NEW_MODEL, p["scene"])) for p in picks]
             pairs = [(p, f) for p, f in pairs if f]
             if pairs:
-                gap = float(np.mean([f["psnr"] - p["psnr"] for p, f in pairs]))
+                gap = float(np.mean([_psnr_on(f, p) - p["psnr"] for p, f in pairs]))  # on the same views
                 lines.append(f"- `{model}` at the same budget on {', '.join(p['scene'] for p, _ in pairs)}: "
                              f"`{NEW_MODEL}` is {gap:+.2f} dB against it on average, training "
                              f"{np.mean([f['train_rays_per_second'] / p['train_rays_per_second'] for p, f in pairs]):.0f}x "
