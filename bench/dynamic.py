@@ -32,13 +32,12 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 from pipeline.datasets import load_dataset  # noqa: E402
+from pipeline.dynamic_report import EVAL_SPLIT, SCENES  # noqa: E402
 from pipeline.evaluate import camera_motion, evaluate  # noqa: E402
 from pipeline.io import atomic_write_json  # noqa: E402
 from pipeline.train import TrainConfig, train  # noqa: E402
 
 DNERF = ROOT / ".." / "shared" / "data" / "dnerf"
-SCENES = ("bouncingballs", "hellwarrior", "hook", "jumpingjacks", "lego", "standup")
-EVAL_SPLIT = {"lego": "val"}  # the community scores D-NeRF lego on val
 RESULTS = ROOT / "bench" / "results" / "dynamic"
 # fastdyn's components, each switched off (or changed) alone: tag -> (model, model overrides, train overrides)
 ABLATIONS = {
@@ -79,7 +78,7 @@ def run_one(args: argparse.Namespace, model: str, scene: str) -> dict:
         "train_rays_per_second": summary["rays_per_second"],
         "psnr": metrics["psnr"], "ssim": metrics["ssim"], "eval_images": metrics["num_images"], "every": args.every,
         "render_seconds_per_image": metrics["seconds_per_image"],
-        "per_image": metrics["per_image"], **camera_motion(load_dataset(DNERF / scene, args.downscale)),
+        "per_image": metrics["per_image"], **camera_motion(load_dataset(DNERF / scene, downscale=8)),  # cameras only
     }
     if args.holdout_times:  # the time-interpolation check: frames at training times never seen
         held = evaluate(run, "heldout_times", every=1)

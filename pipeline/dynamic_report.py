@@ -27,7 +27,7 @@ SCENES = ("bouncingballs", "hellwarrior", "hook", "jumpingjacks", "lego", "stand
 PUBLISHED = {"bouncingballs": (37.81, 38.93), "hellwarrior": (23.19, 25.02), "hook": (27.21, 29.25),
              "jumpingjacks": (32.01, 32.80), "lego": (23.82, 21.64), "standup": (31.24, 32.79)}
 MODELS = ("fastdyn", "tnerf", "dnerf")
-EVAL_SPLIT = {"lego": "val"}  # as bench/dynamic.py
+EVAL_SPLIT = {"lego": "val"}  # the community scores D-NeRF lego on val (bench/dynamic.py uses this too)
 NEW_MODEL = "fastdyn"
 TARGET, GOAL = 29.0, 30.5
 
