@@ -1,0 +1,74 @@
+"""Plane features (tri-planes and K-Planes' space-time planes): agreement with a slow bilinear reference, and the
+spatial lookup order changes nothing but speed."""
+
+from __future__ import annotations
+
+import torch
+
+from models.fast import FastField, FastFieldConfig
+from models.planes import PLANE_AXES, TimePlanes, TriPlaneEncoding, inverse_permutation, locality_order
+
+
+def bilinear_reference(plane: torch.Tensor, u: float, v: float) -> torch.Tensor:
+    """One point, by hand: ``plane [C, H, W]``, u along W and v along H in [-1, 1], corners aligned, border
+    clamped."""
+    _, height, width = plane.shape
+    x = min(max((u + 1) / 2 * (width - 1), 0.0), width - 1.0)
+    y = min(max((v + 1) / 2 * (height - 1), 0.0), height - 1.0)
+    x0, y0 = min(int(x), width - 2), min(int(y), height - 2)
+    fx, fy = x - x0, y - y0
+    return ((1 - fx) * (1 - fy) * plane[:, y0, x0] + fx * (1 - fy) * plane[:, y0, x0 + 1]
+            + (1 - fx) * fy * plane[:, y0 + 1, x0] + fx * fy * plane[:, y0 + 1, x0 + 1])
+
+
+def test_tri_and_time_planes_multiply_bilinear_lookups_per_level():
+    torch.manual_seed(0)
+    space = TriPlaneEncoding((4, 7), channels=3).double()
+    time = TimePlanes((4, 7), channels=3, time_resolution=5).double()
+    with torch.no_grad():
+        for planes in time.planes:
+            planes.uniform_(0.5, 1.5)
+    x = torch.rand(20, 3, dtype=torch.float64) * 2.2 - 1.1  # a few outside the box: clamped at the border
+    t = torch.rand(20, 1, dtype=torch.float64) * 2 - 1
+    got_space, got_time = space(x), time(x, t)
+    for n in range(20):
+        p = x[n].tolist()
+        for level in range(2):
+            expected = torch.ones(3, dtype=torch.float64)
+            for k, (a, b) in enumerate(PLANE_AXES):
+                expected = expected * bilinear_reference(space.planes[level][k], p[a], p[b])
+            assert torch.allclose(got_space[n, 3 * level:3 * level + 3], expected, atol=1e-12)
+            expected = torch.ones(3, dtype=torch.float64)
+            for axis in range(3):
+                expected = expected * bilinear_reference(time.planes[level][axis], p[axis], float(t[n]))
+            assert torch.allclose(got_time[n, 3 * level:3 * level + 3], expected, atol=1e-12)
+
+
+def test_locality_order_is_a_permutation_that_groups_points_by_cell():
+    x = torch.rand(500, 3) * 2 - 1
+    order = locality_order(x, cells=4)
+    assert sorted(order.tolist()) == list(range(500))
+    assert torch.equal(inverse_permutation(order)[order], torch.arange(500))
+    cells = ((x[order] + 1) * 2).long().clamp(0, 3)
+    keys = (cells[:, 0] * 4 + cells[:, 1]) * 4 + cells[:, 2]
+    assert bool((keys[1:] >= keys[:-1]).all())
+
+
+def test_sorted_lookups_give_the_same_field_and_gradients():
+    torch.manual_seed(0)
+    aabb = torch.tensor([[-1.0, -1.0, -1.0], [1.0, 1.0, 1.0]])
+    config = FastFieldConfig(resolutions=(8, 16), channels=4, hidden=16, time_resolution=6)
+    plain = FastField(config, aabb)
+    with torch.no_grad():
+        for planes in plain.time_planes.planes:
+            planes.uniform_(0.5, 1.5)
+    ordered = FastField(FastFieldConfig(**{**config.__dict__, "sort_samples": True}), aabb)
+    ordered.load_state_dict(plain.state_dict())
+    x, d, t = torch.rand(300, 3) * 2 - 1, torch.nn.functional.normalize(torch.randn(300, 3), dim=-1), torch.rand(300, 1)
+    outputs = []
+    for field in (plain, ordered):
+        out = field(x, d, t)
+        (out.density.sum() + out.rgb.sum()).backward()
+        outputs.append((out.density, out.rgb, [p.grad for p in field.parameters()]))
+    assert torch.allclose(outputs[0][0], outputs[1][0], rtol=1e-5) and torch.allclose(outputs[0][1], outputs[1][1])
+    assert all(torch.allclose(a, b, rtol=1e-4, atol=1e-6) for a, b in zip(outputs[0][2], outputs[1][2]))
