@@ -42,7 +42,8 @@ RESULTS = ROOT / "bench" / "results" / "dynamic"
 # fastdyn's components, each switched off (or changed) alone: tag -> (model, model overrides, train overrides)
 ABLATIONS = {
     "abl-base": ("fastdyn", {}, {}),
-    "abl-no-time-planes": ("fast", {}, {}),  # the static field: what the space-time planes add
+    # the static field (at fastdyn's samples per step): what the space-time planes add
+    "abl-no-time-planes": ("fast", {"target_samples": 2**15}, {}),
     "abl-no-smoothness": ("fastdyn", {"time_smoothness_weight": 0.0}, {}),
     "abl-time-resolution-16": ("fastdyn", {"time_resolution": 16}, {}),
     "abl-time-bins-4": ("fastdyn", {"time_bins": 4}, {}),  # a time-aware occupancy grid, four stretches
@@ -50,6 +51,11 @@ ABLATIONS = {
     "abl-no-early-stop": ("fastdyn", {"early_stop": 0.0}, {}),
     "abl-white-background": ("fastdyn", {}, {"random_background": False}),
     "abl-2e17-samples": ("fastdyn", {"target_samples": 2**17}, {}),
+    # tuning rows, not components: instant-ngp's Adam for grid features (second moments that follow a feature's
+    # rare gradients more closely, no eps floor on its step) and K-Planes' total variation on the space planes
+    # (smoother novel views, for a pass over every plane a step)
+    "abl-adam-0.99": ("fastdyn", {"adam_betas": (0.9, 0.99), "adam_eps": 1e-15}, {}),
+    "abl-tv-1e-4": ("fastdyn", {"tv_weight": 1e-4}, {}),
 }
 
 

@@ -100,7 +100,7 @@ def interpolation_rows(results: list[dict]) -> list[str]:
 
 
 ABLATION_MEANING = {
-    "no-time-planes": "the static `fast` field (no space-time planes)",
+    "no-time-planes": "the static `fast` field (no space-time planes; steps of 2^15 samples as fastdyn)",
     "no-smoothness": "no temporal smoothness",
     "time-resolution-16": "16 time cells instead of 32",
     "time-bins-4": "a time-aware occupancy grid (4 stretches of the clip) instead of the union over time",
@@ -108,6 +108,8 @@ ABLATION_MEANING = {
     "no-early-stop": "no early ray termination",
     "white-background": "a fixed white training background instead of random colours",
     "2e17-samples": "steps of 2^17 samples instead of 2^15 (4x the rays per step, fewer steps)",
+    "adam-0.99": "Adam with instant-ngp's beta2 = 0.99 and eps = 1e-15 instead of 0.999 and 1e-8",
+    "tv-1e-4": "total variation on the space planes (weight 1e-4) added",
 }
 
 

@@ -99,15 +99,16 @@ def learning_rate(config: TrainConfig, progress: float) -> float:
     return config.lr * (config.lr_final / config.lr) ** progress
 
 
-def make_adam(parameters, lr: float) -> torch.optim.Adam:
+def make_adam(parameters, lr: float, betas: tuple[float, float] = (0.9, 0.999), eps: float = 1e-8
+              ) -> torch.optim.Adam:
     """Adam with the fused kernel (one pass over each tensor instead of a dozen: on a 9M-parameter plane field
     0.03 s a step against 0.12 s on one CPU core); the same update, falling back to the default where fused is
-    not available."""
-    parameters = list(parameters)
+    not available. ``betas``/``eps`` come from the model preset (grid models may want instant-ngp's)."""
+    parameters, options = list(parameters), dict(lr=lr, betas=tuple(betas), eps=eps)
     try:
-        return torch.optim.Adam(parameters, lr=lr, fused=True)
+        return torch.optim.Adam(parameters, **options, fused=True)
     except (RuntimeError, TypeError, ValueError):
-        return torch.optim.Adam(parameters, lr=lr)
+        return torch.optim.Adam(parameters, **options)
 
 
 def save_checkpoint(run: Path, state: dict) -> None:
@@ -176,7 +177,9 @@ class TrainState:
 def _init_state(config: TrainConfig, dataset: Dataset, device: torch.device, run: Path, resume: bool) -> TrainState:
     torch.manual_seed(config.seed)
     model = build_model(config.model_config, dataset.aabb).to(device)
-    optimizer = make_adam(model.parameters(), config.lr)
+    preset = config.model_config.resolved()
+    optimizer = make_adam(model.parameters(), config.lr, preset.get("adam_betas", (0.9, 0.999)),
+                          preset.get("adam_eps", 1e-8))
     generator = torch.Generator().manual_seed(config.seed)
     state = TrainState(model, optimizer, generator, batch_rays=config.batch_rays)
     if resume:
