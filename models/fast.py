@@ -25,7 +25,7 @@ from torch import Tensor
 from models.encodings import PositionalEncoding
 from models.field import FieldOutput, RadianceField, normalize_to_box, require_times
 from models.mlp import MLP
-from models.planes import TimePlanes, TriPlaneEncoding, inverse_permutation, locality_order
+from models.planes import TimePlanes, TriPlaneEncoding
 
 
 @dataclass(frozen=True)
@@ -38,7 +38,6 @@ class FastFieldConfig:
     density_bias: float = -1.0
     precision: str = "fp32"  # "bf16": MLP matmuls under bfloat16 autocast (weights stay float32)
     time_resolution: int | None = None  # set: dynamic, K-Planes' (x,t) (y,t) (z,t) planes with this many time cells
-    sort_samples: bool = False  # look the planes up in spatial order (models.planes.locality_order)
 
 
 class FastField(RadianceField):
@@ -59,17 +58,12 @@ class FastField(RadianceField):
     def _geometry(self, positions: Tensor, times: Tensor | None) -> tuple[Tensor, Tensor]:
         shape = positions.shape[:-1]
         normalized = normalize_to_box(positions.reshape(-1, 3), self.aabb)
-        t = None if self.time_planes is None else \
-            require_times(times, "the dynamic fast field").reshape(-1, 1).to(normalized) * 2 - 1
-        order = locality_order(normalized) if self.config.sort_samples else None
-        x = normalized if order is None else normalized[order]
-        features = self.encoding(x)
-        if t is not None:  # the six-plane product: space planes x space-time planes, per level
-            features = features * self.time_planes(x, t if order is None else t[order])
+        features = self.encoding(normalized)
+        if self.time_planes is not None:  # the six-plane product: space planes x space-time planes, per level
+            t = require_times(times, "the dynamic fast field").reshape(-1, 1).to(normalized) * 2 - 1
+            features = features * self.time_planes(normalized, t)
         with self._autocast(positions):
             raw = self.density_mlp(features).float()
-        if order is not None:
-            raw = raw[inverse_permutation(order)]
         density = torch.exp((raw[:, 0] + self.config.density_bias).clamp(max=15.0))
         # The field is the box: outside it the planes would repeat their border, so there is nothing there.
         density = torch.where((normalized.abs() <= 1).all(dim=-1), density, torch.zeros_like(density))

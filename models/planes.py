@@ -32,19 +32,6 @@ def sample_plane_product(levels: nn.ParameterList, coords: Tensor) -> Tensor:
     return torch.cat(features, dim=-1)
 
 
-def locality_order(x: Tensor, cells: int = 64) -> Tensor:
-    """A permutation ``[N]`` of points ``x [N, 3]`` in [-1, 1] that visits them cell by cell of a ``cells^3``
-    grid (x slowest, z fastest). Samples arrive ray by ray, so consecutive lookups jump across the planes; in this
-    order each plane is read (and its gradient written) band by band, which keeps the large planes' texels in
-    cache."""
-    q = ((x.detach() + 1) * (cells / 2)).long().clamp(0, cells - 1)
-    return torch.argsort((q[:, 0] * cells + q[:, 1]) * cells + q[:, 2])
-
-
-def inverse_permutation(order: Tensor) -> Tensor:
-    return torch.empty_like(order).scatter_(0, order, torch.arange(order.numel(), device=order.device))
-
-
 class TriPlaneEncoding(Encoding):
     def __init__(self, resolutions: tuple[int, ...] = (128, 256, 512), channels: int = 12,
                  init_range: tuple[float, float] = (0.1, 0.5), axes: tuple[tuple[int, int], ...] = PLANE_AXES,

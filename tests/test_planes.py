@@ -1,12 +1,10 @@
-"""Plane features (tri-planes and K-Planes' space-time planes): agreement with a slow bilinear reference, and the
-spatial lookup order changes nothing but speed."""
+"""Plane features (tri-planes and K-Planes' space-time planes) against a slow, by-hand bilinear reference."""
 
 from __future__ import annotations
 
 import torch
 
-from models.fast import FastField, FastFieldConfig
-from models.planes import PLANE_AXES, TimePlanes, TriPlaneEncoding, inverse_permutation, locality_order
+from models.planes import PLANE_AXES, TimePlanes, TriPlaneEncoding
 
 
 def bilinear_reference(plane: torch.Tensor, u: float, v: float) -> torch.Tensor:
@@ -42,33 +40,3 @@ def test_tri_and_time_planes_multiply_bilinear_lookups_per_level():
             for axis in range(3):
                 expected = expected * bilinear_reference(time.planes[level][axis], p[axis], float(t[n]))
             assert torch.allclose(got_time[n, 3 * level:3 * level + 3], expected, atol=1e-12)
-
-
-def test_locality_order_is_a_permutation_that_groups_points_by_cell():
-    x = torch.rand(500, 3) * 2 - 1
-    order = locality_order(x, cells=4)
-    assert sorted(order.tolist()) == list(range(500))
-    assert torch.equal(inverse_permutation(order)[order], torch.arange(500))
-    cells = ((x[order] + 1) * 2).long().clamp(0, 3)
-    keys = (cells[:, 0] * 4 + cells[:, 1]) * 4 + cells[:, 2]
-    assert bool((keys[1:] >= keys[:-1]).all())
-
-
-def test_sorted_lookups_give_the_same_field_and_gradients():
-    torch.manual_seed(0)
-    aabb = torch.tensor([[-1.0, -1.0, -1.0], [1.0, 1.0, 1.0]])
-    config = FastFieldConfig(resolutions=(8, 16), channels=4, hidden=16, time_resolution=6)
-    plain = FastField(config, aabb)
-    with torch.no_grad():
-        for planes in plain.time_planes.planes:
-            planes.uniform_(0.5, 1.5)
-    ordered = FastField(FastFieldConfig(**{**config.__dict__, "sort_samples": True}), aabb)
-    ordered.load_state_dict(plain.state_dict())
-    x, d, t = torch.rand(300, 3) * 2 - 1, torch.nn.functional.normalize(torch.randn(300, 3), dim=-1), torch.rand(300, 1)
-    outputs = []
-    for field in (plain, ordered):
-        out = field(x, d, t)
-        (out.density.sum() + out.rgb.sum()).backward()
-        outputs.append((out.density, out.rgb, [p.grad for p in field.parameters()]))
-    assert torch.allclose(outputs[0][0], outputs[1][0], rtol=1e-5) and torch.allclose(outputs[0][1], outputs[1][1])
-    assert all(torch.allclose(a, b, rtol=1e-4, atol=1e-6) for a, b in zip(outputs[0][2], outputs[1][2]))
