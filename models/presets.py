@@ -37,28 +37,22 @@ FAST = {
     "default": dict(field=dict(resolutions=(32, 64, 128, 256, 512), channels=8, hidden=64), grid_resolution=64,
                     steps_per_cell=4.0, update_every=16, probe_fraction=1.0, tv_weight=0.0, occupancy=True,
                     early_stop=1e-4, time_bins=1,
-                    lr=2e-2, lr_final=2e-3, batch_rays=4096, target_samples=2**17, adam_betas=(0.9, 0.999),
-                    adam_eps=1e-8),
+                    lr=2e-2, lr_final=2e-3, batch_rays=4096, target_samples=2**17),
     "small": dict(field=dict(resolutions=(64, 128), channels=8, hidden=32), grid_resolution=32,
                   steps_per_cell=4.0, update_every=16, probe_fraction=1.0, tv_weight=1e-4, occupancy=True,
                   early_stop=1e-4, time_bins=1,
-                  lr=1e-2, lr_final=1e-3, batch_rays=2048, target_samples=2**15, adam_betas=(0.9, 0.999),
-                  adam_eps=1e-8),
+                  lr=1e-2, lr_final=1e-3, batch_rays=2048, target_samples=2**15),
 }
 # D-NeRF's deformation network: 8x256, skip at 4, L = 10 for x and for t (as its canonical network).
 DEFORMATION = {"paper": dict(width=256, depth=8, skip=4), "small": dict(width=128, depth=6, skip=3),
                "tiny": dict(width=64, depth=4, skip=2)}
 
-# The dynamic MLPs' CPU presets use softplus density, which cannot die: dnerf tiny with ReLU ended 15 minutes on
-# hook with zero density at all 20,000 probed points (a white image, 12.6 dB). The paper presets keep ReLU.
-DYNAMIC_DENSITY = {name: {} if name == "paper" else {"density_activation": "softplus"} for name in NERF}
-
 PRESETS = {
     "nerf": NERF,
     # T-NeRF: NeRF's presets with gamma_t(t), L_t = 10 as D-NeRF's time encoding.
-    "tnerf": {name: _with(preset, {"time_frequencies": 10, **DYNAMIC_DENSITY[name]}) for name, preset in NERF.items()},
+    "tnerf": {name: _with(preset, {"time_frequencies": 10}) for name, preset in NERF.items()},
     # D-NeRF: canonical NeRF + deformation network of the same size.
-    "dnerf": {name: _with(preset, DYNAMIC_DENSITY[name], deformation=DEFORMATION[name]) for name, preset in NERF.items()},
+    "dnerf": {name: _with(preset, deformation=DEFORMATION[name]) for name, preset in NERF.items()},
     "fast": FAST,
     # fastdyn: fast + K-Planes' space-time planes (time cells ~ a quarter of a D-NeRF scene's frames) and
     # temporal smoothness. One occupancy grid, the union over time: with a grid per eighth of the clip, each
