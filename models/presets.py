@@ -23,25 +23,31 @@ def _with(preset: dict, field_values: dict | None = None, **values) -> dict:
     return {**preset, **values, "field": {**preset["field"], **(field_values or {})}}
 
 
+# random_background (RGBA data, see TrainConfig): off for the MLPs, as their papers trained them on white; with
+# random colours the background pixels pull density down from the first steps and a ReLU field can die (dnerf
+# tiny, 15 minutes on hook: zero density at all 20,000 probed points, a white image, 12.6 dB), while softplus
+# density got stuck in opaque grey fog (tnerf tiny on hook: training PSNR 11.0 dB over 475 steps).
 NERF = {
     # Mildenhall et al. 2020: 8x256, L = 10 / 4, 64 coarse + 128 fine samples, lr 5e-4 -> 5e-5.
     "paper": dict(field=dict(width=256, depth=8, skip=4), num_coarse=64, num_fine=128,
-                  lr=5e-4, lr_final=5e-5, batch_rays=1024),
+                  lr=5e-4, lr_final=5e-5, batch_rays=1024, random_background=False),
     # CPU budgets: narrower and shallower, fewer samples.
     "small": dict(field=dict(width=128, depth=6, skip=3), num_coarse=48, num_fine=64,
-                  lr=5e-4, lr_final=5e-5, batch_rays=1024),
+                  lr=5e-4, lr_final=5e-5, batch_rays=1024, random_background=False),
     "tiny": dict(field=dict(width=64, depth=4, skip=2), num_coarse=32, num_fine=32,
-                 lr=1e-3, lr_final=1e-4, batch_rays=1024),
+                 lr=1e-3, lr_final=1e-4, batch_rays=1024, random_background=False),
 }
 FAST = {
     "default": dict(field=dict(resolutions=(32, 64, 128, 256, 512), channels=8, hidden=64), grid_resolution=64,
                     steps_per_cell=4.0, update_every=16, probe_fraction=1.0, tv_weight=0.0, occupancy=True,
                     early_stop=1e-4, time_bins=1,
-                    lr=2e-2, lr_final=2e-3, batch_rays=4096, target_samples=2**17),
+                    lr=2e-2, lr_final=2e-3, batch_rays=4096, target_samples=2**17, adam_betas=(0.9, 0.999),
+                    adam_eps=1e-8, random_background=True),
     "small": dict(field=dict(resolutions=(64, 128), channels=8, hidden=32), grid_resolution=32,
                   steps_per_cell=4.0, update_every=16, probe_fraction=1.0, tv_weight=1e-4, occupancy=True,
                   early_stop=1e-4, time_bins=1,
-                  lr=1e-2, lr_final=1e-3, batch_rays=2048, target_samples=2**15),
+                  lr=1e-2, lr_final=1e-3, batch_rays=2048, target_samples=2**15, adam_betas=(0.9, 0.999),
+                  adam_eps=1e-8, random_background=True),
 }
 # D-NeRF's deformation network: 8x256, skip at 4, L = 10 for x and for t (as its canonical network).
 DEFORMATION = {"paper": dict(width=256, depth=8, skip=4), "small": dict(width=128, depth=6, skip=3),

@@ -46,8 +46,9 @@ class TrainConfig:
     background: str = "auto"
     # RGBA data: each training ray is composited over its own random colour (instant-ngp's trick), so the
     # field cannot explain the background with free "background-coloured fog", which the occupancy grid then
-    # could not prune. Evaluation keeps the fixed --background.
-    random_background: bool = True
+    # could not prune. Evaluation keeps the fixed --background. None: the preset's (on for the occupancy models;
+    # off for the MLPs, which trained on the fixed background in their papers, see models.presets).
+    random_background: bool | None = None
     holdout_times: int = 0  # > 0: every such training frame (in time order) is held out, see hold_out_times
     target_samples: int | None = None  # occupancy models: rays per batch adapt to this many samples; preset's
     log_every: int = 25
@@ -57,7 +58,7 @@ class TrainConfig:
     def with_preset_defaults(self) -> "TrainConfig":
         """The same config with every ``None`` filled from the model preset (what config.json records)."""
         values = self.model_config.resolved()
-        keys = ("batch_rays", "lr", "lr_final", "target_samples")
+        keys = ("batch_rays", "lr", "lr_final", "target_samples", "random_background")
         filled = {k: values.get(k) for k in keys if getattr(self, k) is None}
         return TrainConfig(**{**asdict(self), **filled, "preset": self.model_config.preset_name})
 

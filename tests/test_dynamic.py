@@ -167,14 +167,19 @@ def test_random_training_backgrounds_only_for_rgba_data(moving_ball):
 
     rgb = load_dataset(moving_ball)  # the npz is RGB: its background is baked into the pixels
     generator = torch.Generator().manual_seed(0)
-    assert torch.equal(training_background(TrainConfig(data=moving_ball), rgb, 16, generator), rgb.background)
+    assert torch.equal(training_background(TrainConfig(data=moving_ball, model="fastdyn").with_preset_defaults(), rgb,
+                                           16, generator), rgb.background)
     rgba = load_dataset(moving_ball)
     split = rgba.splits["train"]
     split.images = torch.cat([split.images, torch.full_like(split.images[..., :1], 255)], dim=-1)
-    colours = training_background(TrainConfig(data=moving_ball), rgba, 16, generator)
+    fastdyn = TrainConfig(data=moving_ball, model="fastdyn").with_preset_defaults()
+    colours = training_background(fastdyn, rgba, 16, generator)
     assert colours.shape == (16, 3) and colours.std() > 0.1
     fixed = training_background(TrainConfig(data=moving_ball, random_background=False), rgba, 16, generator)
     assert torch.equal(fixed, rgba.background)
+    for model in ("nerf", "tnerf", "dnerf"):  # the MLPs train on the fixed background, as their papers did
+        mlp = TrainConfig(data=moving_ball, model=model, preset="tiny").with_preset_defaults()
+        assert torch.equal(training_background(mlp, rgba, 16, generator), rgba.background)
 
 
 def test_dnerf_renders_its_canonical_scene_and_the_deformation_size(tmp_path):
