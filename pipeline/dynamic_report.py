@@ -99,7 +99,7 @@ def interpolation_rows(results: list[dict]) -> list[str]:
     return rows
 
 
-ABLATION_MEANING = {
+VARIANT_MEANING = {  # ablation (abl-*) and tuning (tune-*) tags
     "no-time-planes": "the static `fast` field (no space-time planes; steps of 2^15 samples as fastdyn)",
     "no-smoothness": "no temporal smoothness",
     "time-resolution-16": "16 time cells instead of 32",
@@ -110,18 +110,22 @@ ABLATION_MEANING = {
     "2e17-samples": "steps of 2^17 samples instead of 2^15 (4x the rays per step, fewer steps)",
     "adam-0.99": "Adam with instant-ngp's beta2 = 0.99 and eps = 1e-15 instead of 0.999 and 1e-8",
     "tv-1e-4": "total variation on the space planes (weight 1e-4) added",
+    "levels-64": "four plane levels, 64 to 512 cells (the 32-cell level dropped)",
+    "steps-per-cell-2": "2 marching steps per occupancy cell instead of 4 (half the samples per ray)",
+    "lr-3e-2": "learning rate 3e-2 -> 3e-3 instead of 2e-2 -> 2e-3",
 }
 
 
-def ablation_analysis(results: list[dict]) -> list[str]:
-    """One sentence per ablation: its PSNR and speed against the baseline run on the same scene."""
+def variant_analysis(results: list[dict], prefix: str = "abl-") -> list[str]:
+    """One sentence per variant (tag ``<prefix>...``): its PSNR and speed against ``<prefix>base`` on the same
+    scene."""
     lines = []
-    for base in (r for r in results if r.get("tag") == "abl-base"):
+    for base in (r for r in results if r.get("tag") == prefix + "base"):
         for r in results:
             tag = r.get("tag", "")
-            if not tag.startswith("abl-") or tag == "abl-base" or r["scene"] != base["scene"]:
+            if not tag.startswith(prefix) or tag == base["tag"] or r["scene"] != base["scene"]:
                 continue
-            what = ABLATION_MEANING.get(tag[4:], tag[4:])
+            what = VARIANT_MEANING.get(tag[len(prefix):], tag[len(prefix):])
             delta = r["psnr"] - base["psnr"]
             speed = r["train_rays_per_second"] / base["train_rays_per_second"]
             render = r["render_seconds_per_image"] / base["render_seconds_per_image"]
@@ -135,17 +139,17 @@ def ablation_analysis(results: list[dict]) -> list[str]:
     return lines
 
 
-def ablation_rows(results: list[dict]) -> list[str]:
-    runs = [r for r in results if r.get("tag", "").startswith("abl-")]
+def variant_rows(results: list[dict], prefix: str = "abl-") -> list[str]:
+    runs = [r for r in results if r.get("tag", "").startswith(prefix)]
     if not runs:
         return []
     rows = ["| variant | scene | overrides | steps | rays/s | test PSNR | SSIM | held-out times PSNR | "
             "render s / frame |", "|---|---|---|---|---|---|---|---|---|"]
-    for r in sorted(runs, key=lambda r: (r["scene"], r["tag"] != "abl-base", r["tag"])):
+    for r in sorted(runs, key=lambda r: (r["scene"], r["tag"] != prefix + "base", r["tag"])):
         overrides = ", ".join(f"`{k}={v}`" for k, v in r["overrides"].items()) or "(the preset)"
         held = f"{r['heldout_times_psnr']:.2f}" if "heldout_times_psnr" in r else "-"
-        rows.append(f"| {r['tag'][4:]} (`{r['model']}`) | {r['scene']} {'x'.join(map(str, r['resolution']))} | "
-                    f"{overrides} | {r['steps']} | {r['train_rays_per_second']:,.0f} | {r['psnr']:.2f} | "
+        rows.append(f"| {r['tag'][len(prefix):]} (`{r['model']}`) | {r['scene']} {'x'.join(map(str, r['resolution']))} "
+                    f"| {overrides} | {r['steps']} | {r['train_rays_per_second']:,.0f} | {r['psnr']:.2f} | "
                     f"{r['ssim']:.3f} | {held} | {r['render_seconds_per_image']:.2f} |")
     return rows
 
@@ -349,12 +353,17 @@ def write_report(out: Path, root: Path | None = None) -> Path:
                  "Every k-th training frame (in time order) is held out of training (`vidnerf train --holdout-times "
                  "k`) and scored afterwards (`vidnerf eval RUN --split heldout_times`): those frames are at times the "
                  "model never saw, between times it did.", "", *interpolation, ""]
-    ablations = ablation_rows(results)
+    ablations, tuning = variant_rows(results, "abl-"), variant_rows(results, "tune-")
     if ablations:
         text += ["## Ablations of `fastdyn`", "",
                  "Each run changes one thing against `abl-base` (the `fastdyn` preset) at the same training budget "
                  "(`bench/dynamic.py --ablations`); at a fixed budget a change that slows steps also means fewer "
-                 "steps.", "", *ablations, "", *ablation_analysis(results), ""]
+                 "steps.", "", *ablations, "", *variant_analysis(results, "abl-"), ""]
+    if tuning:
+        text += ["## Tuning runs of `fastdyn`", "",
+                 "Settings tried against `tune-base` (the `fastdyn` preset) at a short budget, to choose the preset "
+                 "(`bench/dynamic.py --tag tune-... --overrides ...`); the same caveat on fixed budgets applies.", "",
+                 *tuning, "", *variant_analysis(results, "tune-"), ""]
     if video:
         text += video_section(out, root, video)
     motion = camera_motion_rows(results, video)

@@ -1,0 +1,40 @@
+"""``vidnerf report-dynamic``: every number in the README comes from the result files it reads."""
+
+from __future__ import annotations
+
+import json
+
+from pipeline.dynamic_report import SCENES, write_report
+
+
+def _result(model: str, scene: str, psnr: float, tag: str = "", rays: float = 10_000.0, **extra) -> dict:
+    views = [{"name": f"r_{i:03d}", "psnr": psnr + (i - 2) * 0.5, "ssim": 0.9, "time": i / 4} for i in range(5)]
+    return {"model": model, "scene": scene, "tag": tag, "preset": "default", "run": f"runs/{model}_{scene}{tag}",
+            "split": "val" if scene == "lego" else "test", "resolution": [400, 400], "train_minutes": 15.0,
+            "steps": 1000, "train_rays_per_second": rays, "threads": 2, "render_seconds_per_image": 2.0,
+            "peak_memory_gb": 2.0, "psnr": psnr, "ssim": 0.9, "per_image": views, "overrides": {},
+            "psnr_curve": [{"seconds": s, "psnr": 20 + s / 100} for s in range(0, 900, 30)], **extra}
+
+
+def test_the_report_is_computed_from_the_result_files(tmp_path):
+    results = tmp_path / "bench" / "results" / "dynamic"
+    results.mkdir(parents=True)
+    records = [_result("fastdyn", scene, 26.0 + i) for i, scene in enumerate(SCENES)]  # average 28.5
+    records += [_result("tnerf", "hook", 20.0, rays=2_500.0)]
+    records += [_result("fastdyn", "standup", 25.0, "abl-base"),
+                _result("fastdyn", "standup", 24.0, "abl-no-smoothness", overrides={"time_smoothness_weight": 0.0}),
+                _result("fastdyn", "standup", 25.0, "tune-base"),
+                _result("fastdyn", "standup", 25.8, "tune-lr-3e-2", rays=12_000.0, overrides={"lr": 0.03})]
+    for r in records:
+        (results / f"{r['model']}_{r['scene']}{'_' + r['tag'] if r['tag'] else ''}.json").write_text(json.dumps(r))
+    text = write_report(tmp_path / "reports" / "dynamic", tmp_path).read_text()
+    assert "**28.50 dB** average PSNR over the six scenes; it is **0.5 dB short of the 29 dB bar**" in text
+    # hook is the third scene (28.0 dB), tnerf 20.0 on the same five views, 10,000 against 2,500 rays/s
+    assert "`fastdyn` is +8.00 dB against it on average, training 4x more rays per second" in text
+    assert "- no temporal smoothness (standup): costs -1.00 dB on the test views" in text
+    assert "## Tuning runs of `fastdyn`" in text and "| lr-3e-2 (`fastdyn`) | standup 400x400 | `lr=0.03` |" in text
+    assert ("learning rate 3e-2 -> 3e-3 instead of 2e-2 -> 2e-3 (standup): gains +0.80 dB on the test views; 1.20x the "
+            "training rays/s") in text
+    not_measured = text[text.index("## Not measured yet"):]
+    assert "`dnerf`" in not_measured and "the real video" in not_measured and "`tnerf`" not in not_measured
+    assert (tmp_path / "reports" / "dynamic" / "psnr_vs_time.png").stat().st_size > 0
