@@ -2,11 +2,9 @@
 
 Render the synthetic monocular video (a camera sweeping 300 degrees around textured spheres, one of which
 moves) -> ``ingest`` it as if it were a real video (frames, pycolmap SfM with the moving sphere masked out,
-normalisation) and score the recovered cameras against the generator's exact ones -> train the ``fast``
-model on the ingested dataset -> evaluate the held-out frames -> render a 360-degree orbit.
-
-The model is static until the dynamic models land (issue 6), so the moving sphere renders as a blur along
-its path; the rest of the scene is what the held-out PSNR measures.
+normalisation) and score the recovered cameras against the generator's exact ones -> train the dynamic
+``fastdyn`` model on the ingested dataset (its frames carry their times) -> evaluate the held-out frames (novel
+views at novel times) -> render a 360-degree orbit while time runs from the first frame to the last.
 """
 
 from __future__ import annotations
@@ -32,11 +30,12 @@ def run_demo(out: Path, show_progress: bool = True, minutes: float = DEMO_MINUTE
     report = ingest(video, out / "data", IngestConfig(masks=str(masks) if masks.is_dir() else None),
                     overwrite=True, show_progress=show_progress)
     accuracy = pose_accuracy(out / "data", out / "video" / "transforms.json")
-    config = TrainConfig(data=str(out / "data"), model="fast", preset="small", steps=3000, max_minutes=minutes,
+    config = TrainConfig(data=str(out / "data"), model="fastdyn", preset="small", steps=3000, max_minutes=minutes,
                          downscale=downscale)
     summary = train(config, out / "run", overwrite=True, show_progress=show_progress)
     metrics = evaluate(out / "run", "test", show_progress=show_progress)
-    orbit = render_orbit(out / "run", OrbitConfig(frames=orbit_frames, fps=20), show_progress=show_progress)
+    orbit = render_orbit(out / "run", OrbitConfig(frames=orbit_frames, fps=20, time_sweep=True),
+                         show_progress=show_progress)
     return "\n".join([
         f"synthetic video: {video}",
         f"ingested: {out / 'data'} ({report['frames_registered']}/{report['frames_extracted']} frames registered, "
@@ -44,7 +43,7 @@ def run_demo(out: Path, show_progress: bool = True, minutes: float = DEMO_MINUTE
         f"{accuracy['rotation_median_deg']:.2f} deg, worst position error "
         f"{100 * accuracy['position_max_fraction_of_extent']:.2f} % of the path, focal "
         f"{100 * accuracy['focal']['relative_error']:.2f} % off)",
-        f"trained fast model: {out / 'run'} ({summary['step']} steps, {summary['seconds']} s)",
+        f"trained fastdyn model: {out / 'run'} ({summary['step']} steps, {summary['seconds']} s)",
         f"held-out frames: PSNR {metrics['psnr']:.2f} dB, SSIM {metrics['ssim']:.3f}",
-        f"orbit video: {orbit['orbit']} (depth: {orbit['depth']})",
+        f"orbit video, time running 0 -> 1: {orbit['orbit']} (depth: {orbit['depth']})",
     ])

@@ -91,11 +91,11 @@ def test_demo_runs_the_whole_flow_and_says_where_the_video_is(tmp_path):
     config = SyntheticConfig(num_frames=36, width=320, height=240, supersample=1)  # SIFT needs the pixels
     message = run_demo(tmp_path / "demo", show_progress=False, minutes=0.05, video_config=config, orbit_frames=4,
                        downscale=8)
-    assert str(tmp_path / "demo" / "run" / "orbit.mp4") in message
+    assert str(tmp_path / "demo" / "run" / "orbit_sweep.mp4") in message
     assert "36/36 frames registered" in message
     report = json.loads((tmp_path / "demo" / "data" / "ingest_report.json").read_text())
     assert report["config"]["masks"] == str(tmp_path / "demo" / "video" / "masks") and not report["warnings"]
-    assert (tmp_path / "demo" / "run" / "orbit.mp4").stat().st_size > 0
+    assert (tmp_path / "demo" / "run" / "orbit_sweep.mp4").stat().st_size > 0
     metrics = json.loads((tmp_path / "demo" / "run" / "eval" / "test" / "metrics.json").read_text())
     assert metrics["num_images"] == 4 and {"psnr", "ssim", "per_image", "resolution"} <= metrics.keys()
-    assert (tmp_path / "demo" / "run" / "orbit_depth.mp4").exists()
+    assert (tmp_path / "demo" / "run" / "orbit_sweep_depth.mp4").exists()
