@@ -6,7 +6,8 @@ Formats, detected from the path:
 - ``nerfstudio``: a folder with ``transforms.json`` (``fl_x, fl_y, cx, cy, w, h``, optional ``k1 k2 p1 p2``,
   per-frame ``transform_matrix`` in OpenGL axes, optional ``time``), also what ``vidnerf ingest`` and
   ``vidnerf synth`` write; optional ``near``/``far``/``aabb`` keys, else they are derived from the cameras;
-- ``npz``: the tiny D-NeRF ``.npz`` (``images, poses, times, focal``).
+- ``npz``: the tiny D-NeRF ``.npz`` (``images, poses, times, focal``; optional ``near``/``far``, else Blender's
+  2 and 6).
 
 Images are decoded once and held as uint8 ``[N, H, W, C]`` (C = 4 keeps alpha so the background can be
 chosen per batch); colours become float only when a batch is drawn.
@@ -271,6 +272,7 @@ def _load_npz(path: Path, downscale: int) -> tuple[dict[str, Split], float, floa
         data = np.load(path)
         images, poses, focal = data["images"], data["poses"], float(data["focal"])
         times = torch.from_numpy(np.asarray(data["times"], dtype=np.float32)) if "times" in data else None
+        near, far = (float(data[k]) if k in data else v for k, v in zip(("near", "far"), BLENDER_NEAR_FAR))
     except KeyError as error:
         raise InputError(f"{path} lacks array {error}; expected images, poses, focal (and times)") from None
     except (OSError, ValueError) as error:
@@ -285,7 +287,7 @@ def _load_npz(path: Path, downscale: int) -> tuple[dict[str, Split], float, floa
     cameras = Cameras.from_params(focal, focal, width / 2, height / 2, width, height, c2w)
     names = [f"frame_{i:03d}" for i in range(len(cameras))]
     splits = _split_by_list({}, cameras, torch.from_numpy(uint8), times, names, path)
-    return splits, *BLENDER_NEAR_FAR, torch.tensor(BLENDER_AABB)
+    return splits, near, far, torch.tensor(BLENDER_AABB)
 
 
 def detect_format(path: Path) -> tuple[str, Path]:

@@ -42,14 +42,15 @@ def _cameras() -> Cameras:
     return Cameras.from_params(FOCAL, FOCAL, SIZE / 2, SIZE / 2, SIZE, SIZE, c2w)
 
 
-def _write_scene(folder) -> str:
-    """The scene as a tiny-D-NeRF-style ``.npz`` (images, OpenGL poses, times, focal): every 8th frame held out."""
+def _write_scene(folder, **extra) -> str:
+    """The scene as a tiny-D-NeRF-style ``.npz`` (images, OpenGL poses, times, focal, any ``extra`` arrays such as
+    near and far): every 8th frame held out."""
     cameras = _cameras()
     times = np.linspace(0, 1, FRAMES)
     images = np.stack([render_ball(image_rays(cameras, i, 0.1, 10.0), float(times[i])).numpy() for i in range(FRAMES)])
     path = folder / "ball.npz"
     np.savez(path, images=images.astype(np.float32), poses=opencv_to_opengl_c2w(cameras.c2w.double()).numpy(),
-             times=times.astype(np.float32), focal=FOCAL)
+             times=times.astype(np.float32), focal=FOCAL, **extra)
     return str(path)
 
 
@@ -78,6 +79,14 @@ def test_fastdyn_learns_the_motion_and_beats_the_static_model_on_held_out_times(
     _, static = _train_and_score(moving_ball, tmp_path, "fast", "small", 200, **overrides)
     assert dynamic > before + 8, (before, dynamic)
     assert dynamic > static + 2, (static, dynamic)  # measured: 23.3 against 20.2 dB
+
+
+def test_npz_near_and_far_are_read_when_given(moving_ball, tmp_path):
+    from pipeline.datasets import load_dataset
+
+    assert (load_dataset(moving_ball).near, load_dataset(moving_ball).far) == (2.0, 6.0)  # Blender's
+    tight = load_dataset(_write_scene(tmp_path, near=1.2, far=3.8))  # cameras 2.5 from the centre
+    assert (tight.near, tight.far) == pytest.approx((1.2, 3.8))
 
 
 def test_deformation_is_exactly_zero_at_time_zero():
