@@ -10,9 +10,11 @@ benchmark resumes where it stopped.
     .venv/bin/python bench/dynamic.py --models tnerf,dnerf --scenes hook,standup --minutes 15 --every 4
     .venv/bin/python bench/dynamic.py --models fastdyn --scenes hook --minutes 5 --holdout-times 10 --tag interp
     .venv/bin/python bench/dynamic.py --ablations --scenes standup --minutes 5 --downscale 2 --every 2 --holdout-times 10
+    .venv/bin/python bench/dynamic.py --scenes standup --minutes 4 --tag tune-tv-1e-4 --overrides '{"tv_weight": 1e-4}'
 
 With ``--holdout-times`` every ablation also scores the held-out training times: what each component does for
-time interpolation, not only for the test views.
+time interpolation, not only for the test views. Tuning runs (``--tag tune-<what>`` beside ``tune-base``) try a
+setting at a short budget; the report tabulates them against their base as it does the ablations.
 """
 
 from __future__ import annotations
@@ -51,11 +53,6 @@ ABLATIONS = {
     "abl-no-early-stop": ("fastdyn", {"early_stop": 0.0}, {}),
     "abl-white-background": ("fastdyn", {}, {"random_background": False}),
     "abl-2e17-samples": ("fastdyn", {"target_samples": 2**17}, {}),
-    # tuning rows, not components: instant-ngp's Adam for grid features (second moments that follow a feature's
-    # rare gradients more closely, no eps floor on its step) and K-Planes' total variation on the space planes
-    # (smoother novel views, for a pass over every plane a step)
-    "abl-adam-0.99": ("fastdyn", {"adam_betas": (0.9, 0.99), "adam_eps": 1e-15}, {}),
-    "abl-tv-1e-4": ("fastdyn", {"tv_weight": 1e-4}, {}),
 }
 
 
