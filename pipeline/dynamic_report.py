@@ -74,6 +74,16 @@ def headline_rows(results: list[dict]) -> tuple[list[str], dict[str, float]]:
     return rows, averages
 
 
+def subset_note(results: list[dict]) -> list[str]:
+    """Which models' headline cells average only every k-th evaluation view (``--every``)."""
+    strided = sorted({(r["model"], r["every"]) for r in results
+                      if not r.get("tag") and r.get("every", 1) > 1 and r["scene"] in SCENES})
+    if not strided:
+        return []
+    return ["Cells of " + ", ".join(f"`{m}` (every {k}th view)" for m, k in strided) + " average only those views; "
+            "the comparisons above are made on the views both models were scored on.", ""]
+
+
 def speed_rows(results: list[dict]) -> list[str]:
     rows = ["| model (preset) | scene | training | steps | rays/s | threads | render s / frame | peak memory |",
             "|---|---|---|---|---|---|---|---|"]
@@ -335,7 +345,7 @@ def write_report(out: Path, root: Path | None = None) -> Path:
         + ", ".join(sorted({f"`{r['file'].rsplit('/', 1)[0]}/`" for r in results}))
         + ") and `bench/dynamic_video.py`. All timings are wall-clock on this 2-core CPU without a GPU; each "
         "result file records its command's settings, the torch version and thread count.", "",
-        "## Headline", "", *headline_text(results, averages), "", *rows, "",
+        "## Headline", "", *headline_text(results, averages), "", *rows, "", *subset_note(results),
         "Published numbers: Pumarola et al. 2021, Table 1 (400x400, about a day of GPU training each). "
         "lego is scored on `val` (its test scene is known to differ).", "",
         "### Speed and memory", "", *speed_rows(results), "",

@@ -20,7 +20,7 @@ def test_the_report_is_computed_from_the_result_files(tmp_path):
     results = tmp_path / "bench" / "results" / "dynamic"
     results.mkdir(parents=True)
     records = [_result("fastdyn", scene, 26.0 + i) for i, scene in enumerate(SCENES)]  # average 28.5
-    records += [_result("tnerf", "hook", 20.0, rays=2_500.0)]
+    records += [_result("tnerf", "hook", 20.0, rays=2_500.0, every=4)]
     records += [_result("fastdyn", "standup", 25.0, "abl-base"),
                 _result("fastdyn", "standup", 24.0, "abl-no-smoothness", overrides={"time_smoothness_weight": 0.0}),
                 _result("fastdyn", "standup", 25.0, "tune-base"),
@@ -31,6 +31,7 @@ def test_the_report_is_computed_from_the_result_files(tmp_path):
     assert "**28.50 dB** average PSNR over the six scenes; it is **0.5 dB short of the 29 dB bar**" in text
     # hook is the third scene (28.0 dB), tnerf 20.0 on the same five views, 10,000 against 2,500 rays/s
     assert "`fastdyn` is +8.00 dB against it on average, training 4x more rays per second" in text
+    assert "Cells of `tnerf` (every 4th view) average only those views" in text
     assert "- no temporal smoothness (standup): costs -1.00 dB on the test views" in text
     assert "## Tuning runs of `fastdyn`" in text and "| lr-3e-2 (`fastdyn`) | standup 400x400 | `lr=0.03` |" in text
     assert ("learning rate 3e-2 -> 3e-3 instead of 2e-2 -> 2e-3 (standup): gains +0.80 dB on the test views; 1.20x the "
