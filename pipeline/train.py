@@ -178,9 +178,9 @@ class TrainState:
 def _init_state(config: TrainConfig, dataset: Dataset, device: torch.device, run: Path, resume: bool) -> TrainState:
     torch.manual_seed(config.seed)
     model = build_model(config.model_config, dataset.aabb).to(device)
-    preset = config.model_config.resolved()
-    optimizer = make_adam(model.parameters(), config.lr, preset.get("adam_betas", (0.9, 0.999)),
-                          preset.get("adam_eps", 1e-8))
+    preset = config.model_config.resolved()  # presets that name Adam's betas/eps override make_adam's defaults
+    optimizer = make_adam(model.parameters(), config.lr, **{
+        name: preset[key] for key, name in (("adam_betas", "betas"), ("adam_eps", "eps")) if key in preset})
     generator = torch.Generator().manual_seed(config.seed)
     state = TrainState(model, optimizer, generator, batch_rays=config.batch_rays)
     if resume:
