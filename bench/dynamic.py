@@ -10,6 +10,7 @@ benchmark resumes where it stopped.
     .venv/bin/python bench/dynamic.py --models tnerf,dnerf --scenes hook,standup --minutes 15 --every 4
     .venv/bin/python bench/dynamic.py --models fastdyn --scenes hook --minutes 5 --holdout-times 10 --tag interp
     .venv/bin/python bench/dynamic.py --ablations --scenes standup --minutes 5 --downscale 2 --every 2 --holdout-times 10
+    .venv/bin/python bench/dynamic.py --ablations abl-base,abl-no-smoothness --scenes standup --minutes 2 --downscale 2
     .venv/bin/python bench/dynamic.py --scenes standup --minutes 4 --tag tune-tv-1e-4 --overrides '{"tv_weight": 1e-4}'
 
 With ``--holdout-times`` every ablation also scores the held-out training times: what each component does for
@@ -38,6 +39,7 @@ from pipeline.dynamic_report import EVAL_SPLIT, SCENES  # noqa: E402
 from pipeline.evaluate import camera_motion, evaluate  # noqa: E402
 from pipeline.io import atomic_write_json  # noqa: E402
 from pipeline.train import TrainConfig, train  # noqa: E402
+from models.presets import PRESETS  # noqa: E402
 
 DNERF = ROOT / ".." / "shared" / "data" / "dnerf"
 RESULTS = ROOT / "bench" / "results" / "dynamic"
@@ -45,7 +47,8 @@ RESULTS = ROOT / "bench" / "results" / "dynamic"
 ABLATIONS = {
     "abl-base": ("fastdyn", {}, {}),
     # the static field (at fastdyn's samples per step): what the space-time planes add
-    "abl-no-time-planes": ("fast", {"target_samples": 2**15}, {}),
+    "abl-no-time-planes": ("fast", {key: PRESETS["fastdyn"]["default"][key] for key in ("target_samples",
+                                                                                      "steps_per_cell")}, {}),
     "abl-no-smoothness": ("fastdyn", {"time_smoothness_weight": 0.0}, {}),
     "abl-time-resolution-16": ("fastdyn", {"time_resolution": 16}, {}),
     "abl-time-bins-4": ("fastdyn", {"time_bins": 4}, {}),  # a time-aware occupancy grid, four stretches
@@ -53,7 +56,23 @@ ABLATIONS = {
     "abl-no-early-stop": ("fastdyn", {"early_stop": 0.0}, {}),
     "abl-white-background": ("fastdyn", {}, {"random_background": False}),
     "abl-2e17-samples": ("fastdyn", {"target_samples": 2**17}, {}),
+    "abl-4-steps-per-cell": ("fastdyn", {"steps_per_cell": 4.0}, {}),
 }
+
+
+def _without_options(argv: list[str], flags: tuple[str, ...], valued: tuple[str, ...]) -> list[str]:
+    """``argv`` less the ``flags`` and the options in ``valued`` with their optional value (``--opt V``,
+    ``--opt=V``): what each pair's subprocess is passed on."""
+    kept, skip_value = [], False
+    for arg in argv:
+        if skip_value and not arg.startswith("--"):
+            skip_value = False
+            continue
+        skip_value = arg in valued
+        if arg in flags or arg in valued or arg.split("=")[0] in valued:
+            continue
+        kept.append(arg)
+    return kept
 
 
 def result_path(model: str, scene: str, tag: str) -> Path:
@@ -110,7 +129,8 @@ def main() -> None:
     parser.add_argument("--train-overrides", default="",
                         help='JSON TrainConfig values, e.g. \'{"random_background": false}\'')
     parser.add_argument("--tag", default="", help="suffix of the result file (ablations, variants)")
-    parser.add_argument("--ablations", action="store_true", help="run fastdyn's ablations (ABLATIONS) instead")
+    parser.add_argument("--ablations", nargs="?", const="all", default=None, metavar="TAGS",
+                        help="run fastdyn's ablations (ABLATIONS; all, or comma-separated tags) instead")
     parser.add_argument("--force", action="store_true", help="rerun pairs that already have a result")
     parser.add_argument("--single", nargs=2, metavar=("MODEL", "SCENE"), help=argparse.SUPPRESS)
     args = parser.parse_args()
@@ -122,12 +142,15 @@ def main() -> None:
                                                                          "heldout_per_image")}, indent=2))
         return
     RESULTS.mkdir(parents=True, exist_ok=True)
-    passthrough = [a for a in sys.argv[1:] if a not in ("--force", "--ablations")]
+    passthrough = _without_options(sys.argv[1:], flags=("--force",), valued=("--ablations",))
     jobs = [(model, {"--tag": args.tag}) for model in args.models.split(",")]
     if args.ablations:
-        jobs = [(model, {"--tag": tag, "--overrides": json.dumps(model_values),
-                         "--train-overrides": json.dumps(train_values)})
-                for tag, (model, model_values, train_values) in ABLATIONS.items()]
+        tags = list(ABLATIONS) if args.ablations == "all" else args.ablations.split(",")
+        unknown = [tag for tag in tags if tag not in ABLATIONS]
+        if unknown:
+            raise SystemExit(f"error: unknown ablation {', '.join(unknown)}; choose from {', '.join(ABLATIONS)}")
+        jobs = [(ABLATIONS[tag][0], {"--tag": tag, "--overrides": json.dumps(ABLATIONS[tag][1]),
+                                     "--train-overrides": json.dumps(ABLATIONS[tag][2])}) for tag in tags]
     for scene in args.scenes.split(","):
         if not (DNERF / scene).exists():
             raise SystemExit(f"error: no D-NeRF scene {scene!r} under {DNERF}")

@@ -66,10 +66,12 @@ PRESETS = {
     # 1 minute: batches of 644-805 rays against 1,101-2,945); time_bins stays a setting to tune.
     # Steps of 2^15 samples, not 2^17: at a 15-minute budget the number of steps is what limits it (standup,
     # 4 minutes, test PSNR on 5 views: 21.13 dB at 2^17, 24.53 at 2^16, 25.05 at 2^15).
-    # Two steps per occupancy cell, not four: half the samples a ray, so twice the rays a step (standup, 4 minutes,
-    # 5 test views: 27.41 dB against 24.58; with lr 3e-2 and instant-ngp's Adam on top 26.72, within the spread).
+    # default: two steps per occupancy cell, not four: half the samples a ray, so twice the rays a step (standup,
+    # 4 minutes, 5 test views: 27.41 dB against 24.58; with lr 3e-2 and instant-ngp's Adam on top 26.72, within
+    # the spread). small (the demo's) keeps four: not measured there.
     "fastdyn": {name: _with(preset, {"time_resolution": 32}, time_smoothness_weight=1e-3,
-                            target_samples=min(preset["target_samples"], 2**15), steps_per_cell=2.0)
+                            target_samples=min(preset["target_samples"], 2**15),
+                            steps_per_cell=2.0 if name == "default" else preset["steps_per_cell"])
                 for name, preset in FAST.items()},
 }
 FIELD_CONFIGS = {"nerf": NeRFFieldConfig, "tnerf": NeRFFieldConfig, "dnerf": NeRFFieldConfig,

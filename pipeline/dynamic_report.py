@@ -110,7 +110,7 @@ def interpolation_rows(results: list[dict]) -> list[str]:
 
 
 VARIANT_MEANING = {  # ablation (abl-*) and tuning (tune-*) tags
-    "no-time-planes": "the static `fast` field (no space-time planes; steps of 2^15 samples as fastdyn)",
+    "no-time-planes": "the static `fast` field (no space-time planes; fastdyn's samples per step and step size)",
     "no-smoothness": "no temporal smoothness",
     "time-resolution-16": "16 time cells instead of 32",
     "time-bins-4": "a time-aware occupancy grid (4 stretches of the clip) instead of the union over time",
@@ -122,6 +122,7 @@ VARIANT_MEANING = {  # ablation (abl-*) and tuning (tune-*) tags
     "tv-1e-4": "total variation on the space planes (weight 1e-4) added",
     "levels-64": "four plane levels, 64 to 512 cells (the 32-cell level dropped)",
     "steps-per-cell-2": "2 marching steps per occupancy cell instead of 4 (half the samples per ray)",
+    "4-steps-per-cell": "4 marching steps per occupancy cell instead of 2 (twice the samples per ray)",
     "lr-3e-2": "learning rate 3e-2 -> 3e-3 instead of 2e-2 -> 2e-3",
 }
 
