@@ -16,22 +16,22 @@ from pipeline.evaluate import evaluate
 from pipeline.train import TrainConfig, train
 
 SIZE, FRAMES, FOCAL = 24, 48, 30.0
-RADIUS = 0.4
+RADIUS, TRAVEL = 0.4, 1.2  # the ball slides from x = -TRAVEL / 2 at t = 0 to +TRAVEL / 2 at t = 1
 
 
-def ball_center(t: float) -> torch.Tensor:
-    return torch.tensor([-0.6 + 1.2 * t, 0.0, 0.0], dtype=torch.float64)
+def ball_center(t: float, travel: float = TRAVEL) -> torch.Tensor:
+    return torch.tensor([travel * (t - 0.5), 0.0, 0.0], dtype=torch.float64)
 
 
-def render_ball(rays: RayBundle, t: float) -> torch.Tensor:
+def render_ball(rays: RayBundle, t: float, radius: float = RADIUS, travel: float = TRAVEL) -> torch.Tensor:
     """Exact colour ``[..., 3]``: the ball's normal as colour where a ray hits it, black elsewhere."""
     d = torch.nn.functional.normalize(rays.directions.double(), dim=-1)
-    oc = rays.origins.double() - ball_center(t)
+    oc = rays.origins.double() - ball_center(t, travel)
     b = (oc * d).sum(-1)
-    disc = b * b - ((oc * oc).sum(-1) - RADIUS**2)
+    disc = b * b - ((oc * oc).sum(-1) - radius**2)
     hit = disc > 0
     s = -b - disc.clamp(min=0).sqrt()
-    normal = (oc + s[..., None] * d) / RADIUS
+    normal = (oc + s[..., None] * d) / radius
     return torch.where(hit[..., None], 0.5 + 0.45 * normal, torch.zeros_like(normal)).float()
 
 
@@ -42,13 +42,14 @@ def _cameras() -> Cameras:
     return Cameras.from_params(FOCAL, FOCAL, SIZE / 2, SIZE / 2, SIZE, SIZE, c2w)
 
 
-def _write_scene(folder, **extra) -> str:
+def _write_scene(folder, radius: float = RADIUS, travel: float = TRAVEL, **extra) -> str:
     """The scene as a tiny-D-NeRF-style ``.npz`` (images, OpenGL poses, times, focal, any ``extra`` arrays such as
     near and far): every 8th frame held out."""
     cameras = _cameras()
     times = np.linspace(0, 1, FRAMES)
-    images = np.stack([render_ball(image_rays(cameras, i, 0.1, 10.0), float(times[i])).numpy() for i in range(FRAMES)])
-    path = folder / "ball.npz"
+    images = np.stack([render_ball(image_rays(cameras, i, 0.1, 10.0), float(times[i]), radius, travel).numpy()
+                       for i in range(FRAMES)])
+    path = folder / f"ball_{radius:g}_{travel:g}.npz"
     np.savez(path, images=images.astype(np.float32), poses=opencv_to_opengl_c2w(cameras.c2w.double()).numpy(),
              times=times.astype(np.float32), focal=FOCAL, **extra)
     return str(path)
@@ -79,6 +80,35 @@ def test_fastdyn_learns_the_motion_and_beats_the_static_model_on_held_out_times(
     _, static = _train_and_score(moving_ball, tmp_path, "fast", "small", 200, **overrides)
     assert dynamic > before + 8, (before, dynamic)
     assert dynamic > static + 2, (static, dynamic)  # measured: 23.3 against 20.2 dB
+
+
+# The MLP models learn slowly: their scene is a ball that fills more of the frame and travels less, between tight
+# near and far planes (the cameras are 2.5 from the centre), with low frequencies and coarse samples only.
+MLP_STEPS = 600
+MLP_TRAINING = dict(lr=5e-3, lr_final=5e-4, batch_rays=1024,
+                    model_overrides={"position_frequencies": 4, "num_coarse": 32, "num_fine": 0})
+
+
+@pytest.fixture(scope="module")
+def big_ball(tmp_path_factory) -> str:
+    return _write_scene(tmp_path_factory.mktemp("big_ball"), radius=0.7, travel=0.6, near=1.2, far=3.8)
+
+
+@pytest.fixture(scope="module")
+def static_nerf_psnr(big_ball, tmp_path_factory) -> float:
+    return _train_and_score(big_ball, tmp_path_factory.mktemp("nerf"), "nerf", "tiny", MLP_STEPS, **MLP_TRAINING)[1]
+
+
+@pytest.mark.parametrize("model", ["tnerf", "dnerf"])
+def test_the_mlp_models_learn_the_motion_and_beat_a_static_nerf_on_held_out_times(model, big_ball, static_nerf_psnr,
+                                                                                  tmp_path):
+    overrides = {**MLP_TRAINING["model_overrides"], **({"time_frequencies": 4} if model == "tnerf" else {
+        "deformation": {"width": 64, "depth": 4, "skip": 2, "position_frequencies": 4, "time_frequencies": 4}})}
+    before, after = _train_and_score(big_ball, tmp_path, model, "tiny", MLP_STEPS,
+                                     **{**MLP_TRAINING, "model_overrides": overrides})
+    # measured (600 steps): tnerf 7.9 -> 26.3 dB, dnerf 7.7 -> 25.4, the static nerf 7.7 -> 21.0
+    assert after > before + 12, (before, after)
+    assert after > static_nerf_psnr + 3, (static_nerf_psnr, after)
 
 
 def test_npz_near_and_far_are_read_when_given(moving_ball, tmp_path):
