@@ -248,7 +248,8 @@ def add_eval(sub) -> None:
 
 
 def add_render_orbit(sub) -> None:
-    p = sub.add_parser("render-orbit", help="render a 360-degree orbit video (RGB and depth) of a trained run")
+    p = sub.add_parser("render-orbit", help="render an orbit video (RGB and depth) of a trained run: a full circle, "
+                                            "or a pan over the captured arc when the cameras saw one side only")
     p.add_argument("run_dir", type=Path, metavar="RUN")
     p.add_argument("--frames", type=int, default=120)
     p.add_argument("--fps", type=int, default=30)
@@ -263,6 +264,8 @@ def add_render_orbit(sub) -> None:
     p.add_argument("--canonical", action="store_true",
                    help="dnerf: render the canonical scene itself, no deformation (orbit_canonical.mp4)")
     p.add_argument("--scale", type=float, default=1.0, help="resolution relative to the training images")
+    p.add_argument("--full-circle", action="store_true",
+                   help="circle all the way round even when the training cameras covered one side only")
     p.add_argument("--device", default="auto", choices=["auto", "cpu", "cuda"])
     p.add_argument("--chunk", type=int, default=8192)
     p.add_argument("--quiet", action="store_true")
@@ -272,7 +275,7 @@ def add_render_orbit(sub) -> None:
 
         config = OrbitConfig(frames=args.frames, fps=args.fps, radius=args.radius, elevation_deg=args.elevation,
                              time=args.time, scale=args.scale, time_sweep=args.time_sweep,
-                             fixed_camera=args.fixed_camera, canonical=args.canonical)
+                             fixed_camera=args.fixed_camera, canonical=args.canonical, full_circle=args.full_circle)
         s = render_orbit(args.run_dir, config, args.device, args.chunk, show_progress=not args.quiet)
         deformation = f"\ndeformation video: {s['deformation']}" if "deformation" in s else ""
         return f"orbit video: {s['orbit']}\ndepth video: {s['depth']}{deformation}"

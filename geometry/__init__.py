@@ -31,7 +31,8 @@ from geometry.conventions import (
 )
 from geometry.encoding import encoded_size, positional_encoding
 from geometry.errors import InputError, RunError
-from geometry.paths import OrbitSpec, angular_steps_deg, look_at, orbit, orbit_from_cameras, spiral
+from geometry.paths import (OrbitSpec, angular_steps_deg, arc, captured_arc_deg, look_at, orbit, orbit_from_cameras,
+                            spiral)
 from geometry.poses import (
     Sim3,
     TrajectoryComparison,

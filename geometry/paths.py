@@ -66,20 +66,50 @@ def spiral(
     start_azimuth_deg: float = 0.0,
 ) -> Tensor:
     """Cameras ``[N, 4, 4]`` circling ``turns`` times while the elevation moves from start to end."""
+    steps = _steps(spec, num_frames)
+    azimuth = math.radians(start_azimuth_deg) + 2 * math.pi * turns * steps
+    elevation = torch.deg2rad(elevation_start_deg + (elevation_end_deg - elevation_start_deg) * steps)
+    return _ring(spec, azimuth, elevation)
+
+
+def arc(spec: OrbitSpec, num_frames: int, start_azimuth_deg: float, span_deg: float) -> Tensor:
+    """Cameras ``[N, 4, 4]`` at the orbit's elevation that pan from ``start_azimuth_deg`` over ``span_deg`` and
+    back (eased at both ends): the orbit of a capture that saw the scene from one side only."""
+    steps = _steps(spec, num_frames)
+    azimuth = torch.deg2rad(start_azimuth_deg + span_deg * (1 - torch.cos(2 * math.pi * steps)) / 2)
+    return _ring(spec, azimuth, torch.full_like(azimuth, math.radians(spec.elevation_deg)))
+
+
+def captured_arc_deg(c2w: Tensor, spec: OrbitSpec, min_gap_deg: float = 90.0) -> tuple[float, float] | None:
+    """``(start, span)`` in degrees of the azimuths around ``spec``'s centre and up (the basis :func:`orbit`
+    uses) that cameras ``c2w [N, 4, 4]`` cover, or None when they go round it (no gap of ``min_gap_deg``)."""
+    a, b, _ = _basis(spec.up.double())
+    offsets = c2w[:, :3, 3].double() - spec.center.double()
+    azimuths = (torch.rad2deg(torch.atan2(offsets @ b, offsets @ a)) % 360).sort().values
+    gaps = torch.diff(torch.cat([azimuths, azimuths[:1] + 360]))
+    widest = int(gaps.argmax())
+    if float(gaps[widest]) < min_gap_deg:
+        return None
+    return float(azimuths[(widest + 1) % len(azimuths)]), 360.0 - float(gaps[widest])
+
+
+def _steps(spec: OrbitSpec, num_frames: int) -> Tensor:
     if num_frames < 1:
         raise InputError(f"a camera path needs at least 1 frame, got {num_frames}")
     if not spec.radius > 0:
         raise InputError(f"orbit radius must be positive, got {spec.radius}")
+    return torch.arange(num_frames, dtype=torch.float64) / num_frames
+
+
+def _ring(spec: OrbitSpec, azimuth: Tensor, elevation: Tensor) -> Tensor:
+    """Look-at cameras ``[N, 4, 4]`` at ``spec.radius`` from the centre, at ``azimuth`` and ``elevation [N]``
+    (radians)."""
     a, b, up = _basis(spec.up.double())
-    steps = torch.arange(num_frames, dtype=torch.float64) / num_frames
-    azimuth = math.radians(start_azimuth_deg) + 2 * math.pi * turns * steps
-    elevation = torch.deg2rad(elevation_start_deg + (elevation_end_deg - elevation_start_deg) * steps)
     offsets = (torch.cos(elevation)[:, None] * (torch.cos(azimuth)[:, None] * a + torch.sin(azimuth)[:, None] * b)
                + torch.sin(elevation)[:, None] * up)
     center = spec.center.double()
     eyes = center + spec.radius * offsets
-    c2w = look_at(eyes, center.expand_as(eyes), up)
-    return c2w.to(spec.center.dtype)
+    return look_at(eyes, center.expand_as(eyes), up).to(spec.center.dtype)
 
 
 def closest_point_to_axes(origins: Tensor, directions: Tensor) -> Tensor:

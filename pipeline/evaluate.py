@@ -14,7 +14,7 @@ import numpy as np
 import torch
 from torch import Tensor
 
-from geometry import Cameras, InputError, OrbitSpec, image_rays, orbit, orbit_from_cameras
+from geometry import Cameras, InputError, OrbitSpec, arc, captured_arc_deg, image_rays, orbit, orbit_from_cameras
 from models.dynamic import canonical_renderer
 from models.presets import DYNAMIC_MODELS, build_model
 from models.rendering import RenderOutput, render_chunked
@@ -140,6 +140,7 @@ class OrbitConfig:
     time_sweep: bool = False  # dynamic: the camera circles while time runs 0 -> 1
     fixed_camera: int | None = None  # dynamic: training camera K stays put while time runs 0 -> 1
     canonical: bool = False  # deformation models: the canonical scene itself, no deformation applied
+    full_circle: bool = False  # False: cameras that covered one side only (a handheld video) give a pan over it
 
 
 def frame_times(config: OrbitConfig, dynamic: bool) -> list[float | None]:
@@ -183,7 +184,8 @@ def orbit_cameras(loaded: LoadedRun, config: OrbitConfig) -> Cameras:
     spec = orbit_from_cameras(train.c2w)
     spec = OrbitSpec(spec.center, config.radius or spec.radius, spec.up,
                      spec.elevation_deg if config.elevation_deg is None else config.elevation_deg)
-    c2w = orbit(spec, config.frames).float()
+    captured = None if config.full_circle else captured_arc_deg(train.c2w, spec)
+    c2w = (orbit(spec, config.frames) if captured is None else arc(spec, config.frames, *captured)).float()
     K = train.K[0]
     s = config.scale
     width, height = int(train.width[0]), int(train.height[0])

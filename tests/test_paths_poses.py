@@ -14,6 +14,8 @@ from geometry import (
     OrbitSpec,
     absolute_trajectory_error,
     angular_steps_deg,
+    arc,
+    captured_arc_deg,
     check_rigid,
     look_at,
     orbit,
@@ -54,6 +56,50 @@ def test_orbit_derived_from_training_cameras_recovers_centre_radius_up():
     torch.testing.assert_close(derived.up, truth.up, atol=0.1, rtol=0)  # mean camera up leans to the centre
     assert derived.radius == pytest.approx(4.0, rel=1e-4)
     assert derived.elevation_deg == pytest.approx(30.0, abs=6.0)
+
+
+def _azimuths_deg(c2w: torch.Tensor, spec: OrbitSpec) -> torch.Tensor:
+    """Azimuths of the cameras around ``spec``'s centre, measured from the orbit's start (a full orbit's camera 0)."""
+    up = spec.up.double()
+
+    def flat(points: torch.Tensor) -> torch.Tensor:  # offsets from the centre, in the plane orthogonal to up
+        offsets = points.double() - spec.center.double()
+        return offsets - (offsets @ up)[..., None] * up
+
+    start, quarter = flat(orbit(spec, 1)[0, :3, 3]), flat(orbit(spec, 4)[1, :3, 3])  # quarter: 90 degrees on
+    offsets = flat(c2w[:, :3, 3])
+    return torch.rad2deg(torch.atan2(offsets @ quarter, offsets @ start)) % 360
+
+
+def test_a_one_sided_capture_gives_its_arc_and_the_pan_stays_inside_it():
+    spec = OrbitSpec(center=torch.tensor([0.5, 0.0, -0.2]), radius=2.0, up=torch.tensor([0.0, 0.0, 1.0]),
+                     elevation_deg=15.0)
+    captured = orbit(spec, 360)[340:360].clone()  # azimuths 340..359: an arc of 19 degrees across zero
+    start, span = captured_arc_deg(captured, spec)
+    assert start == pytest.approx(340.0, abs=1e-3) and span == pytest.approx(19.0, abs=1e-3)
+    pan = arc(spec, 24, start, span)
+    check_rigid(pan)
+    azimuths = (_azimuths_deg(pan, spec) - 340.0) % 360
+    assert azimuths.max() <= 19.0 + 1e-3 and azimuths[0] == pytest.approx(0.0, abs=1e-3)
+    assert float(azimuths[12]) == pytest.approx(19.0, abs=1e-3)  # halfway: the far end, then back
+    torch.testing.assert_close((pan[:, :3, 3] - spec.center).norm(dim=-1), torch.full((24,), 2.0))
+    assert captured_arc_deg(orbit(spec, 36), spec) is None  # cameras all round: a full circle
+
+
+def test_orbit_videos_pan_over_a_one_sided_capture_unless_asked_for_the_full_circle():
+    from types import SimpleNamespace
+
+    from geometry import Cameras
+    from pipeline.evaluate import OrbitConfig, orbit_cameras
+
+    spec = OrbitSpec(center=torch.zeros(3), radius=3.0, up=torch.tensor([0.0, 0.0, 1.0]), elevation_deg=10.0)
+    c2w = orbit(spec, 360)[:60]  # 60 degrees of a circle
+    cameras = Cameras.from_params(50.0, 50.0, 16.0, 12.0, 32, 24, c2w)
+    loaded = SimpleNamespace(dataset=SimpleNamespace(split=lambda name: SimpleNamespace(cameras=cameras)))
+    pan = orbit_cameras(loaded, OrbitConfig(frames=20))
+    assert float(_azimuths_deg(pan.c2w, spec).max()) <= 59.0 + 1e-2
+    circle = orbit_cameras(loaded, OrbitConfig(frames=20, full_circle=True))
+    assert float(_azimuths_deg(circle.c2w, spec).max()) > 300.0
 
 
 def test_look_at_refuses_up_parallel_to_view():
