@@ -20,7 +20,7 @@ from geometry.errors import InputError
 from pipeline.datasets import composite_over
 from pipeline.image_fit import plot_curves
 from pipeline.images import read_float_rgb, save_montage
-from pipeline.io import atomic_write_bytes
+from pipeline.io import atomic_write_bytes, atomic_write_json
 
 SCENES = ("bouncingballs", "hellwarrior", "hook", "jumpingjacks", "lego", "standup")
 # Pumarola et al. 2021, Table 1 (400x400): T-NeRF and D-NeRF PSNR / SSIM
@@ -181,13 +181,21 @@ def psnr_over_time_figure(out: Path, results: list[dict]) -> bool:
 
 
 def renders_figure(out: Path, root: Path, results: list[dict], per_scene: int = 3) -> bool:
-    """Per scene: ground truth and ``fastdyn``'s render at ``per_scene`` evaluation times (early, middle, late)."""
-    rows = []
+    """Per scene: ground truth and ``fastdyn``'s render at ``per_scene`` evaluation times (early, middle, late).
+
+    Built only from evaluations whose PSNR is the result file's (a run folder left by an older benchmark run
+    does not count). ``renders.json`` beside it records which results it shows, so a report regenerated without
+    the run folders (a fresh clone) keeps the figure only while those results stand: see :func:`current_renders`.
+    """
+    rows, shown = [], {}
     for scene in SCENES:
         record = _pick(results, NEW_MODEL, scene)
         if record is None:
             continue
         eval_dir = root / record["run"] / "eval" / record["split"]
+        metrics = eval_dir / "metrics.json"
+        if not metrics.exists() or abs(json.loads(metrics.read_text())["psnr"] - record["psnr"]) > 1e-9:
+            return False
         data = root / ".." / "shared" / "data" / "dnerf" / scene / record["split"]
         timed = sorted(record["per_image"], key=lambda e: e.get("time", 0.0))
         chosen = [timed[i] for i in np.linspace(0, len(timed) - 1, per_scene).round().astype(int)]
@@ -198,10 +206,26 @@ def renders_figure(out: Path, root: Path, results: list[dict], per_scene: int = 
                 return False
             row += [composite_over(read_float_rgb(truth), torch.ones(3)), read_float_rgb(render)]
         rows.append(row)
+        shown[scene] = record["psnr"]
     if not rows:
         return False
     save_montage(out / "renders.jpg", rows, tile=128)
+    atomic_write_json(out / "renders.json", shown)
     return True
+
+
+def current_renders(out: Path, results: list[dict]) -> bool:
+    """Whether ``renders.jpg`` shows the current ``fastdyn`` results; a stale figure (and its record) is removed."""
+    figure, record = out / "renders.jpg", out / "renders.json"
+    if not figure.exists():
+        return False
+    shown = json.loads(record.read_text()) if record.exists() else {}
+    current = {s: r["psnr"] for s in SCENES if (r := _pick(results, NEW_MODEL, s))}
+    if shown and shown == current:
+        return True
+    figure.unlink()
+    record.unlink(missing_ok=True)
+    return False
 
 
 def video_strip(out: Path, name: str, video: Path, frames: int = 6) -> bool:
@@ -337,7 +361,7 @@ def write_report(out: Path, root: Path | None = None) -> Path:
     out.mkdir(parents=True, exist_ok=True)
     rows, averages = headline_rows(results)
     have_curve = psnr_over_time_figure(out, results) or (out / "psnr_vs_time.png").exists()
-    have_renders = renders_figure(out, root, results) or (out / "renders.jpg").exists()
+    have_renders = renders_figure(out, root, results) or current_renders(out, results)
     video_path = root / "bench" / "results" / "dynamic_video.json"
     video = json.loads(video_path.read_text()) if video_path.exists() else None
     text = [
@@ -388,6 +412,8 @@ def write_report(out: Path, root: Path | None = None) -> Path:
     missing += ["the ablations (`bench/dynamic.py --ablations`)"] if not ablations else []
     missing += ["the time-interpolation check (`--holdout-times`)"] if not interpolation else []
     missing += ["the real video (`bench/dynamic_video.py`)"] if not video else []
+    missing += ["renders of the current `fastdyn` runs (their run folders are gone: rerun `bench/dynamic.py "
+                "--force`)"] if not have_renders and any(_pick(results, NEW_MODEL, s) for s in SCENES) else []
     if missing:
         text += ["## Not measured yet", "", *(f"- {item}" for item in missing), ""]
     atomic_write_bytes(out / "README.md", "\n".join(text).encode())

@@ -39,3 +39,21 @@ def test_the_report_is_computed_from_the_result_files(tmp_path):
     not_measured = text[text.index("## Not measured yet"):]
     assert "`dnerf`" in not_measured and "the real video" in not_measured and "`tnerf`" not in not_measured
     assert (tmp_path / "reports" / "dynamic" / "psnr_vs_time.png").stat().st_size > 0
+
+
+def test_a_renders_figure_of_older_runs_is_neither_built_nor_kept(tmp_path):
+    from pipeline.dynamic_report import current_renders, renders_figure
+
+    records = [_result("fastdyn", scene, 26.0 + i) for i, scene in enumerate(SCENES)]
+    eval_dir = tmp_path / records[0]["run"] / "eval" / records[0]["split"]
+    eval_dir.mkdir(parents=True)
+    (eval_dir / "metrics.json").write_text(json.dumps({"psnr": 25.0}))  # an older run left in the folder
+    out = tmp_path / "report"
+    out.mkdir()
+    assert not renders_figure(out, tmp_path, records) and not (out / "renders.jpg").exists()
+    (out / "renders.jpg").write_bytes(b"figure")
+    (out / "renders.json").write_text(json.dumps({r["scene"]: r["psnr"] for r in records}))
+    assert current_renders(out, records)  # the figure shows these results: kept
+    records[2] = {**records[2], "psnr": 30.0}  # hook was rerun
+    assert not current_renders(out, records)
+    assert not (out / "renders.jpg").exists() and not (out / "renders.json").exists()
