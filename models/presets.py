@@ -68,7 +68,8 @@ PRESETS = {
     # 4 minutes, test PSNR on 5 views: 21.13 dB at 2^17, 24.53 at 2^16, 25.05 at 2^15).
     # default: two steps per occupancy cell, not four: half the samples a ray, so twice the rays a step (standup,
     # 4 minutes, 5 test views: 27.41 dB against 24.58; with lr 3e-2 and instant-ngp's Adam on top 26.72, within
-    # the spread). small (the demo's) keeps four: not measured there.
+    # the spread; 15 minutes on the six scenes: 27.44 dB average against 26.89, 1.6-2.8x the rays/s). small (the
+    # demo's) keeps four: not measured there.
     "fastdyn": {name: _with(preset, {"time_resolution": 32}, time_smoothness_weight=1e-3,
                             target_samples=min(preset["target_samples"], 2**15),
                             steps_per_cell=2.0 if name == "default" else preset["steps_per_cell"])
