@@ -1,4 +1,4 @@
-"""Camera paths for novel-view videos: look-at cameras on an orbit or a spiral around a centre.
+"""Camera paths for novel-view videos: look-at cameras on an orbit, a spiral or a pan over an arc around a centre.
 
 All cameras are OpenCV ``c2w [N, 4, 4]``: the camera's +z looks at the centre and its -y points along
 ``up`` as far as the viewing direction allows. :func:`orbit_from_cameras` derives centre, radius, up and
