@@ -118,7 +118,7 @@ def run_one(args: argparse.Namespace, model: str, scene: str) -> dict:
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--models", default="fastdyn", help="comma-separated: fastdyn, tnerf, dnerf, fast")
+    parser.add_argument("--models", default="fastdyn", help="comma-separated: fastdyn, fastdef, tnerf, dnerf, fast")
     parser.add_argument("--scenes", default=",".join(SCENES))
     parser.add_argument("--minutes", type=float, default=15.0)
     parser.add_argument("--preset", default=None)

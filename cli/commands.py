@@ -191,10 +191,11 @@ def add_train(sub) -> None:
     p.add_argument("--out", type=Path, default=None, help="run folder (default: runs/<dataset name>)")
     p.add_argument("--model", default="fast",
                    help="static: fast (tri-planes + occupancy grid, the CPU default) or nerf; dynamic (needs frame "
-                        "times): fastdyn (fast + space-time planes), tnerf (NeRF with time input), dnerf (D-NeRF)")
+                        "times): fastdyn (fast + space-time planes), fastdef (fast seen through a grid deformation), "
+                        "tnerf (NeRF with time input), dnerf (D-NeRF)")
     p.add_argument("--preset", default=None,
                    help="nerf, tnerf, dnerf: paper (8x256, 64+128 samples, default), small, tiny; "
-                        "fast, fastdyn: default, small")
+                        "fast, fastdyn, fastdef: default, small")
     p.add_argument("--steps", type=int, default=20000)
     p.add_argument("--max-minutes", type=float, default=None, help="stop after this much training time")
     p.add_argument("--batch-rays", type=int, default=None, help="default: the preset's (nerf 1024, fast 4096)")

@@ -6,6 +6,11 @@ the same :class:`RadianceField` interface and renderers as the static ones.
 - ``dnerf`` (Pumarola et al. 2021) is :class:`DeformedField`: a :class:`DeformationField`
   Psi_t(gamma(x), gamma(t)) -> dx, exactly zero at t = 0, wrapped around a canonical static field
   Psi_x(gamma(x + dx), gamma(d)) -> (c, sigma). The canonical field is any static field: composition, no copy.
+- ``fastdef`` is the same :class:`DeformedField` with the CPU-first parts: a :class:`GridDeformation` (K-Planes'
+  six planes at coarse resolutions, space planes times space-time planes, and a one-layer MLP -> dx) around the
+  static ``fast`` field, rendered through the occupancy grid. Why: ``fastdyn`` must re-learn a moving part's
+  texture in every stretch of time, each seen by a few cameras only; through a deformation every frame's view
+  trains one canonical texture, and only the motion, smooth and low-frequency, is stored per time.
 """
 
 from __future__ import annotations
@@ -19,7 +24,9 @@ from geometry.errors import InputError
 from models.encodings import PositionalEncoding
 from models.field import FieldOutput, RadianceField, encode_time, normalize_to_box, require_times
 from models.mlp import MLP
-from models.rendering import HierarchicalRenderer
+from models.planes import TimePlanes, TriPlaneEncoding
+from models.occupancy import OccupancyGrid
+from models.rendering import HierarchicalRenderer, OccupancyRenderer
 
 
 @dataclass(frozen=True)
@@ -57,29 +64,84 @@ class DeformationField(nn.Module):
         return torch.where(times > 0, offset, torch.zeros_like(offset))
 
 
-class DeformedField(RadianceField):
-    """A canonical static field seen through a deformation: ``field(x, d, t) = canonical(x + dx(x, t), d)``."""
+@dataclass(frozen=True)
+class GridDeformationConfig:
+    resolutions: tuple[int, ...] = (32, 64, 128)
+    channels: int = 8
+    time_resolution: int = 32
+    hidden: int = 64
 
-    def __init__(self, canonical: RadianceField, deformation: DeformationField):
+
+class GridDeformation(nn.Module):
+    """dx ``[..., 3]`` (world units) from plane features: per level, the space planes' product times the
+    space-time planes' (:class:`models.planes.TimePlanes`, which start at 1), then a one-hidden-layer MLP whose
+    output layer starts at zero, so training begins from the canonical scene. The canonical space is free (it
+    is not tied to t = 0 as D-NeRF's is): whatever shape the clip's frames agree on best."""
+
+    def __init__(self, config: GridDeformationConfig, aabb: Tensor):
+        super().__init__()
+        self.config = config
+        self.register_buffer("aabb", aabb.clone().float())
+        self.space = TriPlaneEncoding(tuple(config.resolutions), config.channels)
+        self.time = TimePlanes(tuple(config.resolutions), config.channels, config.time_resolution)
+        self.mlp = MLP(self.space.out_dim, 3, config.hidden, depth=1)
+        nn.init.zeros_(self.mlp.output.weight)
+        nn.init.zeros_(self.mlp.output.bias)
+
+    def forward(self, positions: Tensor, times: Tensor) -> Tensor:
+        normalized = normalize_to_box(positions.reshape(-1, 3), self.aabb)
+        t = times.reshape(-1, 1).to(normalized) * 2 - 1
+        features = self.space(normalized) * self.time(normalized, t)
+        half_extent = (self.aabb[1] - self.aabb[0]) / 2  # predicted in box units, applied in world units
+        return (self.mlp(features) * half_extent.to(positions)).reshape(positions.shape)
+
+    def regularization(self, name: str) -> Tensor:
+        if name == "time_smoothness":
+            return self.time.smoothness()
+        if name == "time_staticness":
+            return self.time.staticness()
+        return torch.zeros((), device=self.aabb.device)
+
+
+class DeformedField(RadianceField):
+    """A canonical field seen through a deformation: ``field(x, d, t) = canonical(x + dx(x, t), d, t)``. The
+    canonical field is static (it ignores t) for dnerf and fastdef; a dynamic one (fastdef with the field's
+    ``time_resolution`` set) adds what a motion cannot explain, such as a change of colour."""
+
+    def __init__(self, canonical: RadianceField, deformation: DeformationField | GridDeformation):
         super().__init__()
         self.canonical, self.deformation = canonical, deformation
 
     def forward(self, positions: Tensor, viewdirs: Tensor, times: Tensor | None = None) -> FieldOutput:
-        offset = self.deformation(positions, require_times(times, "dnerf"))
-        out = self.canonical(positions + offset, viewdirs)
+        offset = self.deformation(positions, require_times(times, "the deformation field"))
+        out = self.canonical(positions + offset, viewdirs, times)
         out.extras["deformation"] = offset
         return out
 
     def density(self, positions: Tensor, times: Tensor | None = None) -> Tensor:
-        offset = self.deformation(positions, require_times(times, "dnerf"))
-        return self.canonical.density(positions + offset)
+        offset = self.deformation(positions, require_times(times, "the deformation field"))
+        return self.canonical.density(positions + offset, times)
+
+    def regularization(self, name: str) -> Tensor:
+        """The named regulariser summed over the parts that have one (the canonical field's TV, the
+        deformation's temporal terms)."""
+        return sum(part.regularization(name) for part in (self.canonical, self.deformation)
+                   if hasattr(part, "regularization"))
 
 
-def canonical_renderer(renderer: HierarchicalRenderer) -> HierarchicalRenderer:
+def canonical_renderer(renderer: HierarchicalRenderer | OccupancyRenderer) -> HierarchicalRenderer | OccupancyRenderer:
     """The same renderer (shared weights) over the canonical fields of a deformation model: the scene as the
-    canonical space holds it, with no deformation at all (for D-NeRF, by construction, the scene at t = 0)."""
-    fields = [renderer.coarse] + ([renderer.fine] if renderer.fine is not None else [])
-    if not all(isinstance(f, DeformedField) for f in fields):
-        raise InputError("only deformation models (dnerf) have a canonical scene to render")
+    canonical space holds it, with no deformation at all (for D-NeRF, by construction, the scene at t = 0).
+    An occupancy renderer gets a grid of its own, probed from the canonical density: the model's grid holds
+    where things are over the clip in world space, not where the canonical scene is."""
+    if isinstance(renderer, OccupancyRenderer) and isinstance(renderer.field, DeformedField):
+        canonical, old = renderer.field.canonical, renderer.grid
+        grid = OccupancyGrid(old.aabb, old.resolution, old.decay, old.threshold, old.dilate).to(old.aabb.device)
+        grid.update(lambda points, times: canonical.density(points), renderer.step_size)
+        return OccupancyRenderer(canonical, grid, float(grid.cell_size.min()) / renderer.step_size, update_every=0,
+                                 early_stop=renderer.early_stop, segment=renderer.segment)
+    if not isinstance(renderer, HierarchicalRenderer) or \
+            not all(isinstance(f, DeformedField) for f in (renderer.coarse, renderer.fine) if f is not None):
+        raise InputError("only deformation models (dnerf, fastdef) have a canonical scene to render")
     fine = renderer.fine.canonical if renderer.fine is not None else None
     return HierarchicalRenderer(renderer.coarse.canonical, fine, renderer.num_coarse, renderer.num_fine)

@@ -34,7 +34,7 @@ class FastFieldConfig:
     channels: int = 8
     hidden: int = 64
     geometry_features: int = 15
-    direction_frequencies: int = 2
+    direction_frequencies: int | None = 2  # None: colour does not depend on the view direction (a Lambertian field)
     density_bias: float = -1.0
     precision: str = "fp32"  # "bf16": MLP matmuls under bfloat16 autocast (weights stay float32)
     time_resolution: int | None = None  # set: dynamic, K-Planes' (x,t) (y,t) (z,t) planes with this many time cells
@@ -49,8 +49,10 @@ class FastField(RadianceField):
         self.time_planes = None if config.time_resolution is None else \
             TimePlanes(tuple(config.resolutions), config.channels, config.time_resolution)
         self.density_mlp = MLP(self.encoding.out_dim, 1 + config.geometry_features, config.hidden, depth=1)
-        self.direction_encoding = PositionalEncoding(3, config.direction_frequencies, include_input=True)
-        self.color_mlp = MLP(config.geometry_features + self.direction_encoding.out_dim, 3, config.hidden, depth=2)
+        self.direction_encoding = None if config.direction_frequencies is None else \
+            PositionalEncoding(3, config.direction_frequencies, include_input=True)
+        directions = 0 if self.direction_encoding is None else self.direction_encoding.out_dim
+        self.color_mlp = MLP(config.geometry_features + directions, 3, config.hidden, depth=2)
 
     def _autocast(self, like: Tensor) -> torch.autocast:
         return torch.autocast(like.device.type, dtype=torch.bfloat16, enabled=self.config.precision == "bf16")
@@ -72,7 +74,9 @@ class FastField(RadianceField):
     def forward(self, positions: Tensor, viewdirs: Tensor, times: Tensor | None = None) -> FieldOutput:
         density, geometry = self._geometry(positions, times)
         with self._autocast(positions):
-            raw = self.color_mlp(torch.cat([geometry, self.direction_encoding(viewdirs)], dim=-1))
+            inputs = geometry if self.direction_encoding is None else \
+                torch.cat([geometry, self.direction_encoding(viewdirs)], dim=-1)
+            raw = self.color_mlp(inputs)
         rgb = torch.sigmoid(raw.float())
         return FieldOutput(density=density, rgb=rgb)
 
@@ -84,4 +88,6 @@ class FastField(RadianceField):
             return self.encoding.total_variation()
         if name == "time_smoothness":
             return self.time_planes.smoothness() if self.time_planes is not None else torch.zeros(())
+        if name == "time_staticness":
+            return self.time_planes.staticness() if self.time_planes is not None else torch.zeros(())
         raise KeyError(f"FastField has no regulariser {name!r}")

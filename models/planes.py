@@ -81,3 +81,8 @@ class TimePlanes(Encoding):
             if planes.shape[2] >= 3:
                 total = total + (planes[:, :, 2:] - 2 * planes[:, :, 1:-1] + planes[:, :, :-2]).pow(2).mean()
         return total / len(self.planes)
+
+    def staticness(self) -> Tensor:
+        """Mean absolute deviation of the planes from 1 (K-Planes' L1 on its time planes): what does not
+        move keeps exactly its static features, so every time's views train it."""
+        return sum((planes - 1).abs().mean() for planes in self.planes) / len(self.planes)

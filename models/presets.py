@@ -11,7 +11,7 @@ from dataclasses import asdict, dataclass, field, fields
 from torch import Tensor, nn
 
 from geometry.errors import InputError
-from models.dynamic import DeformationConfig, DeformationField, DeformedField
+from models.dynamic import DeformationConfig, DeformationField, DeformedField, GridDeformation, GridDeformationConfig
 from models.fast import FastField, FastFieldConfig
 from models.nerf import NeRFField, NeRFFieldConfig
 from models.occupancy import OccupancyGrid, enclosing_cube
@@ -70,15 +70,29 @@ PRESETS = {
     # 4 minutes, 5 test views: 27.41 dB against 24.58; with lr 3e-2 and instant-ngp's Adam on top 26.72, within
     # the spread; 15 minutes on the six scenes: 27.44 dB average against 26.89, 1.6-2.8x the rays/s). small (the
     # demo's) keeps four: not measured there.
-    "fastdyn": {name: _with(preset, {"time_resolution": 32}, time_smoothness_weight=1e-3,
+    # default: temporal smoothness 1e-2, not 1e-3 (4 minutes, 5 test views: hellwarrior 22.23 dB against 21.55,
+    # jumpingjacks 26.66 against 26.63; 1e-1 gave 21.82 on hellwarrior, and K-Planes' L1 pull towards static
+    # planes 21.89 at 1e-3 and 21.50 at 1e-4, so it stays off).
+    "fastdyn": {name: _with(preset, {"time_resolution": 32}, time_smoothness_weight=1e-2 if name == "default" else 1e-3,
+                            time_staticness_weight=0.0,
+                            target_samples=min(preset["target_samples"], 2**15),
+                            steps_per_cell=2.0 if name == "default" else preset["steps_per_cell"])
+                for name, preset in FAST.items()},
+    # fastdef: the static fast field (canonical) seen through a grid deformation, at fastdyn's sampling and
+    # smoothness (on the deformation's time planes).
+    "fastdef": {name: _with(preset, deformation=dict(resolutions=(32, 64, 128), channels=8, time_resolution=32,
+                                                      hidden=64),
+                            time_smoothness_weight=1e-3, time_staticness_weight=0.0,
                             target_samples=min(preset["target_samples"], 2**15),
                             steps_per_cell=2.0 if name == "default" else preset["steps_per_cell"])
                 for name, preset in FAST.items()},
 }
 FIELD_CONFIGS = {"nerf": NeRFFieldConfig, "tnerf": NeRFFieldConfig, "dnerf": NeRFFieldConfig,
-                 "fast": FastFieldConfig, "fastdyn": FastFieldConfig}
-DEFAULT_PRESET = {"nerf": "paper", "tnerf": "paper", "dnerf": "paper", "fast": "default", "fastdyn": "default"}
-DYNAMIC_MODELS = ("tnerf", "dnerf", "fastdyn")
+                 "fast": FastFieldConfig, "fastdyn": FastFieldConfig, "fastdef": FastFieldConfig}
+DEFAULT_PRESET = {"nerf": "paper", "tnerf": "paper", "dnerf": "paper", "fast": "default", "fastdyn": "default",
+                  "fastdef": "default"}
+DYNAMIC_MODELS = ("tnerf", "dnerf", "fastdyn", "fastdef")
+DEFORMATION_MODELS = ("dnerf", "fastdef")  # a canonical scene seen through a deformation
 
 
 @dataclass(frozen=True)
@@ -124,14 +138,20 @@ def build_model(config: ModelConfig, aabb: Tensor) -> nn.Module:
         fine = make_field() if values["num_fine"] > 0 else None
         return HierarchicalRenderer(make_field(), fine, values["num_coarse"], values["num_fine"])
     field_config = FastFieldConfig(**{**values["field"], "resolutions": tuple(values["field"]["resolutions"])})
+    field = FastField(field_config, aabb)
+    if config.name == "fastdef":
+        deformation = values["deformation"]
+        field = DeformedField(field, GridDeformation(GridDeformationConfig(
+            **{**deformation, "resolutions": tuple(deformation["resolutions"])}), aabb))
     # cells beyond the box are empty at once; one grid per stretch of time for a dynamic field
     grid = OccupancyGrid(enclosing_cube(aabb), values["grid_resolution"], time_bins=values["time_bins"])
     # occupancy=False (an ablation): the grid is never probed, so every cell stays occupied
-    return OccupancyRenderer(FastField(field_config, aabb), grid, values["steps_per_cell"],
+    return OccupancyRenderer(field, grid, values["steps_per_cell"],
                              update_every=values["update_every"] if values["occupancy"] else 0,
                              probe_fraction=values["probe_fraction"],
                              regularization={"tv": values["tv_weight"],
-                                             "time_smoothness": values.get("time_smoothness_weight", 0.0)},
+                                             "time_smoothness": values.get("time_smoothness_weight", 0.0),
+                                             "time_staticness": values.get("time_staticness_weight", 0.0)},
                              early_stop=values["early_stop"])
 
 

@@ -135,7 +135,7 @@ class OccupancyRenderer(nn.Module):
         diagonal = float((grid.aabb[1] - grid.aabb[0]).norm())
         self.max_samples = int(diagonal / self.step_size) + 1
         self.update_every, self.probe_fraction = update_every, probe_fraction
-        # weights of the field's named regularisers (FastField: "tv", "time_smoothness"); zero ones are skipped
+        # weights of the field's named regularisers (FastField: "tv", "time_smoothness", "time_staticness"); zero ones are skipped
         self.regularization_weights = {k: w for k, w in (regularization or {}).items() if w > 0}
         self.early_stop, self.segment = early_stop, segment
 
@@ -210,17 +210,20 @@ class OccupancyRenderer(nn.Module):
                 ray_ids, t = ray_ids[keep], t[keep]
             out = self.field(*self._inputs(rays, ray_ids, t))
             weights, _, _ = packed_weights(out.density.float(), torch.full_like(t, self.step_size), ray_ids)
-            rgb = packed_accumulate(weights, ray_ids, num_rays, out.rgb.float())
-            counts = torch.bincount(ray_ids, minlength=num_rays)
+            seen_weights, seen_ids = weights, ray_ids
         else:  # rendering: colour only where a sample contributes; the weights are the first pass's
             keep = weights > self.early_stop
             out = self.field(*self._inputs(rays, ray_ids[keep], t[keep]))
-            rgb = packed_accumulate(weights[keep], ray_ids[keep], num_rays, out.rgb.float())
-            counts = torch.bincount(ray_ids[keep], minlength=num_rays)
+            seen_weights, seen_ids = weights[keep], ray_ids[keep]
+        rgb = packed_accumulate(seen_weights, seen_ids, num_rays, out.rgb.float())
+        counts = torch.bincount(seen_ids, minlength=num_rays)
         opacity = packed_accumulate(weights, ray_ids, num_rays)
         if background is not None:
             rgb = rgb + (1.0 - opacity) * background.to(rgb)
         depth = packed_accumulate(weights, ray_ids, num_rays, t[:, None])
         extras = {"samples_per_ray": counts.float()[:, None],
                   "marched_per_ray": torch.full((num_rays, 1), marched / max(num_rays, 1), device=t.device)}
+        if "deformation" in out.extras:  # the expected displacement a pixel sees [R, 1], as composite_samples
+            extras["deformation_magnitude"] = packed_accumulate(seen_weights, seen_ids, num_rays,
+                                                                out.extras["deformation"].norm(dim=-1, keepdim=True))
         return RenderOutput(rgb, depth, opacity, extras)

@@ -124,6 +124,11 @@ VARIANT_MEANING = {  # ablation (abl-*) and tuning (tune-*) tags
     "steps-per-cell-2": "2 marching steps per occupancy cell instead of 4 (half the samples per ray)",
     "4-steps-per-cell": "4 marching steps per occupancy cell instead of 2 (twice the samples per ray)",
     "lr-3e-2": "learning rate 3e-2 -> 3e-3 instead of 2e-2 -> 2e-3",
+    "staticness-1e-3": "K-Planes' L1 pull of the time planes towards 1 (static), weight 1e-3, added",
+    "staticness-1e-4": "K-Planes' L1 pull of the time planes towards 1 (static), weight 1e-4, added",
+    "smoothness-1e-2": "temporal smoothness weight 1e-2 instead of 1e-3",
+    "lambertian": "colour without the view direction (a Lambertian field)",
+    "fastdef": "the `fastdef` model (the static field through a grid deformation) instead of `fastdyn`",
 }
 
 

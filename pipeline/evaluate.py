@@ -16,7 +16,7 @@ from torch import Tensor
 
 from geometry import Cameras, InputError, OrbitSpec, arc, captured_arc_deg, image_rays, orbit, orbit_from_cameras
 from models.dynamic import canonical_renderer
-from models.presets import DYNAMIC_MODELS, build_model
+from models.presets import DEFORMATION_MODELS, DYNAMIC_MODELS, build_model
 from models.rendering import RenderOutput, render_chunked
 from pipeline.datasets import Dataset, load_dataset
 from pipeline.images import save_rgb
@@ -217,8 +217,9 @@ def render_orbit(run: Path, config: OrbitConfig, device: str = "auto", chunk: in
         raise InputError("--frames and --fps must be at least 1 and --scale positive")
     loaded = load_run(run, device)
     times = frame_times(config, loaded.config.model in DYNAMIC_MODELS)
-    if config.canonical and loaded.config.model != "dnerf":
-        raise InputError(f"--canonical needs a deformation model (dnerf); this run is {loaded.config.model}")
+    if config.canonical and loaded.config.model not in DEFORMATION_MODELS:
+        raise InputError(f"--canonical needs a deformation model ({', '.join(DEFORMATION_MODELS)}); this run is "
+                         f"{loaded.config.model}")
     cameras = orbit_cameras(loaded, config)
     to_uint8 = lambda x: (x.clamp(0, 1).numpy() * 255 + 0.5).astype(np.uint8)  # noqa: E731
     rgb_frames, depth_frames, deformation = [], [], []

@@ -71,15 +71,28 @@ def _train_and_score(data: str, tmp_path, model: str, preset: str, steps: int, *
     return before, evaluate(run, "test", show_progress=False)["psnr"]
 
 
-def test_fastdyn_learns_the_motion_and_beats_the_static_model_on_held_out_times(moving_ball, tmp_path):
-    overrides = dict(lr=2e-2, lr_final=2e-3, batch_rays=2048,
+FAST_TRAINING = dict(lr=2e-2, lr_final=2e-3, batch_rays=2048,
                      model_overrides={"resolutions": (16, 32, 64), "hidden": 64, "grid_resolution": 24})
-    before, dynamic = _train_and_score(moving_ball, tmp_path, "fastdyn", "small", 200,
-                                       **{**overrides, "model_overrides": {**overrides["model_overrides"],
-                                                                           "time_resolution": 12, "time_bins": 4}})
-    _, static = _train_and_score(moving_ball, tmp_path, "fast", "small", 200, **overrides)
+
+
+# The fast models' own motion: fastdyn's space-time planes, fastdef's grid deformation (both at a few time cells).
+FAST_MOTION = {"fastdyn": {"time_resolution": 12, "time_bins": 4},
+               "fastdef": {"deformation": {"resolutions": (8, 16), "channels": 8, "time_resolution": 12, "hidden": 32}}}
+
+
+@pytest.fixture(scope="module")
+def static_fast_psnr(moving_ball, tmp_path_factory) -> float:
+    return _train_and_score(moving_ball, tmp_path_factory.mktemp("fast"), "fast", "small", 200, **FAST_TRAINING)[1]
+
+
+@pytest.mark.parametrize("model", ["fastdyn", "fastdef"])
+def test_the_fast_models_learn_the_motion_and_beat_the_static_model_on_held_out_times(model, moving_ball,
+                                                                                      static_fast_psnr, tmp_path):
+    before, dynamic = _train_and_score(moving_ball, tmp_path, model, "small", 200,
+                                       **{**FAST_TRAINING, "model_overrides": {**FAST_TRAINING["model_overrides"],
+                                                                               **FAST_MOTION[model]}})
     assert dynamic > before + 8, (before, dynamic)
-    assert dynamic > static + 2, (static, dynamic)  # measured: 23.3 against 20.2 dB
+    assert dynamic > static_fast_psnr + 2, (static_fast_psnr, dynamic)  # measured: fastdyn 23.3 against 20.2 dB
 
 
 # The MLP models learn slowly: their scene is a ball that fills more of the frame and travels less, between tight
@@ -130,9 +143,9 @@ def test_deformation_is_exactly_zero_at_time_zero():
     assert (at_zero == 0).all() and later.abs().min() > 0
 
 
-@pytest.mark.parametrize("model", ["tnerf", "dnerf", "fastdyn"])
+@pytest.mark.parametrize("model", ["tnerf", "dnerf", "fastdyn", "fastdef"])
 def test_dynamic_models_refuse_missing_times_and_times_outside_the_clip(model):
-    renderer = build_model(ModelConfig(model, "small" if model == "fastdyn" else "tiny"),
+    renderer = build_model(ModelConfig(model, "small" if model.startswith("fast") else "tiny"),
                            torch.tensor([[-1.0, -1.0, -1.0], [1.0, 1.0, 1.0]]))
     rays = image_rays(_cameras().to(dtype=torch.float32), 0, 0.5, 4.0).reshape(-1)
     with pytest.raises(InputError, match="needs a time"):
@@ -243,3 +256,32 @@ def test_dnerf_renders_its_canonical_scene_and_the_deformation_size(tmp_path):
     assert torch.allclose(later.extras["deformation_magnitude"], 0.1 * later.opacity, atol=1e-5)
     with pytest.raises(InputError, match="deformation models"):
         canonical_renderer(build_model(ModelConfig("tnerf", "tiny"), torch.tensor([[-1.0] * 3, [1.0] * 3])))
+
+
+def test_fastdef_renders_its_canonical_scene_and_the_deformation_size():
+    """With dx = 0 (its initialisation) fastdef renders its canonical scene at every time, and the canonical
+    renderer's own grid, probed from the canonical density, matches the model's; a constant offset of 0.1 along z
+    composites to 0.1 times each ray's opacity."""
+    from models.dynamic import canonical_renderer
+    from models.rendering import render_chunked
+
+    torch.manual_seed(0)
+    renderer = build_model(ModelConfig("fastdef", "small"), torch.tensor([[-1.0, -1.0, -1.0], [1.0, 1.0, 1.0]]))
+    torch.manual_seed(1)
+    renderer.before_step(0)  # the first grid refresh
+    torch.manual_seed(1)  # the same probe points
+    canonical = canonical_renderer(renderer)
+    assert torch.equal(canonical.grid.occupied, renderer.grid.occupied) and 0 < canonical.grid.occupied_fraction() < 1
+    rays = image_rays(_cameras().to(dtype=torch.float32), 0, 0.5, 4.0).reshape(-1)
+    background = torch.ones(3)
+    still = render_chunked(canonical, rays, 1024, background)
+    assert still.opacity.max() > 0.1  # something to see
+    for time in (0.0, 0.7):
+        assert torch.allclose(render_chunked(renderer, rays.with_times(time), 1024, background).rgb, still.rgb,
+                              atol=1e-6)
+    renderer.field.deformation.mlp.output.bias.data = torch.tensor([0.0, 0.0, 0.1])
+    shifted = render_chunked(renderer, rays.with_times(0.7), 1024, background)
+    # 0.1 in box units (half-extent 1) times each ray's opacity: sum_i w_i |dx_i| = 0.1 * sum_i w_i
+    assert torch.allclose(shifted.extras["deformation_magnitude"], 0.1 * shifted.opacity, atol=1e-5)
+    with pytest.raises(InputError, match="deformation models"):
+        canonical_renderer(build_model(ModelConfig("fastdyn", "small"), torch.tensor([[-1.0] * 3, [1.0] * 3])))

@@ -40,3 +40,18 @@ def test_tri_and_time_planes_multiply_bilinear_lookups_per_level():
             for axis in range(3):
                 expected = expected * bilinear_reference(time.planes[level][axis], p[axis], float(t[n]))
             assert torch.allclose(got_time[n, 3 * level:3 * level + 3], expected, atol=1e-12)
+
+
+def test_time_plane_regularisers_are_zero_for_a_static_field_and_match_their_definitions():
+    time = TimePlanes((4, 6), channels=2, time_resolution=5).double()
+    with torch.no_grad():
+        assert float(time.smoothness()) == 0.0 and float(time.staticness()) == 0.0  # initialised to 1: static
+        time.planes[0][1, 0, 2, 3] += 0.5  # one bump in time, on the (y, t) plane of the first level
+        # staticness: mean |plane - 1| per level, averaged over levels
+        assert abs(float(time.staticness()) - 0.5 / time.planes[0].numel() / 2) < 1e-12
+        # smoothness: the bump's second differences along time are 0.5 * (1, -2, 1), each in one window
+        expected = 0.25 * (1 + 4 + 1) / (3 * 2 * 3 * 4) / 2
+        assert abs(float(time.smoothness()) - expected) < 1e-12
+    time.staticness().backward()
+    gradient = time.planes[0].grad
+    assert gradient[1, 0, 2, 3] > 0 and int((gradient != 0).sum()) == 1  # pulls only the bump back to 1

@@ -1,0 +1,122 @@
+"""Benchmark: where an occupancy model's training step spends its time -> bench/results/step_profile_<model>_<scene>.json.
+
+Trains ``--warmup`` steps (so the occupancy grid has pruned empty space, as it has for most of a run), then times
+``--steps`` more, split into phases: drawing the batch, the grid refresh (every ``update_every`` steps, so its
+time is averaged over them), the march (the ray-box walk, grid lookups and, with early stopping, the density pass
+without gradients), the field with gradients and the compositing, the regularisers, the backward pass, and Adam.
+It also counts the samples marched (the density pass) and kept (the field with gradients) per step: a step's
+budget (``target_samples``) bounds only the kept ones. Nothing else should run meanwhile.
+
+    .venv/bin/python bench/step_profile.py --scene standup --warmup 150 --steps 32
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from collections import defaultdict
+from contextlib import contextmanager
+from pathlib import Path
+
+import torch
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+from pipeline.datasets import load_dataset, sample_batch  # noqa: E402
+from pipeline.io import atomic_write_json  # noqa: E402
+from pipeline.train import TrainConfig, _init_state, _train_step, training_background  # noqa: E402
+
+DNERF = ROOT / ".." / "shared" / "data" / "dnerf"
+
+
+class PhaseTimer:
+    def __init__(self) -> None:
+        self.seconds: dict[str, float] = defaultdict(float)
+
+    @contextmanager
+    def __call__(self, name: str):
+        start = time.perf_counter()
+        try:
+            yield
+        finally:
+            self.seconds[name] += time.perf_counter() - start
+
+    def wrap(self, owner, method: str, name: str) -> None:
+        """Time every call of ``owner.method`` under ``name`` (and leave it out of the enclosing phase)."""
+        original = getattr(owner, method)
+
+        def timed(*args, **kwargs):
+            with self(name):
+                return original(*args, **kwargs)
+
+        setattr(owner, method, timed)
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--model", default="fastdyn")
+    parser.add_argument("--scene", default="standup")
+    parser.add_argument("--warmup", type=int, default=300)
+    parser.add_argument("--steps", type=int, default=48)
+    parser.add_argument("--overrides", default="", help="JSON model overrides")
+    args = parser.parse_args()
+    device = torch.device("cpu")
+    config = TrainConfig(data=str(DNERF / args.scene), model=args.model, steps=10**6,
+                         model_overrides=json.loads(args.overrides) if args.overrides else {}).with_preset_defaults()
+    dataset = load_dataset(config.data)
+    state = _init_state(config, dataset, device, ROOT / "runs" / "step_profile", resume=False)
+    start = time.perf_counter()
+    for _ in range(args.warmup):
+        _train_step(state, config, dataset, device)
+        state.step += 1
+    warmup_seconds = time.perf_counter() - start
+    model, timer = state.model, PhaseTimer()
+    timer.wrap(model, "march", "march")
+    counts = defaultdict(int)
+    start = time.perf_counter()
+    for _ in range(args.steps):
+        with timer("batch"):
+            background = training_background(config, dataset, state.batch_rays, state.generator)
+            rays, target = sample_batch(dataset.split("train"), dataset, state.batch_rays, state.generator, background)
+        with timer("grid_refresh"):
+            model.before_step(state.step)
+        with timer("forward"):  # less the march, below
+            out = model(rays, randomized=True, background=background)
+        with timer("loss_and_regularizers"):
+            loss = torch.mean((out.rgb - target) ** 2)
+            regularization = model.regularization()
+            loss = loss if regularization is None else loss + regularization
+        with timer("backward"):
+            state.optimizer.zero_grad(set_to_none=True)
+            loss.backward()
+        with timer("adam"):
+            state.optimizer.step()
+        counts["rays"] += rays.shape[0]
+        counts["kept_samples"] += int(out.extras["samples_per_ray"].sum())
+        counts["marched_samples"] += int(out.extras["marched_per_ray"][0, 0] * rays.shape[0])
+        per_ray = max(float(out.extras["samples_per_ray"].mean()), 1.0)
+        state.batch_rays = int(min(max(config.target_samples / per_ray, 256), 8 * config.batch_rays))
+        state.step += 1
+    total = time.perf_counter() - start
+    seconds = dict(timer.seconds)
+    seconds["forward"] -= seconds["march"]
+    result = {
+        "model": args.model, "scene": args.scene, "overrides": config.model_overrides,
+        "warmup_steps": args.warmup, "warmup_seconds": round(warmup_seconds, 1), "steps": args.steps,
+        "ms_per_step": round(1000 * total / args.steps, 1),
+        "ms_per_step_by_phase": {k: round(1000 * v / args.steps, 1) for k, v in seconds.items()},
+        "per_step": {k: v // args.steps for k, v in counts.items()},
+        "parameters": sum(p.numel() for p in model.parameters()),
+        "occupied_fraction": model.grid.occupied_fraction(),
+        "torch": torch.__version__, "threads": torch.get_num_threads(),
+    }
+    out = ROOT / "bench" / "results" / f"step_profile_{args.model}_{args.scene}.json"
+    atomic_write_json(out, result)
+    print(json.dumps(result, indent=2))
+
+
+if __name__ == "__main__":
+    main()
