@@ -26,7 +26,7 @@ SCENES = ("bouncingballs", "hellwarrior", "hook", "jumpingjacks", "lego", "stand
 # Pumarola et al. 2021, Table 1 (400x400): T-NeRF and D-NeRF PSNR / SSIM
 PUBLISHED = {"bouncingballs": (37.81, 38.93), "hellwarrior": (23.19, 25.02), "hook": (27.21, 29.25),
              "jumpingjacks": (32.01, 32.80), "lego": (23.82, 21.64), "standup": (31.24, 32.79)}
-MODELS = ("fastdyn", "tnerf", "dnerf")
+MODELS = ("fastdyn", "fastdef", "tnerf", "dnerf")
 EVAL_SPLIT = {"lego": "val"}  # the community scores D-NeRF lego on val (bench/dynamic.py uses this too)
 NEW_MODEL = "fastdyn"
 TARGET, GOAL = 29.0, 30.5
@@ -337,6 +337,19 @@ def analysis(results: list[dict], video: dict | None) -> list[str]:
         f"this CPU. {min(renders):.1f}-{max(renders):.1f} s to render a 400x400 frame. A step is a fixed budget "
         "of samples, so rays/s is the inverse of the samples a ray needs: the occupancy grid keeps the union of "
         "every place the object visits, and rays that hit a surface stop soon after it.")
+    fit = _fit_gaps(runs)
+    if fit:
+        lines.append(
+            f"- **Fitting against generalising**: over the last tenth of each run the training batches score "
+            f"{min(t for _, t, _ in fit):.1f}-{max(t for _, t, _ in fit):.1f} dB, the evaluation views "
+            f"{min(e for _, _, e in fit):.1f}-{max(e for _, _, e in fit):.1f}; the gap is widest on "
+            + ", ".join(f"{scene} ({t - e:.1f} dB)" for scene, t, e in sorted(fit, key=lambda f: f[2] - f[1])[:2])
+            + ". Training batches are scored on the random background colours, which an empty ray matches "
+            "exactly, so they read high; still, a gap of several dB says the field explains its own frames far "
+            "better than new views at new times: each time is seen by a few frames only, and the time planes can "
+            "give each of them its own appearance. What ties neighbouring times together (the smoothness tuning "
+            "runs above) is what helped there.")
+    lines += _deformation_sentence(results)
     motion = [r for r in runs if "camera_step_deg_median" in r]
     if motion:
         teleport = float(np.median([r["camera_step_deg_median"] for r in motion]))
@@ -354,6 +367,36 @@ def analysis(results: list[dict], video: dict | None) -> list[str]:
                          "from the camera's motion; the moving cat is, at best, a plausible surface facing the "
                          "camera, and views far from the captured path show it.")
         lines.append(sentence)
+    return lines
+
+
+def _fit_gaps(runs: list[dict], window: float = 0.1) -> list[tuple[str, float, float]]:
+    """(scene, mean training-batch PSNR over the last ``window`` of the run, evaluation PSNR) per run."""
+    gaps = []
+    for r in runs:
+        curve = [c["psnr"] for c in r.get("psnr_curve", [])]
+        if curve:
+            gaps.append((r["scene"], float(np.mean(curve[-max(1, int(len(curve) * window)):])), r["psnr"]))
+    return gaps
+
+
+def _deformation_sentence(results: list[dict]) -> list[str]:
+    """``fastdef`` (tuning tag ``tune-fastdef``) against ``fastdyn``'s ``tune-base`` on the same scene."""
+    lines = []
+    for run in (r for r in results if r["model"] == "fastdef" and r.get("tag") == "tune-fastdef"):
+        base = next((r for r in results if r["model"] == NEW_MODEL and r.get("tag") == "tune-base"
+                     and r["scene"] == run["scene"] and r["train_minutes"] == run["train_minutes"]), None)
+        if base is None:
+            continue
+        lines.append(
+            f"- **A deformation on a grid (`fastdef`)**: the static field seen through a deformation of K-Planes' "
+            f"six planes should share one canonical texture across all frames. After {run['train_minutes']:g} "
+            f"minutes on {run['scene']} it scores {run['psnr']:.2f} dB against `{NEW_MODEL}`'s {base['psnr']:.2f}, "
+            f"at {run['train_rays_per_second'] / base['train_rays_per_second']:.2f}x the training rays/s "
+            f"({run['steps']} steps against {base['steps']}): every sample evaluates two plane encodings, and the "
+            "deformation learns only through the canonical planes' gradient with respect to position, which a "
+            "bilinear cell gives over one cell's width. It stays a model to try with longer budgets or a "
+            "coarse-to-fine deformation; at this budget the space-time planes are the better CPU path.")
     return lines
 
 

@@ -7,7 +7,7 @@ Images are rendered in chunks of rays (bounded memory at any resolution) without
 from __future__ import annotations
 
 import time
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, replace
 from pathlib import Path
 
 import numpy as np
@@ -49,12 +49,11 @@ def load_run(run: Path, device: str = "auto") -> LoadedRun:
 
 
 def render_view(loaded: LoadedRun, cameras: Cameras, index: int, time_value: float | None = None,
-                chunk: int = DEFAULT_CHUNK, canonical: bool = False) -> RenderOutput:
-    """One view at ``time_value``; ``canonical``: a deformation model's canonical scene (no deformation)."""
+                chunk: int = DEFAULT_CHUNK) -> RenderOutput:
+    """One view at ``time_value``."""
     ds = loaded.dataset
     rays = image_rays(cameras, index, ds.near, ds.far, time_value).map(lambda t: t.to(loaded.device))
-    renderer = canonical_renderer(loaded.model) if canonical else loaded.model
-    out = render_chunked(renderer, rays, chunk, ds.background.to(loaded.device))
+    out = render_chunked(loaded.model, rays, chunk, ds.background.to(loaded.device))
     return RenderOutput(out.rgb.cpu(), out.depth.cpu(), out.opacity.cpu(), {k: v.cpu() for k, v in out.extras.items()})
 
 
@@ -221,10 +220,12 @@ def render_orbit(run: Path, config: OrbitConfig, device: str = "auto", chunk: in
         raise InputError(f"--canonical needs a deformation model ({', '.join(DEFORMATION_MODELS)}); this run is "
                          f"{loaded.config.model}")
     cameras = orbit_cameras(loaded, config)
+    if config.canonical:  # built once: an occupancy model's canonical renderer probes a grid of its own
+        loaded = replace(loaded, model=canonical_renderer(loaded.model))
     to_uint8 = lambda x: (x.clamp(0, 1).numpy() * 255 + 0.5).astype(np.uint8)  # noqa: E731
     rgb_frames, depth_frames, deformation = [], [], []
     for i in progress(range(config.frames), "render-orbit", enabled=show_progress):
-        result = render_view(loaded, cameras, i, times[i], chunk, canonical=config.canonical)
+        result = render_view(loaded, cameras, i, times[i], chunk)
         rgb_frames.append(to_uint8(result.rgb))
         depth_frames.append(to_uint8(colorize_depth(result.depth, loaded.dataset.near, loaded.dataset.far)))
         if "deformation_magnitude" in result.extras:

@@ -285,3 +285,22 @@ def test_fastdef_renders_its_canonical_scene_and_the_deformation_size():
     assert torch.allclose(shifted.extras["deformation_magnitude"], 0.1 * shifted.opacity, atol=1e-5)
     with pytest.raises(InputError, match="deformation models"):
         canonical_renderer(build_model(ModelConfig("fastdyn", "small"), torch.tensor([[-1.0] * 3, [1.0] * 3])))
+
+
+def test_a_fastdef_run_renders_its_canonical_scene_and_deformation_videos(moving_ball, tmp_path):
+    from pathlib import Path
+
+    from pipeline.evaluate import OrbitConfig, render_orbit
+
+    run = tmp_path / "fastdef"
+    train(TrainConfig(data=moving_ball, model="fastdef", preset="small", steps=2, checkpoint_every=10**6), run,
+          show_progress=False)
+    canonical = render_orbit(run, OrbitConfig(frames=2, fps=2, canonical=True), show_progress=False)
+    assert Path(canonical["orbit"]).name == "orbit_canonical.mp4" and Path(canonical["orbit"]).stat().st_size > 0
+    assert "deformation" not in canonical  # the canonical scene is not deformed
+    moving = render_orbit(run, OrbitConfig(frames=2, fps=2, time=0.5), show_progress=False)
+    assert Path(moving["deformation"]).stat().st_size > 0 and moving["deformation_max"] >= 0
+    with pytest.raises(InputError, match="deformation model"):
+        train(TrainConfig(data=moving_ball, model="fastdyn", preset="small", steps=1, checkpoint_every=10**6),
+              tmp_path / "fastdyn", show_progress=False)
+        render_orbit(tmp_path / "fastdyn", OrbitConfig(frames=2, canonical=True), show_progress=False)

@@ -24,7 +24,8 @@ def test_the_report_is_computed_from_the_result_files(tmp_path):
     records += [_result("fastdyn", "standup", 25.0, "abl-base"),
                 _result("fastdyn", "standup", 24.0, "abl-no-smoothness", overrides={"time_smoothness_weight": 0.0}),
                 _result("fastdyn", "standup", 25.0, "tune-base"),
-                _result("fastdyn", "standup", 25.8, "tune-lr-3e-2", rays=12_000.0, overrides={"lr": 0.03})]
+                _result("fastdyn", "standup", 25.8, "tune-lr-3e-2", rays=12_000.0, overrides={"lr": 0.03}),
+                _result("fastdef", "standup", 22.0, "tune-fastdef", rays=5_000.0)]
     for r in records:
         (results / f"{r['model']}_{r['scene']}{'_' + r['tag'] if r['tag'] else ''}.json").write_text(json.dumps(r))
     text = write_report(tmp_path / "reports" / "dynamic", tmp_path).read_text()
@@ -36,6 +37,11 @@ def test_the_report_is_computed_from_the_result_files(tmp_path):
     assert "## Tuning runs of `fastdyn`" in text and "| lr-3e-2 (`fastdyn`) | standup 400x400 | `lr=0.03` |" in text
     assert ("learning rate 3e-2 -> 3e-3 instead of 2e-2 -> 2e-3 (standup): gains +0.80 dB on the test views; 1.20x the "
             "training rays/s") in text
+    assert ("After 15 minutes on standup it scores 22.00 dB against `fastdyn`'s 25.00, at 0.50x the training rays/s "
+            "(1000 steps against 1000)") in text
+    # training curves end at 28.1, 28.4, 28.7 dB (last tenth, mean 28.4); evaluation 26 to 31 dB
+    assert ("the training batches score 28.4-28.4 dB, the evaluation views 26.0-31.0; the gap is widest on "
+            "bouncingballs (2.4 dB), hellwarrior (1.4 dB)") in text
     not_measured = text[text.index("## Not measured yet"):]
     assert "`dnerf`" in not_measured and "the real video" in not_measured and "`tnerf`" not in not_measured
     assert (tmp_path / "reports" / "dynamic" / "psnr_vs_time.png").stat().st_size > 0
