@@ -24,8 +24,8 @@ from geometry.errors import InputError
 from models.encodings import PositionalEncoding
 from models.field import FieldOutput, RadianceField, encode_time, normalize_to_box, require_times
 from models.mlp import MLP
-from models.planes import TimePlanes, TriPlaneEncoding
 from models.occupancy import OccupancyGrid
+from models.planes import TimePlanes, TriPlaneEncoding
 from models.rendering import HierarchicalRenderer, OccupancyRenderer
 
 
@@ -129,7 +129,8 @@ class DeformedField(RadianceField):
                    if hasattr(part, "regularization"))
 
 
-def canonical_renderer(renderer: HierarchicalRenderer | OccupancyRenderer) -> HierarchicalRenderer | OccupancyRenderer:
+def canonical_renderer(renderer: HierarchicalRenderer | OccupancyRenderer
+                       ) -> HierarchicalRenderer | OccupancyRenderer:
     """The same renderer (shared weights) over the canonical fields of a deformation model: the scene as the
     canonical space holds it, with no deformation at all (for D-NeRF, by construction, the scene at t = 0).
     An occupancy renderer gets a grid of its own, probed from the canonical density: the model's grid holds

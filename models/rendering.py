@@ -135,7 +135,8 @@ class OccupancyRenderer(nn.Module):
         diagonal = float((grid.aabb[1] - grid.aabb[0]).norm())
         self.max_samples = int(diagonal / self.step_size) + 1
         self.update_every, self.probe_fraction = update_every, probe_fraction
-        # weights of the field's named regularisers (FastField: "tv", "time_smoothness", "time_staticness"); zero ones are skipped
+        # weights of the field's named regularisers (FastField: "tv", "time_smoothness", "time_staticness"); zero
+        # ones are skipped
         self.regularization_weights = {k: w for k, w in (regularization or {}).items() if w > 0}
         self.early_stop, self.segment = early_stop, segment
 
