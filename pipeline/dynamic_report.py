@@ -162,7 +162,7 @@ def variant_rows(results: list[dict], prefix: str = "abl-") -> list[str]:
     rows = ["| variant | scene | overrides | steps | rays/s | test PSNR | SSIM | held-out times PSNR | "
             "render s / frame |", "|---|---|---|---|---|---|---|---|---|"]
     for r in sorted(runs, key=lambda r: (r["scene"], r["tag"] != prefix + "base", r["tag"])):
-        overrides = ", ".join(f"`{k}={v}`" for k, v in r["overrides"].items()) or "(the preset)"
+        overrides = ", ".join(f"`{k}={v}`" for k, v in r["overrides"].items()) or "(the preset of the day)"
         held = f"{r['heldout_times_psnr']:.2f}" if "heldout_times_psnr" in r else "-"
         rows.append(f"| {r['tag'][len(prefix):]} (`{r['model']}`) | {r['scene']} {'x'.join(map(str, r['resolution']))} "
                     f"| {overrides} | {r['steps']} | {r['train_rays_per_second']:,.0f} | {r['psnr']:.2f} | "
@@ -444,7 +444,8 @@ def write_report(out: Path, root: Path | None = None) -> Path:
                  "steps.", "", *ablations, "", *variant_analysis(results, "abl-"), ""]
     if tuning:
         text += ["## Tuning runs of `fastdyn`", "",
-                 "Settings tried against `tune-base` (the `fastdyn` preset) at a short budget, to choose the preset "
+                 "Settings tried against `tune-base` (the `fastdyn` preset when the runs were made: each run's "
+                 "`config.json` records every value) at a short budget, to choose the preset "
                  "(`bench/dynamic.py --tag tune-... --overrides ...`); the same caveat on fixed budgets applies.", "",
                  *tuning, "", *variant_analysis(results, "tune-"), ""]
     if video:
