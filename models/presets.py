@@ -73,8 +73,8 @@ PRESETS = {
     # default: temporal smoothness 1e-2, not 1e-3 (4 minutes, 5 test views: hellwarrior 22.23 dB against 21.55,
     # jumpingjacks 26.66 against 26.63; 1e-1 gave 21.82 on hellwarrior, and K-Planes' L1 pull towards static
     # planes 21.89 at 1e-3 and 21.50 at 1e-4, so it stays off). 15 minutes on the six scenes: 27.67 dB average
-    # against 27.44 (hellwarrior +0.75, hook +0.48, bouncingballs +0.37, jumpingjacks -0.37), with 13-25 % fewer
-    # steps on five scenes.
+    # against 27.44 (hellwarrior +0.75, hook +0.48, bouncingballs +0.37, jumpingjacks -0.37), with 11-31 % fewer
+    # steps on all six (1,903-2,180 against 2,219-2,885; not explained yet).
     "fastdyn": {name: _with(preset, {"time_resolution": 32}, time_smoothness_weight=1e-2 if name == "default" else 1e-3,
                             time_staticness_weight=0.0,
                             target_samples=min(preset["target_samples"], 2**15),
