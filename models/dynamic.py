@@ -25,7 +25,7 @@ from models.encodings import PositionalEncoding
 from models.field import FieldOutput, RadianceField, encode_time, normalize_to_box, require_times
 from models.mlp import MLP
 from models.occupancy import OccupancyGrid
-from models.planes import TimePlanes, TriPlaneEncoding
+from models.planes import TimePlanes, TriPlaneEncoding, space_time_features
 from models.rendering import HierarchicalRenderer, OccupancyRenderer
 
 
@@ -90,8 +90,7 @@ class GridDeformation(nn.Module):
 
     def forward(self, positions: Tensor, times: Tensor) -> Tensor:
         normalized = normalize_to_box(positions.reshape(-1, 3), self.aabb)
-        t = times.reshape(-1, 1).to(normalized) * 2 - 1
-        features = self.space(normalized) * self.time(normalized, t)
+        features = space_time_features(self.space, self.time, normalized, times)
         half_extent = (self.aabb[1] - self.aabb[0]) / 2  # predicted in box units, applied in world units
         return (self.mlp(features) * half_extent.to(positions)).reshape(positions.shape)
 

@@ -25,7 +25,7 @@ from torch import Tensor
 from models.encodings import PositionalEncoding
 from models.field import FieldOutput, RadianceField, normalize_to_box, require_times
 from models.mlp import MLP
-from models.planes import TimePlanes, TriPlaneEncoding
+from models.planes import TimePlanes, TriPlaneEncoding, space_time_features
 
 
 @dataclass(frozen=True)
@@ -60,10 +60,11 @@ class FastField(RadianceField):
     def _geometry(self, positions: Tensor, times: Tensor | None) -> tuple[Tensor, Tensor]:
         shape = positions.shape[:-1]
         normalized = normalize_to_box(positions.reshape(-1, 3), self.aabb)
-        features = self.encoding(normalized)
-        if self.time_planes is not None:  # the six-plane product: space planes x space-time planes, per level
-            t = require_times(times, "the dynamic fast field").reshape(-1, 1).to(normalized) * 2 - 1
-            features = features * self.time_planes(normalized, t)
+        if self.time_planes is None:
+            features = self.encoding(normalized)
+        else:  # the six-plane product: space planes x space-time planes, per level
+            features = space_time_features(self.encoding, self.time_planes, normalized,
+                                           require_times(times, "the dynamic fast field"))
         with self._autocast(positions):
             raw = self.density_mlp(features).float()
         density = torch.exp((raw[:, 0] + self.config.density_bias).clamp(max=15.0))

@@ -32,6 +32,13 @@ def sample_plane_product(levels: nn.ParameterList, coords: Tensor) -> Tensor:
     return torch.cat(features, dim=-1)
 
 
+def space_time_features(space: "TriPlaneEncoding", time: "TimePlanes", x: Tensor, times: Tensor) -> Tensor:
+    """K-Planes' six-plane product per level: space planes times space-time planes at ``x [N, 3]`` in [-1, 1]
+    and ``times`` (``N`` values in [0, 1], any shape) -> ``[N, levels * channels]``."""
+    t = times.reshape(-1, 1).to(x) * 2 - 1
+    return space(x) * time(x, t)
+
+
 class TriPlaneEncoding(Encoding):
     def __init__(self, resolutions: tuple[int, ...] = (128, 256, 512), channels: int = 12,
                  init_range: tuple[float, float] = (0.1, 0.5), axes: tuple[tuple[int, int], ...] = PLANE_AXES,
