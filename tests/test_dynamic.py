@@ -96,10 +96,12 @@ def test_the_fast_models_learn_the_motion_and_beat_the_static_model_on_held_out_
 
 
 # The MLP models learn slowly: their scene is a ball that fills more of the frame and travels less, between tight
-# near and far planes (the cameras are 2.5 from the centre), with low frequencies and coarse samples only.
+# near and far planes (the cameras are 2.5 from the centre), with low frequencies and 16 coarse samples only: after
+# 600 steps nerf 21.2 dB, tnerf 26.2, dnerf 25.2 in 31, 27 and 49 s, where 32 samples gave 21.0, 26.3 and 25.4
+# and the suite spent 98, 95 and 161 s on them.
 MLP_STEPS = 600
 MLP_TRAINING = dict(lr=5e-3, lr_final=5e-4, batch_rays=1024,
-                    model_overrides={"position_frequencies": 4, "num_coarse": 32, "num_fine": 0})
+                    model_overrides={"position_frequencies": 4, "num_coarse": 16, "num_fine": 0})
 
 
 @pytest.fixture(scope="module")
@@ -119,7 +121,7 @@ def test_the_mlp_models_learn_the_motion_and_beat_a_static_nerf_on_held_out_time
         "deformation": {"width": 64, "depth": 4, "skip": 2, "position_frequencies": 4, "time_frequencies": 4}})}
     before, after = _train_and_score(big_ball, tmp_path, model, "tiny", MLP_STEPS,
                                      **{**MLP_TRAINING, "model_overrides": overrides})
-    # measured (600 steps): tnerf 7.9 -> 26.3 dB, dnerf 7.7 -> 25.4, the static nerf 7.7 -> 21.0
+    # measured (600 steps): tnerf 7.9 -> 26.2 dB, dnerf 7.7 -> 25.2, the static nerf 7.8 -> 21.2
     assert after > before + 12, (before, after)
     assert after > static_nerf_psnr + 3, (static_nerf_psnr, after)
 
