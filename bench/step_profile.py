@@ -2,12 +2,14 @@
 
 Trains ``--warmup`` steps (so the occupancy grid has pruned empty space, as it has for most of a run), then times
 ``--steps`` more, split into phases: drawing the batch, the grid refresh (every ``update_every`` steps, so its
-time is averaged over them), the march (the ray-box walk, grid lookups and, with early stopping, the density pass
-without gradients), the field with gradients and the compositing, the regularisers, the backward pass, and Adam.
+time is averaged over them), the march (the ray-box walk and grid lookups), the density without gradients (the
+march's early-stopping pass and the refresh's probes), the field with gradients and the compositing, the
+regularisers, the backward pass, and Adam.
 It also counts the samples marched (the density pass) and kept (the field with gradients) per step: a step's
 budget (``target_samples``) bounds only the kept ones. Nothing else should run meanwhile.
 
     .venv/bin/python bench/step_profile.py --scene standup --warmup 150 --steps 32
+    .venv/bin/python bench/step_profile.py --resume runs/bench_dynamic/fastdyn_standup --warmup 4 --steps 32 --tag late
 """
 
 from __future__ import annotations
@@ -27,22 +29,29 @@ sys.path.insert(0, str(ROOT))
 
 from pipeline.datasets import load_dataset, sample_batch  # noqa: E402
 from pipeline.io import atomic_write_json  # noqa: E402
-from pipeline.train import TrainConfig, _init_state, _train_step, training_background  # noqa: E402
+from pipeline.train import TrainConfig, _init_state, _train_step, read_run_config, training_background  # noqa: E402
 
 DNERF = ROOT / ".." / "shared" / "data" / "dnerf"
 
 
 class PhaseTimer:
+    """Self time per phase: a phase timed inside another (the density pass inside the march) is left out of it."""
+
     def __init__(self) -> None:
         self.seconds: dict[str, float] = defaultdict(float)
+        self._children: list[float] = []  # per open phase, the time its nested phases took
 
     @contextmanager
     def __call__(self, name: str):
         start = time.perf_counter()
+        self._children.append(0.0)
         try:
             yield
         finally:
-            self.seconds[name] += time.perf_counter() - start
+            elapsed = time.perf_counter() - start
+            self.seconds[name] += elapsed - self._children.pop()
+            if self._children:
+                self._children[-1] += elapsed
 
     def wrap(self, owner, method: str, name: str) -> None:
         """Time every call of ``owner.method`` under ``name`` (and leave it out of the enclosing phase)."""
@@ -62,19 +71,29 @@ def main() -> None:
     parser.add_argument("--warmup", type=int, default=300)
     parser.add_argument("--steps", type=int, default=48)
     parser.add_argument("--overrides", default="", help="JSON model overrides")
+    parser.add_argument("--tag", default="", help="suffix of the result file")
+    parser.add_argument("--resume", type=Path, default=None, metavar="RUN",
+                        help="start from a training run's checkpoint (its config; the run is only read)")
     args = parser.parse_args()
     device = torch.device("cpu")
-    config = TrainConfig(data=str(DNERF / args.scene), model=args.model, steps=10**6,
-                         model_overrides=json.loads(args.overrides) if args.overrides else {}).with_preset_defaults()
+    if args.resume is not None:  # a late training state: the grid has pruned, rays keep few samples each
+        config = read_run_config(args.resume)
+        args.model, args.scene = config.model, Path(config.data).name
+    else:
+        config = TrainConfig(data=str(DNERF / args.scene), model=args.model, steps=10**6,
+                             model_overrides=json.loads(args.overrides) if args.overrides else {}).with_preset_defaults()
     dataset = load_dataset(config.data)
-    state = _init_state(config, dataset, device, ROOT / "runs" / "step_profile", resume=False)
+    state = _init_state(config, dataset, device, args.resume or ROOT / "runs" / "step_profile",
+                        resume=args.resume is not None)
+    start_step = state.step
     start = time.perf_counter()
     for _ in range(args.warmup):
         _train_step(state, config, dataset, device)
         state.step += 1
     warmup_seconds = time.perf_counter() - start
     model, timer = state.model, PhaseTimer()
-    timer.wrap(model, "march", "march")
+    timer.wrap(model, "march", "march")  # the walk and grid lookups; its density pass is timed apart
+    timer.wrap(model.field, "density", "density_without_gradients")  # the march's pass and the grid refresh's probes
     counts = defaultdict(int)
     start = time.perf_counter()
     for _ in range(args.steps):
@@ -83,7 +102,7 @@ def main() -> None:
             rays, target = sample_batch(dataset.split("train"), dataset, state.batch_rays, state.generator, background)
         with timer("grid_refresh"):
             model.before_step(state.step)
-        with timer("forward"):  # less the march, below
+        with timer("forward"):  # the field with gradients and the compositing (the march is timed apart)
             out = model(rays, randomized=True, background=background)
         with timer("loss_and_regularizers"):
             loss = torch.mean((out.rgb - target) ** 2)
@@ -102,9 +121,9 @@ def main() -> None:
         state.step += 1
     total = time.perf_counter() - start
     seconds = dict(timer.seconds)
-    seconds["forward"] -= seconds["march"]
     result = {
         "model": args.model, "scene": args.scene, "overrides": config.model_overrides,
+        "resumed_from": None if args.resume is None else str(args.resume), "start_step": start_step,
         "warmup_steps": args.warmup, "warmup_seconds": round(warmup_seconds, 1), "steps": args.steps,
         "ms_per_step": round(1000 * total / args.steps, 1),
         "ms_per_step_by_phase": {k: round(1000 * v / args.steps, 1) for k, v in seconds.items()},
@@ -113,7 +132,7 @@ def main() -> None:
         "occupied_fraction": model.grid.occupied_fraction(),
         "torch": torch.__version__, "threads": torch.get_num_threads(),
     }
-    out = ROOT / "bench" / "results" / f"step_profile_{args.model}_{args.scene}.json"
+    out = ROOT / "bench" / "results" / f"step_profile_{args.model}_{args.scene}{'_' + args.tag if args.tag else ''}.json"
     atomic_write_json(out, result)
     print(json.dumps(result, indent=2))
 

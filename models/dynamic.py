@@ -139,7 +139,8 @@ def canonical_renderer(renderer: HierarchicalRenderer | OccupancyRenderer
         grid = OccupancyGrid(old.aabb, old.resolution, old.decay, old.threshold, old.dilate).to(old.aabb.device)
         grid.update(lambda points, times: canonical.density(points), renderer.step_size)
         return OccupancyRenderer(canonical, grid, float(grid.cell_size.min()) / renderer.step_size, update_every=0,
-                                 early_stop=renderer.early_stop, segment=renderer.segment)
+                                 early_stop=renderer.early_stop, segment=renderer.segment,
+                                 skip_factor=renderer.skip_factor)
     if not isinstance(renderer, HierarchicalRenderer) or \
             not all(isinstance(f, DeformedField) for f in (renderer.coarse, renderer.fine) if f is not None):
         raise InputError("only deformation models (dnerf, fastdef) have a canonical scene to render")

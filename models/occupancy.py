@@ -40,6 +40,7 @@ class OccupancyGrid(nn.Module):
         self.register_buffer("density", torch.full((time_bins,) + (resolution,) * 3, -1.0))
         self.register_buffer("occupied", torch.ones((time_bins,) + (resolution,) * 3, dtype=torch.bool))
         self.register_buffer("occupied_aabb", aabb.clone().float())  # the box around the occupied cells
+        self._coarse: dict = {}  # coarse_occupied's blocks, by factor; emptied whenever occupancy changes
 
     def _load_from_state_dict(self, state_dict, prefix, *args, **kwargs):
         """Runs saved before grids had a time axis stored ``density`` / ``occupied`` as ``[R, R, R]``."""
@@ -47,6 +48,7 @@ class OccupancyGrid(nn.Module):
             key = prefix + name
             if key in state_dict and state_dict[key].ndim == 3:
                 state_dict[key] = state_dict[key][None]
+        self._coarse = {}
         super()._load_from_state_dict(state_dict, prefix, *args, **kwargs)
 
     @property
@@ -71,6 +73,24 @@ class OccupancyGrid(nn.Module):
         index, inside = self.cell_index(positions)
         bins = self.time_bin(times, index.shape[:-1])
         return inside & self.occupied[bins, index[..., 0], index[..., 1], index[..., 2]]
+
+    def coarse_occupied(self, factor: int) -> Tensor:
+        """``[time_bins, B, B, B]`` with ``B = ceil(resolution / factor)``: blocks of ``factor^3`` cells, true
+        where the block or one of its 26 neighbours holds an occupied cell. Where a point's block (clamped into
+        the box) is false, every occupied cell is more than ``factor`` cells from the point's cell along some axis."""
+        key = (factor, self.occupied.device, self.occupied.data_ptr())
+        if key not in self._coarse:
+            blocks = nn.functional.max_pool3d(self.occupied[:, None].float(), factor, stride=factor, ceil_mode=True)
+            self._coarse = {key: nn.functional.max_pool3d(blocks, 3, stride=1, padding=1)[:, 0] > 0}
+        return self._coarse[key]
+
+    def query_coarse(self, positions: Tensor, times: Tensor | None, factor: int) -> Tensor:
+        """Boolean ``[...]``: :meth:`coarse_occupied` at ``positions [..., 3]`` (outside the box: at the nearest
+        border block)."""
+        index, _ = self.cell_index(positions)
+        index = index // factor
+        bins = self.time_bin(times, index.shape[:-1])
+        return self.coarse_occupied(factor)[bins, index[..., 0], index[..., 1], index[..., 2]]
 
     @torch.no_grad()
     def update(self, density_fn, step_size: float, fraction: float = 1.0, chunk: int = 65536) -> None:
@@ -98,6 +118,7 @@ class OccupancyGrid(nn.Module):
         if self.dilate:
             occupied = torch.nn.functional.max_pool3d(occupied[:, None].float(), 3, stride=1, padding=1)[:, 0] > 0
         self.occupied = occupied
+        self._coarse = {}
         self.occupied_aabb = self.bounds(occupied.any(dim=0))
 
     def bounds(self, occupied: Tensor) -> Tensor:

@@ -40,12 +40,12 @@ NERF = {
 FAST = {
     "default": dict(field=dict(resolutions=(32, 64, 128, 256, 512), channels=8, hidden=64), grid_resolution=64,
                     steps_per_cell=4.0, update_every=16, probe_fraction=1.0, tv_weight=0.0, occupancy=True,
-                    early_stop=1e-4, time_bins=1,
+                    early_stop=1e-4, time_bins=1, skip_factor=4,
                     lr=2e-2, lr_final=2e-3, batch_rays=4096, target_samples=2**17, adam_betas=(0.9, 0.999),
                     adam_eps=1e-8, random_background=True),
     "small": dict(field=dict(resolutions=(64, 128), channels=8, hidden=32), grid_resolution=32,
                   steps_per_cell=4.0, update_every=16, probe_fraction=1.0, tv_weight=1e-4, occupancy=True,
-                  early_stop=1e-4, time_bins=1,
+                  early_stop=1e-4, time_bins=1, skip_factor=4,
                   lr=1e-2, lr_final=1e-3, batch_rays=2048, target_samples=2**15, adam_betas=(0.9, 0.999),
                   adam_eps=1e-8, random_background=True),
 }
@@ -75,7 +75,11 @@ PRESETS = {
     # planes 21.89 at 1e-3 and 21.50 at 1e-4, so it stays off). 15 minutes on the six scenes: 27.67 dB average
     # against 27.44 (hellwarrior +0.75, hook +0.48, bouncingballs +0.37, jumpingjacks -0.37), with 11-31 % fewer
     # steps on all six (1,903-2,180 against 2,219-2,885; not explained yet).
-    "fastdyn": {name: _with(preset, {"time_resolution": 32}, time_smoothness_weight=1e-2 if name == "default" else 1e-3,
+    # default: four plane levels, 32 to 256 cells, not five to 512 (hellwarrior, 4 minutes, 5 test views: 23.34 dB
+    # against 21.77, 1,306 steps against 751 and 2.7x the rays/s: the 512 level held 6.3 of the 9.2 million
+    # parameters, and its gradient and Adam step were half of a late step's time).
+    "fastdyn": {name: _with(preset, {"time_resolution": 32, **({"resolutions": (32, 64, 128, 256)} if name == "default" else {})},
+                            time_smoothness_weight=1e-2 if name == "default" else 1e-3,
                             time_staticness_weight=0.0,
                             target_samples=min(preset["target_samples"], 2**15),
                             steps_per_cell=2.0 if name == "default" else preset["steps_per_cell"])
@@ -154,7 +158,7 @@ def build_model(config: ModelConfig, aabb: Tensor) -> nn.Module:
                              regularization={"tv": values["tv_weight"],
                                              "time_smoothness": values.get("time_smoothness_weight", 0.0),
                                              "time_staticness": values.get("time_staticness_weight", 0.0)},
-                             early_stop=values["early_stop"])
+                             early_stop=values["early_stop"], skip_factor=values["skip_factor"])
 
 
 def describe(config: ModelConfig) -> dict:

@@ -120,15 +120,17 @@ class OccupancyRenderer(nn.Module):
     """March equal world-space steps through the scene box; evaluate the field only in occupied cells.
 
     Samples are packed (a flat list sorted by ray, see :func:`geometry.packed_weights`), so empty space costs
-    nothing past the grid lookup. With ``early_stop > 0`` a first pass without gradients evaluates only the
-    density and drops samples behind which the ray is already opaque (transmittance below ``early_stop``,
-    nerfacc's ``early_stop_eps``). Training then runs the full field, with gradients, on the rest; rendering
-    keeps the first pass's weights and runs the field only where a weight exceeds ``early_stop`` (for colour).
+    nothing past the grid lookup, and blocks of steps far from any occupied cell (a coarse grid of the same
+    occupancy) are passed over without looking at their steps; the samples are exactly a step-by-step march's.
+    With ``early_stop > 0`` a first pass without gradients evaluates only the density and drops samples behind
+    which the ray is already opaque (transmittance below ``early_stop``, nerfacc's ``early_stop_eps``).
+    Training then runs the full field, with gradients, on the rest; rendering keeps the first pass's weights and
+    runs the field only where a weight exceeds ``early_stop`` (for colour).
     """
 
     def __init__(self, field: RadianceField, grid, steps_per_cell: float = 2.0, update_every: int = 16,
                  probe_fraction: float = 0.125, regularization: dict[str, float] | None = None, early_stop: float = 1e-4,
-                 segment: int = 32):
+                 segment: int = 32, skip_factor: int = 4):
         super().__init__()
         self.field, self.grid = field, grid
         self.step_size = float(grid.cell_size.min()) / steps_per_cell
@@ -139,6 +141,13 @@ class OccupancyRenderer(nn.Module):
         # ones are skipped
         self.regularization_weights = {k: w for k, w in (regularization or {}).items() if w > 0}
         self.early_stop, self.segment = early_stop, segment
+        # empty-space skipping on a coarse grid of skip_factor^3-cell blocks (0: off, every step is looked up).
+        # A block of steps is skipped when the coarse grid is empty at its middle: safe while half a block
+        # (block / 2 steps) is at most skip_factor cells, so `block` is kept to half that, and it divides `segment`
+        # so that the samples (and the early stopping) are exactly those of a step-by-step march.
+        self.skip_factor, self.skip_block = skip_factor, 1
+        while skip_factor and self.skip_block * 2 <= skip_factor * steps_per_cell and segment % (self.skip_block * 2) == 0:
+            self.skip_block *= 2
 
     def before_step(self, step: int) -> None:
         """Refresh the occupancy grid every ``update_every`` steps (never if 0), probing a share of its cells."""
@@ -166,22 +175,37 @@ class OccupancyRenderer(nn.Module):
         optical_depth = torch.zeros_like(t_enter, dtype=torch.float64)
         stop_depth = -math.log(self.early_stop) if self.early_stop > 0 else math.inf
         ids, ts, sigmas = [], [], []
+        # steps go in blocks of `block`; a block whose middle has no occupied cell near it (coarse grid) is skipped
+        # whole, without looking at its steps one by one
+        block, factor = self.skip_block, self.skip_factor
+        within = torch.arange(block, device=dt.device, dtype=dt.dtype)
         for start in range(0, total, self.segment):
-            steps = torch.arange(start, min(start + self.segment, total), device=dt.device, dtype=dt.dtype)
-            t = t_enter[alive, None] + (steps + offset[alive, None]) * dt[alive, None]  # [A, K]
-            points = rays.origins[alive, None] + t[..., None] * rays.directions[alive, None]
+            end = min(start + self.segment, total)
+            firsts = torch.arange(start, end, block, device=dt.device, dtype=dt.dtype)  # [B] first step of each
             times = None if rays.times is None else rays.times[alive, None]  # [A, 1, 1]
-            active = (t < t_exit[alive, None]) & self.grid.query(points, times)
-            rows = active.nonzero()[:, 0]
-            ids.append(alive[rows])
+            if factor:
+                middle = t_enter[alive, None] + (firsts + block / 2) * dt[alive, None]  # [A, B]
+                centres = rays.origins[alive, None] + middle[..., None] * rays.directions[alive, None]
+                pair_rows, pair_blocks = self.grid.query_coarse(centres, times, factor).nonzero(as_tuple=True)
+            else:
+                pair_rows = torch.arange(alive.shape[0], device=dt.device).repeat_interleave(firsts.shape[0])
+                pair_blocks = torch.arange(firsts.shape[0], device=dt.device).repeat(alive.shape[0])
+            marching = alive[pair_rows]  # [P] the ray of each (ray, block) pair, in ray then block order
+            steps = firsts[pair_blocks, None] + within  # [P, block]
+            t = t_enter[marching, None] + (steps + offset[marching, None]) * dt[marching, None]
+            points = rays.origins[marching, None] + t[..., None] * rays.directions[marching, None]
+            pair_times = None if rays.times is None else rays.times[marching, None]  # [P, 1, 1]
+            active = (steps < end) & (t < t_exit[marching, None]) & self.grid.query(points, pair_times)
+            rows = marching[active.nonzero()[:, 0]]
+            ids.append(rows)
             ts.append(t[active])
             if self.early_stop > 0:
                 with torch.no_grad():
-                    sample_times = None if rays.times is None else rays.times[alive[rows]]
+                    sample_times = None if rays.times is None else rays.times[rows]
                     sigma = self.field.density(points[active], sample_times).float()
                 sigmas.append(sigma)
-                optical_depth.index_add_(0, alive[rows], (sigma * self.step_size).double())
-            more = t_enter[alive] + (start + len(steps)) * dt[alive] < t_exit[alive]
+                optical_depth.index_add_(0, rows, (sigma * self.step_size).double())
+            more = t_enter[alive] + end * dt[alive] < t_exit[alive]
             alive = alive[more & (optical_depth[alive] < stop_depth)]
             if alive.numel() == 0:
                 break

@@ -128,6 +128,11 @@ VARIANT_MEANING = {  # ablation (abl-*) and tuning (tune-*) tags
     "staticness-1e-4": "K-Planes' L1 pull of the time planes towards 1 (static), weight 1e-4, added",
     "smoothness-1e-2": "temporal smoothness weight 1e-2 instead of 1e-3",
     "lambertian": "colour without the view direction (a Lambertian field)",
+    "smoothness-1e-2-samples-2e14": "temporal smoothness 1e-2 and steps of 2^14 samples instead of 2^15",
+    "smoothness-1e-2-steps-per-cell-1": "temporal smoothness 1e-2 and 1 marching step per occupancy cell instead of 2",
+    "smoothness-1e-2-time-resolution-16": "temporal smoothness 1e-2 and 16 time cells instead of 32",
+    "smoothness-1e-2-levels-256": "temporal smoothness 1e-2 and four plane levels, 32 to 256 cells (the 512 level "
+                                  "dropped: 2.8 million parameters instead of 9.2)",
     "fastdef": "the `fastdef` model (the static field through a grid deformation) instead of `fastdyn`",
 }
 

@@ -120,3 +120,64 @@ def test_grids_saved_before_the_time_axis_still_load():
     fresh = OccupancyGrid(AABB, resolution=8)
     fresh.load_state_dict(old)
     assert fresh.occupied.shape == (1, 8, 8, 8) and not fresh.occupied[0, 3].any() and fresh.occupied[0, 6].all()
+
+
+class Blobs(RadianceField):
+    """A few small dense balls, each at its own place at each time (empty space around them to skip)."""
+
+    centres = torch.tensor([[0.6, -0.4, 0.2], [-0.7, 0.5, -0.3], [0.1, 0.8, 0.9]])
+
+    def forward(self, positions, viewdirs, times=None) -> FieldOutput:
+        return FieldOutput(density=self.density(positions, times), rgb=(positions.clamp(-1, 1) + 1) / 2)
+
+    def density(self, positions, times=None):
+        shift = torch.zeros(3) if times is None else (times - 0.5) * torch.tensor([0.8, 0.0, 0.0])
+        distance = (positions[..., None, :] - shift[..., None, :] - self.centres).norm(dim=-1).amin(dim=-1)
+        return (distance < 0.3).float() * 10.0
+
+
+def _random_rays(count: int, seed: int, times: bool) -> RayBundle:
+    g = torch.Generator().manual_seed(seed)
+    origins = torch.randn(count, 3, generator=g) * 2.5  # many start outside the box, some miss it
+    directions = torch.nn.functional.normalize(torch.randn(count, 3, generator=g) * 0.3 - origins * 0.3, dim=-1)
+    directions = directions * (0.5 + torch.rand(count, 1, generator=g))  # not unit: t is not world length
+    one = torch.ones(count, 1)
+    return RayBundle(origins, directions, torch.nn.functional.normalize(directions, dim=-1), one * 0.0, one * 20.0,
+                     torch.rand(count, 1, generator=g) if times else None)
+
+
+@pytest.mark.parametrize("time_bins", [1, 3])
+@pytest.mark.parametrize("steps_per_cell", [1.0, 2.0, 3.0])
+def test_empty_space_skipping_marches_exactly_the_samples_of_a_step_by_step_march(time_bins, steps_per_cell):
+    field = Blobs()
+    grid = OccupancyGrid(AABB, resolution=40, time_bins=time_bins)
+    step = OccupancyRenderer(field, grid, steps_per_cell=steps_per_cell, skip_factor=0)
+    for _ in range(3):
+        grid.update(field.density, step.step_size, fraction=1.0)
+    assert 0.005 < grid.occupied_fraction() < 0.2  # mostly empty: there is something to skip
+    rays = _random_rays(1000, seed=int(steps_per_cell * 10 + time_bins), times=time_bins > 1)
+    reference = None
+    for factor in (0, 2, 4, 5):
+        renderer = OccupancyRenderer(field, grid, steps_per_cell=steps_per_cell, skip_factor=factor)
+        torch.manual_seed(0)  # the same jitter
+        marched = renderer.march(rays, randomized=True)
+        if reference is None:
+            reference = marched
+            assert marched[0].numel() > 500, marched[0].numel()
+            continue
+        assert renderer.skip_block > 1
+        for got, want in zip(marched, reference):
+            assert torch.equal(got, want), factor
+
+
+def test_coarse_blocks_are_empty_only_with_nothing_occupied_within_the_factor():
+    g = torch.Generator().manual_seed(3)
+    grid = OccupancyGrid(AABB, resolution=24)
+    grid.occupied = torch.rand(1, 24, 24, 24, generator=g) > 0.995
+    points = torch.rand(4000, 3, generator=g) * 4 - 2  # also outside the box
+    free = ~grid.query_coarse(points, None, 3)
+    assert free.any() and (~free).any()
+    cells = grid.occupied[0].nonzero().float()  # [K, 3] occupied cell indices
+    index, _ = grid.cell_index(points[free])  # clamped into the box, as the march's samples are
+    gap = (index[:, None].float() - cells[None]).abs().amax(dim=-1)  # per axis, in cells
+    assert bool((gap > 3).all())  # every occupied cell is more than `factor` cells away along some axis
