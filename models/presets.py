@@ -74,10 +74,15 @@ PRESETS = {
     # jumpingjacks 26.66 against 26.63; 1e-1 gave 21.82 on hellwarrior, and K-Planes' L1 pull towards static
     # planes 21.89 at 1e-3 and 21.50 at 1e-4, so it stays off). 15 minutes on the six scenes: 27.67 dB average
     # against 27.44 (hellwarrior +0.75, hook +0.48, bouncingballs +0.37, jumpingjacks -0.37), with 11-31 % fewer
-    # steps on all six (1,903-2,180 against 2,219-2,885; not explained yet).
+    # steps on all six (1,903-2,180 against 2,219-2,885): the machine, not the code: resumed a session later from
+    # the standup run's checkpoint, its late steps took about 300 ms against 450-550 ms in that run's own log. The
+    # same 4-minute hellwarrior run a session later scored 21.77 dB (751 steps) against 22.23 (783): single
+    # 4-minute runs differ by about 0.5 dB, so only larger differences steer the preset.
     # default: four plane levels, 32 to 256 cells, not five to 512 (hellwarrior, 4 minutes, 5 test views: 23.34 dB
-    # against 21.77, 1,306 steps against 751 and 2.7x the rays/s: the 512 level held 6.3 of the 9.2 million
-    # parameters, and its gradient and Adam step were half of a late step's time).
+    # against 21.77, 1,306 steps against 751 and 2.7x the rays/s: the 512 level held 6.7 of the 9.2 million
+    # parameters, and its gradient and Adam step were half of a late step's time). 15 minutes on the six scenes:
+    # 28.81 dB average against 27.67, every scene up (bouncingballs +1.81, hellwarrior +0.74, hook +1.26,
+    # jumpingjacks +0.91, lego +0.64, standup +1.46), 4,620-5,509 steps against 1,903-2,180.
     "fastdyn": {name: _with(preset, {"time_resolution": 32, **({"resolutions": (32, 64, 128, 256)} if name == "default" else {})},
                             time_smoothness_weight=1e-2 if name == "default" else 1e-3,
                             time_staticness_weight=0.0,

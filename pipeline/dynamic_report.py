@@ -354,6 +354,7 @@ def analysis(results: list[dict], video: dict | None) -> list[str]:
             "better than new views at new times: each time is seen by a few frames only, and the time planes can "
             "give each of them its own appearance. What ties neighbouring times together (the smoothness tuning "
             "runs above) is what helped there.")
+    lines += _levels_sentence(results)
     lines += _deformation_sentence(results)
     motion = [r for r in runs if "camera_step_deg_median" in r]
     if motion:
@@ -383,6 +384,32 @@ def _fit_gaps(runs: list[dict], window: float = 0.1) -> list[tuple[str, float, f
         if curve:
             gaps.append((r["scene"], float(np.mean(curve[-max(1, int(len(curve) * window)):])), r["psnr"]))
     return gaps
+
+
+def plane_parameters(resolutions: tuple[int, ...], channels: int, time_resolution: int) -> int:
+    """Parameters of K-Planes' six planes per level: three ``r x r`` space planes and three ``T x r`` space-time
+    planes of ``channels`` each."""
+    return sum(3 * channels * (r * r + time_resolution * r) for r in resolutions)
+
+
+def _levels_sentence(results: list[dict]) -> list[str]:
+    """The 512-cell level dropped (tuning tag ``tune-smoothness-1e-2-levels-256``) against the run that differs
+    only by it (``tune-smoothness-1e-2``), on the same scene."""
+    lines = []
+    for run in (r for r in results if r.get("tag") == "tune-smoothness-1e-2-levels-256"):
+        base = next((r for r in results if r.get("tag") == "tune-smoothness-1e-2" and r["scene"] == run["scene"]
+                     and r["train_minutes"] == run["train_minutes"]), None)
+        if base is None:
+            continue
+        five, four = (plane_parameters(levels, 8, 32) for levels in ((32, 64, 128, 256, 512), (32, 64, 128, 256)))
+        lines.append(
+            f"- **Fewer parameters, more steps**: the 512-cell level held {(five - four) / 1e6:.1f} of the planes' "
+            f"{five / 1e6:.1f} million parameters. Without it, {run['train_minutes']:g} minutes on {run['scene']} "
+            f"score {run['psnr']:.2f} dB against {base['psnr']:.2f}, at "
+            f"{run['train_rays_per_second'] / base['train_rays_per_second']:.1f}x the training rays/s ({run['steps']} "
+            f"steps against {base['steps']}): on a CPU the finest level's gradient and Adam update cost more in "
+            "steps than it gave in detail at 400x400, so the preset now stops at 256 cells.")
+    return lines
 
 
 def _deformation_sentence(results: list[dict]) -> list[str]:

@@ -4,7 +4,8 @@ from __future__ import annotations
 
 import json
 
-from pipeline.dynamic_report import SCENES, write_report
+from models.planes import TimePlanes, TriPlaneEncoding
+from pipeline.dynamic_report import SCENES, plane_parameters, write_report
 
 
 def _result(model: str, scene: str, psnr: float, tag: str = "", rays: float = 10_000.0, **extra) -> dict:
@@ -25,7 +26,9 @@ def test_the_report_is_computed_from_the_result_files(tmp_path):
                 _result("fastdyn", "standup", 24.0, "abl-no-smoothness", overrides={"time_smoothness_weight": 0.0}),
                 _result("fastdyn", "standup", 25.0, "tune-base"),
                 _result("fastdyn", "standup", 25.8, "tune-lr-3e-2", rays=12_000.0, overrides={"lr": 0.03}),
-                _result("fastdef", "standup", 22.0, "tune-fastdef", rays=5_000.0)]
+                _result("fastdef", "standup", 22.0, "tune-fastdef", rays=5_000.0),
+                _result("fastdyn", "hellwarrior", 21.0, "tune-smoothness-1e-2"),
+                _result("fastdyn", "hellwarrior", 22.5, "tune-smoothness-1e-2-levels-256", rays=25_000.0)]
     for r in records:
         (results / f"{r['model']}_{r['scene']}{'_' + r['tag'] if r['tag'] else ''}.json").write_text(json.dumps(r))
     text = write_report(tmp_path / "reports" / "dynamic", tmp_path).read_text()
@@ -39,6 +42,8 @@ def test_the_report_is_computed_from_the_result_files(tmp_path):
             "training rays/s") in text
     assert ("After 15 minutes on standup it scores 22.00 dB against `fastdyn`'s 25.00, at 0.50x the training rays/s "
             "(1000 steps against 1000)") in text
+    assert ("the 512-cell level held 6.7 of the planes' 9.1 million parameters. Without it, 15 minutes on "
+            "hellwarrior score 22.50 dB against 21.00, at 2.5x the training rays/s") in text
     # training curves end at 28.1, 28.4, 28.7 dB (last tenth, mean 28.4); evaluation 26 to 31 dB
     assert ("the training batches score 28.4-28.4 dB, the evaluation views 26.0-31.0; the gap is widest on "
             "bouncingballs (2.4 dB), hellwarrior (1.4 dB)") in text
@@ -63,3 +68,10 @@ def test_a_renders_figure_of_older_runs_is_neither_built_nor_kept(tmp_path):
     records[2] = {**records[2], "psnr": 30.0}  # hook was rerun
     assert not current_renders(out, records)
     assert not (out / "renders.jpg").exists() and not (out / "renders.json").exists()
+
+
+def test_plane_parameters_counts_what_the_encodings_hold():
+    levels, channels, cells = (8, 16, 32), 4, 6
+    held = sum(p.numel() for module in (TriPlaneEncoding(levels, channels), TimePlanes(levels, channels, cells))
+               for p in module.parameters())
+    assert plane_parameters(levels, channels, cells) == held
