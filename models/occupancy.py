@@ -78,7 +78,7 @@ class OccupancyGrid(nn.Module):
         """``[time_bins, B, B, B]`` with ``B = ceil(resolution / factor)``: blocks of ``factor^3`` cells, true
         where the block or one of its 26 neighbours holds an occupied cell. Where a point's block (clamped into
         the box) is false, every occupied cell is more than ``factor`` cells from the point's cell along some axis."""
-        key = (factor, self.occupied.device, self.occupied.data_ptr())
+        key = (factor, self.occupied.device)  # update() and loading empty the cache; a device move changes the key
         if key not in self._coarse:
             blocks = nn.functional.max_pool3d(self.occupied[:, None].float(), factor, stride=factor, ceil_mode=True)
             self._coarse = {key: nn.functional.max_pool3d(blocks, 3, stride=1, padding=1)[:, 0] > 0}

@@ -186,10 +186,10 @@ class OccupancyRenderer(nn.Module):
             if factor:
                 middle = t_enter[alive, None] + (firsts + block / 2) * dt[alive, None]  # [A, B]
                 centres = rays.origins[alive, None] + middle[..., None] * rays.directions[alive, None]
-                pair_rows, pair_blocks = self.grid.query_coarse(centres, times, factor).nonzero(as_tuple=True)
-            else:
-                pair_rows = torch.arange(alive.shape[0], device=dt.device).repeat_interleave(firsts.shape[0])
-                pair_blocks = torch.arange(firsts.shape[0], device=dt.device).repeat(alive.shape[0])
+                near = self.grid.query_coarse(centres, times, factor)
+            else:  # no skipping: every (ray, step) pair
+                near = torch.ones(alive.shape[0], firsts.shape[0], dtype=torch.bool, device=dt.device)
+            pair_rows, pair_blocks = near.nonzero(as_tuple=True)
             marching = alive[pair_rows]  # [P] the ray of each (ray, block) pair, in ray then block order
             steps = firsts[pair_blocks, None] + within  # [P, block]
             t = t_enter[marching, None] + (steps + offset[marching, None]) * dt[marching, None]

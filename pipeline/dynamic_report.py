@@ -17,6 +17,7 @@ import numpy as np
 import torch
 
 from geometry.errors import InputError
+from models.presets import PRESETS
 from pipeline.datasets import composite_over
 from pipeline.image_fit import plot_curves
 from pipeline.images import read_float_rgb, save_montage
@@ -401,7 +402,9 @@ def _levels_sentence(results: list[dict]) -> list[str]:
                      and r["train_minutes"] == run["train_minutes"]), None)
         if base is None:
             continue
-        five, four = (plane_parameters(levels, 8, 32) for levels in ((32, 64, 128, 256, 512), (32, 64, 128, 256)))
+        planes = PRESETS[NEW_MODEL]["default"]["field"]  # the run's levels are its override; the base had `fast`'s
+        five, four = (plane_parameters(levels, planes["channels"], planes["time_resolution"])
+                      for levels in (PRESETS["fast"]["default"]["field"]["resolutions"], run["overrides"]["resolutions"]))
         lines.append(
             f"- **Fewer parameters, more steps**: the 512-cell level held {(five - four) / 1e6:.1f} of the planes' "
             f"{five / 1e6:.1f} million parameters. Without it, {run['train_minutes']:g} minutes on {run['scene']} "

@@ -28,7 +28,8 @@ def test_the_report_is_computed_from_the_result_files(tmp_path):
                 _result("fastdyn", "standup", 25.8, "tune-lr-3e-2", rays=12_000.0, overrides={"lr": 0.03}),
                 _result("fastdef", "standup", 22.0, "tune-fastdef", rays=5_000.0),
                 _result("fastdyn", "hellwarrior", 21.0, "tune-smoothness-1e-2"),
-                _result("fastdyn", "hellwarrior", 22.5, "tune-smoothness-1e-2-levels-256", rays=25_000.0)]
+                _result("fastdyn", "hellwarrior", 22.5, "tune-smoothness-1e-2-levels-256", rays=25_000.0,
+                        overrides={"time_smoothness_weight": 0.01, "resolutions": [32, 64, 128, 256]})]
     for r in records:
         (results / f"{r['model']}_{r['scene']}{'_' + r['tag'] if r['tag'] else ''}.json").write_text(json.dumps(r))
     text = write_report(tmp_path / "reports" / "dynamic", tmp_path).read_text()
