@@ -6,10 +6,13 @@ time is averaged over them), the march (the ray-box walk and grid lookups), the 
 march's early-stopping pass and the refresh's probes), the field with gradients and the compositing, the
 regularisers, the backward pass, and Adam.
 It also counts the samples marched (the density pass) and kept (the field with gradients) per step: a step's
-budget (``target_samples``) bounds only the kept ones. Nothing else should run meanwhile.
+budget (``target_samples``) bounds only the kept ones. With ``--ops N`` it then trains as many steps again under
+``torch.profiler`` and records the N operators with the most self time per step (the profiler's own overhead is
+in these, not in the phases). Nothing else should run meanwhile.
 
     .venv/bin/python bench/step_profile.py --scene standup --warmup 150 --steps 32
     .venv/bin/python bench/step_profile.py --resume runs/bench_dynamic/fastdyn_standup --warmup 4 --steps 32 --tag late
+    .venv/bin/python bench/step_profile.py --resume runs/bench_dynamic/fastdyn_standup --warmup 4 --steps 32 --ops 15
 """
 
 from __future__ import annotations
@@ -64,6 +67,19 @@ class PhaseTimer:
         setattr(owner, method, timed)
 
 
+def top_operators(state, config: TrainConfig, dataset, device: torch.device, steps: int, count: int) -> dict:
+    """Self CPU milliseconds per step of the ``count`` costliest operators over ``steps`` more training steps."""
+    from torch.profiler import ProfilerActivity, profile
+
+    with profile(activities=[ProfilerActivity.CPU]) as profiler:
+        for _ in range(steps):
+            _train_step(state, config, dataset, device)
+            state.step += 1
+    rows = sorted(profiler.key_averages(), key=lambda row: row.self_cpu_time_total, reverse=True)[:count]
+    return {row.key: {"ms": round(row.self_cpu_time_total / 1000 / steps, 1), "calls": row.count // steps}
+            for row in rows}
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--model", default="fastdyn")
@@ -74,6 +90,8 @@ def main() -> None:
     parser.add_argument("--tag", default="", help="suffix of the result file")
     parser.add_argument("--resume", type=Path, default=None, metavar="RUN",
                         help="start from a training run's checkpoint (its config; the run is only read)")
+    parser.add_argument("--ops", type=int, default=0, metavar="N",
+                        help="also profile as many steps again and record the N operators with most self time")
     args = parser.parse_args()
     device = torch.device("cpu")
     if args.resume is not None:  # a late training state: the grid has pruned, rays keep few samples each
@@ -121,6 +139,7 @@ def main() -> None:
         state.step += 1
     total = time.perf_counter() - start
     seconds = dict(timer.seconds)
+    operators = top_operators(state, config, dataset, device, args.steps, args.ops) if args.ops else None
     result = {
         "model": args.model, "scene": args.scene, "overrides": config.model_overrides,
         "resumed_from": None if args.resume is None else str(args.resume), "start_step": start_step,
@@ -130,6 +149,7 @@ def main() -> None:
         "per_step": {k: v // args.steps for k, v in counts.items()},
         "parameters": sum(p.numel() for p in model.parameters()),
         "occupied_fraction": model.grid.occupied_fraction(),
+        **({"operators_self_ms_per_step": operators} if operators else {}),
         "torch": torch.__version__, "threads": torch.get_num_threads(),
     }
     out = ROOT / "bench" / "results" / f"step_profile_{args.model}_{args.scene}{'_' + args.tag if args.tag else ''}.json"

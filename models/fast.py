@@ -38,6 +38,7 @@ class FastFieldConfig:
     density_bias: float = -1.0
     precision: str = "fp32"  # "bf16": MLP matmuls under bfloat16 autocast (weights stay float32)
     time_resolution: int | None = None  # set: dynamic, K-Planes' (x,t) (y,t) (z,t) planes with this many time cells
+    time_centred: bool = False  # time cells at the centres of equal stretches of the clip (TimePlanes' centred)
 
 
 class FastField(RadianceField):
@@ -47,7 +48,7 @@ class FastField(RadianceField):
         self.register_buffer("aabb", aabb.clone().float())
         self.encoding = TriPlaneEncoding(tuple(config.resolutions), config.channels)
         self.time_planes = None if config.time_resolution is None else \
-            TimePlanes(tuple(config.resolutions), config.channels, config.time_resolution)
+            TimePlanes(tuple(config.resolutions), config.channels, config.time_resolution, config.time_centred)
         self.density_mlp = MLP(self.encoding.out_dim, 1 + config.geometry_features, config.hidden, depth=1)
         self.direction_encoding = None if config.direction_frequencies is None else \
             PositionalEncoding(3, config.direction_frequencies, include_input=True)

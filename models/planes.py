@@ -67,17 +67,25 @@ class TimePlanes(Encoding):
     """K-Planes' space-time half: for each level, planes over (x, t), (y, t), (z, t) of ``resolution`` cells
     in space by ``time_resolution`` cells in time, initialised to 1 so that multiplied with the spatial
     planes' features the field starts static and learns only what changes. ``forward(x [N, 3], t [N, 1])``
-    with both in [-1, 1] -> ``[N, levels * channels]``, level-aligned with :class:`TriPlaneEncoding`."""
+    with both in [-1, 1] -> ``[N, levels * channels]``, level-aligned with :class:`TriPlaneEncoding`.
 
-    def __init__(self, resolutions: tuple[int, ...], channels: int, time_resolution: int):
+    ``centred`` places the time cells at the centres of T equal stretches of the clip ((i + 1/2) / T), not on
+    T points from t = 0 to t = 1: the first and the last cell then hold the clip's ends alone, and each is
+    trained by about as many frames (so as many cameras) as an inner cell, instead of half as many."""
+
+    def __init__(self, resolutions: tuple[int, ...], channels: int, time_resolution: int, centred: bool = False):
         super().__init__()
         self.resolutions, self.channels, self.time_resolution = tuple(resolutions), channels, time_resolution
+        # grid_sample's corner-aligned coordinate for cell-centred time: t * T / (T - 1) (beyond +-1: the ends'
+        # cells, by the border clamp)
+        self.time_scale = time_resolution / (time_resolution - 1) if centred and time_resolution > 1 else 1.0
         self.planes = nn.ParameterList(
             nn.Parameter(torch.ones(3, channels, time_resolution, r)) for r in resolutions)
         self.in_dim, self.out_dim = 4, len(resolutions) * channels
 
     def forward(self, x: Tensor, t: Tensor) -> Tensor:
         # space along the planes' width, time along their height
+        t = t * self.time_scale if self.time_scale != 1.0 else t
         coords = torch.stack([torch.cat([x[:, axis:axis + 1], t], dim=-1) for axis in range(3)])
         return sample_plane_product(self.planes, coords.view(3, x.shape[0], 1, 2))
 

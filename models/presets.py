@@ -83,7 +83,13 @@ PRESETS = {
     # parameters, and its gradient and Adam step were half of a late step's time). 15 minutes on the six scenes:
     # 28.81 dB average against 27.67, every scene up (bouncingballs +1.81, hellwarrior +0.74, hook +1.26,
     # jumpingjacks +0.91, lego +0.64, standup +1.46), 4,620-5,509 steps against 1,903-2,180.
-    "fastdyn": {name: _with(preset, {"time_resolution": 32, **({"resolutions": (32, 64, 128, 256)} if name == "default" else {})},
+    # default: cell-centred time (TimePlanes' centred). Corner-aligned, 15 minutes on the six scenes, the test
+    # views at t = 0 and t = 1 scored below the clip's middle on all six (by 0.2-6.1 dB; jumpingjacks 25.3 and
+    # 25.6 against 31.0 on average for the other 18) while the training frames there fitted as well as any
+    # (jumpingjacks 29.3-30.9 dB at the ends, 30.3-32.8 elsewhere): the end cells were trained by half the cameras.
+    "fastdyn": {name: _with(preset, {"time_resolution": 32,
+                                     **({"resolutions": (32, 64, 128, 256), "time_centred": True}
+                                        if name == "default" else {})},
                             time_smoothness_weight=1e-2 if name == "default" else 1e-3,
                             time_staticness_weight=0.0,
                             target_samples=min(preset["target_samples"], 2**15),

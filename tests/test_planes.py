@@ -55,3 +55,30 @@ def test_time_plane_regularisers_are_zero_for_a_static_field_and_match_their_def
     time.staticness().backward()
     gradient = time.planes[0].grad
     assert gradient[1, 0, 2, 3] > 0 and int((gradient != 0).sum()) == 1  # pulls only the bump back to 1
+
+
+def test_centred_time_cells_hold_the_clip_ends_alone_and_sit_at_the_stretch_centres():
+    torch.manual_seed(3)
+    cells = 5
+    time = TimePlanes((4,), channels=2, time_resolution=cells, centred=True).double()
+    with torch.no_grad():
+        time.planes[0].uniform_(0.5, 1.5)
+    x = torch.rand(1, 3, dtype=torch.float64) * 2 - 1
+
+    def feature(t01: float) -> torch.Tensor:  # the encoding at clip time t01 in [0, 1]
+        return time(x, torch.tensor([[2 * t01 - 1]], dtype=torch.float64))[0]
+
+    def cell(i: float) -> torch.Tensor:  # by hand: the three planes' product at fractional time cell i
+        v = 2 * i / (cells - 1) - 1
+        expected = torch.ones(2, dtype=torch.float64)
+        for axis in range(3):
+            expected = expected * bilinear_reference(time.planes[0][axis], float(x[0, axis]), v)
+        return expected
+
+    # the ends: the first and last cells, alone, up to half a stretch inside the clip
+    for t01, i in ((0.0, 0), (0.5 / cells, 0), (1.0, cells - 1), (1 - 0.5 / cells, cells - 1)):
+        assert torch.allclose(feature(t01), cell(i), atol=1e-12)
+    # cell i at the centre of stretch i, linear in between
+    for i in range(cells):
+        assert torch.allclose(feature((i + 0.5) / cells), cell(i), atol=1e-12)
+    assert torch.allclose(feature(1.25 / cells), cell(0.75), atol=1e-12)
