@@ -85,8 +85,9 @@ PRESETS = {
     # jumpingjacks +0.91, lego +0.64, standup +1.46), 4,620-5,509 steps against 1,903-2,180.
     # default: cell-centred time (TimePlanes' centred). Corner-aligned, 15 minutes on the six scenes, the test
     # views at t = 0 and t = 1 scored below the clip's middle on all six (by 0.2-6.1 dB; jumpingjacks 25.3 and
-    # 25.6 against 31.0 on average for the other 18) while the training frames there fitted as well as any
-    # (jumpingjacks 29.3-30.9 dB at the ends, 30.3-32.8 elsewhere): the end cells were trained by half the cameras.
+    # 25.6 against 31.0 on average for the other 18) while the training frames there fitted about as well as
+    # others (jumpingjacks: 29.3-30.9 dB within 0.015 of the ends, 30.7-38.0 at 12 other times; hook 30.2-31.4
+    # against 29.2-32.4): the end cells were trained by half the cameras.
     "fastdyn": {name: _with(preset, {"time_resolution": 32,
                                      **({"resolutions": (32, 64, 128, 256), "time_centred": True}
                                         if name == "default" else {})},

@@ -331,9 +331,9 @@ def analysis(results: list[dict], video: dict | None) -> list[str]:
     if early:
         lines.append(
             f"- **Over time**: the first third of each clip's evaluation views averages {np.mean(early):.2f} dB and "
-            f"the last third {np.mean(late):.2f} dB. The time planes start at 1 (the static field) and time t = 0 "
-            "is no special case for them; a difference here follows the scenes' motion (how much of the object "
-            "moves, and how fast, at each time) rather than a canonical frame.")
+            f"the last third {np.mean(late):.2f} dB. The time planes start at 1 (the static field), so no time is "
+            "a canonical frame; what differs is how much of the object moves, and how fast, and at the clip's two "
+            "ends, how many cameras train the time cells (below).")
     slow = min(runs, key=lambda r: r["train_rays_per_second"])
     fast = max(runs, key=lambda r: r["train_rays_per_second"])
     renders = [r["render_seconds_per_image"] for r in runs]
@@ -356,6 +356,7 @@ def analysis(results: list[dict], video: dict | None) -> list[str]:
             "give each of them its own appearance. What ties neighbouring times together (the smoothness tuning "
             "runs above) is what helped there.")
     lines += _levels_sentence(results)
+    lines += _time_ends_sentence(results)
     lines += _deformation_sentence(results)
     motion = [r for r in runs if "camera_step_deg_median" in r]
     if motion:
@@ -413,6 +414,40 @@ def _levels_sentence(results: list[dict]) -> list[str]:
             f"steps against {base['steps']}): on a CPU the finest level's gradient and Adam update cost more in "
             "steps than it gave in detail at 400x400, so the preset now stops at 256 cells.")
     return lines
+
+
+def end_gap(record: dict) -> float | None:
+    """Mean PSNR of a run's evaluation views at other times minus that of the views at its first and last time
+    (positive: the clip's ends score lower); None without times."""
+    timed = [(e["time"], e["psnr"]) for e in record["per_image"] if "time" in e]
+    if len(timed) < 3:
+        return None
+    first, last = min(t for t, _ in timed), max(t for t, _ in timed)
+    ends = [p for t, p in timed if t in (first, last)]
+    inner = [p for t, p in timed if t not in (first, last)]
+    return float(np.mean(inner) - np.mean(ends))
+
+
+def _time_ends_sentence(results: list[dict]) -> list[str]:
+    """Corner-aligned time cells (the six runs kept under the tag ``corner-time``) against the preset's
+    cell-centred ones: the ends' PSNR gap and the six-scene average."""
+    pairs = [(_pick(results, NEW_MODEL, s, "corner-time"), _pick(results, NEW_MODEL, s)) for s in SCENES]
+    pairs = [(old, new) for old, new in pairs if old and new]
+    if len(pairs) < len(SCENES):
+        return []
+    old_gaps, new_gaps = ([end_gap(r) for r in runs] for runs in zip(*pairs))
+    old_mean, new_mean = (float(np.mean([r["psnr"] for r in runs])) for runs in zip(*pairs))
+    return [
+        f"- **The clip's ends**: with the first and last time cells on t = 0 and t = 1 (corner-aligned; the six "
+        f"15-minute runs before the change are kept under the tag `corner-time`), the evaluation views at the "
+        f"first and last time scored {np.mean(old_gaps):.2f} dB below the others on average ("
+        + ", ".join(f"{old['scene']} {gap:.1f}" for (old, _), gap in zip(pairs, old_gaps))
+        + f" dB), and the training frames there fitted no worse: an end cell is trained only by the frames on its "
+        f"inner side, half the cameras an inner cell sees, so new views there are less constrained. With the cells "
+        f"centred on equal stretches of the clip (the preset now), each end cell also holds the half stretch "
+        f"beyond it: the gap is {np.mean(new_gaps):.2f} dB ("
+        + ", ".join(f"{new['scene']} {gap:.1f}" for (_, new), gap in zip(pairs, new_gaps))
+        + f" dB) and the six-scene average {new_mean:.2f} dB against {old_mean:.2f}."]
 
 
 def _deformation_sentence(results: list[dict]) -> list[str]:

@@ -76,3 +76,29 @@ def test_plane_parameters_counts_what_the_encodings_hold():
     held = sum(p.numel() for module in (TriPlaneEncoding(levels, channels), TimePlanes(levels, channels, cells))
                for p in module.parameters())
     assert plane_parameters(levels, channels, cells) == held
+
+
+def _views(inner: float, ends: float) -> list[dict]:
+    return [{"name": f"r_{i:03d}", "psnr": ends if i in (0, 4) else inner, "ssim": 0.9, "time": i / 4}
+            for i in range(5)]
+
+
+def test_the_clip_ends_sentence_compares_corner_aligned_with_centred_time_cells(tmp_path):
+    results = tmp_path / "bench" / "results" / "dynamic"
+    results.mkdir(parents=True)
+    records = []
+    for i, scene in enumerate(SCENES):
+        # corner-aligned: the ends i dB below the three inner views; centred: 0.5 dB below
+        records.append(_result("fastdyn", scene, 28.0, "corner-time", per_image=_views(28.0 + 0.4 * i, 28.0 - 0.6 * i)))
+        records.append(_result("fastdyn", scene, 29.0, per_image=_views(29.2, 28.7)))
+    for r in records:
+        (results / f"{r['model']}_{r['scene']}{'_' + r['tag'] if r['tag'] else ''}.json").write_text(json.dumps(r))
+    text = write_report(tmp_path / "reports" / "dynamic", tmp_path).read_text()
+    assert "the evaluation views at the first and last time scored 2.50 dB below the others on average" in text
+    assert "(bouncingballs 0.0, hellwarrior 1.0, hook 2.0, jumpingjacks 3.0, lego 4.0, standup 5.0 dB)" in text
+    assert "the gap is 0.50 dB (bouncingballs 0.5," in text
+    assert "the six-scene average 29.00 dB against 28.00." in text
+    # without the corner-aligned runs there is nothing to compare: no sentence
+    for scene in SCENES:
+        (results / f"fastdyn_{scene}_corner-time.json").unlink()
+    assert "The clip's ends" not in write_report(tmp_path / "reports" / "dynamic", tmp_path).read_text()
