@@ -39,6 +39,17 @@ class FastFieldConfig:
     precision: str = "fp32"  # "bf16": MLP matmuls under bfloat16 autocast (weights stay float32)
     time_resolution: int | None = None  # set: dynamic, K-Planes' (x,t) (y,t) (z,t) planes with this many time cells
     time_centred: bool = False  # time cells at the centres of equal stretches of the clip (TimePlanes' centred)
+    color_padding: float = 0.0  # > 0: Mip-NeRF's widened sigmoid, colour in (-p, 1 + p) (see color_activation)
+
+
+def color_activation(raw: Tensor, padding: float = 0.0) -> Tensor:
+    """``sigmoid(raw)`` stretched to ``(-padding, 1 + padding)`` (Mip-NeRF's widened sigmoid). A plain sigmoid
+    reaches black or white only at an infinite logit, so a dark object keeps pushing its logits down, and
+    Adam, whose steps do not shrink with the gradient, can drive them into the flat tail, where the colour
+    learns nothing more (hellwarrior, 15 minutes: every dense point's colour below 1e-12, a grey render);
+    widened, black is a finite logit, log(p / (1 + p)), with a live gradient on both sides."""
+    rgb = torch.sigmoid(raw)
+    return rgb if padding == 0 else rgb * (1 + 2 * padding) - padding
 
 
 class FastField(RadianceField):
@@ -79,8 +90,7 @@ class FastField(RadianceField):
             inputs = geometry if self.direction_encoding is None else \
                 torch.cat([geometry, self.direction_encoding(viewdirs)], dim=-1)
             raw = self.color_mlp(inputs)
-        rgb = torch.sigmoid(raw.float())
-        return FieldOutput(density=density, rgb=rgb)
+        return FieldOutput(density=density, rgb=color_activation(raw.float(), self.config.color_padding))
 
     def density(self, positions: Tensor, times: Tensor | None = None) -> Tensor:
         return self._geometry(positions, times)[0]

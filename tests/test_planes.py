@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import math
+
 import torch
 
 from models.planes import PLANE_AXES, TimePlanes, TriPlaneEncoding
@@ -82,3 +84,23 @@ def test_centred_time_cells_hold_the_clip_ends_alone_and_sit_at_the_stretch_cent
     for i in range(cells):
         assert torch.allclose(feature((i + 0.5) / cells), cell(i), atol=1e-12)
     assert torch.allclose(feature(1.25 / cells), cell(0.75), atol=1e-12)
+
+
+def test_widened_sigmoid_reaches_black_at_a_finite_logit_with_a_live_gradient():
+    from models.fast import color_activation
+
+    logits = torch.linspace(-30, 30, 61, dtype=torch.float64)
+    assert torch.equal(color_activation(logits), torch.sigmoid(logits))  # no padding: the plain sigmoid
+    padding = 1e-3
+    widened = color_activation(logits, padding)
+    assert widened.min() > -padding and widened.max() < 1 + padding
+    black = torch.tensor(math.log(padding / (1 + padding)), dtype=torch.float64)
+    assert abs(float(color_activation(black, padding))) < 1e-12
+    # the squared error against a black target: below black the widened sigmoid's gradient pulls the logit back
+    # up, above it down; the plain sigmoid's pushes it down at every logit, into the flat tail
+    for offset, sign in ((-1.0, -1.0), (-5.0, -1.0), (1.0, 1.0)):
+        logit = (black + offset).clone().requires_grad_()
+        (color_activation(logit, padding) ** 2).backward()
+        plain = (black + offset).clone().requires_grad_()
+        (color_activation(plain) ** 2).backward()
+        assert float(torch.sign(logit.grad)) == sign and float(plain.grad) > 0
