@@ -92,9 +92,10 @@ def run_one(args: argparse.Namespace, model: str, scene: str) -> dict:
     summary = train(config, run, overwrite=True)
     split = EVAL_SPLIT.get(scene, "test")
     metrics = evaluate(run, split, every=args.every)
+    saved = json.loads((run / "config.json").read_text())
     record = {
         "model": model, "scene": scene, "tag": args.tag, "overrides": {**overrides, **train_overrides},
-        "preset": json.loads((run / "config.json").read_text())["train"]["preset"],
+        "preset": saved["train"]["preset"], "field": saved["model"]["resolved"]["field"],  # every field setting
         "run": os.path.relpath(run, ROOT), "split": split, "resolution": metrics["resolution"],
         "train_minutes": args.minutes, "steps": summary["step"], "train_seconds": summary["seconds"],
         "train_rays_per_second": summary["rays_per_second"],

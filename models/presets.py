@@ -83,14 +83,12 @@ PRESETS = {
     # parameters, and its gradient and Adam step were half of a late step's time). 15 minutes on the six scenes:
     # 28.81 dB average against 27.67, every scene up (bouncingballs +1.81, hellwarrior +0.74, hook +1.26,
     # jumpingjacks +0.91, lego +0.64, standup +1.46), 4,620-5,509 steps against 1,903-2,180.
-    # default: cell-centred time (TimePlanes' centred). Corner-aligned, 15 minutes on the six scenes, the test
-    # views at t = 0 and t = 1 scored below the clip's middle on all six (by 0.2-6.1 dB; jumpingjacks 25.3 and
-    # 25.6 against 31.0 on average for the other 18) while the training frames there fitted about as well as
-    # others (jumpingjacks: 29.3-30.9 dB within 0.015 of the ends, 30.7-38.0 at 12 other times; hook 30.2-31.4
-    # against 29.2-32.4): the end cells were trained by half the cameras.
-    "fastdyn": {name: _with(preset, {"time_resolution": 32,
-                                     **({"resolutions": (32, 64, 128, 256), "time_centred": True}
-                                        if name == "default" else {})},
+    # Time cells stay corner-aligned (t = 0 and 1 on the first and last cell). In the six 15-minute runs the test
+    # views at t = 0 and 1 scored 0.5-5.6 dB below the others while the training frames there fitted about as
+    # well as any, and an end cell is trained by half the cameras an inner cell sees; cell-centred cells
+    # (TimePlanes' centred, `time_centred`) did not close that gap: ends +1.1 dB on bouncingballs and on
+    # hellwarrior (same day, both runs losing their colour), -0.8 dB on jumpingjacks, overall within the spread.
+    "fastdyn": {name: _with(preset, {"time_resolution": 32, **({"resolutions": (32, 64, 128, 256)} if name == "default" else {})},
                             time_smoothness_weight=1e-2 if name == "default" else 1e-3,
                             time_staticness_weight=0.0,
                             target_samples=min(preset["target_samples"], 2**15),

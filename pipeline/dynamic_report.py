@@ -176,6 +176,23 @@ def variant_rows(results: list[dict], prefix: str = "abl-") -> list[str]:
     return rows
 
 
+def comparison_rows(results: list[dict], prefixes: tuple[str, ...] = ("ab-", "tune15-")) -> list[str]:
+    """The 15-minute single-change runs with their recorded time cells and the clip ends' gap (:func:`end_gap`)."""
+    runs = [r for r in results if r.get("tag", "").startswith(prefixes) and "field" in r]
+    if not runs:
+        return []
+    rows = ["| run | scene | overrides | time cells | steps | rays/s | test PSNR | SSIM | ends below the rest |",
+            "|---|---|---|---|---|---|---|---|---|"]
+    for r in sorted(runs, key=lambda r: (r["scene"], r["tag"])):
+        overrides = ", ".join(f"`{k}={v}`" for k, v in r["overrides"].items()) or "-"
+        cells = "centred" if r["field"].get("time_centred") else "corner-aligned"
+        gap = end_gap(r)
+        rows.append(f"| {r['tag']} | {r['scene']} | {overrides} | {cells} | {r['steps']} | "
+                    f"{r['train_rays_per_second']:,.0f} | {r['psnr']:.2f} | {r['ssim']:.3f} | "
+                    f"{'-' if gap is None else f'{gap:.2f} dB'} |")
+    return rows
+
+
 # ----------------------------------------------------------------------------------------------- figures
 
 
@@ -429,25 +446,27 @@ def end_gap(record: dict) -> float | None:
 
 
 def _time_ends_sentence(results: list[dict]) -> list[str]:
-    """Corner-aligned time cells (the six runs kept under the tag ``corner-time``) against the preset's
-    cell-centred ones: the ends' PSNR gap and the six-scene average."""
-    pairs = [(_pick(results, NEW_MODEL, s, "corner-time"), _pick(results, NEW_MODEL, s)) for s in SCENES]
-    pairs = [(old, new) for old, new in pairs if old and new]
-    if len(pairs) < len(SCENES):
+    """The clip ends' PSNR gap (:func:`end_gap`) of the full 15-minute ``fastdyn`` runs, corner-aligned time cells
+    (the runs' recorded field settings without ``time_centred``) against centred ones."""
+    runs = [r for r in results if r["model"] == NEW_MODEL and "field" in r and r["scene"] in SCENES
+            and r.get("every", 1) == 1 and r["train_minutes"] == 15 and end_gap(r) is not None]
+    groups = [[r for r in runs if bool(r["field"].get("time_centred")) == centred] for centred in (False, True)]
+    if not all(groups):
         return []
-    old_gaps, new_gaps = ([end_gap(r) for r in runs] for runs in zip(*pairs))
-    old_mean, new_mean = (float(np.mean([r["psnr"] for r in runs])) for runs in zip(*pairs))
+
+    def listing(group: list[dict]) -> str:
+        return ", ".join(f"{r['scene']}{' (' + r['tag'] + ')' if r.get('tag') else ''} {end_gap(r):.1f}"
+                         for r in sorted(group, key=lambda r: (r["scene"], r.get("tag", ""))))
+
+    corner, centred = groups
     return [
-        f"- **The clip's ends**: with the first and last time cells on t = 0 and t = 1 (corner-aligned; the six "
-        f"15-minute runs before the change are kept under the tag `corner-time`), the evaluation views at the "
-        f"first and last time scored {np.mean(old_gaps):.2f} dB below the others on average ("
-        + ", ".join(f"{old['scene']} {gap:.1f}" for (old, _), gap in zip(pairs, old_gaps))
-        + f" dB), and the training frames there fitted no worse: an end cell is trained only by the frames on its "
-        f"inner side, half the cameras an inner cell sees, so new views there are less constrained. With the cells "
-        f"centred on equal stretches of the clip (the preset now), each end cell also holds the half stretch "
-        f"beyond it: the gap is {np.mean(new_gaps):.2f} dB ("
-        + ", ".join(f"{new['scene']} {gap:.1f}" for (_, new), gap in zip(pairs, new_gaps))
-        + f" dB) and the six-scene average {new_mean:.2f} dB against {old_mean:.2f}."]
+        f"- **The clip's ends**: in the 15-minute runs with the first and last time cells on t = 0 and t = 1 "
+        f"(corner-aligned, {len(corner)} runs), the evaluation views at the first and last time scored "
+        f"{np.mean([end_gap(r) for r in corner]):.2f} dB below the others on average ({listing(corner)} dB). An "
+        "end cell is trained only by the frames on its inner side, half the cameras an inner cell sees, so new "
+        "views there are less constrained. With the cells centred on equal stretches of the clip "
+        f"(`time_centred`, {len(centred)} runs), where each end cell also holds the half stretch beyond it, the "
+        f"gap is {np.mean([end_gap(r) for r in centred]):.2f} dB ({listing(centred)} dB)."]
 
 
 def _deformation_sentence(results: list[dict]) -> list[str]:
@@ -512,6 +531,13 @@ def write_report(out: Path, root: Path | None = None) -> Path:
                  "Each run changes one thing against `abl-base` (the `fastdyn` preset) at the same training budget "
                  "(`bench/dynamic.py --ablations`); at a fixed budget a change that slows steps also means fewer "
                  "steps.", "", *ablations, "", *variant_analysis(results, "abl-"), ""]
+    comparisons = comparison_rows(results)
+    if comparisons:
+        text += ["## 15-minute comparisons of `fastdyn`", "",
+                 "Single changes at the headline budget (`bench/dynamic.py --tag ab-... | tune15-... --overrides "
+                 "...`), all 20 evaluation views; `ab-` runs pair a setting with its alternative on the same day "
+                 "(this machine's speed drifts by up to a fifth between sessions), `tune15-` runs compare with the "
+                 "headline run of their scene.", "", *comparisons, ""]
     if tuning:
         text += ["## Tuning runs of `fastdyn`", "",
                  "Settings tried against `tune-base` (the `fastdyn` preset when the runs were made: each run's "

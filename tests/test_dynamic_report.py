@@ -88,17 +88,26 @@ def test_the_clip_ends_sentence_compares_corner_aligned_with_centred_time_cells(
     results.mkdir(parents=True)
     records = []
     for i, scene in enumerate(SCENES):
-        # corner-aligned: the ends i dB below the three inner views; centred: 0.5 dB below
-        records.append(_result("fastdyn", scene, 28.0, "corner-time", per_image=_views(28.0 + 0.4 * i, 28.0 - 0.6 * i)))
-        records.append(_result("fastdyn", scene, 29.0, per_image=_views(29.2, 28.7)))
+        # corner-aligned headline runs: the ends i dB below the three inner views
+        records.append(_result("fastdyn", scene, 28.0, per_image=_views(28.0 + 0.4 * i, 28.0 - 0.6 * i),
+                               field={"time_resolution": 32}))
+    # centred: 0.5 and 1.5 dB; a run scored on every 4th view only, and one without field settings, are left out
+    records += [_result("fastdyn", "hook", 29.0, "ab-centred-time", per_image=_views(29.2, 28.7),
+                        field={"time_resolution": 32, "time_centred": True}),
+                _result("fastdyn", "lego", 29.0, "ab-centred-time", per_image=_views(29.6, 28.1),
+                        field={"time_resolution": 32, "time_centred": True}),
+                _result("fastdyn", "standup", 20.0, "ab-short", per_image=_views(29.0, 10.0), every=4,
+                        field={"time_resolution": 32, "time_centred": True}),
+                _result("fastdyn", "standup", 20.0, "tune15-old", per_image=_views(29.0, 10.0))]
     for r in records:
         (results / f"{r['model']}_{r['scene']}{'_' + r['tag'] if r['tag'] else ''}.json").write_text(json.dumps(r))
     text = write_report(tmp_path / "reports" / "dynamic", tmp_path).read_text()
-    assert "the evaluation views at the first and last time scored 2.50 dB below the others on average" in text
+    assert "(corner-aligned, 6 runs), the evaluation views at the first and last time scored 2.50 dB below" in text
     assert "(bouncingballs 0.0, hellwarrior 1.0, hook 2.0, jumpingjacks 3.0, lego 4.0, standup 5.0 dB)" in text
-    assert "the gap is 0.50 dB (bouncingballs 0.5," in text
-    assert "the six-scene average 29.00 dB against 28.00." in text
-    # without the corner-aligned runs there is nothing to compare: no sentence
-    for scene in SCENES:
-        (results / f"fastdyn_{scene}_corner-time.json").unlink()
+    assert "(`time_centred`, 2 runs)" in text
+    assert "the gap is 1.00 dB (hook (ab-centred-time) 0.5, lego (ab-centred-time) 1.5 dB)" in text
+    assert "## 15-minute comparisons of `fastdyn`" in text and "| ab-centred-time | hook | - | centred | 1000 |" in text
+    # without centred runs there is nothing to compare: no sentence
+    for name in ("hook_ab-centred-time", "lego_ab-centred-time", "standup_ab-short"):
+        (results / f"fastdyn_{name}.json").unlink()
     assert "The clip's ends" not in write_report(tmp_path / "reports" / "dynamic", tmp_path).read_text()
