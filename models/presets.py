@@ -88,7 +88,12 @@ PRESETS = {
     # well as any, and an end cell is trained by half the cameras an inner cell sees; cell-centred cells
     # (TimePlanes' centred, `time_centred`) did not close that gap: ends +1.1 dB on bouncingballs and on
     # hellwarrior (same day, both runs losing their colour), -0.8 dB on jumpingjacks, overall within the spread.
-    "fastdyn": {name: _with(preset, {"time_resolution": 32, **({"resolutions": (32, 64, 128, 256)} if name == "default" else {})},
+    # default: a widened sigmoid for colour (color_padding 1e-3, Mip-NeRF's). Two 15-minute hellwarrior runs lost
+    # all colour (every dense point below 1e-12, 22.3 and 22.4 dB); with it, the same day, 24.30 dB and live
+    # colours; hook 26.27 dB at 3,351 steps (the headline's 26.90 took 4,751 steps on a faster day).
+    "fastdyn": {name: _with(preset, {"time_resolution": 32,
+                                     **({"resolutions": (32, 64, 128, 256), "color_padding": 1e-3}
+                                        if name == "default" else {})},
                             time_smoothness_weight=1e-2 if name == "default" else 1e-3,
                             time_staticness_weight=0.0,
                             target_samples=min(preset["target_samples"], 2**15),

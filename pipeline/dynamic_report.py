@@ -535,9 +535,9 @@ def write_report(out: Path, root: Path | None = None) -> Path:
     if comparisons:
         text += ["## 15-minute comparisons of `fastdyn`", "",
                  "Single changes at the headline budget (`bench/dynamic.py --tag ab-... | tune15-... --overrides "
-                 "...`), all 20 evaluation views; `ab-` runs pair a setting with its alternative on the same day "
-                 "(this machine's speed drifts by up to a fifth between sessions), `tune15-` runs compare with the "
-                 "headline run of their scene.", "", *comparisons, ""]
+                 "...`), all 20 evaluation views, to compare with the headline run of their scene or with each "
+                 "other. They were made a session after the headline runs, and this machine's speed drifts (the "
+                 "same late step took 176 and 248 ms hours apart): compare the steps too.", "", *comparisons, ""]
     if tuning:
         text += ["## Tuning runs of `fastdyn`", "",
                  "Settings tried against `tune-base` (the `fastdyn` preset when the runs were made: each run's "
