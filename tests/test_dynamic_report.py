@@ -17,6 +17,12 @@ def _result(model: str, scene: str, psnr: float, tag: str = "", rays: float = 10
             "psnr_curve": [{"seconds": s, "psnr": 20 + s / 100} for s in range(0, 900, 30)], **extra}
 
 
+def _write_results(results, records: list[dict]) -> None:
+    """Each record as ``bench/dynamic.py`` names its result file."""
+    for r in records:
+        (results / f"{r['model']}_{r['scene']}{'_' + r['tag'] if r['tag'] else ''}.json").write_text(json.dumps(r))
+
+
 def test_the_report_is_computed_from_the_result_files(tmp_path):
     results = tmp_path / "bench" / "results" / "dynamic"
     results.mkdir(parents=True)
@@ -30,8 +36,7 @@ def test_the_report_is_computed_from_the_result_files(tmp_path):
                 _result("fastdyn", "hellwarrior", 21.0, "tune-smoothness-1e-2"),
                 _result("fastdyn", "hellwarrior", 22.5, "tune-smoothness-1e-2-levels-256", rays=25_000.0,
                         overrides={"time_smoothness_weight": 0.01, "resolutions": [32, 64, 128, 256]})]
-    for r in records:
-        (results / f"{r['model']}_{r['scene']}{'_' + r['tag'] if r['tag'] else ''}.json").write_text(json.dumps(r))
+    _write_results(results, records)
     text = write_report(tmp_path / "reports" / "dynamic", tmp_path).read_text()
     assert "**28.50 dB** average PSNR over the six scenes; it is **0.5 dB short of the 29 dB bar**" in text
     # hook is the third scene (28.0 dB), tnerf 20.0 on the same five views, 10,000 against 2,500 rays/s
@@ -99,8 +104,7 @@ def test_the_clip_ends_sentence_compares_corner_aligned_with_centred_time_cells(
                 _result("fastdyn", "standup", 20.0, "ab-short", per_image=_views(29.0, 10.0), every=4,
                         field={"time_resolution": 32, "time_centred": True}),
                 _result("fastdyn", "standup", 20.0, "tune15-old", per_image=_views(29.0, 10.0))]
-    for r in records:
-        (results / f"{r['model']}_{r['scene']}{'_' + r['tag'] if r['tag'] else ''}.json").write_text(json.dumps(r))
+    _write_results(results, records)
     text = write_report(tmp_path / "reports" / "dynamic", tmp_path).read_text()
     assert "(corner-aligned, 6 runs), the evaluation views at the first and last time scored 2.50 dB below" in text
     assert "(bouncingballs 0.0, hellwarrior 1.0, hook 2.0, jumpingjacks 3.0, lego 4.0, standup 5.0 dB)" in text
