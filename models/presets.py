@@ -6,6 +6,7 @@ sampler's, and the training defaults (learning rates, rays per batch) that suit 
 
 from __future__ import annotations
 
+from copy import deepcopy
 from dataclasses import asdict, dataclass, field, fields
 
 from torch import Tensor, nn
@@ -121,12 +122,30 @@ class ModelConfig:
     name: str = "nerf"
     preset: str | None = None  # None: the model's default preset
     overrides: dict = field(default_factory=dict)  # values that replace the preset's (field or sampler keys)
+    # A trained run's settings as its config.json recorded them (``resolved()`` of the config it was trained
+    # with): set, they are the model's, whatever the preset says today, so a later preset change cannot alter
+    # the model an old checkpoint is loaded into. None: the preset with the overrides.
+    saved: dict | None = None
 
     @property
     def preset_name(self) -> str:
         return self.preset or DEFAULT_PRESET.get(self.name, "")
 
     def resolved(self) -> dict:
+        return self._preset_values() if self.saved is None else self._saved_values()
+
+    def _saved_values(self) -> dict:
+        """The saved settings. A field setting the run does not record takes the field's default (a setting added
+        later defaults to the behaviour before it); a sampler or training setting it lacks, the preset's."""
+        preset = self._preset_values(without_overrides=True)  # raises for an unknown model or preset
+        saved_field = dict(self.saved.get("field", {}))
+        unknown = sorted(set(saved_field) - {f.name for f in fields(FIELD_CONFIGS[self.name])})
+        if unknown:
+            raise InputError(f"the run's config.json names {self.name} field settings this version does not know "
+                             f"({', '.join(unknown)}); train it again with this version")
+        return {**preset, **deepcopy(self.saved), "field": deepcopy(saved_field)}
+
+    def _preset_values(self, without_overrides: bool = False) -> dict:
         if self.name not in PRESETS:
             raise InputError(f"unknown model {self.name!r}; choose one of: {', '.join(PRESETS)}")
         presets = PRESETS[self.name]
@@ -135,7 +154,7 @@ class ModelConfig:
             raise InputError(f"unknown preset {preset!r} for {self.name}; choose one of: {', '.join(presets)}")
         values = {**presets[preset], "field": {**presets[preset]["field"]}}
         field_keys = {f.name for f in fields(FIELD_CONFIGS[self.name])}
-        for key, value in self.overrides.items():
+        for key, value in ({} if without_overrides else self.overrides).items():
             if key in field_keys:
                 values["field"][key] = value
             elif key in values:
@@ -177,4 +196,5 @@ def build_model(config: ModelConfig, aabb: Tensor) -> nn.Module:
 
 
 def describe(config: ModelConfig) -> dict:
-    return {**asdict(config), "resolved": config.resolved()}
+    """What a run's config.json records of its model; ``resolved`` is read back as ``ModelConfig.saved``."""
+    return {**{k: v for k, v in asdict(config).items() if k != "saved"}, "resolved": config.resolved()}

@@ -54,6 +54,8 @@ class TrainConfig:
     log_every: int = 25
     checkpoint_every: int = 500
     schedule_minutes: float | None = None  # the lr decays over this many minutes (None: --max-minutes or steps)
+    # a trained run's resolved model settings (read_run_config fills it from config.json; ModelConfig.saved)
+    model_saved: dict | None = None
 
     def with_preset_defaults(self) -> "TrainConfig":
         """The same config with every ``None`` filled from the model preset (what config.json records)."""
@@ -80,7 +82,7 @@ class TrainConfig:
 
     @property
     def model_config(self) -> ModelConfig:
-        return ModelConfig(self.model, self.preset, dict(self.model_overrides))
+        return ModelConfig(self.model, self.preset, dict(self.model_overrides), self.model_saved)
 
 
 def resolve_device(name: str) -> torch.device:
@@ -138,8 +140,10 @@ def read_run_config(run: Path) -> TrainConfig:
     if not path.exists():
         raise InputError(f"{run} is not a training run (no config.json)")
     try:
-        return TrainConfig(**json.loads(path.read_text())["train"])
-    except (json.JSONDecodeError, KeyError, TypeError) as error:
+        payload = json.loads(path.read_text())
+        # the model is rebuilt from what the run recorded, not from today's preset (see ModelConfig.saved)
+        return TrainConfig(**{**payload["train"], "model_saved": payload.get("model", {}).get("resolved")})
+    except (json.JSONDecodeError, KeyError, TypeError, AttributeError) as error:
         raise InputError(f"{path} is not a vidnerf run config ({error})") from None
 
 
@@ -231,7 +235,7 @@ def _train_step(state: TrainState, config: TrainConfig, dataset: Dataset, device
 
 def _write_config(run: Path, config: TrainConfig, dataset: Dataset) -> None:
     atomic_write_json(run / "config.json", {
-        "train": asdict(config),
+        "train": {k: v for k, v in asdict(config).items() if k != "model_saved"},  # it is "model"'s "resolved"
         "model": describe(config.model_config),
         "dataset": {"format": dataset.format, "near": dataset.near, "far": dataset.far,
                     "aabb": dataset.aabb.tolist(), "splits": {k: len(v) for k, v in dataset.splits.items()},

@@ -15,7 +15,10 @@ import torch
 
 from cli.main import main
 from geometry import InputError, RunError, image_rays
+import models.presets as presets
+from models.fast import FastFieldConfig
 from pipeline.datasets import load_dataset
+from pipeline.evaluate import load_run
 from pipeline.synthetic import SyntheticConfig, render_synthetic_video, write_synthetic_video
 from pipeline.train import TrainConfig, train
 
@@ -108,6 +111,36 @@ def test_ctrl_c_saves_and_resume_continues_the_step_count_and_loss_curve_exactly
     straight, split = read(tmp_path / "straight"), read(tmp_path / "split")
     assert [r["step"] for r in split] == list(range(1, 13))
     assert [r["loss"] for r in split] == pytest.approx([r["loss"] for r in straight], rel=1e-5)
+
+
+def test_a_run_loads_and_resumes_with_the_settings_it_was_trained_with_not_todays_preset(synthetic_scene, tmp_path,
+                                                                                         monkeypatch):
+    run = tmp_path / "run"
+    train(_config(synthetic_scene, model="fast", preset="small", steps=4, model_overrides={}), run,
+          show_progress=False)
+    small = presets.PRESETS["fast"]["small"]
+    # the preset changes after training: other plane channels and occupancy grid (their tensors' shapes change)
+    monkeypatch.setitem(presets.PRESETS["fast"], "small",
+                        presets._with(small, {"channels": 4, "color_padding": 0.1}, grid_resolution=16))
+    loaded = load_run(run)  # with today's preset: a size mismatch in load_state_dict
+    assert loaded.model.field.config.channels == small["field"]["channels"]
+    assert loaded.model.field.config.color_padding == 0.0
+    assert loaded.model.grid.resolution == small["grid_resolution"]
+    train(_config(synthetic_scene, model="fast", preset="small", steps=6), run, resume=True, show_progress=False)
+    assert [json.loads(line)["step"] for line in (run / "train_log.jsonl").read_text().splitlines()] == list(
+        range(1, 7))
+
+
+def test_a_saved_run_lacking_a_field_setting_gets_the_fields_default_and_an_unknown_one_is_refused():
+    box = torch.tensor([[-1.0] * 3, [1.0] * 3])
+    saved = presets.ModelConfig("fast", "small").resolved()
+    assert saved["field"]["hidden"] != FastFieldConfig.hidden  # the preset's value differs from the default
+    del saved["field"]["hidden"]  # a run trained before the setting existed
+    model = presets.build_model(presets.ModelConfig("fast", "small", saved=saved), box)
+    assert model.field.config.hidden == FastFieldConfig.hidden
+    saved["field"]["no_such_setting"] = 1
+    with pytest.raises(InputError, match="no_such_setting.*train it again"):
+        presets.ModelConfig("fast", "small", saved=saved).resolved()
 
 
 def test_corrupted_checkpoint_is_refused_with_a_clear_error(synthetic_scene, tmp_path, capsys):
