@@ -71,11 +71,18 @@ class TimePlanes(Encoding):
 
     ``centred`` places the time cells at the centres of T equal stretches of the clip ((i + 1/2) / T), not on
     T points from t = 0 to t = 1: the first and the last cell then hold the clip's ends alone, and each is
-    trained by about as many frames (so as many cameras) as an inner cell, instead of half as many."""
+    trained by about as many frames (so as many cameras) as an inner cell, instead of half as many.
 
-    def __init__(self, resolutions: tuple[int, ...], channels: int, time_resolution: int, centred: bool = False):
+    ``smooth_ends`` extends the temporal smoothness to the two end cells: a second difference exists only at
+    inner cells, so an end cell is in one term with weight 1 where an inner cell is in three (1, 4, 1), and is
+    the least tied of all while its data are the fewest. Mirrored ghost cells (p[-1] = p[1], p[T] = p[T-2]) add
+    (2 p[1] - 2 p[0])^2 at each end: a pull towards zero speed at t = 0 and 1."""
+
+    def __init__(self, resolutions: tuple[int, ...], channels: int, time_resolution: int, centred: bool = False,
+                 smooth_ends: bool = False):
         super().__init__()
         self.resolutions, self.channels, self.time_resolution = tuple(resolutions), channels, time_resolution
+        self.smooth_ends = smooth_ends and time_resolution >= 2
         # grid_sample's corner-aligned coordinate for cell-centred time: t * T / (T - 1) (beyond +-1: the ends'
         # cells, by the border clamp)
         self.time_scale = time_resolution / (time_resolution - 1) if centred and time_resolution > 1 else 1.0
@@ -93,6 +100,8 @@ class TimePlanes(Encoding):
         """Mean squared second difference along time (K-Planes' temporal smoothness): motion without jerks."""
         total = 0.0
         for planes in self.planes:
+            if self.smooth_ends:  # time is dim 2 of [3, C, T, R]
+                planes = F.pad(planes, (0, 0, 1, 1), mode="reflect")
             if planes.shape[2] >= 3:
                 total = total + (planes[:, :, 2:] - 2 * planes[:, :, 1:-1] + planes[:, :, :-2]).pow(2).mean()
         return total / len(self.planes)

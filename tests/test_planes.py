@@ -86,6 +86,26 @@ def test_centred_time_cells_hold_the_clip_ends_alone_and_sit_at_the_stretch_cent
     assert torch.allclose(feature(1.25 / cells), cell(0.75), atol=1e-12)
 
 
+def test_smooth_ends_ties_the_end_cells_with_mirrored_ghost_cells():
+    cells, channels, width = 6, 2, 3
+    plain = TimePlanes((width,), channels, cells).double()
+    ends = TimePlanes((width,), channels, cells, smooth_ends=True).double()
+    # cell i holds 1 + i / 8 (exact in binary): linear in time, so every inner second difference is 0
+    ramp = 1 + 0.125 * torch.arange(cells, dtype=torch.float64).view(1, 1, cells, 1).expand(3, channels, cells, width)
+    for time in (plain, ends):
+        with torch.no_grad():
+            time.planes[0].copy_(ramp)
+    assert float(plain.smoothness()) == 0.0
+    # by hand: each end's ghost term is (2 p1 - 2 p0)^2 = (2 / 8)^2, two of the T terms of each row
+    expected = 2 * (2 * 0.125) ** 2 / cells
+    assert abs(float(ends.smoothness()) - expected) < 1e-12
+    ends.smoothness().backward()
+    gradient = ends.planes[0].grad
+    # descent pulls the first cell up and the last one down, towards their neighbours; the middle is untouched
+    assert (gradient[:, :, 0] < 0).all() and (gradient[:, :, -1] > 0).all()
+    assert (gradient[:, :, 2:-2] == 0).all()
+
+
 def test_widened_sigmoid_reaches_black_at_a_finite_logit_with_a_live_gradient():
     from models.fast import color_activation
 
@@ -104,3 +124,22 @@ def test_widened_sigmoid_reaches_black_at_a_finite_logit_with_a_live_gradient():
         plain = (black + offset).clone().requires_grad_()
         (color_activation(plain) ** 2).backward()
         assert float(torch.sign(logit.grad)) == sign and float(plain.grad) > 0
+
+
+def test_leaky_colour_is_the_widened_sigmoid_in_the_live_range_and_brings_a_lost_logit_back():
+    from models.fast import LIVE_LOGIT, color_activation
+
+    padding, leak = 1e-3, 1e-2
+    inside = torch.linspace(-LIVE_LOGIT, LIVE_LOGIT, 81, dtype=torch.float64)
+    assert torch.equal(color_activation(inside, padding, leak), color_activation(inside, padding))
+    everywhere = torch.linspace(-60, 60, 241, dtype=torch.float64)
+    assert (torch.diff(color_activation(everywhere, padding, leak)) > 0).all()  # still monotone
+    # a logit lost at -42 (what a collapsed run's dense points held): by hand, -p + leak * (-42 + 10)
+    lost = torch.tensor(-42.0, dtype=torch.float64, requires_grad=True)
+    value = color_activation(lost, padding, leak)
+    assert abs(float(value) - (-padding - leak * 32)) < 1e-12
+    (value ** 2).backward()  # against a black target: descent raises the logit; without the leak, no gradient
+    assert float(lost.grad) < -1e-3
+    plain = torch.tensor(-42.0, dtype=torch.float64, requires_grad=True)
+    (color_activation(plain, padding) ** 2).backward()
+    assert abs(float(plain.grad)) < 1e-15
