@@ -40,16 +40,28 @@ class FastFieldConfig:
     time_resolution: int | None = None  # set: dynamic, K-Planes' (x,t) (y,t) (z,t) planes with this many time cells
     time_centred: bool = False  # time cells at the centres of equal stretches of the clip (TimePlanes' centred)
     color_padding: float = 0.0  # > 0: Mip-NeRF's widened sigmoid, colour in (-p, 1 + p) (see color_activation)
+    color_leak: float = 0.0  # > 0: colour logits beyond +-LIVE_LOGIT get this slope back (see color_activation)
+    time_smooth_ends: bool = False  # the temporal smoothness also at the clip's end cells (TimePlanes' smooth_ends)
 
 
-def color_activation(raw: Tensor, padding: float = 0.0) -> Tensor:
+LIVE_LOGIT = 10.0  # colour logits beyond +-10 are as good as saturated; color_activation's leak starts there
+
+
+def color_activation(raw: Tensor, padding: float = 0.0, leak: float = 0.0) -> Tensor:
     """``sigmoid(raw)`` stretched to ``(-padding, 1 + padding)`` (Mip-NeRF's widened sigmoid). A plain sigmoid
     reaches black or white only at an infinite logit, so a dark object keeps pushing its logits down, and
     Adam, whose steps do not shrink with the gradient, can drive them into the flat tail, where the colour
     learns nothing more (hellwarrior, 15 minutes: every dense point's colour below 1e-12, a grey render);
-    widened, black is a finite logit, log(p / (1 + p)), with a live gradient on both sides."""
+    widened, black is a finite logit, log(p / (1 + p)), with a live gradient on both sides.
+
+    Widening alone did not keep them out of the tail: another hellwarrior run ended with its dense points'
+    logits at -42 to -50 (colour -p, a black figure, 22.26 dB), where a step that overshoots black finds no
+    gradient back. ``leak`` > 0 adds ``leak * (raw - clamp(raw, -LIVE_LOGIT, LIVE_LOGIT))``: nothing inside the
+    live range (sigmoid(10) is 4.5e-5 from white), and beyond it a slope of ``leak``, so a logit past the range
+    has a colour too dark (or too bright) by its excess and a gradient that brings it back."""
     rgb = torch.sigmoid(raw)
-    return rgb if padding == 0 else rgb * (1 + 2 * padding) - padding
+    rgb = rgb if padding == 0 else rgb * (1 + 2 * padding) - padding
+    return rgb if leak == 0 else rgb + leak * (raw - raw.clamp(-LIVE_LOGIT, LIVE_LOGIT))
 
 
 class FastField(RadianceField):
@@ -59,7 +71,8 @@ class FastField(RadianceField):
         self.register_buffer("aabb", aabb.clone().float())
         self.encoding = TriPlaneEncoding(tuple(config.resolutions), config.channels)
         self.time_planes = None if config.time_resolution is None else \
-            TimePlanes(tuple(config.resolutions), config.channels, config.time_resolution, config.time_centred)
+            TimePlanes(tuple(config.resolutions), config.channels, config.time_resolution, config.time_centred,
+                       config.time_smooth_ends)
         self.density_mlp = MLP(self.encoding.out_dim, 1 + config.geometry_features, config.hidden, depth=1)
         self.direction_encoding = None if config.direction_frequencies is None else \
             PositionalEncoding(3, config.direction_frequencies, include_input=True)
@@ -84,13 +97,18 @@ class FastField(RadianceField):
         density = torch.where((normalized.abs() <= 1).all(dim=-1), density, torch.zeros_like(density))
         return density.reshape(shape), raw[:, 1:].reshape(*shape, raw.shape[-1] - 1)
 
-    def forward(self, positions: Tensor, viewdirs: Tensor, times: Tensor | None = None) -> FieldOutput:
+    def logits(self, positions: Tensor, viewdirs: Tensor, times: Tensor | None = None) -> tuple[Tensor, Tensor]:
+        """Density ``[...]`` and the colour MLP's raw output ``[..., 3]``, before :func:`color_activation`."""
         density, geometry = self._geometry(positions, times)
         with self._autocast(positions):
             inputs = geometry if self.direction_encoding is None else \
                 torch.cat([geometry, self.direction_encoding(viewdirs)], dim=-1)
             raw = self.color_mlp(inputs)
-        return FieldOutput(density=density, rgb=color_activation(raw.float(), self.config.color_padding))
+        return density, raw.float()
+
+    def forward(self, positions: Tensor, viewdirs: Tensor, times: Tensor | None = None) -> FieldOutput:
+        density, raw = self.logits(positions, viewdirs, times)
+        return FieldOutput(density=density, rgb=color_activation(raw, self.config.color_padding, self.config.color_leak))
 
     def density(self, positions: Tensor, times: Tensor | None = None) -> Tensor:
         return self._geometry(positions, times)[0]

@@ -92,9 +92,14 @@ PRESETS = {
     # default: a widened sigmoid for colour (color_padding 1e-3, Mip-NeRF's). Two 15-minute hellwarrior runs lost
     # all colour (every dense point below 1e-12, 22.3 and 22.4 dB); with it, the same day, 24.30 dB and live
     # colours; hook 26.27 dB at 3,351 steps (the headline's 26.90 took 4,751 steps on a faster day).
+    # default: and a slope beyond the live logits (color_leak 1e-2): widening alone did not keep them out of the
+    # tail, the next six-scene rerun's hellwarrior lost its colour again (its dense points' logits -100 to -24,
+    # 22.26 dB, bench/colour_health.py); with the leak, the same day, 24.52 dB with live colours (logits -3.5 to
+    # -0.2). It changes nothing inside +-10, where the other five scenes' logits sat (0.1 % beyond, on
+    # bouncingballs).
     "fastdyn": {name: _with(preset, {"time_resolution": 32,
-                                     **({"resolutions": (32, 64, 128, 256), "color_padding": 1e-3}
-                                        if name == "default" else {})},
+                                     **({"resolutions": (32, 64, 128, 256), "color_padding": 1e-3,
+                                         "color_leak": 1e-2} if name == "default" else {})},
                             time_smoothness_weight=1e-2 if name == "default" else 1e-3,
                             time_staticness_weight=0.0,
                             target_samples=min(preset["target_samples"], 2**15),

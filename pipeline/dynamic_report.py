@@ -193,6 +193,55 @@ def comparison_rows(results: list[dict], prefixes: tuple[str, ...] = ("ab-", "tu
     return rows
 
 
+DEAD_SHARE = 0.5  # a run whose dense points' colour logits are mostly beyond the live range has lost its colour
+
+
+def load_colour_health(root: Path) -> dict[str, dict]:
+    """``bench/results/colour_health/*.json`` (``bench/colour_health.py``) by the run folder they looked into."""
+    health = {}
+    for path in sorted((root / "bench" / "results" / "colour_health").glob("*.json")):
+        try:
+            record = json.loads(path.read_text())
+        except (OSError, json.JSONDecodeError) as error:
+            raise InputError(f"cannot read {path} ({error}); rerun bench/colour_health.py on its run") from None
+        health[record["run"]] = record
+    return health
+
+
+def _checked(record: dict, health: dict[str, dict]) -> bool:
+    """Whether ``health`` looked into this record's run as it ended (a folder can be reused by a later run)."""
+    return record.get("run") in health and health[record["run"]].get("step") == record["steps"]
+
+
+def colour_rows(results: list[dict], health: dict[str, dict]) -> list[str]:
+    """Each checked run: its colour logits (where they sit against the sigmoid's live range) beside its PSNR."""
+    runs = [(r, health[r["run"]]) for r in results if _checked(r, health)]
+    if not runs:
+        return []
+    rows = ["| run | scene | `color_leak` | minutes | steps | PSNR (views) | logits 1 / 50 / 99 % | beyond the live "
+            "range | colour |", "|---|---|---|---|---|---|---|---|---|"]
+    for r, h in sorted(runs, key=lambda pair: (pair[0]["scene"], pair[0].get("tag", ""))):
+        low, mid, high = h["logit_quantiles_1_50_99"]
+        share = h["share_beyond_live_range"]
+        rows.append(f"| {r.get('tag') or '(headline)'} | {r['scene']} | {h['field']['color_leak']:g} | "
+                    f"{r['train_minutes']:g} | {r['steps']} | {r['psnr']:.2f} ({r.get('eval_images', len(r['per_image']))}) | "
+                    f"{low:.1f} / {mid:.1f} / {high:.1f} | {share:.1%} | {'lost' if share > DEAD_SHARE else 'alive'} |")
+    return rows
+
+
+def colour_sentence(results: list[dict], health: dict[str, dict]) -> list[str]:
+    """How many checked runs lost their colour, with and without the leak."""
+    by_leak: dict[bool, list[bool]] = {}
+    for r in results:
+        if _checked(r, health):
+            h = health[r["run"]]
+            by_leak.setdefault(h["field"]["color_leak"] > 0, []).append(h["share_beyond_live_range"] > DEAD_SHARE)
+    parts = [f"{what}: {sum(dead)} of {len(dead)} checked runs lost their colour"
+             for leak, what in ((False, "without the leak"), (True, "with it")) if (dead := by_leak.get(leak))]
+    sentence = "; ".join(parts) + "."
+    return [sentence[0].upper() + sentence[1:]] if parts else []
+
+
 # ----------------------------------------------------------------------------------------------- figures
 
 
@@ -538,6 +587,19 @@ def write_report(out: Path, root: Path | None = None) -> Path:
                  "...`), all 20 evaluation views, to compare with the headline run of their scene or with each "
                  "other. They were made a session after the headline runs, and this machine's speed drifts (the "
                  "same late step took 176 and 248 ms hours apart): compare the steps too.", "", *comparisons, ""]
+    health = load_colour_health(root)
+    colours = colour_rows(results, health)
+    if colours:
+        text += ["## Colour collapse", "",
+                 "Some runs lose their colour for good: the colour MLP's logits fall deep into the sigmoid's flat "
+                 "tail, where no gradient brings them back, and every surface renders black. "
+                 "`bench/colour_health.py RUN` samples the box at random points and times, "
+                 "keeps those with density above 1 and records where their colour logits sit; beyond +-10 "
+                 "(`models.fast.LIVE_LOGIT`) the sigmoid is saturated. `color_leak` gives the colour a slope beyond "
+                 "that range (`models.fast.color_activation`). The `collapse-*` runs are 4 minutes on the "
+                 "15-minute learning-rate schedule (`--train-overrides '{\"seed\": S, \"schedule_minutes\": 15}'`) "
+                 "on 5 of the 20 test views: a collapse that comes later in a run does not show in them.", "",
+                 *colours, "", *colour_sentence(results, health), ""]
     if tuning:
         text += ["## Tuning runs of `fastdyn`", "",
                  "Settings tried against `tune-base` (the `fastdyn` preset when the runs were made: each run's "

@@ -115,3 +115,39 @@ def test_the_clip_ends_sentence_compares_corner_aligned_with_centred_time_cells(
     for name in ("hook_ab-centred-time", "lego_ab-centred-time", "standup_ab-short"):
         (results / f"fastdyn_{name}.json").unlink()
     assert "The clip's ends" not in write_report(tmp_path / "reports" / "dynamic", tmp_path).read_text()
+
+
+def test_the_colour_collapse_table_joins_each_checked_run_to_its_result(tmp_path):
+    results = tmp_path / "bench" / "results" / "dynamic"
+    health_dir = tmp_path / "bench" / "results" / "colour_health"
+    results.mkdir(parents=True)
+    health_dir.mkdir(parents=True)
+    records = [_result("fastdyn", scene, 28.0) for scene in SCENES]
+    records += [_result("fastdyn", "hellwarrior", 21.0, f"collapse-base-s{s}", train_minutes=4.0, eval_images=5)
+                for s in range(2)]
+    records += [_result("fastdyn", "hellwarrior", 23.0, "collapse-leak-s0", train_minutes=4.0, eval_images=5)]
+    _write_results(results, records)
+
+    def health(record: dict, leak: float, share: float, quantiles: list[float]) -> None:
+        (health_dir / f"{record['run'].rsplit('/', 1)[1]}.json").write_text(json.dumps(
+            {"run": record["run"], "step": record["steps"], "field": {"color_leak": leak, "color_padding": 1e-3},
+             "share_beyond_live_range": share, "logit_quantiles_1_50_99": quantiles}))
+
+    health(records[1], 0.0, 1.0, [-100.0, -44.1, -24.2])  # the headline hellwarrior run: lost
+    health(records[-3], 0.0, 0.9, [-60.0, -30.0, -2.0])  # lost
+    health(records[-2], 0.0, 0.001, [-3.0, 1.0, 8.0])  # alive
+    health(records[-1], 0.01, 0.0, [-4.0, -1.0, 2.0])  # alive, with the leak
+    text = write_report(tmp_path / "reports" / "dynamic", tmp_path).read_text()
+    assert "## Colour collapse" in text
+    assert "| (headline) | hellwarrior | 0 | 15 | 1000 | 28.00 (5) | -100.0 / -44.1 / -24.2 | 100.0% | lost |" in text
+    assert "| collapse-leak-s0 | hellwarrior | 0.01 | 4 | 1000 | 23.00 (5) | -4.0 / -1.0 / 2.0 | 0.0% | alive |" in text
+    assert "Without the leak: 2 of 3 checked runs lost their colour; with it: 0 of 1 checked runs lost" in text
+    # a check of the folder at another step (a later run in the same folder) is not this run's
+    stale = records[-1]["run"].rsplit("/", 1)[1]
+    (health_dir / f"{stale}.json").write_text(json.dumps({**json.loads((health_dir / f"{stale}.json").read_text()),
+                                                          "step": 7}))
+    assert "| collapse-leak-s0 |" not in write_report(tmp_path / "reports" / "dynamic", tmp_path).read_text()
+    # without any check, no section
+    for path in health_dir.glob("*.json"):
+        path.unlink()
+    assert "## Colour collapse" not in write_report(tmp_path / "reports" / "dynamic", tmp_path).read_text()
