@@ -242,6 +242,23 @@ def colour_sentence(results: list[dict], health: dict[str, dict]) -> list[str]:
     return [sentence[0].upper() + sentence[1:]] if parts else []
 
 
+def colour_section(results: list[dict], health: dict[str, dict]) -> list[str]:
+    """The "Colour collapse" section: each checked run's colour logits, and how many lost their colour."""
+    colours = colour_rows(results, health)
+    if not colours:
+        return []
+    return ["## Colour collapse", "",
+            "Some runs lose their colour for good: the colour MLP's logits fall deep into the sigmoid's flat "
+            "tail, where no gradient brings them back, and every surface renders black. "
+            "`bench/colour_health.py RUN` samples the box at random points and times, "
+            "keeps those with density above 1 and records where their colour logits sit; beyond +-10 "
+            "(`models.fast.LIVE_LOGIT`) the sigmoid is saturated. `color_leak` gives the colour a slope beyond "
+            "that range (`models.fast.color_activation`). The `collapse-*` runs are 4 minutes on the "
+            "15-minute learning-rate schedule (`--train-overrides '{\"seed\": S, \"schedule_minutes\": 15}'`) "
+            "on 5 of the 20 test views: a collapse that comes later in a run does not show in them.", "",
+            *colours, "", *colour_sentence(results, health), ""]
+
+
 # ----------------------------------------------------------------------------------------------- figures
 
 
@@ -587,19 +604,7 @@ def write_report(out: Path, root: Path | None = None) -> Path:
                  "...`), all 20 evaluation views, to compare with the headline run of their scene or with each "
                  "other. They were made a session after the headline runs, and this machine's speed drifts (the "
                  "same late step took 176 and 248 ms hours apart): compare the steps too.", "", *comparisons, ""]
-    health = load_colour_health(root)
-    colours = colour_rows(results, health)
-    if colours:
-        text += ["## Colour collapse", "",
-                 "Some runs lose their colour for good: the colour MLP's logits fall deep into the sigmoid's flat "
-                 "tail, where no gradient brings them back, and every surface renders black. "
-                 "`bench/colour_health.py RUN` samples the box at random points and times, "
-                 "keeps those with density above 1 and records where their colour logits sit; beyond +-10 "
-                 "(`models.fast.LIVE_LOGIT`) the sigmoid is saturated. `color_leak` gives the colour a slope beyond "
-                 "that range (`models.fast.color_activation`). The `collapse-*` runs are 4 minutes on the "
-                 "15-minute learning-rate schedule (`--train-overrides '{\"seed\": S, \"schedule_minutes\": 15}'`) "
-                 "on 5 of the 20 test views: a collapse that comes later in a run does not show in them.", "",
-                 *colours, "", *colour_sentence(results, health), ""]
+    text += colour_section(results, load_colour_health(root))
     if tuning:
         text += ["## Tuning runs of `fastdyn`", "",
                  "Settings tried against `tune-base` (the `fastdyn` preset when the runs were made: each run's "
