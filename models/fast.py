@@ -55,7 +55,7 @@ def color_activation(raw: Tensor, padding: float = 0.0, leak: float = 0.0) -> Te
     widened, black is a finite logit, log(p / (1 + p)), with a live gradient on both sides.
 
     Widening alone did not keep them out of the tail: another hellwarrior run ended with its dense points'
-    logits at -42 to -50 (colour -p, a black figure, 22.26 dB), where a step that overshoots black finds no
+    logits between -100 and -24 (colour -p, a black figure, 22.26 dB), where a step that overshoots black finds no
     gradient back. ``leak`` > 0 adds ``leak * (raw - clamp(raw, -LIVE_LOGIT, LIVE_LOGIT))``: nothing inside the
     live range (sigmoid(10) is 4.5e-5 from white), and beyond it a slope of ``leak``, so a logit past the range
     has a colour too dark (or too bright) by its excess and a gradient that brings it back."""

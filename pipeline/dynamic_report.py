@@ -224,7 +224,8 @@ def colour_rows(results: list[dict], health: dict[str, dict]) -> list[str]:
         low, mid, high = h["logit_quantiles_1_50_99"]
         share = h["share_beyond_live_range"]
         rows.append(f"| {r.get('tag') or '(headline)'} | {r['scene']} | {h['field']['color_leak']:g} | "
-                    f"{r['train_minutes']:g} | {r['steps']} | {r['psnr']:.2f} ({r.get('eval_images', len(r['per_image']))}) | "
+                    f"{r['train_minutes']:g} | {r['steps']} | "
+                    f"{r['psnr']:.2f} ({r.get('eval_images', len(r['per_image']))}) | "
                     f"{low:.1f} / {mid:.1f} / {high:.1f} | {share:.1%} | {'lost' if share > DEAD_SHARE else 'alive'} |")
     return rows
 
