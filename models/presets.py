@@ -89,6 +89,8 @@ PRESETS = {
     # well as any, and an end cell is trained by half the cameras an inner cell sees; cell-centred cells
     # (TimePlanes' centred, `time_centred`) did not close that gap: ends +1.1 dB on bouncingballs and on
     # hellwarrior (same day, both runs losing their colour), -0.8 dB on jumpingjacks, overall within the spread.
+    # Nor did smoothness at the end cells (`time_smooth_ends`, mirrored ghost cells): jumpingjacks, 15 minutes,
+    # ends 5.13 dB below the rest against 5.36 the same day without it (30.18 dB at 3,405 steps); it stays off.
     # default: a widened sigmoid for colour (color_padding 1e-3, Mip-NeRF's). Two 15-minute hellwarrior runs lost
     # all colour (every dense point below 1e-12, 22.3 and 22.4 dB); with it, the same day, 24.30 dB and live
     # colours; hook 26.27 dB at 3,351 steps (the headline's 26.90 took 4,751 steps on a faster day).
