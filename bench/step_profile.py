@@ -13,6 +13,7 @@ in these, not in the phases). Nothing else should run meanwhile.
     .venv/bin/python bench/step_profile.py --scene standup --warmup 150 --steps 32
     .venv/bin/python bench/step_profile.py --resume runs/bench_dynamic/fastdyn_standup --warmup 4 --steps 32 --tag late
     .venv/bin/python bench/step_profile.py --resume runs/bench_dynamic/fastdyn_standup --warmup 4 --steps 32 --ops 15
+    .venv/bin/python bench/step_profile.py --resume runs/bench_dynamic/fastdyn_standup --overrides '{"precision": "bf16"}'
 """
 
 from __future__ import annotations
@@ -23,6 +24,7 @@ import sys
 import time
 from collections import defaultdict
 from contextlib import contextmanager
+from dataclasses import replace
 from pathlib import Path
 
 import torch
@@ -86,7 +88,7 @@ def main() -> None:
     parser.add_argument("--scene", default="standup")
     parser.add_argument("--warmup", type=int, default=300)
     parser.add_argument("--steps", type=int, default=48)
-    parser.add_argument("--overrides", default="", help="JSON model overrides")
+    parser.add_argument("--overrides", default="", help="JSON model overrides (with --resume: field settings put over the saved ones)")
     parser.add_argument("--tag", default="", help="suffix of the result file")
     parser.add_argument("--resume", type=Path, default=None, metavar="RUN",
                         help="start from a training run's checkpoint (its config; the run is only read)")
@@ -97,6 +99,10 @@ def main() -> None:
     if args.resume is not None:  # a late training state: the grid has pruned, rays keep few samples each
         config = read_run_config(args.resume)
         args.model, args.scene = config.model, Path(config.data).name
+        if args.overrides:  # settings that leave the weights' shapes alone (precision, ...) on the saved ones
+            saved = config.model_saved or {}
+            config = replace(config, model_overrides=json.loads(args.overrides),
+                             model_saved={**saved, "field": {**saved.get("field", {}), **json.loads(args.overrides)}})
     else:
         config = TrainConfig(data=str(DNERF / args.scene), model=args.model, steps=10**6,
                              model_overrides=json.loads(args.overrides) if args.overrides else {}).with_preset_defaults()
