@@ -102,7 +102,7 @@ PRESETS = {
     # (hellwarrior 24.56 against 22.26, colours alive; the other five within 0.62 dB: bouncingballs -0.62, hook
     # +0.08, jumpingjacks -0.22, lego +0.50, standup -0.01), at 4,080-4,793 steps against 3,757-5,065.
     # time_resolution stays 32: jumpingjacks (the largest gap to the published T-NeRF), 15 minutes, the same day:
-    # 16 cells 29.48 dB (3,807 steps, lower on 17 of 20 views), 64 cells 30.28 (4,095) against 30.29 (4,136).
+    # 16 cells 29.48 dB (3,807 steps, lower on 19 of 20 views), 64 cells 30.28 (4,095) against 30.29 (4,136).
     "fastdyn": {name: _with(preset, {"time_resolution": 32,
                                      **({"resolutions": (32, 64, 128, 256), "color_padding": 1e-3,
                                          "color_leak": 1e-2} if name == "default" else {})},
