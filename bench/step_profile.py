@@ -88,7 +88,7 @@ def main() -> None:
     parser.add_argument("--scene", default="standup")
     parser.add_argument("--warmup", type=int, default=300)
     parser.add_argument("--steps", type=int, default=48)
-    parser.add_argument("--overrides", default="", help="JSON model overrides (with --resume: field settings put over the saved ones)")
+    parser.add_argument("--overrides", default="", help="JSON model overrides (with --resume: field settings over the run's saved ones)")
     parser.add_argument("--tag", default="", help="suffix of the result file")
     parser.add_argument("--resume", type=Path, default=None, metavar="RUN",
                         help="start from a training run's checkpoint (its config; the run is only read)")
@@ -100,9 +100,9 @@ def main() -> None:
         config = read_run_config(args.resume)
         args.model, args.scene = config.model, Path(config.data).name
         if args.overrides:  # settings that leave the weights' shapes alone (precision, ...) on the saved ones
-            saved = config.model_saved or {}
-            config = replace(config, model_overrides=json.loads(args.overrides),
-                             model_saved={**saved, "field": {**saved.get("field", {}), **json.loads(args.overrides)}})
+            overrides, saved = json.loads(args.overrides), config.model_saved or {}
+            config = replace(config, model_overrides=overrides,
+                             model_saved={**saved, "field": {**saved.get("field", {}), **overrides}})
     else:
         config = TrainConfig(data=str(DNERF / args.scene), model=args.model, steps=10**6,
                              model_overrides=json.loads(args.overrides) if args.overrides else {}).with_preset_defaults()
