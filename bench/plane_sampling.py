@@ -9,7 +9,7 @@ of the features:
 - ``gather``: channel-last planes ``[P*H*W, C]``, the four corners gathered by index and blended;
 - ``embedding_bag``: the same corners and weights as a weighted bag sum (``F.embedding_bag``).
 
-It checks first that the three agree (features and plane gradients, to 1e-5), then reports milliseconds per
+It checks first that the three agree (features and plane gradients, to 1e-4), then reports milliseconds per
 level set (median of ``--repeats``). Nothing else should run meanwhile.
 
     .venv/bin/python bench/plane_sampling.py
@@ -64,6 +64,7 @@ def by_gather(planes: Tensor, coords: Tensor) -> Tensor:
 
 
 def by_embedding_bag(planes: Tensor, coords: Tensor) -> Tensor:
+    """``planes [P, H, W, C]`` (channel-last) -> ``[P, N, C]``, each point a bag of its four weighted corners."""
     p, h, w, c = planes.shape
     index, weight = corners(coords, h, w)
     n = coords.shape[1]

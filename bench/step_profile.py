@@ -88,24 +88,26 @@ def main() -> None:
     parser.add_argument("--scene", default="standup")
     parser.add_argument("--warmup", type=int, default=300)
     parser.add_argument("--steps", type=int, default=48)
-    parser.add_argument("--overrides", default="", help="JSON model overrides (with --resume: field settings over the run's saved ones)")
+    parser.add_argument("--overrides", default="",
+                        help="JSON model overrides (with --resume: field settings over the run's saved ones)")
     parser.add_argument("--tag", default="", help="suffix of the result file")
     parser.add_argument("--resume", type=Path, default=None, metavar="RUN",
                         help="start from a training run's checkpoint (its config; the run is only read)")
     parser.add_argument("--ops", type=int, default=0, metavar="N",
                         help="also profile as many steps again and record the N operators with most self time")
     args = parser.parse_args()
+    overrides = json.loads(args.overrides) if args.overrides else {}
     device = torch.device("cpu")
     if args.resume is not None:  # a late training state: the grid has pruned, rays keep few samples each
         config = read_run_config(args.resume)
         args.model, args.scene = config.model, Path(config.data).name
-        if args.overrides:  # settings that leave the weights' shapes alone (precision, ...) on the saved ones
-            overrides, saved = json.loads(args.overrides), config.model_saved or {}
+        if overrides:  # settings that leave the weights' shapes alone (precision, ...) on the saved ones
+            saved = config.model_saved or {}
             config = replace(config, model_overrides=overrides,
                              model_saved={**saved, "field": {**saved.get("field", {}), **overrides}})
     else:
         config = TrainConfig(data=str(DNERF / args.scene), model=args.model, steps=10**6,
-                             model_overrides=json.loads(args.overrides) if args.overrides else {}).with_preset_defaults()
+                             model_overrides=overrides).with_preset_defaults()
     dataset = load_dataset(config.data)
     state = _init_state(config, dataset, device, args.resume or ROOT / "runs" / "step_profile",
                         resume=args.resume is not None)
