@@ -42,6 +42,9 @@ class FastFieldConfig:
     color_padding: float = 0.0  # > 0: Mip-NeRF's widened sigmoid, colour in (-p, 1 + p) (see color_activation)
     color_leak: float = 0.0  # > 0: colour logits beyond +-LIVE_LOGIT get this slope back (see color_activation)
     time_smooth_ends: bool = False  # the temporal smoothness also at the clip's end cells (TimePlanes' smooth_ends)
+    # set: the space-time planes of the finer levels have at most this many cells in space (the level's space
+    # planes keep theirs): fine detail is static, shared by every frame's view, and moves only as coarse cells
+    time_max_resolution: int | None = None
 
 
 LIVE_LOGIT = 10.0  # colour logits beyond +-10 are as good as saturated; color_activation's leak starts there
@@ -64,6 +67,11 @@ def color_activation(raw: Tensor, padding: float = 0.0, leak: float = 0.0) -> Te
     return rgb if leak == 0 else rgb + leak * (raw - raw.clamp(-LIVE_LOGIT, LIVE_LOGIT))
 
 
+def capped(resolutions: tuple[int, ...], cap: int | None) -> tuple[int, ...]:
+    """Each resolution, at most ``cap`` (None: unchanged)."""
+    return tuple(resolutions) if cap is None else tuple(min(r, cap) for r in resolutions)
+
+
 class FastField(RadianceField):
     def __init__(self, config: FastFieldConfig, aabb: Tensor):
         super().__init__()
@@ -71,8 +79,8 @@ class FastField(RadianceField):
         self.register_buffer("aabb", aabb.clone().float())
         self.encoding = TriPlaneEncoding(tuple(config.resolutions), config.channels)
         self.time_planes = None if config.time_resolution is None else \
-            TimePlanes(tuple(config.resolutions), config.channels, config.time_resolution, config.time_centred,
-                       config.time_smooth_ends)
+            TimePlanes(capped(config.resolutions, config.time_max_resolution), config.channels,
+                       config.time_resolution, config.time_centred, config.time_smooth_ends)
         self.density_mlp = MLP(self.encoding.out_dim, 1 + config.geometry_features, config.hidden, depth=1)
         self.direction_encoding = None if config.direction_frequencies is None else \
             PositionalEncoding(3, config.direction_frequencies, include_input=True)

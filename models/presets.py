@@ -103,6 +103,10 @@ PRESETS = {
     # +0.08, jumpingjacks -0.22, lego +0.50, standup -0.01), at 4,080-4,793 steps against 3,757-5,065.
     # time_resolution stays 32: jumpingjacks (the largest gap to the published T-NeRF), 15 minutes, the same day:
     # 16 cells 29.48 dB (3,807 steps, lower on 19 of 20 views), 64 cells 30.28 (4,095) against 30.29 (4,136).
+    # At 15 minutes the steps no longer limit it: jumpingjacks with steps of 2^14 samples, not 2^15, took 6,432
+    # steps (of half the rays) and scored 30.24 dB, every view within 0.7 dB of the preset's 30.29 (4,136); so
+    # target_samples stays 2^15. Space-time planes capped at 64 cells in space (`time_max_resolution`: fine
+    # detail static, moving only as coarse cells) gave 30.22 (3,854 steps), every view within 1.0 dB: it stays off.
     "fastdyn": {name: _with(preset, {"time_resolution": 32,
                                      **({"resolutions": (32, 64, 128, 256), "color_padding": 1e-3,
                                          "color_leak": 1e-2} if name == "default" else {})},

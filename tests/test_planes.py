@@ -143,3 +143,29 @@ def test_leaky_colour_is_the_widened_sigmoid_in_the_live_range_and_brings_a_lost
     plain = torch.tensor(-42.0, dtype=torch.float64, requires_grad=True)
     (color_activation(plain, padding) ** 2).backward()
     assert abs(float(plain.grad)) < 1e-15
+
+
+def test_capped_time_planes_are_the_full_width_planes_they_interpolate_to():
+    """A field whose space-time planes are capped at 4 cells in space is exactly the uncapped field whose finer
+    (7-cell) time planes hold the coarse ones bilinearly upsampled: with corners aligned, the 4 nodes are every
+    other one of the 7, and a plane that is linear between them is what bilinear lookups of the coarse one give."""
+    from models.fast import FastField, FastFieldConfig
+
+    torch.manual_seed(0)
+    aabb = torch.tensor([[-1.0] * 3, [1.0] * 3])
+    capped = FastField(FastFieldConfig(resolutions=(4, 7), time_resolution=5, time_max_resolution=4), aabb).double()
+    full = FastField(FastFieldConfig(resolutions=(4, 7), time_resolution=5), aabb).double()
+    assert [p.shape[-1] for p in capped.time_planes.planes] == [4, 4]
+    assert [p.shape[-1] for p in full.time_planes.planes] == [4, 7]
+    with torch.no_grad():
+        for planes in capped.time_planes.planes:
+            planes.uniform_(0.5, 1.5)
+        state = {k: v for k, v in capped.state_dict().items() if not k.startswith("time_planes")}
+        full.load_state_dict({**full.state_dict(), **state})
+        full.time_planes.planes[0].copy_(capped.time_planes.planes[0])
+        full.time_planes.planes[1].copy_(torch.nn.functional.interpolate(
+            capped.time_planes.planes[1], size=(5, 7), mode="bilinear", align_corners=True))
+    x = torch.rand(50, 3, dtype=torch.float64) * 2 - 1
+    t = torch.rand(50, dtype=torch.float64)
+    assert torch.allclose(capped.density(x, t), full.density(x, t), rtol=1e-10, atol=1e-12)
+    assert not torch.allclose(capped.density(x, t), capped.density(x, 1 - t))  # the planes do vary in time
