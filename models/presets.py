@@ -107,6 +107,8 @@ PRESETS = {
     # steps (of half the rays) and scored 30.24 dB, every view within 0.7 dB of the preset's 30.29 (4,136); so
     # target_samples stays 2^15. Space-time planes capped at 64 cells in space (`time_max_resolution`: fine
     # detail static, moving only as coarse cells) gave 30.22 (3,854 steps), every view within 1.0 dB: it stays off.
+    # Nor did a Lambertian colour (30.07, lower on 13 views) or four marching steps a cell, whose finer samples
+    # cost half the rays a step (29.89 dB, lower on 17 of 20 views, 29.6 million rays seen against 49.5).
     "fastdyn": {name: _with(preset, {"time_resolution": 32,
                                      **({"resolutions": (32, 64, 128, 256), "color_padding": 1e-3,
                                          "color_leak": 1e-2} if name == "default" else {})},
