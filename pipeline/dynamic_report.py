@@ -440,6 +440,7 @@ def analysis(results: list[dict], video: dict | None) -> list[str]:
             "give each of them its own appearance. What ties neighbouring times together (the smoothness tuning "
             "runs above) is what helped there.")
     lines += _levels_sentence(results)
+    lines += _budget_sentence(results)
     lines += _time_ends_sentence(results)
     lines += _deformation_sentence(results)
     motion = [r for r in runs if "camera_step_deg_median" in r]
@@ -497,6 +498,44 @@ def _levels_sentence(results: list[dict]) -> list[str]:
             f"{run['train_rays_per_second'] / base['train_rays_per_second']:.1f}x the training rays/s ({run['steps']} "
             f"steps against {base['steps']}): on a CPU the finest level's gradient and Adam update cost more in "
             "steps than it gave in detail at 400x400, so the preset now stops at 256 cells.")
+    return lines
+
+
+SAMPLING_KEYS = frozenset({"target_samples", "steps_per_cell"})  # settings that trade steps against rays a step
+
+
+def rays_seen(record: dict) -> float:
+    """Training rays a run traced in all: its rays/s over its training seconds."""
+    return record["train_rays_per_second"] * record.get("train_seconds", 60.0 * record["train_minutes"])
+
+
+def _budget_sentence(results: list[dict]) -> list[str]:
+    """Per scene, the 15-minute headline run against the 15-minute ``ab-`` runs that change only how samples are
+    spent (:data:`SAMPLING_KEYS`): whether the score follows the steps taken or the rays seen."""
+    lines = []
+    for scene in SCENES:
+        base = _pick(results, NEW_MODEL, scene)
+        variants = [r for r in results if r["model"] == NEW_MODEL and r["scene"] == scene
+                    and r.get("tag", "").startswith("ab-") and r["overrides"] and set(r["overrides"]) <= SAMPLING_KEYS
+                    and r["train_minutes"] == 15 and r.get("every", 1) == 1]
+        if base is None or base["train_minutes"] != 15 or not variants:
+            continue
+        runs = [base, *variants]
+
+        def ordered(key) -> bool:  # sorted by `key`, the scores never fall
+            scores = [r["psnr"] for r in sorted(runs, key=key)]
+            return all(a <= b for a, b in zip(scores, scores[1:]))
+
+        if ordered(rays_seen) and not ordered(lambda r: r["steps"]):
+            verdict = ("The score follows the rays seen, not the steps taken: a cheaper step helps only where it "
+                       "also traces more rays.")
+        else:
+            verdict = "Neither the steps taken nor the rays seen order the scores alone."
+        listed = "; ".join(f"{', '.join(f'`{k}={v}`' for k, v in r['overrides'].items())}: {r['steps']:,} steps, "
+                           f"{rays_seen(r) / 1e6:.1f} million rays, {r['psnr']:.2f} dB" for r in variants)
+        lines.append(f"- **Steps or rays** ({scene}, 15 minutes): the preset took {base['steps']:,} steps and "
+                     f"traced {rays_seen(base) / 1e6:.1f} million rays for {base['psnr']:.2f} dB; {listed}. "
+                     f"{verdict}")
     return lines
 
 

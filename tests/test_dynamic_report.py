@@ -151,3 +151,26 @@ def test_the_colour_collapse_table_joins_each_checked_run_to_its_result(tmp_path
     for path in health_dir.glob("*.json"):
         path.unlink()
     assert "## Colour collapse" not in write_report(tmp_path / "reports" / "dynamic", tmp_path).read_text()
+
+
+def test_the_steps_or_rays_sentence_orders_the_sampling_runs(tmp_path):
+    results = tmp_path / "bench" / "results" / "dynamic"
+    results.mkdir(parents=True)
+    records = [_result("fastdyn", scene, 28.0, train_seconds=900.0) for scene in SCENES]
+    # more steps of fewer rays: lower; fewer steps of more rays: higher; a change of another kind is left out
+    records += [_result("fastdyn", "hook", 27.5, "ab-small-steps", rays=8_000.0, steps=1500, train_seconds=900.0,
+                        overrides={"target_samples": 16384}),
+                _result("fastdyn", "hook", 28.4, "ab-big-steps", rays=12_000.0, steps=700, train_seconds=900.0,
+                        overrides={"target_samples": 65536, "steps_per_cell": 1.0}),
+                _result("fastdyn", "hook", 35.0, "ab-other", overrides={"channels": 16})]
+    _write_results(results, records)
+    text = write_report(tmp_path / "reports" / "dynamic", tmp_path).read_text()
+    assert ("**Steps or rays** (hook, 15 minutes): the preset took 1,000 steps and traced 9.0 million rays for "
+            "28.00 dB; `target_samples=65536`, `steps_per_cell=1.0`: 700 steps, 10.8 million rays, 28.40 dB; "
+            "`target_samples=16384`: 1,500 steps, 7.2 million rays, 27.50 dB. The score follows the rays seen, "
+            "not the steps taken") in text
+    assert text.count("**Steps or rays**") == 1
+    # a run that traced more rays but scored lower: no claim
+    (results / "fastdyn_hook_ab-big-steps.json").write_text(json.dumps({**records[-2], "psnr": 27.0}))
+    assert "Neither the steps taken nor the rays seen order the scores alone." in \
+        write_report(tmp_path / "reports" / "dynamic", tmp_path).read_text()
