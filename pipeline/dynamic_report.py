@@ -438,7 +438,7 @@ def analysis(results: list[dict], video: dict | None) -> list[str]:
             "exactly, so they read high; still, a gap of several dB says the field explains its own frames far "
             "better than new views at new times: each time is seen by a few frames only, and the time planes can "
             "give each of them its own appearance. What ties neighbouring times together (the smoothness tuning "
-            "runs above) is what helped there.")
+            "runs above) is what helped there" + _tighter_tie(results) + ".")
     lines += _levels_sentence(results)
     lines += _budget_sentence(results)
     lines += _time_ends_sentence(results)
@@ -461,6 +461,19 @@ def analysis(results: list[dict], video: dict | None) -> list[str]:
                          "camera, and views far from the captured path show it.")
         lines.append(sentence)
     return lines
+
+
+def _tighter_tie(results: list[dict]) -> str:
+    """The 15-minute ``ab-`` runs that change only the temporal smoothness, against their scene's headline run."""
+    pairs = [(r, _pick(results, NEW_MODEL, r["scene"])) for r in results
+             if r["model"] == NEW_MODEL and r.get("tag", "").startswith("ab-") and r["train_minutes"] == 15
+             and set(r["overrides"]) == {"time_smoothness_weight"}]
+    pairs = [(r, base) for r, base in pairs if base is not None]
+    if not pairs:
+        return ""
+    return ", up to a point: " + "; ".join(
+        f"smoothness {r['overrides']['time_smoothness_weight']:g} on {r['scene']} (15 minutes) scored "
+        f"{r['psnr']:.2f} dB against the preset's {base['psnr']:.2f}" for r, base in pairs)
 
 
 def _fit_gaps(runs: list[dict], window: float = 0.1) -> list[tuple[str, float, float]]:
@@ -501,12 +514,18 @@ def _levels_sentence(results: list[dict]) -> list[str]:
     return lines
 
 
-SAMPLING_KEYS = frozenset({"target_samples", "steps_per_cell"})  # settings that trade steps against rays a step
+SAMPLING_KEYS = frozenset({"target_samples", "steps_per_cell", "early_stop"})  # how a step spends its samples
 
 
 def rays_seen(record: dict) -> float:
     """Training rays a run traced in all: its rays/s over its training seconds."""
     return record["train_rays_per_second"] * record.get("train_seconds", 60.0 * record["train_minutes"])
+
+
+def _rising_with(runs: list[dict], key) -> bool:
+    """Whether the runs' PSNRs never fall when the runs are sorted by ``key``."""
+    scores = [r["psnr"] for r in sorted(runs, key=key)]
+    return all(a <= b for a, b in zip(scores, scores[1:]))
 
 
 def _budget_sentence(results: list[dict]) -> list[str]:
@@ -521,12 +540,7 @@ def _budget_sentence(results: list[dict]) -> list[str]:
         if base is None or base["train_minutes"] != 15 or not variants:
             continue
         runs = [base, *variants]
-
-        def ordered(key) -> bool:  # sorted by `key`, the scores never fall
-            scores = [r["psnr"] for r in sorted(runs, key=key)]
-            return all(a <= b for a, b in zip(scores, scores[1:]))
-
-        if ordered(rays_seen) and not ordered(lambda r: r["steps"]):
+        if _rising_with(runs, rays_seen) and not _rising_with(runs, lambda r: r["steps"]):
             verdict = ("The score follows the rays seen, not the steps taken: a cheaper step helps only where it "
                        "also traces more rays.")
         else:

@@ -164,12 +164,18 @@ def test_the_steps_or_rays_sentence_orders_the_sampling_runs(tmp_path):
                         overrides={"target_samples": 65536, "steps_per_cell": 1.0}),
                 _result("fastdyn", "hook", 35.0, "ab-other", overrides={"channels": 16})]
     _write_results(results, records)
+    tighter = _result("fastdyn", "hook", 27.25, "ab-smooth", overrides={"time_smoothness_weight": 0.1})
+    _write_results(results, [tighter])
+    assert ("is what helped there, up to a point: smoothness 0.1 on hook (15 minutes) scored 27.25 dB against the "
+            "preset's 28.00.") in write_report(tmp_path / "reports" / "dynamic", tmp_path).read_text()
+    (results / "fastdyn_hook_ab-smooth.json").unlink()
     text = write_report(tmp_path / "reports" / "dynamic", tmp_path).read_text()
     assert ("**Steps or rays** (hook, 15 minutes): the preset took 1,000 steps and traced 9.0 million rays for "
             "28.00 dB; `target_samples=65536`, `steps_per_cell=1.0`: 700 steps, 10.8 million rays, 28.40 dB; "
             "`target_samples=16384`: 1,500 steps, 7.2 million rays, 27.50 dB. The score follows the rays seen, "
             "not the steps taken") in text
     assert text.count("**Steps or rays**") == 1
+    assert "is what helped there." in text  # no smoothness A/B: nothing added
     # a run that traced more rays but scored lower: no claim
     (results / "fastdyn_hook_ab-big-steps.json").write_text(json.dumps({**records[-2], "psnr": 27.0}))
     assert "Neither the steps taken nor the rays seen order the scores alone." in \
