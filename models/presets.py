@@ -109,7 +109,8 @@ PRESETS = {
     # detail static, moving only as coarse cells) gave 30.22 (3,854 steps), every view within 1.0 dB: it stays off.
     # Nor did a Lambertian colour (30.07, lower on 13 views) or four marching steps a cell, whose finer samples
     # cost half the rays a step (29.89 dB, lower on 17 of 20 views, 29.6 million rays seen against 49.5).
-    # A tighter tie between times, smoothness 1e-1, scored 29.83 (lower on 18 of 20 views): 1e-2 stays. Without
+    # A tighter tie between times, smoothness 1e-1, scored 29.83 (lower on 18 of 20 views), a looser one, 1e-3,
+    # 30.39 (4,011 steps, lower on 8), within the spread of single runs: 1e-2 stays. Without
     # early termination (no first pass without gradients; +0.76 dB in the 2-minute ablation) 30.23 dB at 4,481
     # steps, lower on 14 of 20 views: it stays on.
     "fastdyn": {name: _with(preset, {"time_resolution": 32,

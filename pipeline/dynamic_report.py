@@ -438,7 +438,7 @@ def analysis(results: list[dict], video: dict | None) -> list[str]:
             "exactly, so they read high; still, a gap of several dB says the field explains its own frames far "
             "better than new views at new times: each time is seen by a few frames only, and the time planes can "
             "give each of them its own appearance. What ties neighbouring times together (the smoothness tuning "
-            "runs above) is what helped there" + _tighter_tie(results) + ".")
+            "runs above) is what helped there" + _smoothness_abs(results) + ".")
     lines += _levels_sentence(results)
     lines += _budget_sentence(results)
     lines += _time_ends_sentence(results)
@@ -463,7 +463,7 @@ def analysis(results: list[dict], video: dict | None) -> list[str]:
     return lines
 
 
-def _tighter_tie(results: list[dict]) -> str:
+def _smoothness_abs(results: list[dict]) -> str:
     """The 15-minute ``ab-`` runs that change only the temporal smoothness, against their scene's headline run."""
     pairs = [(r, _pick(results, NEW_MODEL, r["scene"])) for r in results
              if r["model"] == NEW_MODEL and r.get("tag", "").startswith("ab-") and r["train_minutes"] == 15
@@ -471,7 +471,8 @@ def _tighter_tie(results: list[dict]) -> str:
     pairs = [(r, base) for r, base in pairs if base is not None]
     if not pairs:
         return ""
-    return ", up to a point: " + "; ".join(
+    preset = PRESETS[NEW_MODEL]["default"]["time_smoothness_weight"]
+    return f", up to a point (the preset's weight is {preset:g}): " + "; ".join(
         f"smoothness {r['overrides']['time_smoothness_weight']:g} on {r['scene']} (15 minutes) scored "
         f"{r['psnr']:.2f} dB against the preset's {base['psnr']:.2f}" for r, base in pairs)
 

@@ -166,8 +166,8 @@ def test_the_steps_or_rays_sentence_orders_the_sampling_runs(tmp_path):
     _write_results(results, records)
     tighter = _result("fastdyn", "hook", 27.25, "ab-smooth", overrides={"time_smoothness_weight": 0.1})
     _write_results(results, [tighter])
-    assert ("is what helped there, up to a point: smoothness 0.1 on hook (15 minutes) scored 27.25 dB against the "
-            "preset's 28.00.") in write_report(tmp_path / "reports" / "dynamic", tmp_path).read_text()
+    assert ("is what helped there, up to a point (the preset's weight is 0.01): smoothness 0.1 on hook (15 minutes) "
+            "scored 27.25 dB against the preset's 28.00.") in write_report(tmp_path / "reports" / "dynamic", tmp_path).read_text()
     (results / "fastdyn_hook_ab-smooth.json").unlink()
     text = write_report(tmp_path / "reports" / "dynamic", tmp_path).read_text()
     assert ("**Steps or rays** (hook, 15 minutes): the preset took 1,000 steps and traced 9.0 million rays for "
