@@ -463,11 +463,17 @@ def analysis(results: list[dict], video: dict | None) -> list[str]:
     return lines
 
 
+def _ab_runs(results: list[dict], settings: set[str] | frozenset[str]) -> list[dict]:
+    """The new model's 15-minute ``ab-`` runs on all evaluation views that override some of ``settings`` and
+    nothing else."""
+    return [r for r in results if r["model"] == NEW_MODEL and r.get("tag", "").startswith("ab-")
+            and r["train_minutes"] == 15 and r.get("every", 1) == 1
+            and r["overrides"] and set(r["overrides"]) <= set(settings)]
+
+
 def _smoothness_abs(results: list[dict]) -> str:
     """The 15-minute ``ab-`` runs that change only the temporal smoothness, against their scene's headline run."""
-    pairs = [(r, _pick(results, NEW_MODEL, r["scene"])) for r in results
-             if r["model"] == NEW_MODEL and r.get("tag", "").startswith("ab-") and r["train_minutes"] == 15
-             and set(r["overrides"]) == {"time_smoothness_weight"}]
+    pairs = [(r, _pick(results, NEW_MODEL, r["scene"])) for r in _ab_runs(results, {"time_smoothness_weight"})]
     pairs = [(r, base) for r, base in pairs if base is not None]
     if not pairs:
         return ""
@@ -535,9 +541,7 @@ def _budget_sentence(results: list[dict]) -> list[str]:
     lines = []
     for scene in SCENES:
         base = _pick(results, NEW_MODEL, scene)
-        variants = [r for r in results if r["model"] == NEW_MODEL and r["scene"] == scene
-                    and r.get("tag", "").startswith("ab-") and r["overrides"] and set(r["overrides"]) <= SAMPLING_KEYS
-                    and r["train_minutes"] == 15 and r.get("every", 1) == 1]
+        variants = [r for r in _ab_runs(results, SAMPLING_KEYS) if r["scene"] == scene]
         if base is None or base["train_minutes"] != 15 or not variants:
             continue
         runs = [base, *variants]
