@@ -39,6 +39,7 @@ from pipeline.dynamic_report import EVAL_SPLIT, SCENES  # noqa: E402
 from pipeline.evaluate import camera_motion, evaluate  # noqa: E402
 from pipeline.io import atomic_write_json  # noqa: E402
 from pipeline.train import TrainConfig, train  # noqa: E402
+from models import fused  # noqa: E402
 from models.presets import PRESETS  # noqa: E402
 
 DNERF = ROOT / ".." / "shared" / "data" / "dnerf"
@@ -113,7 +114,8 @@ def run_one(args: argparse.Namespace, model: str, scene: str) -> dict:
         peak_memory_gb=round(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1e6, 2),  # Linux: kB
         wall_seconds=round(time.perf_counter() - start, 1),
         psnr_curve=[{"seconds": r["seconds"], "psnr": r["psnr"]} for r in log[:: max(1, len(log) // 50)]],
-        torch=torch.__version__, threads=torch.get_num_threads())
+        torch=torch.__version__, threads=torch.get_num_threads(),
+        plane_kernel="fused" if fused.available() else "grid_sample")
     return record
 
 

@@ -32,6 +32,7 @@ import torch
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
+from models import fused  # noqa: E402
 from pipeline.datasets import load_dataset, sample_batch  # noqa: E402
 from pipeline.io import atomic_write_json  # noqa: E402
 from pipeline.train import TrainConfig, _init_state, _train_step, read_run_config, training_background  # noqa: E402
@@ -159,6 +160,7 @@ def main() -> None:
         "occupied_fraction": model.grid.occupied_fraction(),
         **({"operators_self_ms_per_step": operators} if operators else {}),
         "torch": torch.__version__, "threads": torch.get_num_threads(),
+        "plane_kernel": "fused" if fused.available() else "grid_sample",
     }
     out = ROOT / "bench" / "results" / f"step_profile_{args.model}_{args.scene}{'_' + args.tag if args.tag else ''}.json"
     atomic_write_json(out, result)

@@ -3,7 +3,8 @@
 A point ``p`` in [-1, 1]^3 is projected on the xy, xz and yz planes; each plane of each level is bilinearly
 sampled (``grid_sample``, which is the fastest CPU kernel for this we measured) and the three plane features
 are multiplied (Hadamard product, as K-Planes: a feature is large only where all three projections agree);
-levels are concatenated. Output ``[N, levels * channels]``.
+levels are concatenated. Output ``[N, levels * channels]``. On the CPU the sampling and the product run in one
+fused kernel (:mod:`models.fused`) where it is built; elsewhere, and as its reference, ``grid_sample``.
 """
 
 from __future__ import annotations
@@ -12,23 +13,36 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
+from models import fused
 from models.encodings import Encoding
 
 PLANE_AXES = ((0, 1), (0, 2), (1, 2))
 
 
-def sample_plane_product(levels: nn.ParameterList, coords: Tensor) -> Tensor:
-    """Bilinear features of every level's planes ``[P, C, H, W]`` at ``coords [P, N, 1, 2]`` (u along W, v
-    along H, in [-1, 1], clamped at the border), multiplied across the P planes and concatenated over levels:
-    ``[N, levels * C]``."""
+def grid_sample_product(planes: Tensor, coords: Tensor) -> Tensor:
+    """Bilinear features of the planes ``[P, C, H, W]`` at ``coords [P, N, 2]`` (u along W, v along H, in
+    [-1, 1], clamped at the border), multiplied across the P planes: ``[N, C]`` (the reference path)."""
+    sampled = F.grid_sample(planes, coords.unsqueeze(2).to(planes.dtype), mode="bilinear", padding_mode="border",
+                            align_corners=True)  # [P, C, N, 1]
+    product, *others = sampled[..., 0].unbind(0)  # unbind: one backward for all P, not a full-size zero each
+    for plane in others:  # explicit products: prod()'s backward tests every input for zero
+        product = product * plane
+    return product.T
+
+
+def sample_plane_product(levels: list[list[Tensor]], coords: Tensor) -> Tensor:
+    """Per level, the product of its plane sets' bilinear features (each set ``[P_i, C, H_i, W_i]``), concatenated
+    over levels: ``[N, levels * C]``. ``coords [sum P_i, N, 2]`` (u along W, v along H, in [-1, 1], clamped at
+    the border) are each set's coordinates in order, the same for every level."""
+    if fused.usable([s for sets in levels for s in sets], coords):
+        return torch.cat([fused.plane_product(sets, coords) for sets in levels], dim=-1)
     features = []
-    for planes in levels:
-        sampled = F.grid_sample(planes, coords.to(planes.dtype), mode="bilinear", padding_mode="border",
-                                align_corners=True)  # [P, C, N, 1]
-        product = sampled[0, ..., 0]
-        for plane in sampled[1:, ..., 0]:  # explicit products: prod()'s backward tests every input for zero
-            product = product * plane
-        features.append(product.T)  # [N, C]
+    for sets in levels:
+        product, start = None, 0
+        for planes in sets:
+            part = grid_sample_product(planes, coords[start:start + planes.shape[0]])
+            product, start = part if product is None else product * part, start + planes.shape[0]
+        features.append(product)
     return torch.cat(features, dim=-1)
 
 
@@ -36,7 +50,8 @@ def space_time_features(space: "TriPlaneEncoding", time: "TimePlanes", x: Tensor
     """K-Planes' six-plane product per level: space planes times space-time planes at ``x [N, 3]`` in [-1, 1]
     and ``times`` (``N`` values in [0, 1], any shape) -> ``[N, levels * channels]``."""
     t = times.reshape(-1, 1).to(x) * 2 - 1
-    return space(x) * time(x, t)
+    coords = torch.cat([space.coords(x), time.coords(x, t)])
+    return sample_plane_product([[s, p] for s, p in zip(space.planes, time.planes)], coords)
 
 
 class TriPlaneEncoding(Encoding):
@@ -49,10 +64,13 @@ class TriPlaneEncoding(Encoding):
             nn.Parameter(torch.empty(len(axes), channels, r, r).uniform_(*init_range)) for r in resolutions)
         self.in_dim, self.out_dim = in_dim, len(resolutions) * channels
 
+    def coords(self, x: Tensor) -> Tensor:
+        """``x [N, in_dim]`` -> each plane's coordinates ``[P, N, 2]``."""
+        return torch.stack([x[:, list(a)] for a in self.axes])
+
     def forward(self, x: Tensor) -> Tensor:
         """``x [N, in_dim]`` in [-1, 1] (outside is clamped to the border) -> ``[N, out_dim]``."""
-        coords = torch.stack([x[:, list(a)] for a in self.axes]).view(len(self.axes), x.shape[0], 1, 2)
-        return sample_plane_product(self.planes, coords)
+        return sample_plane_product([[planes] for planes in self.planes], self.coords(x))
 
     def total_variation(self) -> Tensor:
         """Mean squared difference between neighbouring plane cells (smoothness prior, K-Planes Eq. 5)."""
@@ -90,11 +108,14 @@ class TimePlanes(Encoding):
             nn.Parameter(torch.ones(3, channels, time_resolution, r)) for r in resolutions)
         self.in_dim, self.out_dim = 4, len(resolutions) * channels
 
-    def forward(self, x: Tensor, t: Tensor) -> Tensor:
-        # space along the planes' width, time along their height
+    def coords(self, x: Tensor, t: Tensor) -> Tensor:
+        """``x [N, 3]``, ``t [N, 1]`` -> the three planes' coordinates ``[3, N, 2]``: space along the planes'
+        width, time along their height."""
         t = t * self.time_scale if self.time_scale != 1.0 else t
-        coords = torch.stack([torch.cat([x[:, axis:axis + 1], t], dim=-1) for axis in range(3)])
-        return sample_plane_product(self.planes, coords.view(3, x.shape[0], 1, 2))
+        return torch.stack([torch.cat([x[:, axis:axis + 1], t], dim=-1) for axis in range(3)])
+
+    def forward(self, x: Tensor, t: Tensor) -> Tensor:
+        return sample_plane_product([[planes] for planes in self.planes], self.coords(x, t))
 
     def smoothness(self) -> Tensor:
         """Mean squared second difference along time (K-Planes' temporal smoothness): motion without jerks."""

@@ -15,6 +15,7 @@ import torch
 from torch import Tensor
 
 from geometry import Cameras, InputError, OrbitSpec, arc, captured_arc_deg, image_rays, orbit, orbit_from_cameras
+from models import fused
 from models.dynamic import canonical_renderer
 from models.presets import DEFORMATION_MODELS, DYNAMIC_MODELS, build_model
 from models.rendering import RenderOutput, render_chunked
@@ -41,6 +42,8 @@ def load_run(run: Path, device: str = "auto") -> LoadedRun:
     config = read_run_config(run)
     dataset = load_dataset(Path(config.data), config.downscale, config.background, config.holdout_times)
     dev = resolve_device(device)
+    if dev.type == "cpu":
+        fused.flush_denormals()
     model = build_model(config.model_config, dataset.aabb).to(dev)
     state = load_checkpoint(Path(run), dev)
     model.load_state_dict(state["model"])

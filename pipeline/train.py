@@ -19,6 +19,7 @@ import torch
 from torch import Tensor
 
 from geometry.errors import InputError, RunError
+from models import fused
 from models.presets import DYNAMIC_MODELS, ModelConfig, build_model, describe
 from pipeline.datasets import Dataset, load_dataset, sample_batch
 from pipeline.io import atomic_write_bytes, atomic_write_json, prepare_output_dir
@@ -180,6 +181,8 @@ class TrainState:
 
 
 def _init_state(config: TrainConfig, dataset: Dataset, device: torch.device, run: Path, resume: bool) -> TrainState:
+    if device.type == "cpu":  # builds the fused plane kernel if needed: before the clock starts
+        fused.flush_denormals()
     torch.manual_seed(config.seed)
     model = build_model(config.model_config, dataset.aabb).to(device)
     preset = config.model_config.resolved()  # presets that name Adam's betas/eps override make_adam's defaults
@@ -241,6 +244,7 @@ def _write_config(run: Path, config: TrainConfig, dataset: Dataset) -> None:
                     "aabb": dataset.aabb.tolist(), "splits": {k: len(v) for k, v in dataset.splits.items()},
                     "resolution": list(dataset.split("train").images.shape[1:3][::-1])},
         "torch": torch.__version__, "threads": torch.get_num_threads(),
+        "plane_kernel": "fused" if fused.available() else "grid_sample",  # the same numbers; the speed differs
     })
 
 

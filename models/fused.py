@@ -1,0 +1,127 @@
+"""The fused CPU kernel for the plane features (``csrc/plane_product.cpp``): K planes sampled bilinearly at N
+points and multiplied, forward and backward in one pass each, as a PyTorch op (``torch.ops.vidnerf``).
+
+Why: a late ``fastdyn`` step spent more than half its field time in ``grid_sample``'s backward pass, the products
+between planes and their autograd bookkeeping (one zero-filled full-size gradient per selected plane). The
+kernel computes the same numbers (``grid_sample`` bilinear, border, align_corners=True, then the product) and
+their gradient with respect to the planes; the points' coordinates get none, so it is used only where they do
+not need one.
+
+It is compiled on first use with the system's C++ compiler against the installed torch (about a minute, once
+per machine and torch version; cached under ``$XDG_CACHE_HOME/vidnerf``, default ``~/.cache/vidnerf``). Where
+it cannot be built (no compiler, no headers) or ``VIDNERF_FUSED=0`` is set, :func:`available` is False and the
+callers keep the ``grid_sample`` path, which gives the same numbers on every device.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import os
+import subprocess
+import sys
+import tempfile
+from functools import lru_cache
+from pathlib import Path
+
+import torch
+from torch import Tensor
+
+SOURCE = Path(__file__).parent / "csrc" / "plane_product.cpp"
+
+
+def cache_dir() -> Path:
+    return Path(os.environ.get("XDG_CACHE_HOME", Path.home() / ".cache")) / "vidnerf"
+
+
+def library_path() -> Path:
+    """Where the compiled kernel for this source, compiler command (torch's paths and ABI) and Python lives."""
+    recipe = SOURCE.read_bytes() + " ".join(compile_command(Path("out"))).encode() + sys.version.encode()
+    key = hashlib.sha256(recipe).hexdigest()[:16]
+    return cache_dir() / f"plane_product_{key}.so"
+
+
+def compile_command(output: Path) -> list[str]:
+    from torch.utils import cpp_extension
+
+    abi = int(torch._C._GLIBCXX_USE_CXX11_ABI)
+    includes = [f"-I{path}" for path in cpp_extension.include_paths()]
+    libraries = [f"-L{path}" for path in cpp_extension.library_paths()]
+    rpaths = [f"-Wl,-rpath,{path}" for path in cpp_extension.library_paths()]
+    return [os.environ.get("CXX", "g++"), "-O3", "-march=native", "-std=c++17", "-shared", "-fPIC", "-fopenmp", f"-D_GLIBCXX_USE_CXX11_ABI={abi}",
+            *includes, str(SOURCE), "-o", str(output), *libraries, *rpaths, "-lc10", "-ltorch_cpu", "-ltorch"]
+
+
+def build(path: Path) -> None:
+    """Compile the kernel to ``path`` (through a temporary file in the same folder, then renamed: a concurrent or
+    interrupted build never leaves a half-written library). Raises ``RuntimeError`` with the compiler's message."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    handle, temporary = tempfile.mkstemp(suffix=".so", dir=path.parent)
+    os.close(handle)
+    try:
+        done = subprocess.run(compile_command(Path(temporary)), capture_output=True, text=True)
+        if done.returncode != 0:
+            raise RuntimeError(f"compiling {SOURCE.name} failed: {done.stderr.strip()[-2000:]}")
+        os.replace(temporary, path)
+    finally:
+        if os.path.exists(temporary):
+            os.remove(temporary)
+
+
+@lru_cache(maxsize=1)
+def available() -> bool:
+    """Whether the fused kernel is loaded (built first if needed); False when ``VIDNERF_FUSED=0`` or it
+    cannot be built here (the callers then use ``grid_sample``)."""
+    if os.environ.get("VIDNERF_FUSED", "1") == "0":
+        return False
+    path = library_path()
+    try:
+        if not path.exists():
+            build(path)
+        torch.ops.load_library(str(path))
+    except (OSError, RuntimeError, subprocess.SubprocessError):
+        return False
+    return hasattr(torch.ops.vidnerf, "plane_product")
+
+
+class _PlaneProduct(torch.autograd.Function):
+    @staticmethod
+    def forward(ctx, coords: Tensor, *levels: Tensor) -> Tensor:
+        ctx.save_for_backward(coords, *levels)
+        return torch.ops.vidnerf.plane_product(list(levels), coords)
+
+    @staticmethod
+    def backward(ctx, grad: Tensor):
+        coords, *levels = ctx.saved_tensors
+        grads = torch.ops.vidnerf.plane_product_backward(grad.contiguous(), levels, coords)
+        return (None, *grads)
+
+
+def usable(levels: list[Tensor], coords: Tensor) -> bool:
+    """Whether :func:`plane_product` can serve these inputs: float32 on the CPU, coordinates without gradients,
+    and the kernel built."""
+    tensors = [coords, *levels]
+    return (all(t.device.type == "cpu" and t.dtype == torch.float32 for t in tensors) and not coords.requires_grad
+            and available())
+
+
+def plane_product(levels: list[Tensor], coords: Tensor) -> Tensor:
+    """Bilinear features (grid_sample's border, align_corners=True) of every plane of ``levels`` (each
+    ``[P_i, C, H_i, W_i]``, the same C) at ``coords [sum P_i, N, 2]`` (u along W, v along H, in [-1, 1]),
+    multiplied across all the planes: ``[N, C]``; differentiable with respect to the levels."""
+    if not available():
+        raise RuntimeError("the fused plane kernel is not available here (VIDNERF_FUSED=0 or no C++ compiler); "
+                           "use models.planes' grid_sample path")
+    return _PlaneProduct.apply(coords.contiguous(), *levels)
+
+
+def flush_denormals() -> int:
+    """Flush denormal floats to zero on this process's CPU threads, for the rest of the process; returns how many
+    of torch's threads were set (0 where the kernel is not built: then only this thread and any pool thread
+    started after this call are).
+
+    Why: products of small plane features, and Adam's second moments, reach denormals (below 1.2e-38) in a
+    trained field, and each costs about a hundred times a normal operation on x86: a late jumpingjacks step took
+    225 ms with them and 155 ms without (bench/step_profile.py). Values that small change nothing a render can
+    show."""
+    torch.set_flush_denormal(True)
+    return int(torch.ops.vidnerf.flush_denormals(True)) if available() else 0

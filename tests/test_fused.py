@@ -1,0 +1,114 @@
+"""The fused CPU plane kernel (models/fused.py) against the grid_sample path it replaces (which
+tests/test_planes.py checks against a by-hand bilinear lookup): the same features and the same gradients."""
+
+from __future__ import annotations
+
+import pytest
+import torch
+
+from models import fused
+from models.fast import FastField, FastFieldConfig
+from models.planes import grid_sample_product, sample_plane_product
+
+needs_kernel = pytest.mark.skipif(not fused.available(), reason="the fused kernel cannot be built here (no C++ "
+                                  "compiler or VIDNERF_FUSED=0); the grid_sample path is used instead")
+
+
+def reference(levels: list[list[torch.Tensor]], coords: torch.Tensor) -> torch.Tensor:
+    features = []
+    for sets in levels:
+        product, start = 1.0, 0
+        for planes in sets:
+            product = product * grid_sample_product(planes, coords[start:start + planes.shape[0]])
+            start += planes.shape[0]
+        features.append(product)
+    return torch.cat(features, dim=-1)
+
+
+def random_levels(channels: int, generator: torch.Generator) -> list[list[torch.Tensor]]:
+    """Two levels of a space set [3, C, R, R] and a time set [3, C, T, R'] (R' != R: capped time planes)."""
+    shapes = [((3, channels, 5, 5), (3, channels, 4, 3)), ((3, channels, 9, 9), (3, channels, 4, 9))]
+    return [[(torch.rand(*shape, generator=generator) + 0.5).requires_grad_() for shape in pair] for pair in shapes]
+
+
+@needs_kernel
+@pytest.mark.parametrize("channels", [3, 8, 16])
+def test_fused_product_and_gradients_equal_grid_sample(channels):
+    generator = torch.Generator().manual_seed(channels)
+    levels = random_levels(channels, generator)
+    coords = torch.rand(6, 5000, 2, generator=generator) * 2.4 - 1.2  # some outside [-1, 1]: the border
+    coords[:, :4] = torch.tensor([-1.0, 1.0])  # exact corners
+    weights = torch.randn(5000, 2 * channels, generator=generator)
+    grads = []
+    for fn in (reference, sample_plane_product):
+        for planes in (p for sets in levels for p in sets):
+            planes.grad = None
+        out = fn(levels, coords)
+        (out * weights).sum().backward()
+        grads.append((out.detach(), [p.grad.clone() for sets in levels for p in sets]))
+    (want, want_grads), (got, got_grads) = grads
+    assert torch.allclose(got, want, rtol=1e-5, atol=1e-6)
+    for g, w in zip(got_grads, want_grads):
+        assert torch.allclose(g, w, rtol=1e-4, atol=1e-4 * float(w.abs().max()))
+
+
+@needs_kernel
+def test_fast_field_is_the_same_with_and_without_the_kernel(monkeypatch):
+    torch.manual_seed(0)
+    field = FastField(FastFieldConfig(resolutions=(8, 16), channels=8, hidden=16, time_resolution=4),
+                      torch.tensor([[-1.0] * 3, [1.0] * 3]))
+    with torch.no_grad():
+        for planes in field.time_planes.planes:
+            planes.add_(0.2 * torch.randn_like(planes))
+    x, d, t = torch.rand(300, 3) * 2 - 1, torch.nn.functional.normalize(torch.randn(300, 3), dim=-1), torch.rand(300)
+    results = []
+    for use_kernel in (True, False):
+        monkeypatch.setattr(fused, "usable", lambda levels, coords, on=use_kernel: on)
+        field.zero_grad()
+        out = field(x, d, t)
+        (out.rgb.sum() + out.density.sum()).backward()
+        results.append((out.rgb.detach(), out.density.detach(), [p.grad.clone() for p in field.parameters()]))
+    (rgb, density, grads), (rgb_ref, density_ref, grads_ref) = results
+    assert torch.allclose(rgb, rgb_ref, atol=1e-6) and torch.allclose(density, density_ref, rtol=1e-5)
+    for g, w in zip(grads, grads_ref):
+        assert torch.allclose(g, w, rtol=1e-4, atol=1e-5 * (1 + float(w.abs().max())))
+
+
+def test_coordinates_with_gradients_take_the_grid_sample_path():
+    levels = [[torch.rand(3, 4, 5, 5, requires_grad=True)]]
+    coords = (torch.rand(3, 10, 2) * 2 - 1).requires_grad_()  # e.g. deformed positions (fastdef)
+    assert not fused.usable([levels[0][0]], coords)
+    sample_plane_product(levels, coords).sum().backward()
+    assert coords.grad is not None and coords.grad.abs().sum() > 0
+
+
+@needs_kernel
+def test_flush_denormals_sets_every_thread_and_zeroes_denormals():
+    assert fused.flush_denormals() == torch.get_num_threads()
+    tiny = torch.full((4,), 1e-39)  # below float32's smallest normal, 1.2e-38
+    assert torch.all(tiny * 1.0 == 0)
+
+
+def test_unbuildable_kernel_means_not_available(monkeypatch, tmp_path):
+    monkeypatch.setenv("XDG_CACHE_HOME", str(tmp_path))
+    monkeypatch.setenv("CXX", str(tmp_path / "no-such-compiler"))
+    fused.available.cache_clear()
+    try:
+        assert not fused.available()
+        assert not list((tmp_path / "vidnerf").glob("*.so*"))  # nothing half-written left behind
+        with pytest.raises(RuntimeError, match="not available"):
+            fused.plane_product([torch.rand(3, 4, 5, 5)], torch.zeros(3, 2, 2))
+    finally:
+        monkeypatch.undo()
+        fused.available.cache_clear()
+
+
+def test_the_kernel_can_be_switched_off(monkeypatch):
+    monkeypatch.setenv("VIDNERF_FUSED", "0")
+    fused.available.cache_clear()
+    try:
+        assert not fused.available()
+        assert not fused.usable([torch.rand(3, 4, 5, 5)], torch.zeros(3, 2, 2))
+    finally:
+        monkeypatch.undo()
+        fused.available.cache_clear()
