@@ -5,7 +5,8 @@ bench/step_profile.py --ops). This times, at the sizes of a late fastdyn step (t
 three planes each, 8 channels, ``--points`` samples), one level after another, forward then backward of a sum
 of the features:
 
-- ``grid_sample``: ``F.grid_sample`` on channel-first planes ``[P, C, H, W]`` (what models/planes.py does);
+- ``grid_sample``: ``F.grid_sample`` on channel-first planes ``[P, C, H, W]`` (models/planes.py's path where its
+  fused C++ kernel, models/fused.py, is not built; that kernel is timed in whole steps by bench/step_profile.py);
 - ``gather``: channel-last planes ``[P*H*W, C]``, the four corners gathered by index and blended;
 - ``embedding_bag``: the same corners and weights as a weighted bag sum (``F.embedding_bag``).
 

@@ -47,8 +47,11 @@ def compile_command(output: Path) -> list[str]:
     includes = [f"-I{path}" for path in cpp_extension.include_paths()]
     libraries = [f"-L{path}" for path in cpp_extension.library_paths()]
     rpaths = [f"-Wl,-rpath,{path}" for path in cpp_extension.library_paths()]
-    return [os.environ.get("CXX", "g++"), "-O3", "-march=native", "-std=c++17", "-shared", "-fPIC", "-fopenmp", f"-D_GLIBCXX_USE_CXX11_ABI={abi}",
-            *includes, str(SOURCE), "-o", str(output), *libraries, *rpaths, "-lc10", "-ltorch_cpu", "-ltorch"]
+    # -march=native: built where it runs (the cache key holds the command, not the CPU: a home folder shared by
+    # machines of different CPUs would need XDG_CACHE_HOME set per machine)
+    return [os.environ.get("CXX", "g++"), "-O3", "-march=native", "-std=c++17", "-shared", "-fPIC", "-fopenmp",
+            f"-D_GLIBCXX_USE_CXX11_ABI={abi}", *includes, str(SOURCE), "-o", str(output), *libraries, *rpaths,
+            "-lc10", "-ltorch_cpu", "-ltorch"]
 
 
 def build(path: Path) -> None:

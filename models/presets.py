@@ -113,6 +113,9 @@ PRESETS = {
     # 30.39 (4,011 steps, lower on 8), within the spread of single runs: 1e-2 stays. Without
     # early termination (no first pass without gradients; +0.76 dB in the 2-minute ablation) 30.23 dB at 4,481
     # steps, lower on 14 of 20 views: it stays on.
+    # The fused plane kernel and flushed denormals (models/fused.py: the same numbers a step) gave this preset
+    # 1.34-1.57x the steps at 15 minutes (5,663-6,788 against 4,080-4,793) and 28.81 dB on the six scenes against
+    # 28.53 (bouncingballs +1.00, hellwarrior +0.22, hook +0.14, jumpingjacks +0.33, lego -0.47, standup +0.44).
     "fastdyn": {name: _with(preset, {"time_resolution": 32,
                                      **({"resolutions": (32, 64, 128, 256), "color_padding": 1e-3,
                                          "color_leak": 1e-2} if name == "default" else {})},

@@ -30,6 +30,7 @@ PUBLISHED = {"bouncingballs": (37.81, 38.93), "hellwarrior": (23.19, 25.02), "ho
 MODELS = ("fastdyn", "fastdef", "tnerf", "dnerf")
 EVAL_SPLIT = {"lego": "val"}  # the community scores D-NeRF lego on val (bench/dynamic.py uses this too)
 NEW_MODEL = "fastdyn"
+KERNEL_BASE_TAG = "grid-sample"  # the preset's headline runs made with grid_sample, kept when the headline moved on
 TARGET, GOAL = 29.0, 30.5
 
 
@@ -176,18 +177,18 @@ def variant_rows(results: list[dict], prefix: str = "abl-") -> list[str]:
     return rows
 
 
-def comparison_rows(results: list[dict], prefixes: tuple[str, ...] = ("ab-", "tune15-")) -> list[str]:
+def comparison_rows(results: list[dict], prefixes: tuple[str, ...] = ("ab-", "tune15-", KERNEL_BASE_TAG)) -> list[str]:
     """The 15-minute single-change runs with their recorded time cells and the clip ends' gap (:func:`end_gap`)."""
     runs = [r for r in results if r.get("tag", "").startswith(prefixes) and "field" in r]
     if not runs:
         return []
-    rows = ["| run | scene | overrides | time cells | steps | rays/s | test PSNR | SSIM | ends below the rest |",
-            "|---|---|---|---|---|---|---|---|---|"]
+    rows = ["| run | scene | overrides | time cells | plane kernel | steps | rays/s | test PSNR | SSIM | "
+            "ends below the rest |", "|---|---|---|---|---|---|---|---|---|---|"]
     for r in sorted(runs, key=lambda r: (r["scene"], r["tag"])):
         overrides = ", ".join(f"`{k}={v}`" for k, v in r["overrides"].items()) or "-"
         cells = "centred" if r["field"].get("time_centred") else "corner-aligned"
         gap = end_gap(r)
-        rows.append(f"| {r['tag']} | {r['scene']} | {overrides} | {cells} | {r['steps']} | "
+        rows.append(f"| {r['tag']} | {r['scene']} | {overrides} | {cells} | {plane_kernel(r)} | {r['steps']} | "
                     f"{r['train_rays_per_second']:,.0f} | {r['psnr']:.2f} | {r['ssim']:.3f} | "
                     f"{'-' if gap is None else f'{gap:.2f} dB'} |")
     return rows
@@ -440,6 +441,8 @@ def analysis(results: list[dict], video: dict | None) -> list[str]:
             "give each of them its own appearance. What ties neighbouring times together (the smoothness tuning "
             "runs above) is what helped there" + _smoothness_abs(results) + ".")
     lines += _levels_sentence(results)
+    lines += _kernel_sentence(results)
+    lines += _channels_sentence(results)
     lines += _budget_sentence(results)
     lines += _time_ends_sentence(results)
     lines += _deformation_sentence(results)
@@ -471,9 +474,70 @@ def _ab_runs(results: list[dict], settings: set[str] | frozenset[str]) -> list[d
             and r["overrides"] and set(r["overrides"]) <= set(settings)]
 
 
+def plane_kernel(record: dict) -> str:
+    """The plane kernel that trained a run (records from before the fused kernel name none: grid_sample)."""
+    return record.get("plane_kernel", "grid_sample")
+
+
+def _baseline(results: list[dict], run: dict) -> dict | None:
+    """The run to hold an A/B against: its scene's headline run where the same plane kernel trained both, else the
+    scene's ``grid-sample`` copy of the headline from before the fused kernel (which took 1.5x fewer steps)."""
+    for tag in ("", KERNEL_BASE_TAG):
+        base = _pick(results, NEW_MODEL, run["scene"], tag)
+        if base is not None and plane_kernel(base) == plane_kernel(run):
+            return base
+    return None
+
+
+def _kernel_sentence(results: list[dict]) -> list[str]:
+    """The headline runs against the same preset's ``grid-sample`` runs: what faster steps alone gave."""
+    pairs = [(_pick(results, NEW_MODEL, s, KERNEL_BASE_TAG), _pick(results, NEW_MODEL, s)) for s in SCENES]
+    pairs = [(old, new) for old, new in pairs if old and new and plane_kernel(old) != plane_kernel(new)
+             and old["field"] == new["field"] and old["overrides"] == new["overrides"]
+             and old["train_minutes"] == new["train_minutes"]]
+    if not pairs:
+        return []
+    gains = [new["psnr"] - old["psnr"] for old, new in pairs]
+    ratio = float(np.mean([new["steps"] / old["steps"] for old, new in pairs]))
+    listed = "; ".join(f"{new['scene']} {new['psnr'] - old['psnr']:+.2f} dB ({old['steps']:,} -> {new['steps']:,} "
+                       "steps)" for old, new in pairs)
+    verdict = ("More steps of the same model still buy quality at this budget." if np.mean(gains) > 0 else
+               "More steps of the same model bought nothing at this budget.")
+    return [f"- **Faster steps, same model**: the fused plane kernel and flushed denormals (the same numbers per "
+            f"step, `models/fused.py`) gave the preset {ratio:.2f}x the steps in {pairs[0][1]['train_minutes']:g} "
+            f"minutes and {np.mean(gains):+.2f} dB on average over {len(pairs)} scenes, higher on "
+            f"{sum(g > 0 for g in gains)}: {listed}. {verdict}"]
+
+
+def _per_view_lower(run: dict, base: dict) -> tuple[int, int]:
+    """On how many of the views both runs scored ``run`` is lower than ``base``, and of how many."""
+    theirs = {e["name"]: e["psnr"] for e in base["per_image"]}
+    shared = [(e["psnr"], theirs[e["name"]]) for e in run["per_image"] if e["name"] in theirs]
+    return sum(a < b for a, b in shared), len(shared)
+
+
+def _channels_sentence(results: list[dict]) -> list[str]:
+    """The 15-minute ``ab-`` runs that change only the planes' channels, against their preset run
+    (:func:`_baseline`)."""
+    lines = []
+    for run in _ab_runs(results, {"channels"}):
+        base = _baseline(results, run)
+        if base is None:
+            continue
+        lower, views = _per_view_lower(run, base)
+        was = base.get("field", {}).get("channels", "the preset's")
+        lines.append(
+            f"- **Wider planes** ({run['scene']}, 15 minutes, `{plane_kernel(run)}` kernel): "
+            f"{run['overrides']['channels']} channels a plane, not {was}, scored {run['psnr']:.2f} dB against "
+            f"{base['psnr']:.2f}, lower on {lower} of {views} views, at {run['steps'] / base['steps']:.2f}x the steps "
+            f"({run['steps']:,} against {base['steps']:,}).")
+    return lines
+
+
 def _smoothness_abs(results: list[dict]) -> str:
-    """The 15-minute ``ab-`` runs that change only the temporal smoothness, against their scene's headline run."""
-    pairs = [(r, _pick(results, NEW_MODEL, r["scene"])) for r in _ab_runs(results, {"time_smoothness_weight"})]
+    """The 15-minute ``ab-`` runs that change only the temporal smoothness, against their scene's preset run
+    (:func:`_baseline`)."""
+    pairs = [(r, _baseline(results, r)) for r in _ab_runs(results, {"time_smoothness_weight"})]
     pairs = [(r, base) for r, base in pairs if base is not None]
     if not pairs:
         return ""
@@ -540,10 +604,11 @@ def _budget_sentence(results: list[dict]) -> list[str]:
     spent (:data:`SAMPLING_KEYS`): whether the score follows the steps taken or the rays seen."""
     lines = []
     for scene in SCENES:
-        base = _pick(results, NEW_MODEL, scene)
         variants = [r for r in _ab_runs(results, SAMPLING_KEYS) if r["scene"] == scene]
-        if base is None or base["train_minutes"] != 15 or not variants:
+        base = _baseline(results, variants[0]) if variants else None
+        if base is None or base["train_minutes"] != 15:
             continue
+        variants = [r for r in variants if plane_kernel(r) == plane_kernel(base)]
         runs = [base, *variants]
         if _rising_with(runs, rays_seen) and not _rising_with(runs, lambda r: r["steps"]):
             verdict = ("The score follows the rays seen, not the steps taken: a cheaper step helps only where it "
@@ -552,7 +617,8 @@ def _budget_sentence(results: list[dict]) -> list[str]:
             verdict = "Neither the steps taken nor the rays seen order the scores alone."
         listed = "; ".join(f"{', '.join(f'`{k}={v}`' for k, v in r['overrides'].items())}: {r['steps']:,} steps, "
                            f"{rays_seen(r) / 1e6:.1f} million rays, {r['psnr']:.2f} dB" for r in variants)
-        lines.append(f"- **Steps or rays** ({scene}, 15 minutes): the preset took {base['steps']:,} steps and "
+        which = "the preset" if not base.get("tag") else f"the preset (`{plane_kernel(base)}` kernel, as these)"
+        lines.append(f"- **Steps or rays** ({scene}, 15 minutes): {which} took {base['steps']:,} steps and "
                      f"traced {rays_seen(base) / 1e6:.1f} million rays for {base['psnr']:.2f} dB; {listed}. "
                      f"{verdict}")
     return lines
@@ -660,8 +726,9 @@ def write_report(out: Path, root: Path | None = None) -> Path:
     if comparisons:
         text += ["## 15-minute comparisons of `fastdyn`", "",
                  "Single changes at the headline budget (`bench/dynamic.py --tag ab-... | tune15-... --overrides "
-                 "...`), all 20 evaluation views, to compare with the headline run of their scene or with each "
-                 "other. They were made a session after the headline runs, and this machine's speed drifts (the "
+                 "...`), all 20 evaluation views, to compare with each other and with the preset's run of their "
+                 "scene made with the same plane kernel: the headline, or for runs before the fused kernel, the "
+                 "`grid-sample` copy of the headline they were made against. This machine's speed drifts (the "
                  "same late step took 176 and 248 ms hours apart): compare the steps too.", "", *comparisons, ""]
     text += colour_section(results, load_colour_health(root))
     if tuning:

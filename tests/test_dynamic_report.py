@@ -110,7 +110,8 @@ def test_the_clip_ends_sentence_compares_corner_aligned_with_centred_time_cells(
     assert "(bouncingballs 0.0, hellwarrior 1.0, hook 2.0, jumpingjacks 3.0, lego 4.0, standup 5.0 dB)" in text
     assert "(`time_centred`, 2 runs)" in text
     assert "the gap is 1.00 dB (hook (ab-centred-time) 0.5, lego (ab-centred-time) 1.5 dB)" in text
-    assert "## 15-minute comparisons of `fastdyn`" in text and "| ab-centred-time | hook | - | centred | 1000 |" in text
+    assert "## 15-minute comparisons of `fastdyn`" in text
+    assert "| ab-centred-time | hook | - | centred | grid_sample | 1000 |" in text
     # without centred runs there is nothing to compare: no sentence
     for name in ("hook_ab-centred-time", "lego_ab-centred-time", "standup_ab-short"):
         (results / f"fastdyn_{name}.json").unlink()
@@ -180,3 +181,40 @@ def test_the_steps_or_rays_sentence_orders_the_sampling_runs(tmp_path):
     (results / "fastdyn_hook_ab-big-steps.json").write_text(json.dumps({**records[-2], "psnr": 27.0}))
     assert "Neither the steps taken nor the rays seen order the scores alone." in \
         write_report(tmp_path / "reports" / "dynamic", tmp_path).read_text()
+
+
+def test_runs_before_the_fused_kernel_are_held_against_the_grid_sample_copy_of_the_headline(tmp_path):
+    results = tmp_path / "bench" / "results" / "dynamic"
+    results.mkdir(parents=True)
+    field = {"resolutions": [32, 64, 128, 256], "channels": 8, "time_resolution": 32}
+    fused = [_result("fastdyn", scene, 29.0 + 0.1 * i, steps=1500, train_seconds=900.0, field=field,
+                     plane_kernel="fused") for i, scene in enumerate(SCENES)]
+    before = [_result("fastdyn", scene, 28.5, "grid-sample", steps=1000, train_seconds=900.0, field=field)
+              for scene in SCENES]  # records from before the kernel name none: grid_sample
+    abs_before = [_result("fastdyn", "hook", 28.25, "ab-smooth", field=field,
+                          overrides={"time_smoothness_weight": 0.1}),
+                  _result("fastdyn", "hook", 28.75, "ab-small-steps", rays=12_000.0, steps=1800, train_seconds=900.0,
+                          field=field, overrides={"target_samples": 16384})]
+    _write_results(results, fused + before + abs_before)
+    text = write_report(tmp_path / "reports" / "dynamic", tmp_path).read_text()
+    # bouncingballs +0.50 ... standup +1.00: average +0.75, all six higher, 1.5x the steps
+    assert ("**Faster steps, same model**: the fused plane kernel and flushed denormals (the same numbers per step, "
+            "`models/fused.py`) gave the preset 1.50x the steps in 15 minutes and +0.75 dB on average over 6 scenes, "
+            "higher on 6: bouncingballs +0.50 dB (1,000 -> 1,500 steps);") in text
+    # the A/Bs made with grid_sample: against the grid-sample copy (28.50), not the fused headline (29.20 on hook)
+    assert "smoothness 0.1 on hook (15 minutes) scored 28.25 dB against the preset's 28.50" in text
+    assert ("**Steps or rays** (hook, 15 minutes): the preset (`grid_sample` kernel, as these) took 1,000 steps and "
+            "traced 9.0 million rays for 28.50 dB; `target_samples=16384`: 1,800 steps, 10.8 million rays, "
+            "28.75 dB.") in text
+    assert "| grid-sample | hook | - | corner-aligned | grid_sample | 1000 |" in text
+    assert "**Wider planes**" not in text
+    wider = _result("fastdyn", "hook", 29.5, "ab-wider", steps=1200, field={**field, "channels": 16},
+                    plane_kernel="fused", overrides={"channels": 16})
+    _write_results(results, [wider])
+    assert ("**Wider planes** (hook, 15 minutes, `fused` kernel): 16 channels a plane, not 8, scored 29.50 dB against "
+            "29.20, lower on 0 of 5 views, at 0.80x the steps (1,200 against 1,500).") in \
+        write_report(tmp_path / "reports" / "dynamic", tmp_path).read_text()
+    (results / "fastdyn_hook_ab-wider.json").unlink()
+    # a changed field is not the same model: no speed-only claim
+    (results / "fastdyn_hook.json").write_text(json.dumps({**fused[2], "field": {**field, "channels": 16}}))
+    assert "over 5 scenes" in write_report(tmp_path / "reports" / "dynamic", tmp_path).read_text()
