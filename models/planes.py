@@ -1,7 +1,7 @@
 """Multi-resolution tri-plane features (in the spirit of K-Planes / TensoRF / EG3D), pure PyTorch.
 
 A point ``p`` in [-1, 1]^3 is projected on the xy, xz and yz planes; each plane of each level is bilinearly
-sampled (``grid_sample``, which is the fastest CPU kernel for this we measured) and the three plane features
+sampled (``grid_sample``, the fastest of the pure-torch ways we measured) and the three plane features
 are multiplied (Hadamard product, as K-Planes: a feature is large only where all three projections agree);
 levels are concatenated. Output ``[N, levels * channels]``. On the CPU the sampling and the product run in one
 fused kernel (:mod:`models.fused`) where it is built; elsewhere, and as its reference, ``grid_sample``.
