@@ -115,7 +115,7 @@ def run_one(args: argparse.Namespace, model: str, scene: str) -> dict:
         wall_seconds=round(time.perf_counter() - start, 1),
         psnr_curve=[{"seconds": r["seconds"], "psnr": r["psnr"]} for r in log[:: max(1, len(log) // 50)]],
         torch=torch.__version__, threads=torch.get_num_threads(),
-        plane_kernel="fused" if fused.available() else "grid_sample")
+        plane_kernel=fused.kernel_name())
     return record
 
 

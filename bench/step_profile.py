@@ -83,6 +83,40 @@ def top_operators(state, config: TrainConfig, dataset, device: torch.device, ste
             for row in rows}
 
 
+def timed_steps(state, config: TrainConfig, dataset, steps: int) -> tuple[float, dict[str, float], dict[str, int]]:
+    """Train ``steps`` steps timing each phase: (total seconds, seconds per phase, rays and samples counted)."""
+    model, timer = state.model, PhaseTimer()
+    timer.wrap(model, "march", "march")  # the walk and grid lookups; its density pass is timed apart
+    timer.wrap(model.field, "density", "density_without_gradients")  # the march's pass and the grid refresh's probes
+    counts = defaultdict(int)
+    start = time.perf_counter()
+    for _ in range(steps):
+        with timer("batch"):
+            background = training_background(config, dataset, state.batch_rays, state.generator)
+            rays, target = sample_batch(dataset.split("train"), dataset, state.batch_rays, state.generator, background)
+        with timer("grid_refresh"):
+            model.before_step(state.step)
+        with timer("forward"):  # the field with gradients and the compositing (the march is timed apart)
+            out = model(rays, randomized=True, background=background)
+        with timer("loss_and_regularizers"):
+            loss = torch.mean((out.rgb - target) ** 2)
+            regularization = model.regularization()
+            loss = loss if regularization is None else loss + regularization
+        with timer("backward"):
+            state.optimizer.zero_grad(set_to_none=True)
+            loss.backward()
+        with timer("adam"):
+            state.optimizer.step()
+        counts["rays"] += rays.shape[0]
+        counts["kept_samples"] += int(out.extras["samples_per_ray"].sum())
+        counts["marched_samples"] += int(out.extras["marched_per_ray"][0, 0] * rays.shape[0])
+        per_ray = max(float(out.extras["samples_per_ray"].mean()), 1.0)
+        state.batch_rays = int(min(max(config.target_samples / per_ray, 256), 8 * config.batch_rays))
+        state.step += 1
+    total = time.perf_counter() - start
+    return total, dict(timer.seconds), counts
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--model", default="fastdyn")
@@ -118,36 +152,8 @@ def main() -> None:
         _train_step(state, config, dataset, device)
         state.step += 1
     warmup_seconds = time.perf_counter() - start
-    model, timer = state.model, PhaseTimer()
-    timer.wrap(model, "march", "march")  # the walk and grid lookups; its density pass is timed apart
-    timer.wrap(model.field, "density", "density_without_gradients")  # the march's pass and the grid refresh's probes
-    counts = defaultdict(int)
-    start = time.perf_counter()
-    for _ in range(args.steps):
-        with timer("batch"):
-            background = training_background(config, dataset, state.batch_rays, state.generator)
-            rays, target = sample_batch(dataset.split("train"), dataset, state.batch_rays, state.generator, background)
-        with timer("grid_refresh"):
-            model.before_step(state.step)
-        with timer("forward"):  # the field with gradients and the compositing (the march is timed apart)
-            out = model(rays, randomized=True, background=background)
-        with timer("loss_and_regularizers"):
-            loss = torch.mean((out.rgb - target) ** 2)
-            regularization = model.regularization()
-            loss = loss if regularization is None else loss + regularization
-        with timer("backward"):
-            state.optimizer.zero_grad(set_to_none=True)
-            loss.backward()
-        with timer("adam"):
-            state.optimizer.step()
-        counts["rays"] += rays.shape[0]
-        counts["kept_samples"] += int(out.extras["samples_per_ray"].sum())
-        counts["marched_samples"] += int(out.extras["marched_per_ray"][0, 0] * rays.shape[0])
-        per_ray = max(float(out.extras["samples_per_ray"].mean()), 1.0)
-        state.batch_rays = int(min(max(config.target_samples / per_ray, 256), 8 * config.batch_rays))
-        state.step += 1
-    total = time.perf_counter() - start
-    seconds = dict(timer.seconds)
+    total, seconds, counts = timed_steps(state, config, dataset, args.steps)
+    model = state.model
     operators = top_operators(state, config, dataset, device, args.steps, args.ops) if args.ops else None
     result = {
         "model": args.model, "scene": args.scene, "overrides": config.model_overrides,
@@ -160,7 +166,7 @@ def main() -> None:
         "occupied_fraction": model.grid.occupied_fraction(),
         **({"operators_self_ms_per_step": operators} if operators else {}),
         "torch": torch.__version__, "threads": torch.get_num_threads(),
-        "plane_kernel": "fused" if fused.available() else "grid_sample",
+        "plane_kernel": fused.kernel_name(),
     }
     out = ROOT / "bench" / "results" / f"step_profile_{args.model}_{args.scene}{'_' + args.tag if args.tag else ''}.json"
     atomic_write_json(out, result)

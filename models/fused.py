@@ -86,6 +86,11 @@ def available() -> bool:
     return hasattr(torch.ops.vidnerf, "plane_product")
 
 
+def kernel_name() -> str:
+    """Which path samples the planes here, as runs and benchmark records name it: "fused" or "grid_sample"."""
+    return "fused" if available() else "grid_sample"
+
+
 class _PlaneProduct(torch.autograd.Function):
     @staticmethod
     def forward(ctx, coords: Tensor, *levels: Tensor) -> Tensor:

@@ -244,7 +244,7 @@ def _write_config(run: Path, config: TrainConfig, dataset: Dataset) -> None:
                     "aabb": dataset.aabb.tolist(), "splits": {k: len(v) for k, v in dataset.splits.items()},
                     "resolution": list(dataset.split("train").images.shape[1:3][::-1])},
         "torch": torch.__version__, "threads": torch.get_num_threads(),
-        "plane_kernel": "fused" if fused.available() else "grid_sample",  # the same numbers; the speed differs
+        "plane_kernel": fused.kernel_name(),  # the same numbers; the speed differs
     })
 
 
