@@ -30,7 +30,10 @@ PUBLISHED = {"bouncingballs": (37.81, 38.93), "hellwarrior": (23.19, 25.02), "ho
 MODELS = ("fastdyn", "fastdef", "tnerf", "dnerf")
 EVAL_SPLIT = {"lego": "val"}  # the community scores D-NeRF lego on val (bench/dynamic.py uses this too)
 NEW_MODEL = "fastdyn"
-KERNEL_BASE_TAG = "grid-sample"  # the preset's headline runs made with grid_sample, kept when the headline moved on
+# The preset's earlier headline runs, kept under these tags when the headline moved on, newest first: `ch8`, the
+# fused kernel's runs with 8 channels a plane; `grid-sample`, those from before the fused kernel.
+HEADLINE_COPIES = ("ch8", "grid-sample")
+KERNEL_BASE_TAG = "grid-sample"
 TARGET, GOAL = 29.0, 30.5
 
 
@@ -177,7 +180,8 @@ def variant_rows(results: list[dict], prefix: str = "abl-") -> list[str]:
     return rows
 
 
-def comparison_rows(results: list[dict], prefixes: tuple[str, ...] = ("ab-", "tune15-", KERNEL_BASE_TAG)) -> list[str]:
+def comparison_rows(results: list[dict],
+                    prefixes: tuple[str, ...] = ("ab-", "tune15-", *HEADLINE_COPIES)) -> list[str]:
     """The 15-minute single-change runs with their recorded time cells and the clip ends' gap (:func:`end_gap`)."""
     runs = [r for r in results if r.get("tag", "").startswith(prefixes) and "field" in r]
     if not runs:
@@ -442,6 +446,7 @@ def analysis(results: list[dict], video: dict | None) -> list[str]:
             "runs above) is what helped there" + _smoothness_abs(results) + ".")
     lines += _levels_sentence(results)
     lines += _kernel_sentence(results)
+    lines += _preset_change_sentence(results)
     lines += _channels_sentence(results)
     lines += _budget_sentence(results)
     lines += _time_ends_sentence(results)
@@ -479,22 +484,42 @@ def plane_kernel(record: dict) -> str:
     return record.get("plane_kernel", "grid_sample")
 
 
+def _same_model_but(base: dict, run: dict) -> bool:
+    """Whether ``run`` is ``base``'s field with ``run``'s overrides: the same field settings apart from the
+    overridden ones, which ``base`` holds at other values."""
+    fields = base.get("field", {}), run.get("field", {})
+    keys = set(fields[0]) | set(fields[1])
+    return {k for k in keys if fields[0].get(k) != fields[1].get(k)} == set(run["overrides"]) & keys
+
+
 def _baseline(results: list[dict], run: dict) -> dict | None:
-    """The run to hold an A/B against: its scene's headline run where the same plane kernel trained both, else the
-    scene's ``grid-sample`` copy of the headline from before the fused kernel (which took 1.5x fewer steps)."""
-    for tag in ("", KERNEL_BASE_TAG):
+    """The run to hold an A/B against: the newest of its scene's headline run and the kept copies of earlier
+    headlines (:data:`HEADLINE_COPIES`) that the same plane kernel trained and that is the A/B's model without its
+    overrides (:func:`_same_model_but`)."""
+    for tag in ("", *HEADLINE_COPIES):
         base = _pick(results, NEW_MODEL, run["scene"], tag)
-        if base is not None and plane_kernel(base) == plane_kernel(run):
+        if base is not None and plane_kernel(base) == plane_kernel(run) and _same_model_but(base, run):
             return base
     return None
 
 
+def _same_setup(old: dict, new: dict) -> bool:
+    return (old["field"] == new["field"] and old["overrides"] == new["overrides"]
+            and old["train_minutes"] == new["train_minutes"])
+
+
 def _kernel_sentence(results: list[dict]) -> list[str]:
-    """The headline runs against the same preset's ``grid-sample`` runs: what faster steps alone gave."""
-    pairs = [(_pick(results, NEW_MODEL, s, KERNEL_BASE_TAG), _pick(results, NEW_MODEL, s)) for s in SCENES]
-    pairs = [(old, new) for old, new in pairs if old and new and plane_kernel(old) != plane_kernel(new)
-             and old["field"] == new["field"] and old["overrides"] == new["overrides"]
-             and old["train_minutes"] == new["train_minutes"]]
+    """The ``grid-sample`` runs against the same preset's newest run with the other kernel (the headline or a kept
+    copy): what faster steps alone gave."""
+    pairs = []
+    for scene in SCENES:
+        old = _pick(results, NEW_MODEL, scene, KERNEL_BASE_TAG)
+        if old is None:
+            continue
+        news = [_pick(results, NEW_MODEL, scene, tag) for tag in ("", *HEADLINE_COPIES) if tag != KERNEL_BASE_TAG]
+        new = next((r for r in news if r and plane_kernel(r) != plane_kernel(old) and _same_setup(old, r)), None)
+        if new is not None:
+            pairs.append((old, new))
     if not pairs:
         return []
     gains = [new["psnr"] - old["psnr"] for old, new in pairs]
@@ -507,6 +532,31 @@ def _kernel_sentence(results: list[dict]) -> list[str]:
             f"step, `models/fused.py`) gave the preset {ratio:.2f}x the steps in {pairs[0][1]['train_minutes']:g} "
             f"minutes and {np.mean(gains):+.2f} dB on average over {len(pairs)} scenes, higher on "
             f"{sum(g > 0 for g in gains)}: {listed}. {verdict}"]
+
+
+def _preset_change_sentence(results: list[dict]) -> list[str]:
+    """The headline runs against the newest kept copy (:data:`HEADLINE_COPIES`) of the same kernel and budget whose
+    field differs: what the preset's last change of its field gave on the six scenes."""
+    for tag in HEADLINE_COPIES:
+        pairs = [(_pick(results, NEW_MODEL, s, tag), _pick(results, NEW_MODEL, s)) for s in SCENES]
+        pairs = [(old, new) for old, new in pairs if old and new and plane_kernel(old) == plane_kernel(new)
+                 and old["train_minutes"] == new["train_minutes"] and old["field"] != new["field"]]
+        if pairs:
+            break
+    else:
+        return []
+    old_field, new_field = pairs[0][0]["field"], pairs[0][1]["field"]
+    changed = ", ".join(f"`{k}` {old_field.get(k, '-')} -> {new_field.get(k, '-')}"
+                        for k in sorted(set(old_field) | set(new_field)) if old_field.get(k) != new_field.get(k))
+    gains = [new["psnr"] - old["psnr"] for old, new in pairs]
+    ratio = float(np.mean([new["steps"] / old["steps"] for old, new in pairs]))
+    lower = [_per_view_lower(new, old) for old, new in pairs]
+    listed = "; ".join(f"{new['scene']} {new['psnr'] - old['psnr']:+.2f} dB ({old['steps']:,} -> {new['steps']:,} "
+                       "steps)" for old, new in pairs)
+    return [f"- **The preset's last change** ({changed}; the earlier runs are the `{tag}` records): "
+            f"{np.mean(gains):+.2f} dB on average over {len(pairs)} scenes at {ratio:.2f}x the steps, higher on "
+            f"{sum(g > 0 for g in gains)} scenes and {sum(v - n for n, v in lower)} of {sum(v for _, v in lower)} "
+            f"views: {listed}."]
 
 
 def _per_view_lower(run: dict, base: dict) -> tuple[int, int]:
@@ -572,7 +622,10 @@ def _levels_sentence(results: list[dict]) -> list[str]:
                      and r["train_minutes"] == run["train_minutes"]), None)
         if base is None:
             continue
-        planes = PRESETS[NEW_MODEL]["default"]["field"]  # the run's levels are its override; the base had `fast`'s
+        # the run's levels are its override, the base had `fast`'s; runs from before records held the field had
+        # `fast`'s channels and the preset's time cells
+        planes = {"channels": PRESETS["fast"]["default"]["field"]["channels"],
+                  "time_resolution": PRESETS[NEW_MODEL]["default"]["field"]["time_resolution"], **base.get("field", {})}
         five, four = (plane_parameters(levels, planes["channels"], planes["time_resolution"])
                       for levels in (PRESETS["fast"]["default"]["field"]["resolutions"], run["overrides"]["resolutions"]))
         lines.append(
@@ -727,8 +780,9 @@ def write_report(out: Path, root: Path | None = None) -> Path:
         text += ["## 15-minute comparisons of `fastdyn`", "",
                  "Single changes at the headline budget (`bench/dynamic.py --tag ab-... | tune15-... --overrides "
                  "...`), all 20 evaluation views, to compare with each other and with the preset's run of their "
-                 "scene made with the same plane kernel: the headline, or for runs before the fused kernel, the "
-                 "`grid-sample` copy of the headline they were made against. This machine's speed drifts (the "
+                 "scene that differs only by the run's overrides and was made with the same plane kernel: the headline, "
+                 "or the kept copy of the headline they were made against (`ch8`: the fused kernel's runs with 8 "
+                 "channels a plane; `grid-sample`: the runs before the fused kernel). This machine's speed drifts (the "
                  "same late step took 176 and 248 ms hours apart): compare the steps too.", "", *comparisons, ""]
     text += colour_section(results, load_colour_health(root))
     if tuning:

@@ -218,3 +218,31 @@ def test_runs_before_the_fused_kernel_are_held_against_the_grid_sample_copy_of_t
     # a changed field is not the same model: no speed-only claim
     (results / "fastdyn_hook.json").write_text(json.dumps({**fused[2], "field": {**field, "channels": 16}}))
     assert "over 5 scenes" in write_report(tmp_path / "reports" / "dynamic", tmp_path).read_text()
+
+
+def test_a_change_of_the_preset_is_held_against_the_kept_copy_of_the_headline_before_it(tmp_path):
+    results = tmp_path / "bench" / "results" / "dynamic"
+    results.mkdir(parents=True)
+    narrow = {"resolutions": [32, 64, 128, 256], "channels": 8, "time_resolution": 32}
+    wide = {**narrow, "channels": 16}
+    headline = [_result("fastdyn", scene, 29.5 + 0.1 * i, steps=1200, field=wide, plane_kernel="fused")
+                for i, scene in enumerate(SCENES)]
+    ch8 = [_result("fastdyn", scene, 29.0 + 0.1 * i, "ch8", steps=1500, field=narrow, plane_kernel="fused")
+           for i, scene in enumerate(SCENES)]
+    before = [_result("fastdyn", scene, 28.5, "grid-sample", steps=1000, field=narrow) for scene in SCENES]
+    abs_ = [_result("fastdyn", "hook", 29.5, "ab-wider", steps=1200, field=wide, plane_kernel="fused",
+                    overrides={"channels": 16}),
+            _result("fastdyn", "hook", 29.0, "ab-smooth", steps=1200, field=wide, plane_kernel="fused",
+                    overrides={"time_smoothness_weight": 0.1})]
+    _write_results(results, headline + ch8 + before + abs_)
+    text = write_report(tmp_path / "reports" / "dynamic", tmp_path).read_text()
+    assert ("**The preset's last change** (`channels` 8 -> 16; the earlier runs are the `ch8` records): +0.50 dB on "
+            "average over 6 scenes at 0.80x the steps, higher on 6 scenes and 30 of 30 views: bouncingballs +0.50 dB "
+            "(1,500 -> 1,200 steps);") in text
+    # the same field with the other kernel is the kept 8-channel copy, not the 16-channel headline
+    assert "gave the preset 1.50x the steps in 15 minutes and +0.75 dB on average over 6 scenes" in text
+    # the 16-channel A/B was made against the 8-channel preset (29.20 on hook), not the headline that adopted it
+    assert "16 channels a plane, not 8, scored 29.50 dB against 29.20, lower on 0 of 5 views" in text
+    # an A/B of the new preset is held against the new headline (29.70 on hook)
+    assert "smoothness 0.1 on hook (15 minutes) scored 29.00 dB against the preset's 29.70" in text
+    assert "| ch8 | hook | - | corner-aligned | fused | 1500 |" in text
