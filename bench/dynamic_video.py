@@ -23,6 +23,7 @@ from pipeline.evaluate import OrbitConfig, camera_motion, evaluate, render_orbit
 from pipeline.ingest import IngestConfig, ingest  # noqa: E402
 from pipeline.io import atomic_write_json  # noqa: E402
 from pipeline.train import TrainConfig, train  # noqa: E402
+from models import fused  # noqa: E402
 
 CAT = ROOT / ".." / "shared" / "data" / "videos" / "cat.mp4"
 
@@ -57,6 +58,8 @@ def main() -> None:
         "resolution": metrics["resolution"], "render_seconds_per_image": metrics["seconds_per_image"],
         "per_image": metrics["per_image"], "orbit": rel(orbit["orbit"]), "sweep": rel(sweep["orbit"]),
         "wall_seconds": round(time.perf_counter() - start, 1), **camera_motion(load_dataset(dataset)),
+        "field": json.loads((run / "config.json").read_text())["model"]["resolved"]["field"],  # every field setting
+        "plane_kernel": fused.kernel_name(),
     }
     atomic_write_json(args.out, result)
     print(json.dumps({k: v for k, v in result.items() if k != "per_image"}, indent=2))
