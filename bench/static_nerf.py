@@ -17,6 +17,7 @@ from pathlib import Path
 
 import torch
 
+from models import fused
 from pipeline.evaluate import OrbitConfig, evaluate, render_orbit
 from pipeline.io import atomic_write_json
 from pipeline.train import TrainConfig, train
@@ -76,6 +77,7 @@ def main() -> None:
         "wall_seconds": round(time.perf_counter() - start, 1), "snapshots": snapshots,
         "psnr_curve": [{"seconds": r["seconds"], "psnr": r["psnr"]} for r in log[:: max(1, len(log) // 50)]],
         "torch": torch.__version__, "threads": torch.get_num_threads(),
+        "plane_kernel": fused.kernel_name(),
     }
     out = ROOT / "bench" / "results" / f"static_{args.model}_{args.minutes:g}min.json"
     atomic_write_json(out, result)
