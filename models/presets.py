@@ -119,8 +119,8 @@ PRESETS = {
     # At that speed 16 channels a plane, not 8, scored 31.12 dB on jumpingjacks (30.62; higher on 17 of 20 views)
     # and 23.49 on lego (21.88; all 11 views higher) at 0.77x the steps, so the default has 16 channels. The six
     # scenes with them, 15 minutes: 29.27 dB against 28.81 with 8 (bouncingballs -0.08, hellwarrior -0.01, hook
-    # +0.44, jumpingjacks +0.30, lego +1.69, standup +0.45; 79 of 111 views higher) at 0.65-0.77x the steps (4,113-5,015 against
-    # 5,663-6,788); the 8-channel runs are kept as the `ch8` records in bench/results/dynamic.
+    # +0.44, jumpingjacks +0.30, lego +1.69, standup +0.45; 79 of 111 views higher) at 0.65-0.77x the steps
+    # (4,113-5,015 against 5,663-6,788); the 8-channel runs are kept as the `ch8` records in bench/results/dynamic.
     "fastdyn": {name: _with(preset, {"time_resolution": 32,
                                      **({"resolutions": (32, 64, 128, 256), "channels": 16,
                                          "color_padding": 1e-3, "color_leak": 1e-2}

@@ -504,8 +504,19 @@ def _baseline(results: list[dict], run: dict) -> dict | None:
 
 
 def _same_setup(old: dict, new: dict) -> bool:
+    """Whether two runs trained the same field with the same overrides for the same minutes."""
     return (old["field"] == new["field"] and old["overrides"] == new["overrides"]
             and old["train_minutes"] == new["train_minutes"])
+
+
+def _pair_changes(pairs: list[tuple[dict, dict]]) -> tuple[list[float], float, str]:
+    """Over (earlier, later) runs of the same scenes: the PSNR gains, the mean ratio of steps, and each scene's gain
+    and steps as a list for a sentence."""
+    gains = [new["psnr"] - old["psnr"] for old, new in pairs]
+    ratio = float(np.mean([new["steps"] / old["steps"] for old, new in pairs]))
+    listed = "; ".join(f"{new['scene']} {new['psnr'] - old['psnr']:+.2f} dB ({old['steps']:,} -> {new['steps']:,} "
+                       "steps)" for old, new in pairs)
+    return gains, ratio, listed
 
 
 def _kernel_sentence(results: list[dict]) -> list[str]:
@@ -522,10 +533,7 @@ def _kernel_sentence(results: list[dict]) -> list[str]:
             pairs.append((old, new))
     if not pairs:
         return []
-    gains = [new["psnr"] - old["psnr"] for old, new in pairs]
-    ratio = float(np.mean([new["steps"] / old["steps"] for old, new in pairs]))
-    listed = "; ".join(f"{new['scene']} {new['psnr'] - old['psnr']:+.2f} dB ({old['steps']:,} -> {new['steps']:,} "
-                       "steps)" for old, new in pairs)
+    gains, ratio, listed = _pair_changes(pairs)
     verdict = ("More steps of the same model still buy quality at this budget." if np.mean(gains) > 0 else
                "More steps of the same model bought nothing at this budget.")
     return [f"- **Faster steps, same model**: the fused plane kernel and flushed denormals (the same numbers per "
@@ -548,11 +556,8 @@ def _preset_change_sentence(results: list[dict]) -> list[str]:
     old_field, new_field = pairs[0][0]["field"], pairs[0][1]["field"]
     changed = ", ".join(f"`{k}` {old_field.get(k, '-')} -> {new_field.get(k, '-')}"
                         for k in sorted(set(old_field) | set(new_field)) if old_field.get(k) != new_field.get(k))
-    gains = [new["psnr"] - old["psnr"] for old, new in pairs]
-    ratio = float(np.mean([new["steps"] / old["steps"] for old, new in pairs]))
+    gains, ratio, listed = _pair_changes(pairs)
     lower = [_per_view_lower(new, old) for old, new in pairs]
-    listed = "; ".join(f"{new['scene']} {new['psnr'] - old['psnr']:+.2f} dB ({old['steps']:,} -> {new['steps']:,} "
-                       "steps)" for old, new in pairs)
     return [f"- **The preset's last change** ({changed}; the earlier runs are the `{tag}` records): "
             f"{np.mean(gains):+.2f} dB on average over {len(pairs)} scenes at {ratio:.2f}x the steps, higher on "
             f"{sum(g > 0 for g in gains)} scenes and {sum(v - n for n, v in lower)} of {sum(v for _, v in lower)} "
