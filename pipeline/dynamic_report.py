@@ -666,7 +666,7 @@ def _budget_sentence(results: list[dict]) -> list[str]:
         base = _baseline(results, variants[0]) if variants else None
         if base is None or base["train_minutes"] != 15:
             continue
-        variants = [r for r in variants if plane_kernel(r) == plane_kernel(base)]
+        variants = [r for r in variants if _baseline(results, r) is base]  # those made against the same run
         runs = [base, *variants]
         if _rising_with(runs, rays_seen) and not _rising_with(runs, lambda r: r["steps"]):
             verdict = ("The score follows the rays seen, not the steps taken: a cheaper step helps only where it "
