@@ -18,7 +18,7 @@ $(STAMP): pyproject.toml constraints.txt tools/system_deps.sh
 	touch $(STAMP)
 
 demo: venv
-	$(BIN)/vidnerf demo --out runs/demo
+	$(BIN)/vidnerf demo --out runs/demo --overwrite
 
 test: venv
 	$(BIN)/python -m pytest

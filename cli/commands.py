@@ -30,12 +30,13 @@ def add_demo(sub) -> None:
     p = sub.add_parser("demo", help="the product's main flow on the embedded synthetic video (no arguments needed)")
     p.add_argument("--out", type=Path, default=Path("runs/demo"))
     p.add_argument("--minutes", type=float, default=2.0, help="training time")
+    p.add_argument("--overwrite", action="store_true", help="replace an earlier demo in --out")
     p.add_argument("--quiet", action="store_true")
 
     def run(args: argparse.Namespace) -> str:
         from pipeline.demo import run_demo
 
-        return run_demo(args.out, show_progress=not args.quiet, minutes=args.minutes)
+        return run_demo(args.out, show_progress=not args.quiet, minutes=args.minutes, overwrite=args.overwrite)
 
     p.set_defaults(run=run)
 
@@ -185,44 +186,61 @@ def add_report_dynamic(sub) -> None:
 REGISTRY.append(add_report_dynamic)
 
 
+# train flags whose default is None here: whether the user named them matters (--resume refuses contradictions)
+TRAIN_FLAGS = ("data", "model", "preset", "steps", "max_minutes", "batch_rays", "lr", "lr_final", "seed", "device",
+               "downscale", "background", "holdout_times", "checkpoint_every", "checkpoint_minutes", "log_every")
+
+
 def add_train(sub) -> None:
     p = sub.add_parser("train", help="train a radiance field on a posed dataset (Blender, nerfstudio, npz)")
-    p.add_argument("--data", required=True, help="dataset folder or .npz")
+    p.add_argument("--data", default=None, help="dataset folder or .npz (with --resume: the run's own)")
     p.add_argument("--out", type=Path, default=None, help="run folder (default: runs/<dataset name>)")
-    p.add_argument("--model", default="fast",
+    p.add_argument("--model", default=None,
                    help="static: fast (tri-planes + occupancy grid, the CPU default) or nerf; dynamic (needs frame "
                         "times): fastdyn (fast + space-time planes), fastdef (fast seen through a grid deformation), "
                         "tnerf (NeRF with time input), dnerf (D-NeRF)")
     p.add_argument("--preset", default=None,
                    help="nerf, tnerf, dnerf: paper (8x256, 64+128 samples, default), small, tiny; "
                         "fast, fastdyn, fastdef: default, small")
-    p.add_argument("--steps", type=int, default=20000)
-    p.add_argument("--max-minutes", type=float, default=None, help="stop after this much training time")
+    p.add_argument("--steps", type=int, default=None, help="total steps (default 20000; with --resume: the run's, "
+                                                           "a larger value extends it)")
+    p.add_argument("--max-minutes", type=float, default=None, help="stop after this much training time in all")
     p.add_argument("--batch-rays", type=int, default=None, help="default: the preset's (nerf 1024, fast 4096)")
     p.add_argument("--lr", type=float, default=None, help="default: the preset's (nerf 5e-4, fast 1e-2)")
     p.add_argument("--lr-final", type=float, default=None, help="default: the preset's (a tenth of --lr)")
-    p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--device", default="auto", choices=["auto", "cpu", "cuda"])
-    p.add_argument("--downscale", type=int, default=1)
-    p.add_argument("--background", default="auto", choices=["auto", "white", "black"])
-    p.add_argument("--holdout-times", type=int, default=0, metavar="K",
+    p.add_argument("--seed", type=int, default=None, help="default 0")
+    p.add_argument("--device", default=None, choices=["auto", "cpu", "cuda"], help="default auto")
+    p.add_argument("--downscale", type=int, default=None, help="integer factor (default 1)")
+    p.add_argument("--background", default=None, choices=["auto", "white", "black"], help="default auto")
+    p.add_argument("--holdout-times", type=int, default=None, metavar="K",
                    help="dynamic data: hold every K-th training frame (in time order) out of training, as the "
                         "split 'heldout_times' (time interpolation: vidnerf eval RUN --split heldout_times)")
-    p.add_argument("--checkpoint-every", type=int, default=500)
+    p.add_argument("--checkpoint-every", type=int, default=None, help="steps between checkpoints (default 500)")
+    p.add_argument("--checkpoint-minutes", type=float, default=None,
+                   help="minutes of training between checkpoints, whichever comes first (default 2)")
+    p.add_argument("--log-every", type=int, default=None, help="steps between train_log.jsonl lines (default 25)")
     p.add_argument("--resume", action="store_true", help="continue the run in --out from its checkpoint")
-    p.add_argument("--overwrite", action="store_true", help="replace an existing run in --out")
+    p.add_argument("--overwrite", action="store_true",
+                   help="replace the run in --out (the old one is kept until the new one's first checkpoint)")
     p.add_argument("--quiet", action="store_true")
 
     def run(args: argparse.Namespace) -> str:
-        from pipeline.train import TrainConfig, train
+        from geometry.errors import InputError
+        from pipeline.train import TrainConfig, read_run_config, train
 
-        config = TrainConfig(data=args.data, model=args.model, preset=args.preset, steps=args.steps,
-                             max_minutes=args.max_minutes, batch_rays=args.batch_rays, lr=args.lr,
-                             lr_final=args.lr_final, seed=args.seed, device=args.device, downscale=args.downscale,
-                             background=args.background, checkpoint_every=args.checkpoint_every,
-                             holdout_times=args.holdout_times)
-        out = args.out or Path("runs") / Path(args.data).resolve().stem
-        s = train(config, out, resume=args.resume, overwrite=args.overwrite, show_progress=not args.quiet)
+        given = {name: getattr(args, name) for name in TRAIN_FLAGS if getattr(args, name) is not None}
+        if args.out is None and given.get("data") is None:
+            raise InputError("train needs --data DATASET (and --out RUN; with --resume, --out alone)")
+        out = args.out or Path("runs") / Path(given["data"]).resolve().stem
+        if args.resume and "data" not in given:
+            given_data = read_run_config(out).data
+        else:
+            given_data = given.get("data")
+        if given_data is None:
+            raise InputError("train needs --data DATASET")
+        config = TrainConfig(**{"model": "fast", **given, "data": given_data})  # the CLI's default model: fast
+        s = train(config, out, resume=args.resume, overwrite=args.overwrite, show_progress=not args.quiet,
+                  given=set(given))
         return (f"{s['run']}: step {s['step']}, {s['seconds']} s, last batch PSNR {s['last_psnr']:.2f} dB, "
                 f"{s['rays_per_second']} rays/s")
 

@@ -6,10 +6,12 @@ Bad input raised as :class:`geometry.InputError` (or a missing file) becomes one
 from __future__ import annotations
 
 import argparse
+import contextlib
+import signal
 import sys
 
 from cli import commands
-from geometry.errors import InputError, RunError
+from geometry.errors import InputError, Interrupted, RunError
 
 EXIT_RUN_FAILED = 1
 EXIT_BAD_INPUT = 2
@@ -27,10 +29,27 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
+def _raise_interrupted(signum, frame) -> None:
+    raise Interrupted(signal.Signals(signum).name)
+
+
+@contextlib.contextmanager
+def _signals_interrupt():
+    """SIGTERM and SIGHUP raise :class:`Interrupted` where the program is, as Ctrl-C does, so every command's
+    cleanup runs (staged folders removed, a training checkpoint saved); the previous handlers come back after."""
+    previous = {s: signal.signal(s, _raise_interrupted) for s in (signal.SIGTERM, signal.SIGHUP)}
+    try:
+        yield
+    finally:
+        for s, handler in previous.items():
+            signal.signal(s, handler)
+
+
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     try:
-        message = args.run(args)
+        with _signals_interrupt():
+            message = args.run(args)
     except InputError as error:
         print(f"vidnerf {args.command}: error: {error}", file=sys.stderr)
         return EXIT_BAD_INPUT
@@ -40,9 +59,9 @@ def main(argv: list[str] | None = None) -> int:
     except RunError as error:
         print(f"vidnerf {args.command}: error: {error}", file=sys.stderr)
         return EXIT_RUN_FAILED
-    except KeyboardInterrupt:
-        saved = " (checkpoint saved; continue with --resume)" if args.command == "train" else ""
-        print(f"vidnerf {args.command}: interrupted{saved}", file=sys.stderr)
+    except KeyboardInterrupt as error:
+        print(f"vidnerf {args.command}: interrupted: {error or 'Ctrl-C'}; nothing half-written was left",
+              file=sys.stderr)
         return EXIT_INTERRUPTED
     if message:
         print(message)

@@ -11,3 +11,8 @@ class InputError(ValueError):
 
 class RunError(RuntimeError):
     """A run that cannot go on as asked (diverged loss, unusable checkpoint); the message says what to do."""
+
+
+class Interrupted(KeyboardInterrupt):
+    """Ctrl-C or a termination signal (SIGTERM, SIGHUP), raised where the program was so cleanup runs; the
+    message says what was kept."""

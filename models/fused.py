@@ -33,9 +33,29 @@ def cache_dir() -> Path:
     return Path(os.environ.get("XDG_CACHE_HOME", Path.home() / ".cache")) / "vidnerf"
 
 
+def cpu_signature() -> str:
+    """What ``-march=native`` compiles for: the CPU's model name and instruction-set flags (``/proc/cpuinfo``;
+    elsewhere the platform's processor string). Part of the cache key, so a home folder shared by machines with
+    different CPUs never loads a kernel built for another one."""
+    import platform
+
+    try:
+        text = Path("/proc/cpuinfo").read_text()
+    except OSError:
+        return f"{platform.machine()} {platform.processor()}"
+    fields = {}
+    for line in text.splitlines():
+        key, _, value = line.partition(":")
+        key = key.strip()
+        if key in ("model name", "flags", "Features", "CPU implementer", "CPU part") and key not in fields:
+            fields[key] = " ".join(sorted(value.split()))
+    return f"{platform.machine()} " + " | ".join(f"{k}: {v}" for k, v in sorted(fields.items()))
+
+
 def library_path() -> Path:
-    """Where the compiled kernel for this source, compiler command (torch's paths and ABI) and Python lives."""
-    recipe = SOURCE.read_bytes() + " ".join(compile_command(Path("out"))).encode() + sys.version.encode()
+    """Where the compiled kernel for this source, compiler command (torch's paths and ABI), Python and CPU lives."""
+    recipe = (SOURCE.read_bytes() + " ".join(compile_command(Path("out"))).encode() + sys.version.encode()
+              + cpu_signature().encode())
     key = hashlib.sha256(recipe).hexdigest()[:16]
     return cache_dir() / f"plane_product_{key}.so"
 
@@ -47,8 +67,7 @@ def compile_command(output: Path) -> list[str]:
     includes = [f"-I{path}" for path in cpp_extension.include_paths()]
     libraries = [f"-L{path}" for path in cpp_extension.library_paths()]
     rpaths = [f"-Wl,-rpath,{path}" for path in cpp_extension.library_paths()]
-    # -march=native: built where it runs (the cache key holds the command, not the CPU: a home folder shared by
-    # machines of different CPUs would need XDG_CACHE_HOME set per machine)
+    # -march=native: built for the CPU it runs on (the cache key holds that CPU's flags, see cpu_signature)
     return [os.environ.get("CXX", "g++"), "-O3", "-march=native", "-std=c++17", "-shared", "-fPIC", "-fopenmp",
             f"-D_GLIBCXX_USE_CXX11_ABI={abi}", *includes, str(SOURCE), "-o", str(output), *libraries, *rpaths,
             "-lc10", "-ltorch_cpu", "-ltorch"]

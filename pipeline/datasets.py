@@ -98,12 +98,49 @@ def sample_batch(split: Split, dataset: Dataset, num_rays: int, generator: torch
 
 
 def _read_json(path: Path) -> dict:
+    """A camera file's top-level object, with ``frames`` checked to be a list of objects."""
     try:
-        return json.loads(path.read_text())
+        meta = json.loads(path.read_text())
     except FileNotFoundError:
         raise InputError(f"missing {path}") from None
-    except json.JSONDecodeError as error:
-        raise InputError(f"{path} is not valid JSON (line {error.lineno}: {error.msg})") from None
+    except (json.JSONDecodeError, UnicodeDecodeError) as error:
+        raise InputError(f"{path} is not valid JSON ({error})") from None
+    if not isinstance(meta, dict):
+        raise InputError(f"{path} must hold a JSON object with a 'frames' list, got a {type(meta).__name__}")
+    frames = meta.get("frames")
+    if frames is not None and not isinstance(frames, list):
+        raise InputError(f"{path}: 'frames' must be a list of frame objects, got a {type(frames).__name__}")
+    for i, frame in enumerate(frames or []):
+        if not isinstance(frame, dict):
+            raise InputError(f"{path.name} frame {i}: must be an object with file_path and transform_matrix, "
+                             f"got {json.dumps(frame)[:40]}")
+        if "file_path" in frame and not isinstance(frame["file_path"], str):
+            raise InputError(f"{path.name} frame {i}: file_path must be a string, got {frame['file_path']!r}")
+    return meta
+
+
+def number(value, key: str, where: str, positive: bool = False, whole: bool = False) -> float:
+    """``value`` as a finite float (``whole``: an integer; ``positive``: > 0); InputError naming ``key`` and
+    ``where`` (file and frame) otherwise. JSON strings, nulls and booleans are refused, not coerced."""
+    if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value):
+        raise InputError(f"{where}: '{key}' must be a finite number, got {json.dumps(value)}")
+    if whole and int(value) != value:
+        raise InputError(f"{where}: '{key}' must be a whole number, got {value}")
+    if positive and not value > 0:
+        raise InputError(f"{where}: '{key}' must be positive, got {value}")
+    return float(value)
+
+
+def scene_box(value, where: str) -> Tensor:
+    """An ``aabb`` entry: ``[[xmin, ymin, zmin], [xmax, ymax, zmax]]`` with min < max on every axis."""
+    shape_ok = isinstance(value, list) and len(value) == 2 and all(isinstance(c, list) and len(c) == 3 for c in value)
+    if not shape_ok:
+        raise InputError(f"{where}: 'aabb' must be [[xmin, ymin, zmin], [xmax, ymax, zmax]], got {json.dumps(value)}")
+    box = torch.tensor([[number(v, "aabb", where) for v in corner] for corner in value], dtype=torch.float32)
+    if not (box[0] < box[1]).all():
+        raise InputError(f"{where}: 'aabb' needs min < max on every axis, got min {box[0].tolist()} max "
+                         f"{box[1].tolist()}")
+    return box
 
 
 def _read_image(path: Path, frame: str) -> np.ndarray:
@@ -124,6 +161,8 @@ def _downscale(image: np.ndarray, factor: int) -> np.ndarray:
     import cv2
 
     h, w = image.shape[:2]
+    if w // factor < 1 or h // factor < 1:
+        raise InputError(f"--downscale {factor} is larger than the {w}x{h} images; use at most {min(w, h)}")
     size = (w // factor, h // factor)
     data = image.astype(np.float32) / 255.0
     if data.shape[-1] == 4:
@@ -151,9 +190,12 @@ def _frame_times(frames: list[dict], where: str) -> Tensor | None:
         return None
     if not all(has):
         raise InputError(f"{where}: some frames have 'time' and some do not; give every frame a time in [0, 1]")
-    times = torch.tensor([float(f["time"]) for f in frames])
-    if (times < 0).any() or (times > 1).any():
-        raise InputError(f"{where}: frame times must lie in [0, 1], got [{float(times.min())}, {float(times.max())}]")
+    times = torch.tensor([number(f["time"], "time", f"{where} frame {i}") for i, f in enumerate(frames)])
+    outside = ((times < 0) | (times > 1)).nonzero()
+    if len(outside):
+        i = int(outside[0])
+        raise InputError(f"{where} frame {i}: frame times must lie in [0, 1], got {float(times[i])} "
+                         f"({len(outside)} frame(s) outside, range [{float(times.min())}, {float(times.max())}])")
     return times
 
 
@@ -173,6 +215,10 @@ def _load_blender(root: Path, downscale: int) -> tuple[dict[str, Split], float, 
         meta = _read_json(meta_path)
         if "camera_angle_x" not in meta or not meta.get("frames"):
             raise InputError(f"{meta_path} needs 'camera_angle_x' and a non-empty 'frames' list")
+        angle = number(meta["camera_angle_x"], "camera_angle_x", str(meta_path), positive=True)
+        if not angle < math.pi:
+            raise InputError(f"{meta_path}: 'camera_angle_x' is the horizontal field of view in radians, below pi; "
+                             f"got {angle}")
         images, c2w, names = [], [], []
         for i, frame in enumerate(meta["frames"]):
             where = f"{meta_path.name} frame {i}"
@@ -186,7 +232,7 @@ def _load_blender(root: Path, downscale: int) -> tuple[dict[str, Split], float, 
             names.append(Path(rel).stem)
         stack = _stack_split(images, str(meta_path))
         height, width = stack.shape[1:3]
-        focal = 0.5 * width / math.tan(0.5 * float(meta["camera_angle_x"]))  # from the (downscaled) width
+        focal = 0.5 * width / math.tan(0.5 * angle)  # from the (downscaled) width
         cameras = Cameras.from_params(focal, focal, width / 2, height / 2, width, height, torch.stack(c2w).float())
         splits[name] = Split(cameras, stack, _frame_times(meta["frames"], str(meta_path)), names)
     if "train" not in splits:
@@ -217,7 +263,11 @@ def _load_nerfstudio(root: Path, downscale: int) -> tuple[dict[str, Split], floa
         if missing:
             raise InputError(f"{where}: missing camera field(s) {', '.join(missing)} (in the frame or at the top)")
         intr["fl_y"] = intr["fl_y"] if intr["fl_y"] is not None else intr["fl_x"]
-        intr["dist"] = [float(frame.get(k, meta.get(k, 0.0))) for k in ("k1", "k2", "p1", "p2")]
+        for key in ("fl_x", "fl_y", "w", "h"):
+            number(intr[key], key, where, positive=True, whole=key in ("w", "h"))
+        for key in ("cx", "cy"):
+            number(intr[key], key, where)
+        intr["dist"] = [number(frame.get(k, meta.get(k, 0.0)), k, where) for k in ("k1", "k2", "p1", "p2")]
         rel = frame.get("file_path")
         if rel is None:
             raise InputError(f"{where}: missing file_path")
@@ -238,8 +288,10 @@ def _load_nerfstudio(root: Path, downscale: int) -> tuple[dict[str, Split], floa
     cameras = Cameras.from_params(fx, fy, cx, cy, width, height, c2w.float(), dist)
     times = _frame_times(frames, str(meta_path))
     near, far, aabb = _bounds_from_cameras(c2w)
-    near, far = float(meta.get("near", near)), float(meta.get("far", far))
-    aabb = torch.tensor(meta["aabb"], dtype=torch.float32) if "aabb" in meta else aabb
+    near, far = (number(meta.get(k, v), k, str(meta_path)) for k, v in (("near", near), ("far", far)))
+    if near < 0:
+        raise InputError(f"{meta_path}: 'near' must be at least 0, got {near}")
+    aabb = scene_box(meta["aabb"], str(meta_path)) if "aabb" in meta else aabb
     splits = _split_by_list(meta, cameras, stack, times, names, meta_path)
     return splits, near, far, aabb
 

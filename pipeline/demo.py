@@ -11,8 +11,10 @@ from __future__ import annotations
 
 from pathlib import Path
 
+from geometry.errors import InputError
 from pipeline.evaluate import OrbitConfig, evaluate, render_orbit
 from pipeline.ingest import IngestConfig, ingest, pose_accuracy
+from pipeline.outputs import check_output, write_marker
 from pipeline.synthetic import SyntheticConfig, make_synthetic_dataset
 from pipeline.train import TrainConfig, train
 
@@ -23,8 +25,18 @@ DEMO_DOWNSCALE = 2  # SfM wants 320x240 for enough SIFT features; the model trai
 
 def run_demo(out: Path, show_progress: bool = True, minutes: float = DEMO_MINUTES,
              video_config: SyntheticConfig = DEMO_VIDEO, orbit_frames: int = 60,
-             downscale: int = DEMO_DOWNSCALE) -> str:
+             downscale: int = DEMO_DOWNSCALE, overwrite: bool = False) -> str:
+    """The whole flow into ``out``, whose ``video/``, ``data/`` and ``run/`` a later demo replaces only with
+    ``overwrite`` (and, as every command, only what vidnerf wrote)."""
     out = Path(out)
+    if not (isinstance(minutes, (int, float)) and 0 < minutes < float("inf")):
+        raise InputError(f"--minutes must be a positive number of training minutes, got {minutes}")
+    video_config.validate()
+    check_output(out, overwrite)
+    created = not out.exists()
+    out.mkdir(parents=True, exist_ok=True)
+    if created:
+        write_marker(out, "demo")
     video = make_synthetic_dataset(video_config, out / "video", overwrite=True, show_progress=show_progress)
     masks = out / "video" / "masks"
     report = ingest(video, out / "data", IngestConfig(masks=str(masks) if masks.is_dir() else None),

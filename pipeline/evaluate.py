@@ -6,6 +6,7 @@ Images are rendered in chunks of rays (bounded memory at any resolution) without
 
 from __future__ import annotations
 
+import math
 import time
 from dataclasses import asdict, dataclass, replace
 from pathlib import Path
@@ -23,8 +24,9 @@ from pipeline.datasets import Dataset, load_dataset
 from pipeline.images import save_rgb
 from pipeline.io import atomic_write_json
 from pipeline.metrics import psnr
+from pipeline.outputs import locked, remove_leftovers, staged_output
 from pipeline.progress import progress
-from pipeline.train import TrainConfig, load_checkpoint, read_run_config, resolve_device
+from pipeline.train import TrainConfig, load_checkpoint, load_weights, read_run_config, resolve_device
 
 DEFAULT_CHUNK = 8192
 
@@ -39,14 +41,16 @@ class LoadedRun:
 
 
 def load_run(run: Path, device: str = "auto") -> LoadedRun:
-    config = read_run_config(run)
-    dataset = load_dataset(Path(config.data), config.downscale, config.background, config.holdout_times)
     dev = resolve_device(device)
+    config = read_run_config(run)
+    if not (Path(run) / "checkpoint.pt").exists():
+        load_checkpoint(Path(run), dev)  # its one-line error, before the dataset is read
+    dataset = load_dataset(Path(config.data), config.downscale, config.background, config.holdout_times)
     if dev.type == "cpu":
         fused.flush_denormals()
     model = build_model(config.model_config, dataset.aabb).to(dev)
     state = load_checkpoint(Path(run), dev)
-    model.load_state_dict(state["model"])
+    load_weights(model, state["model"], Path(run))
     model.eval()
     return LoadedRun(config, dataset, model, dev, int(state["step"]))
 
@@ -91,15 +95,36 @@ def ssim(prediction: Tensor, target: Tensor) -> float:
     return float(kornia_ssim(to_bchw(prediction), to_bchw(target), window_size=11).mean())
 
 
+def require_run(run: Path) -> None:
+    """Before a lock file is made in it: ``run`` must be a training run's folder."""
+    if not (run / "config.json").is_file():
+        raise InputError(f"{run} is not a training run (no config.json); train first (vidnerf train --out {run})")
+
+
+def check_chunk(chunk: int) -> None:
+    if chunk < 1:
+        raise InputError(f"--chunk must be at least 1 ray, got {chunk}")
+
+
 def evaluate(run: Path, split: str = "test", every: int = 1, device: str = "auto", chunk: int = DEFAULT_CHUNK,
              show_progress: bool = True) -> dict:
-    """Render every ``every``-th image of ``split``; writes images and ``metrics.json`` to ``RUN/eval/<split>/``."""
+    """Render every ``every``-th image of ``split``; writes images and ``metrics.json`` to ``RUN/eval/<split>/``
+    (built beside it and swapped in when complete: a failed evaluation keeps the previous one)."""
     if every < 1:
         raise InputError(f"--every must be at least 1, got {every}")
-    loaded = load_run(run, device)
-    data = loaded.dataset.split(split)
-    out = Path(run) / "eval" / split
-    out.mkdir(parents=True, exist_ok=True)
+    check_chunk(chunk)
+    resolve_device(device)
+    require_run(Path(run))
+    with locked(Path(run), "eval"):
+        remove_leftovers(Path(run))
+        loaded = load_run(run, device)
+        data = loaded.dataset.split(split)
+        with staged_output(Path(run) / "eval" / split, "eval", overwrite=True) as out:
+            return _evaluate_into(out, loaded, data, split, every, chunk, show_progress)
+
+
+def _evaluate_into(out: Path, loaded: LoadedRun, data, split: str, every: int, chunk: int,
+                   show_progress: bool) -> dict:
     per_image, start = [], time.perf_counter()
     indices = list(range(0, len(data), every))
     for i in progress(indices, f"eval {split}", enabled=show_progress):
@@ -184,7 +209,7 @@ def orbit_cameras(loaded: LoadedRun, config: OrbitConfig) -> Cameras:
         train = train.scaled(config.scale) if config.scale != 1 else train
         return train[[config.fixed_camera] * config.frames]
     spec = orbit_from_cameras(train.c2w)
-    spec = OrbitSpec(spec.center, config.radius or spec.radius, spec.up,
+    spec = OrbitSpec(spec.center, spec.radius if config.radius is None else config.radius, spec.up,
                      spec.elevation_deg if config.elevation_deg is None else config.elevation_deg)
     captured = None if config.full_circle else captured_arc_deg(train.c2w, spec)
     c2w = (orbit(spec, config.frames) if captured is None else arc(spec, config.frames, *captured)).float()
@@ -198,9 +223,15 @@ def orbit_cameras(loaded: LoadedRun, config: OrbitConfig) -> Cameras:
 def _write_video(path: Path, frames: list[np.ndarray], fps: int) -> None:
     import imageio.v3 as iio
 
-    tmp = path.with_name(f".{path.stem}.partial.mp4")
-    iio.imwrite(tmp, np.stack(frames), fps=fps, codec="libx264", quality=8, macro_block_size=1)
-    tmp.replace(path)
+    from pipeline.outputs import leftover_token
+
+    tmp = path.with_name(f".{path.name}.{leftover_token()}.tmp")
+    try:
+        iio.imwrite(tmp, np.stack(frames), fps=fps, codec="libx264", quality=8, macro_block_size=1,
+                    extension=".mp4")
+        tmp.replace(path)
+    finally:
+        tmp.unlink(missing_ok=True)
 
 
 def _write_deformation(run: Path, stem: str, magnitudes: list[Tensor], fps: int) -> dict:
@@ -213,10 +244,30 @@ def _write_deformation(run: Path, stem: str, magnitudes: list[Tensor], fps: int)
     return {"deformation": str(run / f"{stem}_deformation.mp4"), "deformation_max": top}
 
 
-def render_orbit(run: Path, config: OrbitConfig, device: str = "auto", chunk: int = DEFAULT_CHUNK,
-                 show_progress: bool = True) -> dict:
+def check_orbit(config: OrbitConfig) -> None:
     if config.frames < 1 or config.fps < 1 or not config.scale > 0:
         raise InputError("--frames and --fps must be at least 1 and --scale positive")
+    if config.radius is not None and not (math.isfinite(config.radius) and config.radius > 0):
+        raise InputError(f"--radius must be a positive distance, got {config.radius}; leave it out for the "
+                         f"training cameras' mean distance")
+    if config.elevation_deg is not None and not -90 < config.elevation_deg < 90:
+        raise InputError(f"--elevation must lie strictly between -90 and 90 degrees, got {config.elevation_deg}")
+    if config.time is not None and not 0 <= config.time <= 1:
+        raise InputError(f"--time must lie in [0, 1], got {config.time}")
+
+
+def render_orbit(run: Path, config: OrbitConfig, device: str = "auto", chunk: int = DEFAULT_CHUNK,
+                 show_progress: bool = True) -> dict:
+    check_orbit(config)
+    check_chunk(chunk)
+    resolve_device(device)
+    require_run(Path(run))
+    with locked(Path(run), "render-orbit"):
+        remove_leftovers(Path(run))
+        return _render_orbit_locked(Path(run), config, device, chunk, show_progress)
+
+
+def _render_orbit_locked(run: Path, config: OrbitConfig, device: str, chunk: int, show_progress: bool) -> dict:
     loaded = load_run(run, device)
     times = frame_times(config, loaded.config.model in DYNAMIC_MODELS)
     if config.canonical and loaded.config.model not in DEFORMATION_MODELS:

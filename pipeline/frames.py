@@ -28,7 +28,8 @@ class FrameScan:
     scores: np.ndarray  # [N] sharpness of every candidate frame
     thumbs: list[np.ndarray]  # [N] grey float32 thumbnails, long side THUMB_SIZE
     indices: list[int]  # [N] the candidates' frame numbers in the source (every `stride`-th for videos)
-    num_source_frames: int  # frames in the whole video or folder
+    num_source_frames: int  # frames in the whole video or folder (decoded ones, for a video)
+    container_frames: int | None  # the frame count a video's container claims (None: a folder, or not stated)
     fps: float | None  # None for an image folder
     width: int
     height: int
@@ -43,8 +44,13 @@ def list_images(folder: Path) -> list[Path]:
 
 
 def _open_video(path: Path):
+    import os
+
     import cv2
 
+    # FFmpeg prints its own lines about broken files on stderr; the errors become ours (one line, with numbers).
+    # Read by OpenCV when it opens a file; a user's own setting wins.
+    os.environ.setdefault("OPENCV_FFMPEG_LOGLEVEL", "-8")
     if not path.is_file():
         raise InputError(f"video not found: {path}")
     capture = cv2.VideoCapture(str(path))
@@ -146,7 +152,24 @@ def scan_frames(source: Path, stride: int = 1, show_progress: bool = True) -> Fr
         count = total
     else:  # the frames after the last decoded one count too: they stretch the clip's time
         count = indices[-1] + 1 if stride == 1 else _count_video_frames(source, indices[-1] + 1)
-    return FrameScan(np.array(scores), thumbs, indices, count, fps, int(size[1]), int(size[0]))
+    container = None if source.is_dir() else total
+    return FrameScan(np.array(scores), thumbs, indices, count, container, fps, int(size[1]), int(size[0]))
+
+
+def decode_outcome(decoded: int, container: int | None, source: Path, fail_below: float = 0.5,
+                   warn_below: float = 0.97) -> list[str]:
+    """A warning when fewer frames decode than the container claims (a truncated or damaged file; containers
+    are often off by a frame or two, hence the slack), InputError when most of the clip is missing."""
+    if not container or decoded >= container:
+        return []
+    fraction = decoded / container
+    message = (f"only {decoded} of the {container} frames that {Path(source).name} claims could be decoded "
+               f"({fraction:.0%}); the file is probably truncated or damaged")
+    if fraction < fail_below:
+        raise InputError(f"{message}: re-export or re-copy the video")
+    if fraction < warn_below:
+        return [f"{message}; the clip's times span the decoded frames only"]
+    return []
 
 
 def _count_video_frames(path: Path, at_least: int) -> int:

@@ -54,6 +54,8 @@ def run_study(images: list[str], out: Path, size: int, steps: int, precision: st
               show_progress: bool = True) -> Path:
     if len(images) < 1:
         raise InputError("ablate-image needs at least one image")
+    if size < 2 or steps < 1:
+        raise InputError(f"--size must be at least 2 and --steps at least 1, got {size} and {steps}")
     for spec in images:
         load_rgb(spec, 8)  # fail on a bad image before hours of fitting, not after
     out = Path(out)

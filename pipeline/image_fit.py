@@ -20,13 +20,14 @@ import torch
 from torch import Tensor
 
 from geometry import pixel_grid
-from geometry.errors import InputError
+from geometry.errors import InputError, RunError
 from models.coordinate import CoordinateMLP
 from models.encodings import make_encoding
 from models.mlp import count_parameters
-from pipeline.images import load_rgb, save_rgb
-from pipeline.io import atomic_write_json, prepare_output_dir, staged_dir
+from pipeline.images import SKIMAGE_PREFIX, load_rgb, save_rgb
+from pipeline.io import atomic_write_json
 from pipeline.metrics import mse_to_psnr
+from pipeline.outputs import check_output, staged_output
 from pipeline.progress import progress
 
 PROTOCOLS = ("all", "holdout")
@@ -127,7 +128,7 @@ def fit_image(config: ImageFitConfig, show_progress: bool = True) -> FitResult:
             prediction = model.from_features(train_features)
         loss = torch.mean((prediction - train_colors) ** 2)
         if not torch.isfinite(loss):
-            raise InputError(f"loss became {float(loss)} at step {step}; lower --lr (now {config.lr})")
+            raise RunError(f"loss became {float(loss)} at step {step}; lower --lr (now {config.lr})")
         optimizer.zero_grad(set_to_none=True)
         loss.backward()
         optimizer.step()
@@ -180,9 +181,9 @@ def plot_curves(path: Path, lines: dict[str, tuple[list, list]], ylabel: str = "
     atomic_write_bytes(path, buffer.getvalue())
 
 
-def write_fit(result: FitResult, out: Path, overwrite: bool = False) -> Path:
+def write_fit(result: FitResult, out: Path, overwrite: bool = False, inputs=()) -> Path:
     """``metrics.json``, ``config.json``, ``curve.json``, ``reconstruction.png``, ``psnr_curve.png`` in ``out``."""
-    with staged_dir(out, overwrite) as tmp:
+    with staged_output(out, "fit-image", overwrite, inputs) as tmp:
         atomic_write_json(tmp / "config.json", asdict(result.config))
         atomic_write_json(tmp / "metrics.json", result.metrics)
         atomic_write_json(tmp / "curve.json", result.curve)
@@ -198,9 +199,10 @@ def write_fit(result: FitResult, out: Path, overwrite: bool = False) -> Path:
 
 def run_fit_image(config: ImageFitConfig, out: Path, overwrite: bool = False, show_progress: bool = True) -> str:
     config.validate()
-    prepare_output_dir(out, overwrite)
+    inputs = [] if config.image.startswith(SKIMAGE_PREFIX) else [config.image]
+    check_output(out, overwrite, inputs)
     result = fit_image(config, show_progress)
-    write_fit(result, out, overwrite)
+    write_fit(result, out, overwrite, inputs)
     m = result.metrics
     return (f"{out}: PSNR train {m['psnr_train']:.2f} dB, test {m['psnr_test']:.2f} dB ({m['test_pixels']}), "
             f"{m['steps']} steps in {m['seconds']:.1f} s, {m['params']} parameters")

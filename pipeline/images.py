@@ -63,7 +63,7 @@ def load_rgb(spec: str, size: int | None = None) -> Tensor:
     import cv2
 
     image = read_image(resolve_image(spec), spec)
-    if image.ndim == 3 and image.shape[0] == 1:
+    if image.ndim == 4 and image.shape[0] == 1:  # a one-page stack (some readers give [1, H, W, C])
         image = image[0]
     if image.ndim not in (2, 3) or image.size == 0:
         raise InputError(f"{spec} has shape {image.shape}; expected a single H x W or H x W x C image")

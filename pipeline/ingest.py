@@ -31,6 +31,7 @@ from geometry import (
 from geometry.normalization import SceneNormalization, normalize_scene
 from pipeline.frames import (
     VIDEO_SUFFIXES,
+    decode_outcome,
     iter_frames,
     list_images,
     resize_long_side,
@@ -38,7 +39,8 @@ from pipeline.frames import (
     select_frames,
     video_fps,
 )
-from pipeline.io import atomic_write_json, prepare_output_dir, staged_dir, write_ply
+from pipeline.io import atomic_write_json, write_ply
+from pipeline.outputs import check_output, staged_output
 from pipeline.progress import progress
 from pipeline.sfm import SfmConfig, SfmResult, run_sfm
 
@@ -163,6 +165,7 @@ def _choose_frames(source: Path, config: IngestConfig, show_progress: bool) -> t
     if is_video and config.fps is not None:
         stride = max(1, round(video_fps(source) / config.fps))
     scan = scan_frames(source, stride, show_progress)
+    warnings = decode_outcome(scan.num_source_frames, scan.container_frames, source)
     if scan.num_source_frames < 2:
         raise InputError(f"{source} has only {scan.num_source_frames} frame; ingestion needs a clip of a moving "
                          f"camera (at least 2 frames, ideally 30 or more)")
@@ -176,7 +179,8 @@ def _choose_frames(source: Path, config: IngestConfig, show_progress: bool) -> t
                           timestamp=None if scan.fps is None else scan.indices[p] / scan.fps)
               for p in positions]
     info = {"source_frames": scan.num_source_frames, "source_fps": scan.fps, "stride": stride,
-            "source_size": [scan.width, scan.height], "candidates": len(scan.indices)}
+            "source_size": [scan.width, scan.height], "candidates": len(scan.indices),
+            "container_frames": scan.container_frames, "decode_warnings": warnings}
     return frames, info
 
 
@@ -291,16 +295,17 @@ def ingest(source: Path, out: Path, config: IngestConfig = IngestConfig(), overw
     source, out = Path(source), Path(out)
     if not source.exists():
         raise InputError(f"{source} does not exist; give a video file ({', '.join(VIDEO_SUFFIXES)}) or an image folder")
-    prepare_output_dir(out, overwrite)  # fail before the work, not after
+    inputs = [source] + ([config.masks] if config.masks else [])
+    check_output(out, overwrite, inputs)  # fail before the work, not after
     seconds, start = {}, time.perf_counter()
     frames, source_info = _choose_frames(source, config, show_progress)
-    with staged_dir(out, overwrite) as tmp:
+    with staged_output(out, "ingest", overwrite, inputs) as tmp:
         images_dir = tmp / "images"
         images_dir.mkdir()
         size = _write_images(source, frames, images_dir, config.max_size, config.jpeg_quality, show_progress)
         seconds["frames"] = time.perf_counter() - start
         work = tmp / ".colmap"
-        warnings, mask_dir = [], None
+        warnings, mask_dir = list(source_info["decode_warnings"]), None
         if config.masks is not None:
             mask_dir = work / "masks"
             warnings += _write_masks(Path(config.masks), source, frames, mask_dir, size)

@@ -95,6 +95,13 @@ def _existing(run: Path, config: TrainConfig) -> bool:
 def run_study(data: Path, out: Path, minutes: dict[str, float], downscale: int, every: int,
               only: list[str] | None = None, show_progress: bool = True) -> Path:
     """``minutes``: training budget per model name (``{"nerf": 5, "fast": 2}``)."""
+    if every < 1:
+        raise InputError(f"--every must be at least 1, got {every}")
+    if downscale < 1:
+        raise InputError(f"--downscale must be a whole number >= 1, got {downscale}")
+    bad = {k: v for k, v in minutes.items() if not v > 0}
+    if bad:
+        raise InputError(f"training budgets must be positive minutes, got {bad}")
     names = {a.name for a in ABLATIONS}
     unknown = set(only or ()) - names
     if unknown:

@@ -17,7 +17,8 @@ import torch
 from torch import Tensor
 
 from geometry import Cameras, InputError, OrbitSpec, RayBundle, image_rays, opencv_to_opengl_c2w, spiral
-from pipeline.io import atomic_write_json, prepare_output_dir, staged_dir
+from pipeline.io import atomic_write_json
+from pipeline.outputs import check_output, staged_output
 from pipeline.progress import progress
 
 GROUND_HALF_SIZE = 3.0
@@ -198,7 +199,7 @@ def write_synthetic_video(video: SyntheticVideo, out: Path, overwrite: bool = Fa
     for the dynamic variant, ``masks/`` of the moving object."""
     import imageio.v3 as iio
 
-    with staged_dir(out, overwrite) as tmp:
+    with staged_output(out, "synth", overwrite) as tmp:
         (tmp / "images").mkdir()
         paths = []
         for i, frame in enumerate(video.frames):
@@ -220,5 +221,5 @@ def make_synthetic_dataset(config: SyntheticConfig, out: Path, overwrite: bool =
                            show_progress: bool = True) -> Path:
     """Check ``out`` first (fail before the work, not after), render, write; returns the video's path."""
     config.validate()
-    prepare_output_dir(out, overwrite)
+    check_output(out, overwrite)
     return write_synthetic_video(render_synthetic_video(config, show_progress), out, overwrite)

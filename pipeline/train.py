@@ -3,26 +3,38 @@
 A run folder holds ``config.json`` (every value needed to reproduce the run), ``train_log.jsonl`` (one line per
 logged step: step, seconds, loss, psnr, lr) and ``checkpoint.pt`` (model, optimiser, step, elapsed seconds and
 the batch generator's state, so a resumed run continues exactly where it stopped). Checkpoints are written to a
-temporary file and renamed, so a kill during a save leaves the previous one intact. Ctrl-C saves first.
+temporary file and renamed, so a kill during a save leaves the previous one intact; they come every
+``checkpoint_every`` steps or ``checkpoint_minutes`` minutes, whichever is first, and on Ctrl-C, SIGTERM or SIGHUP.
+
+A run folder is locked while a command writes into it (:mod:`pipeline.outputs`). ``--overwrite`` keeps the old run
+(moved aside to ``.previous-run/``) until the new one has saved its first checkpoint, so a new run that fails at
+step 1 leaves the old one as it was; a new folder whose run never reached a checkpoint is removed again.
+``--resume`` continues the same run: the same total steps and schedule unless ``--steps``/``--max-minutes`` extend
+it (recorded in ``config.json``), and flags that contradict the run's ``config.json`` are refused.
 """
 
 from __future__ import annotations
 
+import contextlib
 import io
 import json
 import math
+import os
+import shutil
 import time
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 
 import torch
 from torch import Tensor
 
-from geometry.errors import InputError, RunError
+from geometry.errors import InputError, Interrupted, RunError
 from models import fused
 from models.presets import DYNAMIC_MODELS, ModelConfig, build_model, describe
 from pipeline.datasets import Dataset, load_dataset, sample_batch
-from pipeline.io import atomic_write_bytes, atomic_write_json, prepare_output_dir
+from pipeline.io import atomic_write_bytes, atomic_write_json
+from pipeline.outputs import (PREVIOUS, check_output, check_output_path, locked, owned, remove_leftovers, user_entries,
+                              write_marker)
 from pipeline.metrics import mse_to_psnr
 from pipeline.progress import progress
 
@@ -54,6 +66,7 @@ class TrainConfig:
     target_samples: int | None = None  # occupancy models: rays per batch adapt to this many samples; preset's
     log_every: int = 25
     checkpoint_every: int = 500
+    checkpoint_minutes: float = 2.0  # also a checkpoint after this much training time since the last one
     schedule_minutes: float | None = None  # the lr decays over this many minutes (None: --max-minutes or steps)
     # a trained run's resolved model settings (read_run_config fills it from config.json; ModelConfig.saved)
     model_saved: dict | None = None
@@ -72,13 +85,16 @@ class TrainConfig:
             raise InputError("--steps, --batch-rays and the log/checkpoint intervals must be at least 1")
         if not (self.lr > 0 and self.lr_final > 0):
             raise InputError(f"learning rates must be positive, got lr={self.lr} lr_final={self.lr_final}")
-        for name in ("max_minutes", "schedule_minutes"):
+        for name in ("max_minutes", "schedule_minutes", "checkpoint_minutes"):
             if getattr(self, name) is not None and not getattr(self, name) > 0:
                 raise InputError(f"--{name.replace('_', '-')} must be positive, got {getattr(self, name)}")
         if self.device not in ("auto", "cpu", "cuda"):
             raise InputError(f"--device must be auto, cpu or cuda, got {self.device!r}")
-        if self.device == "cuda" and not torch.cuda.is_available():
-            raise InputError("--device cuda was asked for but no CUDA GPU is available; use --device auto or cpu")
+        resolve_device(self.device)
+        if self.downscale < 1 or int(self.downscale) != self.downscale:
+            raise InputError(f"--downscale must be a whole number >= 1, got {self.downscale}")
+        if self.holdout_times < 0:
+            raise InputError(f"--holdout-times must be 0 (off) or at least 2, got {self.holdout_times}")
         self.model_config.resolved()
 
     @property
@@ -87,6 +103,11 @@ class TrainConfig:
 
 
 def resolve_device(name: str) -> torch.device:
+    """``auto`` (CUDA when present), ``cpu`` or ``cuda``; InputError for another name or a missing GPU."""
+    if name not in ("auto", "cpu", "cuda"):
+        raise InputError(f"--device must be auto, cpu or cuda, got {name!r}")
+    if name == "cuda" and not torch.cuda.is_available():
+        raise InputError("--device cuda was asked for but no CUDA GPU is available; use --device auto or cpu")
     return torch.device("cuda" if name == "cuda" or (name == "auto" and torch.cuda.is_available()) else "cpu")
 
 
@@ -148,20 +169,79 @@ def read_run_config(run: Path) -> TrainConfig:
         raise InputError(f"{path} is not a vidnerf run config ({error})") from None
 
 
-RUN_ARTIFACTS = ("config.json", LOG, CHECKPOINT, "eval", "orbit.mp4", "orbit_depth.mp4", "orbit.json",
-                 "orbit_frame0.png")
+def load_weights(module: torch.nn.Module, weights: dict, run: Path, what: str = "model") -> None:
+    """``load_state_dict`` with a one-line error when the checkpoint is not of the model its config.json
+    describes (a checkpoint copied from another run)."""
+    try:
+        module.load_state_dict(weights)
+    except (RuntimeError, ValueError, KeyError) as error:
+        detail = str(error).strip().splitlines()
+        detail = next((line.strip() for line in detail if "size mismatch" in line or "Missing" in line), detail[0])
+        raise InputError(f"{Path(run) / CHECKPOINT} does not match {Path(run) / 'config.json'} ({what}: "
+                         f"{detail[:160]}); it belongs to another run: restore that run's config.json or train "
+                         f"again") from None
 
 
-def clear_run(run: Path) -> None:
-    """Remove what an earlier run wrote into ``run`` (and nothing else the user keeps there)."""
-    import shutil
+# What a run writes into its folder; --overwrite moves exactly these aside, nothing else the user keeps there.
+RUN_ARTIFACTS = ("config.json", LOG, CHECKPOINT, "eval")
+RUN_ARTIFACT_PATTERNS = ("orbit*.mp4", "orbit*.json", "orbit*.png", "camera*_sweep*")
 
-    for name in RUN_ARTIFACTS:
-        path = run / name
-        if path.is_dir():
-            shutil.rmtree(path)
-        elif path.exists():
-            path.unlink()
+
+def run_artifacts(run: Path) -> list[Path]:
+    run = Path(run)
+    found = [run / name for name in RUN_ARTIFACTS if (run / name).exists()]
+    return found + sorted({p for pattern in RUN_ARTIFACT_PATTERNS for p in run.glob(pattern)})
+
+
+def _remove(path: Path) -> None:
+    if path.is_dir() and not path.is_symlink():
+        shutil.rmtree(path)
+    else:
+        path.unlink(missing_ok=True)
+
+
+def _restore_previous(run: Path) -> None:
+    """Undo an --overwrite whose new run never saved a checkpoint (killed with SIGKILL, power loss): the
+    previous run comes back. When the new run did save one, the previous run is dropped."""
+    previous = run / PREVIOUS
+    if not previous.is_dir():
+        return
+    if (run / CHECKPOINT).exists():
+        shutil.rmtree(previous)
+        return
+    for path in run_artifacts(run):
+        _remove(path)
+    for path in previous.iterdir():
+        os.replace(path, run / path.name)
+    previous.rmdir()
+
+
+@contextlib.contextmanager
+def _old_run_kept_until_first_checkpoint(run: Path, replacing: bool):
+    """Move an old run's artifacts into ``.previous-run/``; yield ``commit`` (called after each checkpoint), which
+    drops them. A failure before the first commit removes the new artifacts and puts the old ones back."""
+    previous, committed = run / PREVIOUS, [not replacing]
+    if replacing:
+        previous.mkdir()
+        for path in run_artifacts(run):
+            os.replace(path, previous / path.name)
+
+    def commit() -> None:
+        if not committed[0]:
+            shutil.rmtree(previous, ignore_errors=True)
+            committed[0] = True
+
+    try:
+        yield commit
+    except BaseException:
+        if not committed[0]:
+            _restore_previous(run)
+        raise
+
+
+def _half_run(run: Path) -> bool:
+    """A folder a vidnerf run created but whose training never saved a checkpoint (killed before it)."""
+    return owned(run) and not (run / CHECKPOINT).exists() and not (run / PREVIOUS).exists()
 
 
 @dataclass
@@ -192,8 +272,8 @@ def _init_state(config: TrainConfig, dataset: Dataset, device: torch.device, run
     state = TrainState(model, optimizer, generator, batch_rays=config.batch_rays)
     if resume:
         saved = load_checkpoint(run, device)
-        model.load_state_dict(saved["model"])
-        optimizer.load_state_dict(saved["optimizer"])
+        load_weights(model, saved["model"], run)
+        load_weights(optimizer, saved["optimizer"], run, "optimizer")
         generator.set_state(saved["generator"].cpu())
         torch.set_rng_state(saved["torch_rng"].cpu())
         state.step, state.seconds = int(saved["step"]), float(saved["seconds"])
@@ -224,8 +304,8 @@ def _train_step(state: TrainState, config: TrainConfig, dataset: Dataset, device
     if regularization is not None:
         loss = loss + regularization
     if not torch.isfinite(loss):
-        raise RunError(f"loss became {float(loss.detach())} at step {state.step + 1}; the last good checkpoint is kept. "
-                       f"Lower --lr (now {config.lr}) or check the data")
+        raise RunError(f"loss became {float(loss.detach())} at step {state.step + 1}: lower --lr (now {config.lr}) "
+                       f"or check the data")
     state.optimizer.zero_grad(set_to_none=True)
     loss.backward()
     state.optimizer.step()
@@ -238,7 +318,7 @@ def _train_step(state: TrainState, config: TrainConfig, dataset: Dataset, device
 
 def _write_config(run: Path, config: TrainConfig, dataset: Dataset) -> None:
     atomic_write_json(run / "config.json", {
-        "train": {k: v for k, v in asdict(config).items() if k != "model_saved"},  # it is "model"'s "resolved"
+        "train": _recorded(config),
         "model": describe(config.model_config),
         "dataset": {"format": dataset.format, "near": dataset.near, "far": dataset.far,
                     "aabb": dataset.aabb.tolist(), "splits": {k: len(v) for k, v in dataset.splits.items()},
@@ -248,35 +328,135 @@ def _write_config(run: Path, config: TrainConfig, dataset: Dataset) -> None:
     })
 
 
+def _recorded(config: TrainConfig) -> dict:
+    return {k: v for k, v in asdict(config).items() if k != "model_saved"}  # that is "model"'s "resolved"
+
+
+# With --resume: these extend the run (recorded in config.json); these say how to run, not what: free to change.
+EXTENDING = frozenset({"steps", "max_minutes"})
+HOW_TO_RUN = frozenset({"device", "checkpoint_every", "checkpoint_minutes", "log_every"})
+
+
+def resume_config(saved: TrainConfig, requested: TrainConfig, given: set[str]) -> tuple[TrainConfig, dict]:
+    """The run's own config with the ``given`` extensions and run-time settings of ``requested``; InputError
+    listing every given flag that contradicts the run's config.json. Returns the config and what changed."""
+    def same(name: str) -> bool:
+        ours, theirs = getattr(requested, name), getattr(saved, name)
+        if name == "data":
+            return Path(ours).expanduser().resolve() == Path(theirs).expanduser().resolve()
+        return ours == theirs
+
+    conflicts = [f"--{name.replace('_', '-')} {getattr(requested, name)} (the run has {getattr(saved, name)})"
+                 for name in sorted(given - EXTENDING - HOW_TO_RUN) if not same(name)]
+    if conflicts:
+        raise InputError(f"--resume continues the run as its config.json says, but {'; '.join(conflicts)}: drop "
+                         f"these flags, or train a new run into another --out")
+    changed = {name: getattr(requested, name) for name in sorted(given & (EXTENDING | HOW_TO_RUN)) if not same(name)}
+    return replace(saved, **changed), changed
+
+
+def _record_resume(run: Path, config: TrainConfig, step: int, changed: dict) -> None:
+    """config.json keeps the run's settings as they now are, and a line per resume that changed any."""
+    path = run / "config.json"
+    payload = json.loads(path.read_text())
+    payload["train"] = _recorded(config)
+    payload.setdefault("resumed", []).append({"at_step": step, "changed": changed})
+    atomic_write_json(path, payload)
+
+
+def _truncate_log(run: Path, step: int) -> None:
+    """Drop log lines past the checkpoint's step: they are trained again, and logged again, after a resume."""
+    path = run / LOG
+    if not path.exists():
+        return
+    lines = path.read_text().splitlines(keepends=True)
+    kept = []
+    for line in lines:
+        try:
+            if json.loads(line)["step"] <= step:
+                kept.append(line)
+        except (json.JSONDecodeError, KeyError, TypeError):  # a line cut short by a kill
+            continue
+    if len(kept) != len(lines):
+        atomic_write_bytes(path, "".join(kept).encode())
+
+
+def _check_run_folder(run: Path, overwrite: bool) -> None:
+    """A plain (not --resume) train into an existing folder: a trained run needs --overwrite; a half-run
+    (no checkpoint ever saved) or a folder without user content is free."""
+    if overwrite or _half_run(run):
+        return
+    if (run / CHECKPOINT).exists():
+        raise InputError(f"--out {run} holds a trained run; continue it with --resume, replace it with --overwrite, "
+                         f"or choose another folder")
+    check_output(run, overwrite)
+
+
 def train(config: TrainConfig, run: Path, resume: bool = False, overwrite: bool = False,
-          show_progress: bool = True) -> dict:
-    """Train (or resume) into ``run``; returns a summary (steps, seconds, last PSNR, rays/s)."""
+          show_progress: bool = True, given: set[str] | None = None) -> dict:
+    """Train (or resume) into ``run``; returns a summary (steps, seconds, last PSNR, rays/s).
+
+    ``given``: the settings the user named (the CLI's flags); with ``resume`` the others come from the run's
+    config.json. ``None`` (a library call): ``steps`` and ``max_minutes`` are taken from ``config``."""
     run = Path(run)
+    if resume and overwrite:
+        raise InputError("--resume continues a run and --overwrite replaces it; use one of them")
+    given = {"steps", "max_minutes"} if given is None else set(given)
     if resume:
-        saved = read_run_config(run)
-        config = TrainConfig(**{**asdict(saved), "steps": config.steps, "max_minutes": config.max_minutes})
-    config = config.with_preset_defaults()
-    config.validate()
-    if not resume and run.exists() and any(run.iterdir()):
-        prepare_output_dir(run, overwrite)  # raises unless --overwrite
+        if not (run / "config.json").is_file():
+            raise InputError(f"--resume: {run} is not a training run (no config.json); train without --resume first")
+    else:
+        config = config.with_preset_defaults()
+        config.validate()
+    check_output_path(run, overwrite, [config.data])
+    created = not run.exists()
+    run.mkdir(parents=True, exist_ok=True)
+    try:
+        with locked(run, "train"):
+            return _train_locked(config, run, resume, overwrite, show_progress, given, created)
+    except BaseException:
+        if created and not (run / CHECKPOINT).exists():
+            shutil.rmtree(run, ignore_errors=True)  # our own folder, and it never got a checkpoint
+        raise
+
+
+def _train_locked(config: TrainConfig, run: Path, resume: bool, overwrite: bool, show_progress: bool,
+                  given: set[str], created: bool) -> dict:
+    remove_leftovers(run)
+    _restore_previous(run)
+    changed = {}
+    if resume:
+        config, changed = resume_config(read_run_config(run), config, given)
+        config.validate()
+    elif not created:
+        _check_run_folder(run, overwrite)
     dataset = load_dataset(Path(config.data), config.downscale, config.background, config.holdout_times)
     if config.model in DYNAMIC_MODELS and not dataset.has_times:
         raise InputError(f"--model {config.model} is dynamic but {config.data} has no frame times; train a static "
                          f"model (--model fast or nerf) or give every frame a 'time' in [0, 1]")
     device = resolve_device(config.device)
     state = _init_state(config, dataset, device, run, resume)
-    if not resume and run.exists():
-        clear_run(run)  # only after the data and model loaded: a failed start keeps the old run
-    run.mkdir(parents=True, exist_ok=True)
-    if not resume:
+    if resume:
+        if state.step >= config.steps or (config.max_minutes and state.seconds >= 60 * config.max_minutes):
+            raise InputError(f"{run} already finished (step {state.step} of {config.steps}, {state.seconds / 60:.1f} "
+                             f"minutes); give --steps or --max-minutes beyond that to train further")
+        _truncate_log(run, state.step)
+        if changed:
+            _record_resume(run, config, state.step, changed)
+        return _loop(state, config, dataset, device, run, show_progress)
+    # the marker (--overwrite may clear the folder) only where nothing but runs lives
+    ours = created or owned(run) or not set(user_entries(run)) - set(run_artifacts(run))
+    with _old_run_kept_until_first_checkpoint(run, replacing=bool(run_artifacts(run))) as commit:
+        if ours:
+            write_marker(run, "train")
         _write_config(run, config, dataset)
-    return _loop(state, config, dataset, device, run, show_progress)
+        return _loop(state, config, dataset, device, run, show_progress, commit)
 
 
 def _loop(state: TrainState, config: TrainConfig, dataset: Dataset, device: torch.device, run: Path,
-          show_progress: bool) -> dict:
+          show_progress: bool, on_checkpoint=lambda: None) -> dict:
     limit = math.inf if config.max_minutes is None else config.max_minutes * 60
-    start_seconds, clock, rays_seen = state.seconds, time.perf_counter(), 0
+    start_step, start_seconds, clock, rays_seen = state.step, state.seconds, time.perf_counter(), 0
     # With --max-minutes the bar counts seconds of the budget (its ETA is the budget's, not that of 10^7 steps)
     by_time = math.isfinite(limit)
     bar = progress(None, f"train {config.model}", enabled=show_progress,
@@ -284,6 +464,13 @@ def _loop(state: TrainState, config: TrainConfig, dataset: Dataset, device: torc
                    initial=round(state.seconds) if by_time else state.step)
     if by_time:
         bar.unit = "s"
+    saved_at = [time.perf_counter(), start_step]
+
+    def save() -> None:
+        save_checkpoint(run, state.checkpoint())
+        saved_at[:] = [time.perf_counter(), state.step]
+        on_checkpoint()
+
     psnr, log = float("nan"), open(run / LOG, "a")
     try:
         while state.step < config.steps:
@@ -299,18 +486,28 @@ def _loop(state: TrainState, config: TrainConfig, dataset: Dataset, device: torc
                                       "batch_rays": state.batch_rays}) + "\n")
                 log.flush()
                 bar.set_postfix_str(f"step {state.step}, PSNR {psnr:.2f} dB")
-            if state.step % config.checkpoint_every == 0:
-                save_checkpoint(run, state.checkpoint())
+            if (state.step % config.checkpoint_every == 0
+                    or time.perf_counter() - saved_at[0] >= 60 * config.checkpoint_minutes):
+                save()
             if state.seconds >= limit:
                 break
-    except KeyboardInterrupt:
-        save_checkpoint(run, state.checkpoint())
-        raise
+    except KeyboardInterrupt as interrupt:
+        if state.step > saved_at[1]:
+            save()
+        raise Interrupted(f"{interrupt or 'Ctrl-C'}; {_kept(run, saved_at[1])}") from None
+    except RunError as error:
+        raise RunError(f"{error} ({_kept(run, saved_at[1])})") from None
     finally:
         log.close()
         bar.close()
-    save_checkpoint(run, state.checkpoint())
+    save()
     rays = rays_seen
     elapsed = state.seconds - start_seconds
     return {"run": str(run), "step": state.step, "seconds": round(state.seconds, 1), "last_psnr": psnr,
             "rays_per_second": round(rays / elapsed, 1) if elapsed > 0 else None}
+
+
+def _kept(run: Path, step: int) -> str:
+    if step > 0 and (run / CHECKPOINT).exists():
+        return f"checkpoint of step {step} kept: continue with vidnerf train --out {run} --resume"
+    return "no checkpoint had been saved, so nothing of this run is kept"
