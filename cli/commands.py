@@ -58,6 +58,10 @@ def add_ingest(sub) -> None:
                                                      "exhaustive")
     p.add_argument("--mapper", default="incremental", help="incremental (default) or global")
     p.add_argument("--max-features", type=int, default=4096, help="SIFT features per image")
+    p.add_argument("--seed", type=int, default=0, help="SfM's random seed (the same input and seed give the same "
+                                                       "cameras)")
+    p.add_argument("--nondeterministic", action="store_true",
+                   help="SIFT and mapping on all cores: cameras differ from run to run")
     p.add_argument("--overwrite", action="store_true", help="replace a non-empty --out")
     p.add_argument("--quiet", action="store_true")
 
@@ -68,7 +72,7 @@ def add_ingest(sub) -> None:
         from pipeline.sfm import SfmConfig
 
         sfm = SfmConfig(camera_model=args.camera_model, matcher=args.matcher, mapper=args.mapper,
-                        max_features=args.max_features)
+                        max_features=args.max_features, seed=args.seed, deterministic=not args.nondeterministic)
         config = IngestConfig(max_frames=args.max_frames, fps=args.fps, max_size=args.max_size,
                               masks=None if args.masks is None else str(args.masks), sfm=sfm)
         report = ingest(args.source, args.out, config, overwrite=args.overwrite, show_progress=not args.quiet)

@@ -33,10 +33,17 @@ def _raise_interrupted(signum, frame) -> None:
     raise Interrupted(signal.Signals(signum).name)
 
 
+# pycolmap installs glog's failure-signal handler when it is imported (a stack trace and an abort on SIGTERM, no
+# cleanup): the commands that use it import it before ours are installed, so ours replace it.
+USES_PYCOLMAP = ("ingest", "demo")
+
+
 @contextlib.contextmanager
-def _signals_interrupt():
+def _signals_interrupt(command: str):
     """SIGTERM and SIGHUP raise :class:`Interrupted` where the program is, as Ctrl-C does, so every command's
     cleanup runs (staged folders removed, a training checkpoint saved); the previous handlers come back after."""
+    if command in USES_PYCOLMAP:
+        import pycolmap  # noqa: F401
     previous = {s: signal.signal(s, _raise_interrupted) for s in (signal.SIGTERM, signal.SIGHUP)}
     try:
         yield
@@ -48,7 +55,7 @@ def _signals_interrupt():
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     try:
-        with _signals_interrupt():
+        with _signals_interrupt(args.command):
             message = args.run(args)
     except InputError as error:
         print(f"vidnerf {args.command}: error: {error}", file=sys.stderr)

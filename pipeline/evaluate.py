@@ -225,10 +225,9 @@ def _write_video(path: Path, frames: list[np.ndarray], fps: int) -> None:
 
     from pipeline.outputs import leftover_token
 
-    tmp = path.with_name(f".{path.name}.{leftover_token()}.tmp")
+    tmp = path.with_name(f".{path.stem}.{leftover_token()}.tmp{path.suffix}")  # FFmpeg picks the format by suffix
     try:
-        iio.imwrite(tmp, np.stack(frames), fps=fps, codec="libx264", quality=8, macro_block_size=1,
-                    extension=".mp4")
+        iio.imwrite(tmp, np.stack(frames), fps=fps, codec="libx264", quality=8, macro_block_size=1)
         tmp.replace(path)
     finally:
         tmp.unlink(missing_ok=True)

@@ -29,8 +29,9 @@ from pipeline.io import atomic_write_json, default_mode
 
 MARKER = ".vidnerf"
 LOCK = ".vidnerf.lock"
-# hidden leftovers of a process: staged folders, folders being replaced, atomic-write temporaries
-LEFTOVER = re.compile(r"^\..+\.(?P<pid>\d+)\.[0-9a-z_]+\.(partial|old|tmp)$")
+# hidden leftovers of a process: staged folders, folders being replaced, atomic-write temporaries (a temporary may
+# keep its format's suffix, ``.tmp.mp4``, for writers that choose the format by it)
+LEFTOVER = re.compile(r"^\..+\.(?P<pid>\d+)\.[0-9a-z_]+\.(partial|old|tmp)(\.[0-9a-z]+)?$")
 PREVIOUS = ".previous-run"  # an overwritten run, kept until the new one's first checkpoint (pipeline.train)
 OWN_FILES = {MARKER, LOCK, PREVIOUS}
 

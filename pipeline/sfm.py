@@ -36,6 +36,12 @@ class SfmConfig:
     fast_bundle_adjustment: bool = True  # COLMAP's video-data settings: global BA after 40 % growth, not 10 %
     num_threads: int = -1
     seed: int = 0
+    # Two runs give the same cameras (bit-identical): SIFT on one thread (with several, images get their
+    # database ids in finishing order, and the mapper depends on them), a seeded RANSAC in two-view verification
+    # (its per-thread generators otherwise differ), the mapper on one thread (several left ~1e-13 on cat.mp4).
+    # Measured: no slower on cat.mp4 (66 s against 78 s; mapping 31 against 35-44 s), +1.5 s of extraction on the
+    # 36-frame synthetic video. False: every stage on all cores, cameras vary from run to run.
+    deterministic: bool = True
 
     def validate(self) -> None:
         if self.camera_model not in CAMERA_MODELS:
@@ -101,7 +107,7 @@ def extract_features(image_dir: Path, database: Path, config: SfmConfig, mask_di
     if mask_dir is not None:
         reader.mask_path = str(mask_dir)
     extraction = pycolmap.FeatureExtractionOptions()
-    extraction.num_threads = config.num_threads
+    extraction.num_threads = 1 if config.deterministic else config.num_threads
     extraction.sift.max_num_features = config.max_features
     if config.first_octave is not None:
         extraction.sift.first_octave = config.first_octave
@@ -126,6 +132,9 @@ def match_features(database: Path, work_dir: Path, pairs: list[tuple[str, str]],
 
     matching = pycolmap.FeatureMatchingOptions()
     matching.num_threads = config.num_threads
+    verification = pycolmap.TwoViewGeometryOptions()
+    if config.deterministic:
+        verification.ransac.random_seed = config.seed
     pairing = pycolmap.ImportedPairingOptions()
     with progress(None, description, enabled=show_progress, total=len(pairs)) as bar:
         for i, piece in enumerate(chunks(pairs, PROGRESS_CHUNKS)):
@@ -133,7 +142,7 @@ def match_features(database: Path, work_dir: Path, pairs: list[tuple[str, str]],
             pair_list.write_text("".join(f"{a} {b}\n" for a, b in piece))
             pairing.match_list_path = str(pair_list)
             pycolmap.match_image_pairs(database, matching_options=matching, pairing_options=pairing,
-                                       device=pycolmap.Device.cpu)
+                                       verification_options=verification, device=pycolmap.Device.cpu)
             bar.update(len(piece))
 
 
@@ -184,7 +193,7 @@ def _map(database: Path, image_dir: Path, sparse: Path, config: SfmConfig, num_i
         return models
     options = pycolmap.IncrementalPipelineOptions()
     options.random_seed = config.seed
-    options.num_threads = config.num_threads
+    options.num_threads = 1 if config.deterministic else config.num_threads
     if config.fast_bundle_adjustment:
         options.ba_global_frames_ratio = 1.4
         options.ba_global_points_ratio = 1.4

@@ -179,7 +179,7 @@ def test_existing_run_is_not_overwritten_without_a_flag(synthetic_scene, tmp_pat
 
 
 @pytest.mark.parametrize("edit, message", [
-    (lambda m: m.update(fl_x=0.0), "focal lengths must be positive"),
+    (lambda m: m.update(fl_x=0.0), "'fl_x' must be positive"),
     (lambda m: m["frames"][0]["transform_matrix"][0].__setitem__(0, 3.0), "not a rigid transform"),
     (lambda m: m.update(near=5.0, far=1.0), "near"),
     (lambda m: m["frames"][1].update(time=1.5), r"times must lie in \[0, 1\]"),

@@ -25,8 +25,10 @@ VIDEO = SyntheticConfig(num_frames=36, width=320, height=240, supersample=1)
 
 @pytest.fixture(scope="module")
 def static_video(tmp_path_factory):
+    """The static synthetic video, ingested once into ``data/`` (the tests below read that dataset)."""
     root = tmp_path_factory.mktemp("static")
     make_synthetic_dataset(SyntheticConfig(**{**VIDEO.__dict__, "dynamic": False}), root / "video", show_progress=False)
+    assert main(["ingest", str(root / "video" / "video.mp4"), "--out", str(root / "data"), "--quiet"]) == 0
     return root
 
 
@@ -35,14 +37,16 @@ def _poses(transforms: dict, key=None) -> torch.Tensor:
     return opengl_to_opencv_c2w(torch.tensor([f["transform_matrix"] for f in frames], dtype=torch.float64))
 
 
-def _ingest_and_compare(video_dir, out, *extra):
-    assert main([
-        "ingest", str(video_dir / "video.mp4"), "--out", str(out), "--quiet", *extra]) == 0
+def _compare(video_dir, out):
     ours = json.loads((out / "transforms.json").read_text())
     truth = json.loads((video_dir / "transforms.json").read_text())
     by_index = {f["frame_index"]: f for f in truth["frames"]}
-    comparison = compare_trajectories(_poses(ours), _poses(ours, by_index))
-    return ours, truth, comparison
+    return ours, truth, compare_trajectories(_poses(ours), _poses(ours, by_index))
+
+
+def _ingest_and_compare(video_dir, out, *extra):
+    assert main(["ingest", str(video_dir / "video.mp4"), "--out", str(out), "--quiet", *extra]) == 0
+    return _compare(video_dir, out)
 
 
 # ------------------------------------------------------------------------------------------ pure geometry
@@ -142,7 +146,7 @@ def test_registration_below_80_percent_warns_and_below_40_fails(registered, outc
 
 def test_ingest_recovers_the_synthetic_cameras(static_video):
     out = static_video / "data"
-    ours, truth, comparison = _ingest_and_compare(static_video / "video", out)
+    ours, truth, comparison = _compare(static_video / "video", out)
     summary = comparison.summary()
     assert summary["cameras"] == VIDEO.num_frames  # every frame registered
     assert summary["rotation_max_deg"] < 0.5 * 2 and summary["rotation_median_deg"] < 0.5
@@ -168,8 +172,6 @@ def test_ingested_rays_hit_the_same_surface_points_as_the_true_cameras(static_vi
     """Load the written dataset with the static loader; its rays through a frame's pixels pass through the 3D
     points that the ground-truth camera sees at those pixels (mapped into the dataset's world)."""
     out = static_video / "data"
-    if not (out / "transforms.json").exists():
-        pytest.skip("needs test_ingest_recovers_the_synthetic_cameras to have run first")
     ours = json.loads((out / "transforms.json").read_text())
     truth = json.loads((static_video / "video" / "transforms.json").read_text())
     by_index = {f["frame_index"]: f for f in truth["frames"]}
@@ -201,7 +203,21 @@ def test_ingested_rays_hit_the_same_surface_points_as_the_true_cameras(static_vi
         distances.append((offset - along * directions).norm(dim=-1))
     distances = torch.cat(distances)
     extent = compare_trajectories(_poses(ours), _poses(ours, by_index)).extent
-    assert float(distances.median()) / extent < 0.002 and float(torch.quantile(distances, 0.9)) / extent < 0.005
+    # Bounds from the spread over SfM's randomness: with RANSAC seeds 0-4 the median was 0.168-0.192 % of the
+    # extent (mean 0.179, sd 0.009) and the 90th percentile 0.27-0.37 %; another 2-core machine saw 0.23 % before
+    # ingest was deterministic. So: the worst seen plus about 6 sd.
+    assert float(distances.median()) / extent < 0.0025 and float(torch.quantile(distances, 0.9)) / extent < 0.005
+
+
+def test_ingesting_the_same_video_twice_gives_the_same_cameras(static_video, tmp_path):
+    again = tmp_path / "again"
+    assert main(["ingest", str(static_video / "video" / "video.mp4"), "--out", str(again), "--quiet"]) == 0
+    first, second = (json.loads((d / "transforms.json").read_text()) for d in (static_video / "data", again))
+    assert [f["file_path"] for f in first["frames"]] == [f["file_path"] for f in second["frames"]]
+    matrices = [torch.tensor([f["transform_matrix"] for f in m["frames"]], dtype=torch.float64) for m in (first, second)]
+    assert float((matrices[0] - matrices[1]).abs().max()) < 1e-6
+    for key in ("fl_x", "fl_y", "cx", "cy"):
+        assert abs(first[key] - second[key]) < 1e-6, key
 
 
 def test_masks_keep_a_moving_object_out_of_the_reconstruction(tmp_path):
