@@ -35,26 +35,13 @@ from bench.cpu import cpu_record  # noqa: E402
 from geometry.errors import InputError  # noqa: E402
 from pipeline.io import atomic_write_json  # noqa: E402
 from pipeline.synthetic import SyntheticConfig, make_synthetic_dataset  # noqa: E402
-from pipeline.train import load_checkpoint  # noqa: E402
+from pipeline.run import load_checkpoint, read_log  # noqa: E402
 
 TRAIN = ["--model", "fast", "--preset", "small", "--batch-rays", "1024", "--quiet"]
 
 
 def vidnerf(*args: str) -> list[str]:
     return [sys.executable, "-m", "cli.main", *args]
-
-
-def read_log(run: Path) -> list[dict]:
-    path = run / "train_log.jsonl"
-    if not path.exists():
-        return []
-    lines = []
-    for line in path.read_text().splitlines():
-        try:
-            lines.append(json.loads(line))
-        except json.JSONDecodeError:  # the line being written at the kill
-            pass
-    return lines
 
 
 def trial(scene: Path, run: Path, kill_at: float, minutes: float, checkpoint_minutes: float) -> dict:

@@ -26,7 +26,8 @@ from pipeline.io import atomic_write_json
 from pipeline.metrics import psnr
 from pipeline.outputs import locked, remove_leftovers, staged_output
 from pipeline.progress import progress
-from pipeline.train import TrainConfig, load_checkpoint, load_weights, read_run_config, resolve_device
+from pipeline.run import load_checkpoint, load_weights
+from pipeline.train import TrainConfig, read_run_config, resolve_device
 
 DEFAULT_CHUNK = 8192
 

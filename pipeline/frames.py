@@ -157,10 +157,11 @@ def scan_frames(source: Path, stride: int = 1, show_progress: bool = True) -> Fr
 
 
 def decode_outcome(decoded: int, container: int | None, source: Path, fail_below: float = 0.5,
-                   warn_below: float = 0.97) -> list[str]:
+                   warn_below: float = 0.97, slack: int = 2) -> list[str]:
     """A warning when fewer frames decode than the container claims (a truncated or damaged file; containers
-    are often off by a frame or two, hence the slack), InputError when most of the clip is missing."""
-    if not container or decoded >= container:
+    are often off by a frame or two, hence ``slack`` frames and ``warn_below``), InputError when most of the clip
+    is missing."""
+    if not container or container - decoded <= slack:
         return []
     fraction = decoded / container
     message = (f"only {decoded} of the {container} frames that {Path(source).name} claims could be decoded "

@@ -128,7 +128,7 @@ def fit_image(config: ImageFitConfig, show_progress: bool = True) -> FitResult:
             prediction = model.from_features(train_features)
         loss = torch.mean((prediction - train_colors) ** 2)
         if not torch.isfinite(loss):
-            raise RunError(f"loss became {float(loss)} at step {step}; lower --lr (now {config.lr})")
+            raise RunError(f"loss became {float(loss.detach())} at step {step}; lower --lr (now {config.lr})")
         optimizer.zero_grad(set_to_none=True)
         loss.backward()
         optimizer.step()

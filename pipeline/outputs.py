@@ -188,7 +188,11 @@ def staged_output(out: Path, command: str, overwrite: bool = False, inputs=(), f
     out.parent.mkdir(parents=True, exist_ok=True)
     remove_leftovers(out.parent)
     staged = out.with_name(f".{out.name}.{leftover_token()}.partial")
-    staged.mkdir()
+    try:
+        staged.mkdir()
+    except PermissionError:
+        raise InputError(f"{flag} {out}: cannot write in {out.parent} (permission denied); choose a writable "
+                         f"folder") from None
     os.chmod(staged, default_mode(directory=True))
     try:
         yield staged

@@ -15,11 +15,8 @@ it (recorded in ``config.json``), and flags that contradict the run's ``config.j
 
 from __future__ import annotations
 
-import contextlib
-import io
 import json
 import math
-import os
 import shutil
 import time
 from dataclasses import asdict, dataclass, field, replace
@@ -32,14 +29,23 @@ from geometry.errors import InputError, Interrupted, RunError
 from models import fused
 from models.presets import DYNAMIC_MODELS, ModelConfig, build_model, describe
 from pipeline.datasets import Dataset, load_dataset, sample_batch
-from pipeline.io import atomic_write_bytes, atomic_write_json
-from pipeline.outputs import (PREVIOUS, check_output, check_output_path, locked, owned, remove_leftovers, user_entries,
-                              write_marker)
+from pipeline.io import atomic_write_json
 from pipeline.metrics import mse_to_psnr
+from pipeline.outputs import check_output, check_output_path, locked, owned, remove_leftovers, user_entries, write_marker
 from pipeline.progress import progress
-
-CHECKPOINT = "checkpoint.pt"
-LOG = "train_log.jsonl"
+from pipeline.run import (
+    CHECKPOINT,
+    LOG,
+    half_run,
+    kept_message,
+    load_checkpoint,
+    load_weights,
+    old_run_kept_until_first_checkpoint,
+    restore_previous,
+    run_artifacts,
+    save_checkpoint,
+    truncate_log,
+)
 
 
 @dataclass(frozen=True)
@@ -136,27 +142,6 @@ def make_adam(parameters, lr: float, betas: tuple[float, float] = (0.9, 0.999), 
         return torch.optim.Adam(parameters, **options)
 
 
-def save_checkpoint(run: Path, state: dict) -> None:
-    buffer = io.BytesIO()
-    torch.save(state, buffer)
-    atomic_write_bytes(run / CHECKPOINT, buffer.getvalue())
-
-
-def load_checkpoint(run: Path, device: torch.device) -> dict:
-    path = run / CHECKPOINT
-    if not path.exists():
-        raise InputError(f"{run} has no {CHECKPOINT} to resume or evaluate; train first")
-    try:
-        state = torch.load(path, map_location=device, weights_only=True)
-        missing = {"step", "seconds", "model", "optimizer", "generator", "torch_rng", "batch_rays"} - set(state)
-    except Exception as error:  # torch raises many types for truncated or foreign files
-        raise InputError(f"{path} is corrupt or not a vidnerf checkpoint ({type(error).__name__}); "
-                         f"restore a good copy or train again without --resume") from None
-    if missing:
-        raise InputError(f"{path} is incomplete (missing {', '.join(sorted(missing))}); train again")
-    return state
-
-
 def read_run_config(run: Path) -> TrainConfig:
     path = Path(run) / "config.json"
     if not path.exists():
@@ -167,81 +152,6 @@ def read_run_config(run: Path) -> TrainConfig:
         return TrainConfig(**{**payload["train"], "model_saved": payload.get("model", {}).get("resolved")})
     except (json.JSONDecodeError, KeyError, TypeError, AttributeError) as error:
         raise InputError(f"{path} is not a vidnerf run config ({error})") from None
-
-
-def load_weights(module: torch.nn.Module, weights: dict, run: Path, what: str = "model") -> None:
-    """``load_state_dict`` with a one-line error when the checkpoint is not of the model its config.json
-    describes (a checkpoint copied from another run)."""
-    try:
-        module.load_state_dict(weights)
-    except (RuntimeError, ValueError, KeyError) as error:
-        detail = str(error).strip().splitlines()
-        detail = next((line.strip() for line in detail if "size mismatch" in line or "Missing" in line), detail[0])
-        raise InputError(f"{Path(run) / CHECKPOINT} does not match {Path(run) / 'config.json'} ({what}: "
-                         f"{detail[:160]}); it belongs to another run: restore that run's config.json or train "
-                         f"again") from None
-
-
-# What a run writes into its folder; --overwrite moves exactly these aside, nothing else the user keeps there.
-RUN_ARTIFACTS = ("config.json", LOG, CHECKPOINT, "eval")
-RUN_ARTIFACT_PATTERNS = ("orbit*.mp4", "orbit*.json", "orbit*.png", "camera*_sweep*")
-
-
-def run_artifacts(run: Path) -> list[Path]:
-    run = Path(run)
-    found = [run / name for name in RUN_ARTIFACTS if (run / name).exists()]
-    return found + sorted({p for pattern in RUN_ARTIFACT_PATTERNS for p in run.glob(pattern)})
-
-
-def _remove(path: Path) -> None:
-    if path.is_dir() and not path.is_symlink():
-        shutil.rmtree(path)
-    else:
-        path.unlink(missing_ok=True)
-
-
-def _restore_previous(run: Path) -> None:
-    """Undo an --overwrite whose new run never saved a checkpoint (killed with SIGKILL, power loss): the
-    previous run comes back. When the new run did save one, the previous run is dropped."""
-    previous = run / PREVIOUS
-    if not previous.is_dir():
-        return
-    if (run / CHECKPOINT).exists():
-        shutil.rmtree(previous)
-        return
-    for path in run_artifacts(run):
-        _remove(path)
-    for path in previous.iterdir():
-        os.replace(path, run / path.name)
-    previous.rmdir()
-
-
-@contextlib.contextmanager
-def _old_run_kept_until_first_checkpoint(run: Path, replacing: bool):
-    """Move an old run's artifacts into ``.previous-run/``; yield ``commit`` (called after each checkpoint), which
-    drops them. A failure before the first commit removes the new artifacts and puts the old ones back."""
-    previous, committed = run / PREVIOUS, [not replacing]
-    if replacing:
-        previous.mkdir()
-        for path in run_artifacts(run):
-            os.replace(path, previous / path.name)
-
-    def commit() -> None:
-        if not committed[0]:
-            shutil.rmtree(previous, ignore_errors=True)
-            committed[0] = True
-
-    try:
-        yield commit
-    except BaseException:
-        if not committed[0]:
-            _restore_previous(run)
-        raise
-
-
-def _half_run(run: Path) -> bool:
-    """A folder a vidnerf run created but whose training never saved a checkpoint (killed before it)."""
-    return owned(run) and not (run / CHECKPOINT).exists() and not (run / PREVIOUS).exists()
 
 
 @dataclass
@@ -364,27 +274,10 @@ def _record_resume(run: Path, config: TrainConfig, step: int, changed: dict) -> 
     atomic_write_json(path, payload)
 
 
-def _truncate_log(run: Path, step: int) -> None:
-    """Drop log lines past the checkpoint's step: they are trained again, and logged again, after a resume."""
-    path = run / LOG
-    if not path.exists():
-        return
-    lines = path.read_text().splitlines(keepends=True)
-    kept = []
-    for line in lines:
-        try:
-            if json.loads(line)["step"] <= step:
-                kept.append(line)
-        except (json.JSONDecodeError, KeyError, TypeError):  # a line cut short by a kill
-            continue
-    if len(kept) != len(lines):
-        atomic_write_bytes(path, "".join(kept).encode())
-
-
 def _check_run_folder(run: Path, overwrite: bool) -> None:
     """A plain (not --resume) train into an existing folder: a trained run needs --overwrite; a half-run
     (no checkpoint ever saved) or a folder without user content is free."""
-    if overwrite or _half_run(run):
+    if overwrite or half_run(run):
         return
     if (run / CHECKPOINT).exists():
         raise InputError(f"--out {run} holds a trained run; continue it with --resume, replace it with --overwrite, "
@@ -423,7 +316,7 @@ def train(config: TrainConfig, run: Path, resume: bool = False, overwrite: bool 
 def _train_locked(config: TrainConfig, run: Path, resume: bool, overwrite: bool, show_progress: bool,
                   given: set[str], created: bool) -> dict:
     remove_leftovers(run)
-    _restore_previous(run)
+    restore_previous(run)
     changed = {}
     if resume:
         config, changed = resume_config(read_run_config(run), config, given)
@@ -440,14 +333,14 @@ def _train_locked(config: TrainConfig, run: Path, resume: bool, overwrite: bool,
         if state.step >= config.steps or (config.max_minutes and state.seconds >= 60 * config.max_minutes):
             raise InputError(f"{run} already finished (step {state.step} of {config.steps}, {state.seconds / 60:.1f} "
                              f"minutes); give --steps or --max-minutes beyond that to train further")
-        _truncate_log(run, state.step)
+        truncate_log(run, state.step)
         if changed:
             _record_resume(run, config, state.step, changed)
         return _loop(state, config, dataset, device, run, show_progress)
     # the marker (--overwrite may clear the folder) only where nothing but runs lives
     ours = created or owned(run) or not set(user_entries(run)) - set(run_artifacts(run))
-    with _old_run_kept_until_first_checkpoint(run, replacing=bool(run_artifacts(run))) as commit:
-        if ours:
+    with old_run_kept_until_first_checkpoint(run, replacing=bool(run_artifacts(run))) as commit:
+        if ours and not owned(run):
             write_marker(run, "train")
         _write_config(run, config, dataset)
         return _loop(state, config, dataset, device, run, show_progress, commit)
@@ -494,9 +387,9 @@ def _loop(state: TrainState, config: TrainConfig, dataset: Dataset, device: torc
     except KeyboardInterrupt as interrupt:
         if state.step > saved_at[1]:
             save()
-        raise Interrupted(f"{interrupt or 'Ctrl-C'}; {_kept(run, saved_at[1])}") from None
+        raise Interrupted(f"{interrupt or 'Ctrl-C'}; {kept_message(run, saved_at[1])}") from None
     except RunError as error:
-        raise RunError(f"{error} ({_kept(run, saved_at[1])})") from None
+        raise RunError(f"{error} ({kept_message(run, saved_at[1])})") from None
     finally:
         log.close()
         bar.close()
@@ -505,9 +398,3 @@ def _loop(state: TrainState, config: TrainConfig, dataset: Dataset, device: torc
     elapsed = state.seconds - start_seconds
     return {"run": str(run), "step": state.step, "seconds": round(state.seconds, 1), "last_psnr": psnr,
             "rays_per_second": round(rays / elapsed, 1) if elapsed > 0 else None}
-
-
-def _kept(run: Path, step: int) -> str:
-    if step > 0 and (run / CHECKPOINT).exists():
-        return f"checkpoint of step {step} kept: continue with vidnerf train --out {run} --resume"
-    return "no checkpoint had been saved, so nothing of this run is kept"

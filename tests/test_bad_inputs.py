@@ -195,6 +195,9 @@ CASES = [
                                         "--steps", "1"], 2, r"is 7x1; an image to fit needs at least 2x2"),
     ("fit-image-one-pixel", lambda w, t: ["fit-image", str(w["tiny"] / "one_pixel.png"), "--out", str(t / "f"),
                                           "--steps", "1"], 2, r"is 1x1;"),
+    ("fit-image-diverges", lambda w, t: ["fit-image", str(w["photos"] / "frame_00000.png"), "--out", str(t / "f"),
+                                         "--lr", "1e30", "--steps", "5", "--size", "16", "--quiet"], 1,
+     r"loss became nan at step \d; lower --lr"),
     ("fit-image-not-an-image", lambda w, t: ["fit-image", str(w["photos"] / "notes.txt"), "--out", str(t / "f")], 2,
      "not a readable image"),
     ("ingest-truncated-video", lambda w, t: ["ingest", str(w["truncated"]), "--out", str(t / "d"), "--quiet"], 2,
@@ -310,3 +313,92 @@ def test_a_resume_after_a_kill_drops_the_log_lines_past_the_checkpoint(world, tm
     assert main(["train", "--out", str(run), "--resume", "--quiet"]) == 0
     steps = [json.loads(line)["step"] for line in (run / "train_log.jsonl").read_text().splitlines()]
     assert steps == [1, 2, 3, 4]
+
+
+def _poison_from_step(monkeypatch, step: int) -> None:
+    """Training targets become NaN from the ``step``-th batch on: a loss that diverges there."""
+    import pipeline.train as trainer
+
+    original, calls = trainer.sample_batch, []
+
+    def poisoned(*args, **kwargs):
+        calls.append(1)
+        rays, colors = original(*args, **kwargs)
+        return rays, colors * float("nan") if len(calls) >= step else colors
+
+    monkeypatch.setattr(trainer, "sample_batch", poisoned)
+
+
+def test_a_new_run_that_fails_at_step_1_leaves_no_folder_and_says_nothing_was_kept(world, tmp_path, capsys,
+                                                                                   monkeypatch):
+    _poison_from_step(monkeypatch, 1)
+    run = tmp_path / "run"
+    assert main(["train", "--data", str(world["scene"]), "--out", str(run), "--steps", "4", *TRAIN]) == 1
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1 and "step 1" in err and "no checkpoint had been saved" in err, err
+    assert not run.exists()
+
+
+def test_overwrite_keeps_the_old_run_when_the_new_one_fails_before_its_first_checkpoint(world, tmp_path, capsys,
+                                                                                        monkeypatch):
+    run = tmp_path / "run"
+    shutil.copytree(world["run"], run)
+    (run / "notes.txt").write_text("the user's notes on this run")
+    before = tree_digest(run)
+    _poison_from_step(monkeypatch, 1)
+    assert main(["train", "--data", str(world["scene"]), "--out", str(run), "--steps", "4", "--overwrite",
+                 *TRAIN]) == 1
+    assert "no checkpoint had been saved" in capsys.readouterr().err
+    assert tree_digest(run) == before and not (run / ".previous-run").exists()
+
+
+def test_a_checkpoint_comes_by_time_when_steps_are_slow(world, tmp_path, capsys, monkeypatch):
+    _poison_from_step(monkeypatch, 3)
+    run = tmp_path / "run"
+    assert main(["train", "--data", str(world["scene"]), "--out", str(run), "--steps", "10", "--checkpoint-every",
+                 "1000", "--checkpoint-minutes", "1e-9", *TRAIN]) == 1
+    err = capsys.readouterr().err
+    assert "checkpoint of step 2 kept" in err and "--resume" in err, err
+    import torch
+
+    assert torch.load(run / "checkpoint.pt", weights_only=True)["step"] == 2
+
+
+def test_an_interrupted_overwrite_after_a_kill_brings_the_old_run_back(world, tmp_path):
+    """SIGKILL between moving the old run aside and the new run's first checkpoint: the next command that
+    takes the folder restores the old run before anything else."""
+    run = tmp_path / "run"
+    shutil.copytree(world["run"], run)
+    before = tree_digest(run)
+    previous = run / ".previous-run"
+    previous.mkdir()
+    for name in ("config.json", "train_log.jsonl", "checkpoint.pt"):
+        os.replace(run / name, previous / name)
+    (run / "config.json").write_text("{}")  # the new run's, killed before its checkpoint
+    assert main(["train", "--data", str(world["scene"]), "--out", str(run), *TRAIN]) == 2  # a run again: refused
+    assert tree_digest(run) == before and not previous.exists()
+
+
+def test_a_truncated_video_warns_with_the_numbers_and_fails_when_most_is_missing():
+    from geometry.errors import InputError
+    from pipeline.frames import decode_outcome
+
+    assert decode_outcome(24, 24, Path("a.mp4")) == [] and decode_outcome(24, None, Path("a.mp4")) == []
+    assert decode_outcome(23, 24, Path("a.mp4")) == []  # containers are often a frame off
+    (warning,) = decode_outcome(20, 24, Path("a.mp4"))
+    assert "only 20 of the 24 frames" in warning and "truncated" in warning
+    with pytest.raises(InputError, match="only 10 of the 24 frames"):
+        decode_outcome(10, 24, Path("a.mp4"))
+
+
+@pytest.mark.skipif(os.geteuid() == 0, reason="root may write into a folder without write permission")
+def test_an_unwritable_out_is_refused_before_any_work(tmp_path, capsys):
+    locked_away = tmp_path / "read_only"
+    locked_away.mkdir()
+    locked_away.chmod(0o500)
+    try:
+        assert main(["synth", "--out", str(locked_away / "scene"), "--quiet"]) == 2
+        err = capsys.readouterr().err
+        assert "permission denied" in err and ".partial" not in err, err
+    finally:
+        locked_away.chmod(0o700)

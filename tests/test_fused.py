@@ -112,3 +112,11 @@ def test_the_kernel_can_be_switched_off(monkeypatch):
     finally:
         monkeypatch.undo()
         fused.available.cache_clear()
+
+
+def test_the_kernel_cache_key_changes_with_the_cpu(monkeypatch):
+    """A home folder shared by two machines: a kernel built with -march=native for one CPU is never loaded on
+    another (the key holds the CPU's model and flags)."""
+    here = fused.library_path()
+    monkeypatch.setattr(fused, "cpu_signature", lambda: "x86_64 flags: avx2 fma | model name: another CPU")
+    assert fused.library_path() != here and fused.library_path().parent == here.parent

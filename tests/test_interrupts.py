@@ -3,7 +3,6 @@ SIGKILL (no cleanup possible) leaves nothing that blocks a re-run or corrupts a 
 
 from __future__ import annotations
 
-import json
 import signal
 import subprocess
 import sys
@@ -13,8 +12,8 @@ from pathlib import Path
 import pytest
 import torch
 
+from pipeline.run import load_checkpoint, read_log
 from pipeline.synthetic import SyntheticConfig, make_synthetic_dataset
-from pipeline.train import load_checkpoint
 
 ROOT = Path(__file__).resolve().parents[1]
 TRAIN = ["--model", "fast", "--preset", "small", "--batch-rays", "256", "--log-every", "1", "--quiet"]
@@ -34,16 +33,15 @@ def _wait_for(condition, seconds: float = 120.0) -> None:
 
 
 def _logged_steps(run: Path) -> list[int]:
-    path = run / "train_log.jsonl"
-    if not path.exists():
-        return []
-    steps = []
-    for line in path.read_text().splitlines():
-        try:
-            steps.append(json.loads(line)["step"])
-        except json.JSONDecodeError:
-            pass
-    return steps
+    return [record["step"] for record in read_log(run)]
+
+
+def _start_training(scene: Path, run: Path, logged: int) -> subprocess.Popen:
+    """A long training (no checkpoint due by steps or time) once it has logged ``logged`` steps."""
+    process = _vidnerf("train", "--data", str(scene), "--out", str(run), "--steps", "100000",
+                       "--checkpoint-minutes", "60", *TRAIN)
+    _wait_for(lambda: len(_logged_steps(run)) >= logged or process.poll() is not None)
+    return process
 
 
 @pytest.fixture(scope="module")
@@ -56,9 +54,7 @@ def scene(tmp_path_factory) -> Path:
 
 def test_sigterm_during_training_saves_a_checkpoint_that_resumes(scene, tmp_path):
     run = tmp_path / "run"
-    process = _vidnerf("train", "--data", str(scene), "--out", str(run), "--steps", "100000",
-                       "--checkpoint-minutes", "60", *TRAIN)
-    _wait_for(lambda: len(_logged_steps(run)) >= 3 or process.poll() is not None)
+    process = _start_training(scene, run, logged=3)
     process.send_signal(signal.SIGTERM)
     _, err = process.communicate(timeout=60)
     assert process.returncode == 130, err
@@ -74,9 +70,7 @@ def test_sigterm_during_training_saves_a_checkpoint_that_resumes(scene, tmp_path
 
 def test_a_run_killed_before_its_first_checkpoint_does_not_block_a_plain_rerun(scene, tmp_path):
     run = tmp_path / "run"
-    process = _vidnerf("train", "--data", str(scene), "--out", str(run), "--steps", "100000",
-                       "--checkpoint-minutes", "60", *TRAIN)
-    _wait_for(lambda: len(_logged_steps(run)) >= 2 or process.poll() is not None)
+    process = _start_training(scene, run, logged=2)
     process.send_signal(signal.SIGKILL)
     process.wait(timeout=60)
     assert not (run / "checkpoint.pt").exists() and (run / "config.json").exists()  # a half-run
