@@ -99,17 +99,15 @@ def timed_steps(state, config: TrainConfig, dataset, steps: int) -> tuple[float,
         with timer("forward"):  # the field with gradients and the compositing (the march is timed apart)
             out = model(rays, randomized=True, background=background)
         with timer("loss_and_regularizers"):
-            loss = torch.mean((out.rgb - target) ** 2)
-            regularization = model.regularization()
-            loss = loss if regularization is None else loss + regularization
+            loss = sum(model.losses(out, target).values())
         with timer("backward"):
             state.optimizer.zero_grad(set_to_none=True)
             loss.backward()
         with timer("adam"):
             state.optimizer.step()
         counts["rays"] += rays.shape[0]
-        counts["kept_samples"] += int(out.extras["samples_per_ray"].sum())
-        counts["marched_samples"] += int(out.extras["marched_per_ray"][0, 0] * rays.shape[0])
+        counts["kept_samples"] += int(out.samples_per_ray.sum())
+        counts["marched_samples"] += int(out.marched_per_ray[0, 0] * rays.shape[0])
         per_ray = max(float(out.extras["samples_per_ray"].mean()), 1.0)
         state.batch_rays = int(min(max(config.target_samples / per_ray, 256), 8 * config.batch_rays))
         state.step += 1

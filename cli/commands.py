@@ -167,7 +167,7 @@ def add_study_static(sub) -> None:
         if args.report_only:
             return f"wrote {write_report(args.out)}"
         minutes = {"nerf": args.minutes, "fast": args.fast_minutes}
-        return f"wrote {run_study(args.data, args.out, minutes, args.downscale, args.every, args.only, not args.quiet)}"
+        return run_study(args.data, args.out, minutes, args.downscale, args.every, args.only, not args.quiet)
 
     p.set_defaults(run=run)
 
@@ -199,13 +199,10 @@ def add_train(sub) -> None:
     p = sub.add_parser("train", help="train a radiance field on a posed dataset (Blender, nerfstudio, npz)")
     p.add_argument("--data", default=None, help="dataset folder or .npz (with --resume: the run's own)")
     p.add_argument("--out", type=Path, default=None, help="run folder (default: runs/<dataset name>)")
-    p.add_argument("--model", default=None,
-                   help="static: fast (tri-planes + occupancy grid, the CPU default) or nerf; dynamic (needs frame "
-                        "times): fastdyn (fast + space-time planes), fastdef (fast seen through a grid deformation), "
-                        "tnerf (NeRF with time input), dnerf (D-NeRF)")
-    p.add_argument("--preset", default=None,
-                   help="nerf, tnerf, dnerf: paper (8x256, 64+128 samples, default), small, tiny; "
-                        "fast, fastdyn, fastdef: default, small")
+    from models.registry import help_text
+
+    p.add_argument("--model", default=None, help=f"default fast. {help_text()}")
+    p.add_argument("--preset", default=None, help="a preset of the model (see --model)")
     p.add_argument("--steps", type=int, default=None, help="total steps (default 20000; with --resume: the run's, "
                                                            "a larger value extends it)")
     p.add_argument("--max-minutes", type=float, default=None, help="stop after this much training time in all")

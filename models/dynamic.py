@@ -63,6 +63,10 @@ class DeformationField(nn.Module):
         offset = self.mlp(encoded) * half_extent.to(positions)
         return torch.where(times > 0, offset, torch.zeros_like(offset))
 
+    def regularizers(self, names: set[str]) -> dict[str, Tensor]:
+        """None: D-NeRF trains its deformation by the photometric loss alone."""
+        return {}
+
 
 @dataclass(frozen=True)
 class GridDeformationConfig:
@@ -94,12 +98,10 @@ class GridDeformation(nn.Module):
         half_extent = (self.aabb[1] - self.aabb[0]) / 2  # predicted in box units, applied in world units
         return (self.mlp(features) * half_extent.to(positions)).reshape(positions.shape)
 
-    def regularization(self, name: str) -> Tensor:
-        if name == "time_smoothness":
-            return self.time.smoothness()
-        if name == "time_staticness":
-            return self.time.staticness()
-        return torch.zeros((), device=self.aabb.device)
+    def regularizers(self, names: set[str]) -> dict[str, Tensor]:
+        """The deformation's temporal terms on its time planes (``time_smoothness``, ``time_staticness``)."""
+        terms = {"time_smoothness": self.time.smoothness, "time_staticness": self.time.staticness}
+        return {name: terms[name]() for name in names if name in terms}
 
 
 class DeformedField(RadianceField):
@@ -121,11 +123,14 @@ class DeformedField(RadianceField):
         offset = self.deformation(positions, require_times(times, "the deformation field"))
         return self.canonical.density(positions + offset, times)
 
-    def regularization(self, name: str) -> Tensor:
-        """The named regulariser summed over the parts that have one (the canonical field's TV, the
+    def regularizers(self, names: set[str]) -> dict[str, Tensor]:
+        """Each named regulariser summed over the parts that have it (the canonical field's TV, the
         deformation's temporal terms)."""
-        return sum(part.regularization(name) for part in (self.canonical, self.deformation)
-                   if hasattr(part, "regularization"))
+        total: dict[str, Tensor] = {}
+        for part in (self.canonical, self.deformation):
+            for name, value in part.regularizers(names).items():
+                total[name] = total[name] + value if name in total else value
+        return total
 
 
 def canonical_renderer(renderer: HierarchicalRenderer | OccupancyRenderer

@@ -121,11 +121,15 @@ class FastField(RadianceField):
     def density(self, positions: Tensor, times: Tensor | None = None) -> Tensor:
         return self._geometry(positions, times)[0]
 
-    def regularization(self, name: str) -> Tensor:
-        if name == "tv":
-            return self.encoding.total_variation()
-        if name == "time_smoothness":
-            return self.time_planes.smoothness() if self.time_planes is not None else torch.zeros(())
-        if name == "time_staticness":
-            return self.time_planes.staticness() if self.time_planes is not None else torch.zeros(())
-        raise KeyError(f"FastField has no regulariser {name!r}")
+    def regularizers(self, names: set[str]) -> dict[str, Tensor]:
+        """``tv`` of the space planes; ``time_smoothness`` and ``time_staticness`` of the space-time planes (a
+        static field has none)."""
+        values = {}
+        if "tv" in names:
+            values["tv"] = self.encoding.total_variation()
+        if self.time_planes is not None:
+            if "time_smoothness" in names:
+                values["time_smoothness"] = self.time_planes.smoothness()
+            if "time_staticness" in names:
+                values["time_staticness"] = self.time_planes.staticness()
+        return values

@@ -46,6 +46,11 @@ class RadianceField(nn.Module, ABC):
     def forward(self, positions: Tensor, viewdirs: Tensor, times: Tensor | None = None) -> FieldOutput:
         """``positions [..., 3]``, unit ``viewdirs [..., 3]``, ``times [..., 1]`` or None -> :class:`FieldOutput`."""
 
+    def regularizers(self, names: set[str]) -> dict[str, Tensor]:
+        """The unweighted regularisers of this field among ``names`` (a renderer weights them); a field without
+        one of them leaves it out. Asked by name, so none that no preset weights is ever computed."""
+        return {}
+
     def density(self, positions: Tensor, times: Tensor | None = None) -> Tensor:
         """Density only ``[...]`` (occupancy-grid updates); density never depends on the view direction, so
         any direction will do. Fields with a cheaper density-only path override this."""

@@ -1,4 +1,4 @@
-"""Named models and presets: ``build_model(ModelConfig, aabb)`` returns a renderer over radiance fields.
+"""The models' named presets (what :mod:`models.registry` builds from).
 
 Each preset is a plain set of values (saved in a run's ``config.json``): the field's configuration, the
 sampler's, and the training defaults (learning rates, rays per batch) that suit it.
@@ -6,17 +6,6 @@ sampler's, and the training defaults (learning rates, rays per batch) that suit 
 
 from __future__ import annotations
 
-from copy import deepcopy
-from dataclasses import asdict, dataclass, field, fields
-
-from torch import Tensor, nn
-
-from geometry.errors import InputError
-from models.dynamic import DeformationConfig, DeformationField, DeformedField, GridDeformation, GridDeformationConfig
-from models.fast import FastField, FastFieldConfig
-from models.nerf import NeRFField, NeRFFieldConfig
-from models.occupancy import OccupancyGrid, enclosing_cube
-from models.rendering import HierarchicalRenderer, OccupancyRenderer
 
 
 def _with(preset: dict, field_values: dict | None = None, **values) -> dict:
@@ -139,92 +128,3 @@ PRESETS = {
                             steps_per_cell=2.0 if name == "default" else preset["steps_per_cell"])
                 for name, preset in FAST.items()},
 }
-FIELD_CONFIGS = {"nerf": NeRFFieldConfig, "tnerf": NeRFFieldConfig, "dnerf": NeRFFieldConfig,
-                 "fast": FastFieldConfig, "fastdyn": FastFieldConfig, "fastdef": FastFieldConfig}
-DEFAULT_PRESET = {"nerf": "paper", "tnerf": "paper", "dnerf": "paper", "fast": "default", "fastdyn": "default",
-                  "fastdef": "default"}
-DYNAMIC_MODELS = ("tnerf", "dnerf", "fastdyn", "fastdef")
-DEFORMATION_MODELS = ("dnerf", "fastdef")  # a canonical scene seen through a deformation
-
-
-@dataclass(frozen=True)
-class ModelConfig:
-    name: str = "nerf"
-    preset: str | None = None  # None: the model's default preset
-    overrides: dict = field(default_factory=dict)  # values that replace the preset's (field or sampler keys)
-    # A trained run's settings as its config.json recorded them (``resolved()`` of the config it was trained
-    # with): set, they are the model's, whatever the preset says today, so a later preset change cannot alter
-    # the model an old checkpoint is loaded into. None: the preset with the overrides.
-    saved: dict | None = None
-
-    @property
-    def preset_name(self) -> str:
-        return self.preset or DEFAULT_PRESET.get(self.name, "")
-
-    def resolved(self) -> dict:
-        return self._preset_values() if self.saved is None else self._saved_values()
-
-    def _saved_values(self) -> dict:
-        """The saved settings. A field setting the run does not record takes the field's default (a setting added
-        later defaults to the behaviour before it); a sampler or training setting it lacks, the preset's."""
-        preset = self._preset_values(without_overrides=True)  # raises for an unknown model or preset
-        saved_field = dict(self.saved.get("field", {}))
-        unknown = sorted(set(saved_field) - {f.name for f in fields(FIELD_CONFIGS[self.name])})
-        if unknown:
-            raise InputError(f"the run's config.json names {self.name} field settings this version does not know "
-                             f"({', '.join(unknown)}); train it again with this version")
-        return {**preset, **deepcopy(self.saved), "field": deepcopy(saved_field)}
-
-    def _preset_values(self, without_overrides: bool = False) -> dict:
-        if self.name not in PRESETS:
-            raise InputError(f"unknown model {self.name!r}; choose one of: {', '.join(PRESETS)}")
-        presets = PRESETS[self.name]
-        preset = self.preset_name
-        if preset not in presets:
-            raise InputError(f"unknown preset {preset!r} for {self.name}; choose one of: {', '.join(presets)}")
-        values = {**presets[preset], "field": {**presets[preset]["field"]}}
-        field_keys = {f.name for f in fields(FIELD_CONFIGS[self.name])}
-        for key, value in ({} if without_overrides else self.overrides).items():
-            if key in field_keys:
-                values["field"][key] = value
-            elif key in values:
-                values[key] = value
-            else:
-                raise InputError(f"{self.name} has no setting {key!r}")
-        return values
-
-
-def build_model(config: ModelConfig, aabb: Tensor) -> nn.Module:
-    values = config.resolved()
-    if config.name in ("nerf", "tnerf", "dnerf"):
-        field_config = NeRFFieldConfig(**values["field"])
-
-        def make_field() -> nn.Module:
-            field = NeRFField(field_config, aabb)
-            if config.name == "dnerf":  # each of the coarse and fine fields has its own deformation, as D-NeRF
-                field = DeformedField(field, DeformationField(DeformationConfig(**values["deformation"]), aabb))
-            return field
-
-        fine = make_field() if values["num_fine"] > 0 else None
-        return HierarchicalRenderer(make_field(), fine, values["num_coarse"], values["num_fine"])
-    field_config = FastFieldConfig(**{**values["field"], "resolutions": tuple(values["field"]["resolutions"])})
-    field = FastField(field_config, aabb)
-    if config.name == "fastdef":
-        deformation = values["deformation"]
-        field = DeformedField(field, GridDeformation(GridDeformationConfig(
-            **{**deformation, "resolutions": tuple(deformation["resolutions"])}), aabb))
-    # cells beyond the box are empty at once; one grid per stretch of time for a dynamic field
-    grid = OccupancyGrid(enclosing_cube(aabb), values["grid_resolution"], time_bins=values["time_bins"])
-    # occupancy=False (an ablation): the grid is never probed, so every cell stays occupied
-    return OccupancyRenderer(field, grid, values["steps_per_cell"],
-                             update_every=values["update_every"] if values["occupancy"] else 0,
-                             probe_fraction=values["probe_fraction"],
-                             regularization={"tv": values["tv_weight"],
-                                             "time_smoothness": values.get("time_smoothness_weight", 0.0),
-                                             "time_staticness": values.get("time_staticness_weight", 0.0)},
-                             early_stop=values["early_stop"], skip_factor=values["skip_factor"])
-
-
-def describe(config: ModelConfig) -> dict:
-    """What a run's config.json records of its model; ``resolved`` is read back as ``ModelConfig.saved``."""
-    return {**{k: v for k, v in asdict(config).items() if k != "saved"}, "resolved": config.resolved()}

@@ -6,6 +6,11 @@
 - :class:`OccupancyRenderer`: equal steps through an occupancy grid's occupied cells, packed samples, early
   ray termination (the ``fast`` model's renderer).
 Chunking for images of any size is :func:`render_chunked`.
+
+The contract the trainer and the evaluator rely on (:class:`Renderer`): ``forward(rays [R], randomized,
+background, generator) -> RenderOutput``; ``before_step(step)`` before each training step (nothing by default);
+``losses(output, target) -> dict[str, Tensor]``, already weighted, whose sum is the training loss (``rgb``, the
+photometric MSE, is always there). A field's regularisers come from ``RadianceField.regularizers(names)``.
 """
 
 from __future__ import annotations
@@ -38,17 +43,55 @@ class RenderOutput:
     rgb: Tensor  # [R, 3]
     depth: Tensor  # [R, 1] expected z-depth sum_i w_i t_i
     opacity: Tensor  # [R, 1]
-    extras: dict[str, Tensor] = field(default_factory=dict)  # e.g. coarse_rgb [R, 3]; losses use them
+    coarse_rgb: Tensor | None = None  # [R, 3] hierarchical sampling: the coarse pass's colour (its own loss)
+    samples_per_ray: Tensor | None = None  # [R, 1] occupancy renderer: samples the field saw (sizes the batch)
+    marched_per_ray: Tensor | None = None  # [R, 1] occupancy renderer: steps marched per ray, on average
+    deformation_magnitude: Tensor | None = None  # [R, 1] deformation models: |dx| weighted along the ray
+    layers: dict[str, Tensor] = field(default_factory=dict)  # [R, k] per-ray outputs of layered models
+
+    PER_RAY = ("coarse_rgb", "samples_per_ray", "marched_per_ray", "deformation_magnitude")
+
+    def per_ray(self) -> dict[str, Tensor]:
+        """The optional per-ray outputs that are set, by name (layers included)."""
+        return {**{k: getattr(self, k) for k in self.PER_RAY if getattr(self, k) is not None}, **self.layers}
+
+    def with_per_ray(self, rgb: Tensor, depth: Tensor, opacity: Tensor, per_ray: dict[str, Tensor]) -> "RenderOutput":
+        """An output of the same kind from new tensors (chunks joined, moved to another device)."""
+        fixed = {k: per_ray[k] for k in self.PER_RAY if k in per_ray}
+        return RenderOutput(rgb, depth, opacity, **fixed, layers={k: v for k, v in per_ray.items() if k not in fixed})
+
+
+def mse(prediction: Tensor, target: Tensor) -> Tensor:
+    return torch.mean((prediction - target) ** 2)
+
+
+class Renderer(nn.Module):
+    """What every renderer is to the trainer and the evaluator (see the module docstring)."""
+
+    def before_step(self, step: int) -> None:
+        """Called before training step ``step`` (an occupancy grid refreshes here); nothing by default."""
+
+    def losses(self, output: RenderOutput, target: Tensor) -> dict[str, Tensor]:
+        """Weighted losses by name: the photometric MSE (``rgb``), the coarse pass's, the regularisers'."""
+        losses = {"rgb": mse(output.rgb, target)}
+        if output.coarse_rgb is not None:
+            losses["coarse_rgb"] = mse(output.coarse_rgb, target)
+        return {**losses, **self.weighted_regularizers()}
+
+    def weighted_regularizers(self) -> dict[str, Tensor]:
+        return {}
 
 
 def composite_samples(density: Tensor, rgb: Tensor, t: Tensor, rays: RayBundle, background: Tensor | None,
                       extras: dict[str, Tensor]) -> tuple[RenderOutput, Tensor]:
-    """Composite ``density [R, S]`` and ``rgb [R, S, 3]`` at ``t [R, S]``; returns the output and weights."""
+    """Composite ``density [R, S]`` and ``rgb [R, S, 3]`` at ``t [R, S]``; returns the output and weights.
+    ``extras``: the field's per-sample outputs (a deformation's offsets ``[R, S, 3]``)."""
     weights, _, _ = weights_from_density(density, deltas_from_t(t, rays.directions))
+    magnitude = None
     if "deformation" in extras:  # per-sample offsets [R, S, 3] -> the expected displacement a pixel sees [R, 1]
-        extras["deformation_magnitude"] = (weights * extras["deformation"].norm(dim=-1)).sum(-1, keepdim=True)
+        magnitude = (weights * extras["deformation"].norm(dim=-1)).sum(-1, keepdim=True)
     result = RenderOutput(composite_rgb(weights, rgb, background), composite_depth(weights, t),
-                          accumulate(weights), extras)
+                          accumulate(weights), deformation_magnitude=magnitude)
     return result, weights
 
 
@@ -67,7 +110,7 @@ def render_samples(field: RadianceField, rays: RayBundle, t: Tensor, background:
     return composite_samples(out.density, out.rgb, t, rays, background, dict(out.extras))
 
 
-class HierarchicalRenderer(nn.Module):
+class HierarchicalRenderer(Renderer):
     """Coarse field on ``num_coarse`` stratified samples; fine field (if any) on coarse + ``num_fine``."""
 
     def __init__(self, coarse: RadianceField, fine: RadianceField | None, num_coarse: int, num_fine: int):
@@ -84,14 +127,14 @@ class HierarchicalRenderer(nn.Module):
         bins = midpoints_to_bins(t_coarse, rays.near, rays.far)
         t_fine = sample_pdf(bins[..., 1:-1], weights[..., 1:-1], self.num_fine, randomized, generator)
         fine, _ = render_samples(self.fine, rays, merge_samples(t_coarse, t_fine.detach()), background)
-        fine.extras["coarse_rgb"] = coarse.rgb
+        fine.coarse_rgb = coarse.rgb
         return fine
 
 
 def render_chunked(renderer: nn.Module, rays: RayBundle, chunk: int, background: Tensor | None = None
                    ) -> RenderOutput:
     """Render rays of any batch shape ``[...]`` without gradients, ``chunk`` rays at a time (bounded memory).
-    Per-ray extras ``[R, k]`` (e.g. ``deformation_magnitude``) come back in ``extras`` shaped ``[..., k]``."""
+    Every output, the optional per-ray ones too (e.g. ``deformation_magnitude``), comes back shaped ``[..., k]``."""
     shape = rays.shape
     flat = rays.reshape(-1)
     parts = []
@@ -99,9 +142,10 @@ def render_chunked(renderer: nn.Module, rays: RayBundle, chunk: int, background:
         for start in range(0, flat.shape[0], chunk):
             parts.append(renderer(flat[start:start + chunk], randomized=False, background=background))
     cat = lambda tensors: torch.cat(tensors).reshape(*shape, -1)  # noqa: E731
-    per_ray = [k for k, v in parts[0].extras.items() if v.ndim == 2] if parts else []
-    return RenderOutput(cat([p.rgb for p in parts]), cat([p.depth for p in parts]), cat([p.opacity for p in parts]),
-                        {k: cat([p.extras[k] for p in parts]) for k in per_ray})
+    names = parts[0].per_ray() if parts else {}
+    return parts[0].with_per_ray(cat([p.rgb for p in parts]), cat([p.depth for p in parts]),
+                                 cat([p.opacity for p in parts]),
+                                 {k: cat([p.per_ray()[k] for p in parts]) for k in names})
 
 
 def ray_box_interval(rays: RayBundle, aabb: Tensor) -> tuple[Tensor, Tensor]:
@@ -116,7 +160,7 @@ def ray_box_interval(rays: RayBundle, aabb: Tensor) -> tuple[Tensor, Tensor]:
     return t_enter, t_exit
 
 
-class OccupancyRenderer(nn.Module):
+class OccupancyRenderer(Renderer):
     """March equal world-space steps through the scene box; evaluate the field only in occupied cells.
 
     Samples are packed (a flat list sorted by ray, see :func:`geometry.packed_weights`), so empty space costs
@@ -154,10 +198,12 @@ class OccupancyRenderer(nn.Module):
         if self.update_every and step % self.update_every == 0:
             self.grid.update(self.field.density, self.step_size, self.probe_fraction)
 
-    def regularization(self) -> Tensor | None:
-        if not self.regularization_weights or not hasattr(self.field, "regularization"):
-            return None
-        return sum(w * self.field.regularization(name) for name, w in self.regularization_weights.items())
+    def weighted_regularizers(self) -> dict[str, Tensor]:
+        """The field's regularisers that have a weight, times it."""
+        if not self.regularization_weights:
+            return {}
+        values = self.field.regularizers(set(self.regularization_weights))
+        return {name: self.regularization_weights[name] * value for name, value in values.items()}
 
     def march(self, rays: RayBundle, randomized: bool) -> tuple[Tensor, Tensor, Tensor | None]:
         """Packed samples in occupied cells, ``ray_ids [M]`` (sorted by ray, then along it) and ``t [M]``, and
@@ -246,9 +292,10 @@ class OccupancyRenderer(nn.Module):
         if background is not None:
             rgb = rgb + (1.0 - opacity) * background.to(rgb)
         depth = packed_accumulate(weights, ray_ids, num_rays, t[:, None])
-        extras = {"samples_per_ray": counts.float()[:, None],
-                  "marched_per_ray": torch.full((num_rays, 1), marched / max(num_rays, 1), device=t.device)}
+        magnitude = None
         if "deformation" in out.extras:  # the expected displacement a pixel sees [R, 1], as composite_samples
-            extras["deformation_magnitude"] = packed_accumulate(seen_weights, seen_ids, num_rays,
-                                                                out.extras["deformation"].norm(dim=-1, keepdim=True))
-        return RenderOutput(rgb, depth, opacity, extras)
+            magnitude = packed_accumulate(seen_weights, seen_ids, num_rays,
+                                          out.extras["deformation"].norm(dim=-1, keepdim=True))
+        return RenderOutput(rgb, depth, opacity, samples_per_ray=counts.float()[:, None],
+                            marched_per_ray=torch.full((num_rays, 1), marched / max(num_rays, 1), device=t.device),
+                            deformation_magnitude=magnitude)

@@ -18,7 +18,7 @@ from torch import Tensor
 from geometry import Cameras, InputError, OrbitSpec, arc, captured_arc_deg, image_rays, orbit, orbit_from_cameras
 from models import fused
 from models.dynamic import canonical_renderer
-from models.presets import DEFORMATION_MODELS, DYNAMIC_MODELS, build_model
+from models.registry import build_model, deformation_models
 from models.rendering import RenderOutput, render_chunked
 from pipeline.datasets import Dataset, load_dataset
 from pipeline.images import save_rgb
@@ -62,7 +62,8 @@ def render_view(loaded: LoadedRun, cameras: Cameras, index: int, time_value: flo
     ds = loaded.dataset
     rays = image_rays(cameras, index, ds.near, ds.far, time_value).map(lambda t: t.to(loaded.device))
     out = render_chunked(loaded.model, rays, chunk, ds.background.to(loaded.device))
-    return RenderOutput(out.rgb.cpu(), out.depth.cpu(), out.opacity.cpu(), {k: v.cpu() for k, v in out.extras.items()})
+    return out.with_per_ray(out.rgb.cpu(), out.depth.cpu(), out.opacity.cpu(),
+                            {k: v.cpu() for k, v in out.per_ray().items()})
 
 
 def camera_motion(dataset: Dataset) -> dict:
@@ -269,9 +270,10 @@ def render_orbit(run: Path, config: OrbitConfig, device: str = "auto", chunk: in
 
 def _render_orbit_locked(run: Path, config: OrbitConfig, device: str, chunk: int, show_progress: bool) -> dict:
     loaded = load_run(run, device)
-    times = frame_times(config, loaded.config.model in DYNAMIC_MODELS)
-    if config.canonical and loaded.config.model not in DEFORMATION_MODELS:
-        raise InputError(f"--canonical needs a deformation model ({', '.join(DEFORMATION_MODELS)}); this run is "
+    spec = loaded.config.model_config.spec
+    times = frame_times(config, spec.dynamic)
+    if config.canonical and not spec.has_deformation:
+        raise InputError(f"--canonical needs a deformation model ({', '.join(deformation_models())}); this run is "
                          f"{loaded.config.model}")
     cameras = orbit_cameras(loaded, config)
     if config.canonical:  # built once: an occupancy model's canonical renderer probes a grid of its own
@@ -282,8 +284,8 @@ def _render_orbit_locked(run: Path, config: OrbitConfig, device: str, chunk: int
         result = render_view(loaded, cameras, i, times[i], chunk)
         rgb_frames.append(to_uint8(result.rgb))
         depth_frames.append(to_uint8(colorize_depth(result.depth, loaded.dataset.near, loaded.dataset.far)))
-        if "deformation_magnitude" in result.extras:
-            deformation.append(result.extras["deformation_magnitude"])
+        if result.deformation_magnitude is not None:
+            deformation.append(result.deformation_magnitude)
     run, stem = Path(run), output_stem(config)
     _write_video(run / f"{stem}.mp4", rgb_frames, config.fps)
     _write_video(run / f"{stem}_depth.mp4", depth_frames, config.fps)

@@ -85,15 +85,18 @@ def _config(ablation: Ablation, data: Path, minutes: dict[str, float], downscale
 
 
 def _existing(run: Path, config: TrainConfig) -> bool:
+    """The run was trained with this config (a setting its config.json lacks, added since, counts as the same)
+    and evaluated."""
     try:
         saved = json.loads((run / "config.json").read_text())["train"]
-        return saved == json.loads(json.dumps(asdict(config))) and (run / "eval" / "test" / "metrics.json").exists()
-    except (OSError, json.JSONDecodeError, KeyError):
+        wanted = json.loads(json.dumps({k: v for k, v in asdict(config).items() if k != "model_saved"}))
+        return all(saved.get(k, v) == v for k, v in wanted.items()) and (run / "eval" / "test" / "metrics.json").exists()
+    except (OSError, json.JSONDecodeError, KeyError, AttributeError):
         return False
 
 
 def run_study(data: Path, out: Path, minutes: dict[str, float], downscale: int, every: int,
-              only: list[str] | None = None, show_progress: bool = True) -> Path:
+              only: list[str] | None = None, show_progress: bool = True) -> str:
     """``minutes``: training budget per model name (``{"nerf": 5, "fast": 2}``)."""
     if every < 1:
         raise InputError(f"--every must be at least 1, got {every}")
@@ -115,7 +118,11 @@ def run_study(data: Path, out: Path, minutes: dict[str, float], downscale: int, 
             continue
         train(config, run, overwrite=True, show_progress=show_progress)
         evaluate(run, "test", every=every, show_progress=show_progress)
-    return write_report(Path(out))
+    missing = [a.name for a in ABLATIONS if not (Path(out) / "runs" / a.name / "eval" / "test" / "metrics.json").exists()]
+    if missing:  # --only trained a subset: the report compares them all, so it waits for the rest
+        return (f"trained {', '.join(only or [])} into {Path(out) / 'runs'}; the report needs every ablation, "
+                f"still missing: {', '.join(missing)} (run study-static without --only to train them)")
+    return f"wrote {write_report(Path(out))}"
 
 
 # ------------------------------------------------------------------------------------------------- report

@@ -27,7 +27,7 @@ from torch import Tensor
 
 from geometry.errors import InputError, Interrupted, RunError
 from models import fused
-from models.presets import DYNAMIC_MODELS, ModelConfig, build_model, describe
+from models.registry import ModelConfig, build_model, describe
 from pipeline.datasets import Dataset, load_dataset, sample_batch
 from pipeline.io import atomic_write_json
 from pipeline.metrics import mse_to_psnr
@@ -205,23 +205,19 @@ def _train_step(state: TrainState, config: TrainConfig, dataset: Dataset, device
     for group in state.optimizer.param_groups:
         group["lr"] = learning_rate(config, training_progress(config, state.step, state.seconds))
     model = state.model
-    if hasattr(model, "before_step"):  # e.g. occupancy-grid refresh
-        model.before_step(state.step)
+    model.before_step(state.step)  # e.g. occupancy-grid refresh
     out = model(rays, randomized=True, background=background, generator=None)
-    mse = torch.mean((out.rgb - target) ** 2)
-    loss = mse + sum(torch.mean((v - target) ** 2) for k, v in out.extras.items() if k.endswith("_rgb"))
-    regularization = model.regularization() if hasattr(model, "regularization") else None
-    if regularization is not None:
-        loss = loss + regularization
+    losses = model.losses(out, target)
+    mse, loss = losses["rgb"], sum(losses.values())
     if not torch.isfinite(loss):
         raise RunError(f"loss became {float(loss.detach())} at step {state.step + 1}: lower --lr (now {config.lr}) "
                        f"or check the data")
     state.optimizer.zero_grad(set_to_none=True)
     loss.backward()
     state.optimizer.step()
-    if config.target_samples and "samples_per_ray" in out.extras:
+    if config.target_samples and out.samples_per_ray is not None:
         # Constant work per step (instant-ngp's trick): many rays once empty space is skipped, few before.
-        per_ray = max(float(out.extras["samples_per_ray"].mean()), 1.0)
+        per_ray = max(float(out.samples_per_ray.mean()), 1.0)
         state.batch_rays = int(min(max(config.target_samples / per_ray, 256), 8 * config.batch_rays))
     return float(loss.detach()), float(mse.detach())
 
@@ -324,7 +320,7 @@ def _train_locked(config: TrainConfig, run: Path, resume: bool, overwrite: bool,
     elif not created:
         _check_run_folder(run, overwrite)
     dataset = load_dataset(Path(config.data), config.downscale, config.background, config.holdout_times)
-    if config.model in DYNAMIC_MODELS and not dataset.has_times:
+    if config.model_config.spec.dynamic and not dataset.has_times:
         raise InputError(f"--model {config.model} is dynamic but {config.data} has no frame times; train a static "
                          f"model (--model fast or nerf) or give every frame a 'time' in [0, 1]")
     device = resolve_device(config.device)

@@ -41,21 +41,21 @@ def test_constant_density_over_segment_composites_to_beer_lambert_opacity():
     torch.testing.assert_close(weights.sum(), torch.tensor(1 - math.exp(-sigma_value * length), dtype=torch.float64))
 
 
-def test_huge_density_gives_one_hot_weight_and_depth_of_that_sample():
-    t = torch.linspace(1.0, 3.0, 16)
-    sigma = torch.zeros(16)
+def test_huge_density_gives_one_hot_weight_and_depth_of_that_sample(device):
+    t = torch.linspace(1.0, 3.0, 16, device=device)
+    sigma = torch.zeros(16, device=device)
     sigma[5] = 1e8
     weights, _, _ = weights_from_density(sigma, deltas_from_t(t))
-    expected = torch.zeros(16)
+    expected = torch.zeros(16, device=device)
     expected[5] = 1.0
     torch.testing.assert_close(weights, expected)
     torch.testing.assert_close(composite_depth(weights, t), t[5:6])
 
 
-def test_weights_sum_to_at_most_one_even_with_huge_optical_depths():
+def test_weights_sum_to_at_most_one_even_with_huge_optical_depths(device):
     g = torch.Generator().manual_seed(0)
-    t = torch.sort(torch.rand(100, 32, generator=g) * 5, dim=-1).values
-    sigma = torch.rand(100, 32, generator=g) * torch.logspace(-3, 3, 100)[:, None]
+    t = torch.sort(torch.rand(100, 32, generator=g) * 5, dim=-1).values.to(device)
+    sigma = (torch.rand(100, 32, generator=g) * torch.logspace(-3, 3, 100)[:, None]).to(device)
     weights, _, _ = weights_from_density(sigma, deltas_from_t(t))
     assert (weights >= 0).all() and (accumulate(weights) <= 1 + 1e-6).all()
     # the last delta is 1e9, so any ray with density at its last sample is fully opaque

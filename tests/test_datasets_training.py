@@ -16,6 +16,7 @@ import torch
 from cli.main import main
 from geometry import InputError, RunError, image_rays
 import models.presets as presets
+import models.registry as registry
 from models.fast import FastFieldConfig
 from pipeline.datasets import load_dataset
 from pipeline.evaluate import load_run
@@ -133,14 +134,14 @@ def test_a_run_loads_and_resumes_with_the_settings_it_was_trained_with_not_today
 
 def test_a_saved_run_lacking_a_field_setting_gets_the_fields_default_and_an_unknown_one_is_refused():
     box = torch.tensor([[-1.0] * 3, [1.0] * 3])
-    saved = presets.ModelConfig("fast", "small").resolved()
+    saved = registry.ModelConfig("fast", "small").resolved()
     assert saved["field"]["hidden"] != FastFieldConfig.hidden  # the preset's value differs from the default
     del saved["field"]["hidden"]  # a run trained before the setting existed
-    model = presets.build_model(presets.ModelConfig("fast", "small", saved=saved), box)
+    model = registry.build_model(registry.ModelConfig("fast", "small", saved=saved), box)
     assert model.field.config.hidden == FastFieldConfig.hidden
     saved["field"]["no_such_setting"] = 1
     with pytest.raises(InputError, match="no_such_setting.*train it again"):
-        presets.ModelConfig("fast", "small", saved=saved).resolved()
+        registry.ModelConfig("fast", "small", saved=saved).resolved()
 
 
 def test_corrupted_checkpoint_is_refused_with_a_clear_error(synthetic_scene, tmp_path, capsys):

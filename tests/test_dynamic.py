@@ -11,7 +11,7 @@ import torch
 
 from geometry import Cameras, InputError, RayBundle, image_rays, look_at, opencv_to_opengl_c2w
 from models.dynamic import DeformationConfig, DeformationField
-from models.presets import ModelConfig, build_model
+from models.registry import ModelConfig, build_model
 from pipeline.evaluate import evaluate
 from pipeline.train import TrainConfig, train
 
@@ -86,6 +86,7 @@ def static_fast_psnr(moving_ball, tmp_path_factory) -> float:
 
 
 @pytest.mark.parametrize("model", ["fastdyn", "fastdef"])
+@pytest.mark.slow
 def test_the_fast_models_learn_the_motion_and_beat_the_static_model_on_held_out_times(model, moving_ball,
                                                                                       static_fast_psnr, tmp_path):
     before, dynamic = _train_and_score(moving_ball, tmp_path, model, "small", 200,
@@ -115,6 +116,7 @@ def static_nerf_psnr(big_ball, tmp_path_factory) -> float:
 
 
 @pytest.mark.parametrize("model", ["tnerf", "dnerf"])
+@pytest.mark.slow
 def test_the_mlp_models_learn_the_motion_and_beat_a_static_nerf_on_held_out_times(model, big_ball, static_nerf_psnr,
                                                                                   tmp_path):
     overrides = {**MLP_TRAINING["model_overrides"], **({"time_frequencies": 4} if model == "tnerf" else {
@@ -253,9 +255,9 @@ def test_dnerf_renders_its_canonical_scene_and_the_deformation_size(tmp_path):
     at_zero = render_chunked(renderer, rays.with_times(0.0), 1024, background)
     later = render_chunked(renderer, rays.with_times(0.5), 1024, background)
     assert torch.allclose(canonical.rgb, at_zero.rgb, atol=1e-6)
-    assert torch.equal(at_zero.extras["deformation_magnitude"], torch.zeros_like(at_zero.opacity))
+    assert torch.equal(at_zero.deformation_magnitude, torch.zeros_like(at_zero.opacity))
     # 0.1 in box units (half-extent 1) times each ray's opacity: sum_i w_i |dx_i| = 0.1 * sum_i w_i
-    assert torch.allclose(later.extras["deformation_magnitude"], 0.1 * later.opacity, atol=1e-5)
+    assert torch.allclose(later.deformation_magnitude, 0.1 * later.opacity, atol=1e-5)
     with pytest.raises(InputError, match="deformation models"):
         canonical_renderer(build_model(ModelConfig("tnerf", "tiny"), torch.tensor([[-1.0] * 3, [1.0] * 3])))
 
@@ -284,7 +286,7 @@ def test_fastdef_renders_its_canonical_scene_and_the_deformation_size():
     renderer.field.deformation.mlp.output.bias.data = torch.tensor([0.0, 0.0, 0.1])
     shifted = render_chunked(renderer, rays.with_times(0.7), 1024, background)
     # 0.1 in box units (half-extent 1) times each ray's opacity: sum_i w_i |dx_i| = 0.1 * sum_i w_i
-    assert torch.allclose(shifted.extras["deformation_magnitude"], 0.1 * shifted.opacity, atol=1e-5)
+    assert torch.allclose(shifted.deformation_magnitude, 0.1 * shifted.opacity, atol=1e-5)
     with pytest.raises(InputError, match="deformation models"):
         canonical_renderer(build_model(ModelConfig("fastdyn", "small"), torch.tensor([[-1.0] * 3, [1.0] * 3])))
 
@@ -300,8 +302,16 @@ def test_a_fastdef_run_renders_its_canonical_scene_and_deformation_videos(moving
     canonical = render_orbit(run, OrbitConfig(frames=2, fps=2, canonical=True), show_progress=False)
     assert Path(canonical["orbit"]).name == "orbit_canonical.mp4" and Path(canonical["orbit"]).stat().st_size > 0
     assert "deformation" not in canonical  # the canonical scene is not deformed
-    moving = render_orbit(run, OrbitConfig(frames=2, fps=2, time=0.5), show_progress=False)
-    assert Path(moving["deformation"]).stat().st_size > 0 and moving["deformation_max"] >= 0
+    config = OrbitConfig(frames=2, fps=2, time=0.5)
+    moving = render_orbit(run, config, show_progress=False)
+    assert Path(moving["deformation"]).stat().st_size > 0
+    # the colour scale's top is the largest |dx| a pixel of the video saw (1.0 when nothing moved at all)
+    from pipeline.evaluate import load_run, orbit_cameras, render_view
+
+    loaded = load_run(run)
+    cameras = orbit_cameras(loaded, config)
+    top = max(float(render_view(loaded, cameras, i, 0.5).deformation_magnitude.max()) for i in range(2))
+    assert moving["deformation_max"] == pytest.approx(top or 1.0, rel=1e-5)
     with pytest.raises(InputError, match="deformation model"):
         train(TrainConfig(data=moving_ball, model="fastdyn", preset="small", steps=1, checkpoint_every=10**6),
               tmp_path / "fastdyn", show_progress=False)

@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import json
 
+import pytest
+
 from models.planes import TimePlanes, TriPlaneEncoding
 from pipeline.dynamic_report import SCENES, plane_parameters, write_report
 
@@ -23,6 +25,7 @@ def _write_results(results, records: list[dict]) -> None:
         (results / f"{r['model']}_{r['scene']}{'_' + r['tag'] if r['tag'] else ''}.json").write_text(json.dumps(r))
 
 
+@pytest.mark.slow
 def test_the_report_is_computed_from_the_result_files(tmp_path):
     results = tmp_path / "bench" / "results" / "dynamic"
     results.mkdir(parents=True)
@@ -88,6 +91,7 @@ def _views(inner: float, ends: float) -> list[dict]:
             for i in range(5)]
 
 
+@pytest.mark.slow
 def test_the_clip_ends_sentence_compares_corner_aligned_with_centred_time_cells(tmp_path):
     results = tmp_path / "bench" / "results" / "dynamic"
     results.mkdir(parents=True)
@@ -118,6 +122,7 @@ def test_the_clip_ends_sentence_compares_corner_aligned_with_centred_time_cells(
     assert "The clip's ends" not in write_report(tmp_path / "reports" / "dynamic", tmp_path).read_text()
 
 
+@pytest.mark.slow
 def test_the_colour_collapse_table_joins_each_checked_run_to_its_result(tmp_path):
     results = tmp_path / "bench" / "results" / "dynamic"
     health_dir = tmp_path / "bench" / "results" / "colour_health"
@@ -154,6 +159,7 @@ def test_the_colour_collapse_table_joins_each_checked_run_to_its_result(tmp_path
     assert "## Colour collapse" not in write_report(tmp_path / "reports" / "dynamic", tmp_path).read_text()
 
 
+@pytest.mark.slow
 def test_the_steps_or_rays_sentence_orders_the_sampling_runs(tmp_path):
     results = tmp_path / "bench" / "results" / "dynamic"
     results.mkdir(parents=True)
@@ -183,6 +189,7 @@ def test_the_steps_or_rays_sentence_orders_the_sampling_runs(tmp_path):
         write_report(tmp_path / "reports" / "dynamic", tmp_path).read_text()
 
 
+@pytest.mark.slow
 def test_runs_before_the_fused_kernel_are_held_against_the_grid_sample_copy_of_the_headline(tmp_path):
     results = tmp_path / "bench" / "results" / "dynamic"
     results.mkdir(parents=True)
@@ -220,6 +227,7 @@ def test_runs_before_the_fused_kernel_are_held_against_the_grid_sample_copy_of_t
     assert "over 5 scenes" in write_report(tmp_path / "reports" / "dynamic", tmp_path).read_text()
 
 
+@pytest.mark.slow
 def test_a_change_of_the_preset_is_held_against_the_kept_copy_of_the_headline_before_it(tmp_path):
     results = tmp_path / "bench" / "results" / "dynamic"
     results.mkdir(parents=True)

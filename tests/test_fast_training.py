@@ -60,6 +60,7 @@ def ball_scene(tmp_path_factory) -> tuple[Path, Cameras]:
     return root, cameras
 
 
+@pytest.mark.slow
 def test_fast_learns_a_ball_to_high_psnr_in_seconds_with_the_true_depth(ball_scene, tmp_path):
     root, cameras = ball_scene
     # the finest planes about as fine as the pixels' footprint on the ball (40 px images); coarse levels first

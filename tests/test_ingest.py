@@ -144,6 +144,7 @@ def test_registration_below_80_percent_warns_and_below_40_fails(registered, outc
 # ------------------------------------------------------------------------------------- the whole pipeline
 
 
+@pytest.mark.slow
 def test_ingest_recovers_the_synthetic_cameras(static_video):
     out = static_video / "data"
     ours, truth, comparison = _compare(static_video / "video", out)
@@ -168,6 +169,7 @@ def test_ingest_recovers_the_synthetic_cameras(static_video):
     assert np.median(np.abs(np.asarray(cloud.points)), axis=0).max() < 1.0  # normalised: the scene is in the box
 
 
+@pytest.mark.slow
 def test_ingested_rays_hit_the_same_surface_points_as_the_true_cameras(static_video):
     """Load the written dataset with the static loader; its rays through a frame's pixels pass through the 3D
     points that the ground-truth camera sees at those pixels (mapped into the dataset's world)."""
@@ -209,6 +211,7 @@ def test_ingested_rays_hit_the_same_surface_points_as_the_true_cameras(static_vi
     assert float(distances.median()) / extent < 0.0025 and float(torch.quantile(distances, 0.9)) / extent < 0.005
 
 
+@pytest.mark.slow
 def test_ingesting_the_same_video_twice_gives_the_same_cameras(static_video, tmp_path):
     again = tmp_path / "again"
     assert main(["ingest", str(static_video / "video" / "video.mp4"), "--out", str(again), "--quiet"]) == 0
@@ -220,6 +223,7 @@ def test_ingesting_the_same_video_twice_gives_the_same_cameras(static_video, tmp
         assert abs(first[key] - second[key]) < 1e-6, key
 
 
+@pytest.mark.slow
 def test_masks_keep_a_moving_object_out_of_the_reconstruction(tmp_path):
     config = VIDEO
     make_synthetic_dataset(config, tmp_path / "video", show_progress=False)
@@ -294,6 +298,7 @@ def test_a_one_frame_video_and_a_still_camera_are_refused(tmp_path, capsys):
     _nothing_left(tmp_path / "out")
 
 
+@pytest.mark.slow
 def test_a_camera_without_parallax_fails_with_advice_and_writes_nothing(tmp_path, capsys):
     """A tripod shot of the dynamic scene: the frames differ (the sphere moves) but the camera never
     translates, so there is no parallax to triangulate from."""

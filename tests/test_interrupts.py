@@ -15,6 +15,7 @@ import torch
 from pipeline.run import load_checkpoint, read_log
 from pipeline.synthetic import SyntheticConfig, make_synthetic_dataset
 
+pytestmark = pytest.mark.slow  # real processes: start-up, training and SfM
 ROOT = Path(__file__).resolve().parents[1]
 TRAIN = ["--model", "fast", "--preset", "small", "--batch-rays", "256", "--log-every", "1", "--quiet"]
 

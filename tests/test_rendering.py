@@ -79,7 +79,7 @@ def test_occupancy_renderer_matches_a_dense_reference_on_an_analytic_field():
         out = render_chunked(fast, rays, 4096, background)
         errors[dilate] = (out.rgb - reference.rgb).abs()
         # it skipped work: far fewer field queries than a dense march through the whole box
-        samples = fast(rays.reshape(-1), randomized=False).extras["samples_per_ray"]
+        samples = fast(rays.reshape(-1), randomized=False).samples_per_ray
         assert float(samples.mean()) < 0.5 * fast.max_samples
     # conservative (dilated) skipping matches the reference everywhere; plain skipping may miss grazing rims
     # (a few pixels whose ray crosses only a sliver of a cell) but nowhere else
@@ -109,7 +109,7 @@ def test_early_termination_changes_the_image_by_less_than_its_threshold(sigma):
         assert (out.rgb - reference.rgb).abs().max() < 2e-3, key
         assert (out.opacity - reference.opacity).abs().max() < 1e-3, key
     if sigma == 200.0:  # opaque: termination skips the inside of the ball
-        marched = {k: float(outputs[k, "train"].extras["marched_per_ray"][0]) for k in ("off", "on")}
+        marched = {k: float(outputs[k, "train"].marched_per_ray[0]) for k in ("off", "on")}
         assert marched["on"] < 0.6 * marched["off"]  # measured: 36 against 71 samples per ray
 
 

@@ -85,6 +85,7 @@ def test_existing_output_is_refused_without_overwrite(tmp_path, capsys):
     assert (out / "keep.txt").read_text() == "user data"
 
 
+@pytest.mark.slow
 def test_demo_runs_the_whole_flow_and_says_where_the_video_is(tmp_path):
     from pipeline.demo import run_demo
 

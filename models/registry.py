@@ -1,0 +1,170 @@
+"""The model registry: one :class:`ModelSpec` per model, the only place that knows the models by name.
+
+``build_model(ModelConfig, aabb)`` returns a renderer over radiance fields; the CLI's ``--model`` choices, the
+"is this model dynamic" and "has it a deformation" checks and the reports read the specs. Adding a model is one
+new spec in :data:`MODELS` (and its presets in :mod:`models.presets`), no other edit.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from copy import deepcopy
+from dataclasses import asdict, dataclass, field, fields
+
+from torch import Tensor, nn
+
+from geometry.errors import InputError
+from models.dynamic import DeformationConfig, DeformationField, DeformedField, GridDeformation, GridDeformationConfig
+from models.fast import FastField, FastFieldConfig
+from models.nerf import NeRFField, NeRFFieldConfig
+from models.occupancy import OccupancyGrid, enclosing_cube
+from models.presets import PRESETS
+from models.rendering import HierarchicalRenderer, OccupancyRenderer
+
+
+@dataclass(frozen=True)
+class ModelSpec:
+    name: str
+    summary: str  # one line, for --help
+    field_config: type  # the field's config dataclass: its fields are the keys of a preset's "field"
+    presets: dict[str, dict]  # name -> values (models.presets)
+    default_preset: str
+    build: Callable[[dict, Tensor], nn.Module]  # (resolved preset values, scene box [2, 3]) -> renderer
+    dynamic: bool = False  # needs frame times
+    has_deformation: bool = False  # a canonical scene seen through a deformation (--canonical renders it)
+
+
+def _hierarchical(deformed: bool) -> Callable[[dict, Tensor], nn.Module]:
+    """NeRF's coarse + fine renderer over MLP fields (each with its own deformation network, as D-NeRF)."""
+    def build(values: dict, aabb: Tensor) -> nn.Module:
+        field_config = NeRFFieldConfig(**values["field"])
+
+        def make_field() -> nn.Module:
+            field = NeRFField(field_config, aabb)
+            if deformed:
+                field = DeformedField(field, DeformationField(DeformationConfig(**values["deformation"]), aabb))
+            return field
+
+        fine = make_field() if values["num_fine"] > 0 else None
+        return HierarchicalRenderer(make_field(), fine, values["num_coarse"], values["num_fine"])
+
+    return build
+
+
+def _occupancy(deformed: bool) -> Callable[[dict, Tensor], nn.Module]:
+    """The CPU path: a plane field (optionally seen through a grid deformation) marched through an occupancy grid."""
+    def build(values: dict, aabb: Tensor) -> nn.Module:
+        field_config = FastFieldConfig(**{**values["field"], "resolutions": tuple(values["field"]["resolutions"])})
+        field = FastField(field_config, aabb)
+        if deformed:
+            deformation = values["deformation"]
+            field = DeformedField(field, GridDeformation(GridDeformationConfig(
+                **{**deformation, "resolutions": tuple(deformation["resolutions"])}), aabb))
+        # cells beyond the box are empty at once; one grid per stretch of time for a dynamic field
+        grid = OccupancyGrid(enclosing_cube(aabb), values["grid_resolution"], time_bins=values["time_bins"])
+        # occupancy=False (an ablation): the grid is never probed, so every cell stays occupied
+        return OccupancyRenderer(field, grid, values["steps_per_cell"],
+                                 update_every=values["update_every"] if values["occupancy"] else 0,
+                                 probe_fraction=values["probe_fraction"],
+                                 regularization={"tv": values["tv_weight"],
+                                                 "time_smoothness": values.get("time_smoothness_weight", 0.0),
+                                                 "time_staticness": values.get("time_staticness_weight", 0.0)},
+                                 early_stop=values["early_stop"], skip_factor=values["skip_factor"])
+
+    return build
+
+
+MODELS: dict[str, ModelSpec] = {spec.name: spec for spec in (
+    ModelSpec("fast", "static, the CPU default: tri-plane features + occupancy grid", FastFieldConfig, PRESETS["fast"],
+              "default", _occupancy(deformed=False)),
+    ModelSpec("nerf", "static: vanilla NeRF (8x256 MLP, hierarchical sampling)", NeRFFieldConfig, PRESETS["nerf"],
+              "paper", _hierarchical(deformed=False)),
+    ModelSpec("fastdyn", "dynamic: fast + K-Planes' space-time planes", FastFieldConfig, PRESETS["fastdyn"],
+              "default", _occupancy(deformed=False), dynamic=True),
+    ModelSpec("fastdef", "dynamic: fast seen through a grid deformation", FastFieldConfig, PRESETS["fastdef"],
+              "default", _occupancy(deformed=True), dynamic=True, has_deformation=True),
+    ModelSpec("tnerf", "dynamic: NeRF with time input", NeRFFieldConfig, PRESETS["tnerf"], "paper",
+              _hierarchical(deformed=False), dynamic=True),
+    ModelSpec("dnerf", "dynamic: D-NeRF (canonical NeRF + deformation MLP)", NeRFFieldConfig, PRESETS["dnerf"],
+              "paper", _hierarchical(deformed=True), dynamic=True, has_deformation=True),
+)}
+
+
+def model_spec(name: str) -> ModelSpec:
+    if name not in MODELS:
+        raise InputError(f"unknown model {name!r}; choose one of: {', '.join(MODELS)}")
+    return MODELS[name]
+
+
+def dynamic_models() -> tuple[str, ...]:
+    return tuple(name for name, spec in MODELS.items() if spec.dynamic)
+
+
+def deformation_models() -> tuple[str, ...]:
+    return tuple(name for name, spec in MODELS.items() if spec.has_deformation)
+
+
+def help_text() -> str:
+    """``--model`` help: each registered model with its summary and presets."""
+    def presets(spec: ModelSpec) -> str:
+        return ", ".join(f"{name} (default)" if name == spec.default_preset else name for name in spec.presets)
+
+    return "; ".join(f"{spec.name} ({spec.summary}; presets {presets(spec)})" for spec in MODELS.values())
+
+
+@dataclass(frozen=True)
+class ModelConfig:
+    name: str = "nerf"
+    preset: str | None = None  # None: the model's default preset
+    overrides: dict = field(default_factory=dict)  # values that replace the preset's (field or sampler keys)
+    # A trained run's settings as its config.json recorded them (``resolved()`` of the config it was trained
+    # with): set, they are the model's, whatever the preset says today, so a later preset change cannot alter
+    # the model an old checkpoint is loaded into. None: the preset with the overrides.
+    saved: dict | None = None
+
+    @property
+    def spec(self) -> ModelSpec:
+        return model_spec(self.name)
+
+    @property
+    def preset_name(self) -> str:
+        return self.preset or (MODELS[self.name].default_preset if self.name in MODELS else "")
+
+    def resolved(self) -> dict:
+        return self._preset_values() if self.saved is None else self._saved_values()
+
+    def _saved_values(self) -> dict:
+        """The saved settings. A field setting the run does not record takes the field's default (a setting added
+        later defaults to the behaviour before it); a sampler or training setting it lacks, the preset's."""
+        preset = self._preset_values(without_overrides=True)  # raises for an unknown model or preset
+        saved_field = dict(self.saved.get("field", {}))
+        unknown = sorted(set(saved_field) - {f.name for f in fields(self.spec.field_config)})
+        if unknown:
+            raise InputError(f"the run's config.json names {self.name} field settings this version does not know "
+                             f"({', '.join(unknown)}); train it again with this version")
+        return {**preset, **deepcopy(self.saved), "field": deepcopy(saved_field)}
+
+    def _preset_values(self, without_overrides: bool = False) -> dict:
+        spec = self.spec
+        preset = self.preset_name
+        if preset not in spec.presets:
+            raise InputError(f"unknown preset {preset!r} for {self.name}; choose one of: {', '.join(spec.presets)}")
+        values = {**spec.presets[preset], "field": {**spec.presets[preset]["field"]}}
+        field_keys = {f.name for f in fields(spec.field_config)}
+        for key, value in ({} if without_overrides else self.overrides).items():
+            if key in field_keys:
+                values["field"][key] = value
+            elif key in values:
+                values[key] = value
+            else:
+                raise InputError(f"{self.name} has no setting {key!r}")
+        return values
+
+
+def build_model(config: ModelConfig, aabb: Tensor) -> nn.Module:
+    return config.spec.build(config.resolved(), aabb)
+
+
+def describe(config: ModelConfig) -> dict:
+    """What a run's config.json records of its model; ``resolved`` is read back as ``ModelConfig.saved``."""
+    return {**{k: v for k, v in asdict(config).items() if k != "saved"}, "resolved": config.resolved()}
