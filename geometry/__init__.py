@@ -4,6 +4,7 @@ Imports nothing from ``models`` or ``pipeline``. One convention throughout: Open
 camera-to-world, rays through pixel centres (see docs/CONVENTIONS.md).
 """
 
+from geometry.boxes import enclosing_cube, normalize_to_box, ray_box_interval
 from geometry.cameras import Cameras, check_rigid
 from geometry.compositing import (
     LAST_DELTA,

@@ -20,9 +20,10 @@ from dataclasses import dataclass
 import torch
 from torch import Tensor, nn
 
+from geometry.boxes import normalize_to_box
 from geometry.errors import InputError
 from models.encodings import PositionalEncoding
-from models.field import FieldOutput, RadianceField, encode_time, normalize_to_box, require_times
+from models.field import FieldOutput, RadianceField, encode_time, require_times
 from models.mlp import MLP
 from models.occupancy import OccupancyGrid
 from models.planes import TimePlanes, TriPlaneEncoding, space_time_features

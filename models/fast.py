@@ -22,8 +22,9 @@ from dataclasses import dataclass
 import torch
 from torch import Tensor
 
+from geometry.boxes import normalize_to_box
 from models.encodings import PositionalEncoding
-from models.field import FieldOutput, RadianceField, normalize_to_box, require_times
+from models.field import FieldOutput, RadianceField, require_times
 from models.mlp import MLP
 from models.planes import TimePlanes, TriPlaneEncoding, space_time_features
 

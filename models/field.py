@@ -15,11 +15,6 @@ from torch import Tensor, nn
 from geometry.errors import InputError
 
 
-def normalize_to_box(positions: Tensor, aabb: Tensor) -> Tensor:
-    """Map world positions in the scene box ``aabb [2, 3]`` to [-1, 1]^3 (the encodings' input range)."""
-    return (positions - aabb[0]) / (aabb[1] - aabb[0]) * 2 - 1
-
-
 def require_times(times: Tensor | None, model: str) -> Tensor:
     if times is None:
         raise InputError(f"{model} is a dynamic model and needs a time per ray; the dataset has no frame times "

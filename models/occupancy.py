@@ -20,13 +20,6 @@ import torch
 from torch import Tensor, nn
 
 
-def enclosing_cube(aabb: Tensor) -> Tensor:
-    """The cube ``[2, 3]`` centred on ``aabb [2, 3]`` whose side is the box's longest: a grid over it has cubic
-    cells, so a flat scene (a table top, a ground plane) does not force steps as short as its thinnest side."""
-    centre, half = aabb.mean(dim=0), (aabb[1] - aabb[0]).max() / 2
-    return torch.stack([centre - half, centre + half])
-
-
 class OccupancyGrid(nn.Module):
     def __init__(self, aabb: Tensor, resolution: int = 64, decay: float = 0.95, threshold: float = 0.01,
                  dilate: bool = False, time_bins: int = 1):

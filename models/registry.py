@@ -13,11 +13,12 @@ from dataclasses import asdict, dataclass, field, fields
 
 from torch import Tensor, nn
 
+from geometry.boxes import enclosing_cube
 from geometry.errors import InputError
 from models.dynamic import DeformationConfig, DeformationField, DeformedField, GridDeformation, GridDeformationConfig
 from models.fast import FastField, FastFieldConfig
 from models.nerf import NeRFField, NeRFFieldConfig
-from models.occupancy import OccupancyGrid, enclosing_cube
+from models.occupancy import OccupancyGrid
 from models.presets import PRESETS
 from models.rendering import HierarchicalRenderer, OccupancyRenderer
 

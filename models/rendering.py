@@ -31,6 +31,7 @@ from geometry import (
     midpoints_to_bins,
     packed_accumulate,
     packed_weights,
+    ray_box_interval,
     sample_pdf,
     stratified_t,
     weights_from_density,
@@ -146,18 +147,6 @@ def render_chunked(renderer: nn.Module, rays: RayBundle, chunk: int, background:
     return parts[0].with_per_ray(cat([p.rgb for p in parts]), cat([p.depth for p in parts]),
                                  cat([p.opacity for p in parts]),
                                  {k: cat([p.per_ray()[k] for p in parts]) for k in names})
-
-
-def ray_box_interval(rays: RayBundle, aabb: Tensor) -> tuple[Tensor, Tensor]:
-    """Entry and exit ``t [R, 1]`` of rays in the box ``aabb [2, 3]`` (slab method), clipped to near/far;
-    rays that miss get ``t_enter >= t_exit``."""
-    inverse = 1.0 / torch.where(rays.directions.abs() < 1e-12, torch.full_like(rays.directions, 1e-12),
-                                rays.directions)
-    t0 = (aabb[0] - rays.origins) * inverse
-    t1 = (aabb[1] - rays.origins) * inverse
-    t_enter = torch.minimum(t0, t1).amax(dim=-1, keepdim=True).maximum(rays.near)
-    t_exit = torch.maximum(t0, t1).amin(dim=-1, keepdim=True).minimum(rays.far)
-    return t_enter, t_exit
 
 
 class OccupancyRenderer(Renderer):

@@ -6,9 +6,10 @@ import pytest
 import torch
 
 from geometry import Cameras, RayBundle, image_rays, look_at
+from geometry.boxes import ray_box_interval
 from models.field import FieldOutput, RadianceField
 from models.occupancy import OccupancyGrid
-from models.rendering import HierarchicalRenderer, OccupancyRenderer, ray_box_interval, render_chunked
+from models.rendering import HierarchicalRenderer, OccupancyRenderer, render_chunked
 
 AABB = torch.tensor([[-1.5, -1.5, -1.5], [1.5, 1.5, 1.5]])
 
