@@ -34,13 +34,13 @@ import torch
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
+from models import fused  # noqa: E402
+from models.presets import PRESETS  # noqa: E402
 from pipeline.datasets import load_dataset  # noqa: E402
-from pipeline.dynamic_report import EVAL_SPLIT, SCENES  # noqa: E402
 from pipeline.evaluate import camera_motion, evaluate  # noqa: E402
 from pipeline.io import atomic_write_json  # noqa: E402
 from pipeline.train import TrainConfig, train  # noqa: E402
-from models import fused  # noqa: E402
-from models.presets import PRESETS  # noqa: E402
+from studies.dynamic.records import EVAL_SPLIT, SCENES  # noqa: E402
 
 DNERF = ROOT / ".." / "shared" / "data" / "dnerf"
 RESULTS = ROOT / "bench" / "results" / "dynamic"

@@ -180,7 +180,7 @@ def add_report_dynamic(sub) -> None:
     p.add_argument("--out", type=Path, default=Path("reports/dynamic"))
 
     def run(args: argparse.Namespace) -> str:
-        from pipeline.dynamic_report import write_report
+        from studies.dynamic.report import write_report
 
         return f"wrote {write_report(args.out)}"
 

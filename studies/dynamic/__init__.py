@@ -1,0 +1,1 @@
+"""The dynamic-scene study: ``records`` (the result files), ``tables``, ``figures``, ``report``."""

@@ -1,0 +1,79 @@
+"""The dynamic benchmark's records: the result files of ``bench/dynamic.py`` and ``bench/colour_health.py``,
+read as they are, and the few facts the tables need from them.
+
+- ``bench/results/dynamic/<model>_<scene>[_<tag>].json``: no tag, the headline runs; ``interp``: time
+  interpolation; ``abl-*``/``tune-*``: ablations and tuning runs; ``ab-*``/``tune15-*``: 15-minute single changes;
+  ``ch8``/``grid-sample``: earlier headline runs kept when the preset or the kernel moved on;
+- ``bench/results/colour_health/<run>.json``: where a run's colour logits sit.
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+
+from geometry.errors import InputError
+
+SCENES = ("bouncingballs", "hellwarrior", "hook", "jumpingjacks", "lego", "standup")
+# Pumarola et al. 2021, Table 1 (400x400): T-NeRF and D-NeRF PSNR / SSIM
+PUBLISHED = {"bouncingballs": (37.81, 38.93), "hellwarrior": (23.19, 25.02), "hook": (27.21, 29.25),
+             "jumpingjacks": (32.01, 32.80), "lego": (23.82, 21.64), "standup": (31.24, 32.79)}
+MODELS = ("fastdyn", "fastdef", "tnerf", "dnerf")
+EVAL_SPLIT = {"lego": "val"}  # the community scores D-NeRF lego on val (bench/dynamic.py uses this too)
+NEW_MODEL = "fastdyn"
+# The preset's earlier headline runs, kept under these tags when the headline moved on, newest first: `ch8`, the
+# fused kernel's runs with 8 channels a plane; `grid-sample`, those from before the fused kernel.
+HEADLINE_COPIES = ("ch8", "grid-sample")
+DEAD_SHARE = 0.5  # a run whose dense points' colour logits are mostly beyond the live range has lost its colour
+
+
+def load_results(root: Path) -> list[dict]:
+    results = []
+    for path in sorted((root / "bench" / "results" / "dynamic").glob("*.json")):
+        try:
+            record = json.loads(path.read_text())
+        except (OSError, json.JSONDecodeError) as error:
+            raise InputError(f"cannot read {path} ({error}); rerun the benchmark that wrote it") from None
+        record["file"] = path.relative_to(root).as_posix()
+        results.append(record)
+    return results
+
+
+def pick(results: list[dict], model: str, scene: str, tag: str = "") -> dict | None:
+    return next((r for r in results if r["model"] == model and r["scene"] == scene and r.get("tag", "") == tag), None)
+
+
+def plane_kernel(record: dict) -> str:
+    """The plane kernel that trained a run (records from before the fused kernel name none: grid_sample)."""
+    return record.get("plane_kernel", "grid_sample")
+
+
+def end_gap(record: dict) -> float | None:
+    """Mean PSNR of a run's evaluation views at other times minus that of the views at its first and last time
+    (positive: the clip's ends score lower); None without times."""
+    timed = [(e["time"], e["psnr"]) for e in record["per_image"] if "time" in e]
+    if len(timed) < 3:
+        return None
+    first, last = min(t for t, _ in timed), max(t for t, _ in timed)
+    ends = [p for t, p in timed if t in (first, last)]
+    inner = [p for t, p in timed if t not in (first, last)]
+    return float(np.mean(inner) - np.mean(ends))
+
+
+def load_colour_health(root: Path) -> dict[str, dict]:
+    """``bench/results/colour_health/*.json`` (``bench/colour_health.py``) by the run folder they looked into."""
+    health = {}
+    for path in sorted((root / "bench" / "results" / "colour_health").glob("*.json")):
+        try:
+            record = json.loads(path.read_text())
+        except (OSError, json.JSONDecodeError) as error:
+            raise InputError(f"cannot read {path} ({error}); rerun bench/colour_health.py on its run") from None
+        health[record["run"]] = record
+    return health
+
+
+def checked(record: dict, health: dict[str, dict]) -> bool:
+    """Whether ``health`` looked into this record's run as it ended (a folder can be reused by a later run)."""
+    return record.get("run") in health and health[record["run"]].get("step") == record["steps"]
