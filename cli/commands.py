@@ -137,7 +137,8 @@ def add_ablate_image(sub) -> None:
     p.add_argument("--quiet", action="store_true")
 
     def run(args: argparse.Namespace) -> str:
-        from pipeline.image_ablation import run_study, write_report
+        from studies.image_fit.report import write_report
+        from studies.image_fit.study import run_study
 
         if args.report_only:
             return f"wrote {write_report(args.images, args.out)}"
@@ -162,7 +163,8 @@ def add_study_static(sub) -> None:
     p.add_argument("--quiet", action="store_true")
 
     def run(args: argparse.Namespace) -> str:
-        from pipeline.static_study import run_study, write_report
+        from studies.static_nerf.report import write_report
+        from studies.static_nerf.study import run_study
 
         if args.report_only:
             return f"wrote {write_report(args.out)}"

@@ -5,7 +5,7 @@ from __future__ import annotations
 import json
 from pathlib import Path
 
-import pipeline.static_study as study
+import studies.static_nerf.study as study
 
 
 def test_study_static_only_trains_the_subset_and_says_what_the_report_still_needs(tmp_path, monkeypatch):
@@ -28,3 +28,43 @@ def test_study_static_only_trains_the_subset_and_says_what_the_report_still_need
     assert trained == [first]
     assert f"trained {first}" in message and "still missing" in message and second in message
     assert not (tmp_path / "out" / "README.md").exists()
+
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def _regenerated(report: str, write) -> tuple[str, str]:
+    """The committed ``reports/<report>/README.md`` and the one its generator writes from a copy of the folder."""
+    import shutil
+    import tempfile
+
+    committed = ROOT / "reports" / report
+    with tempfile.TemporaryDirectory() as tmp:
+        copy = Path(tmp) / report
+        shutil.copytree(committed, copy)
+        text = write(copy).read_text()
+    return (committed / "README.md").read_text(), text
+
+
+def test_the_committed_static_report_regenerates_from_its_records_unchanged():
+    from studies.static_nerf.report import ANALYSIS, write_report
+
+    committed, regenerated = _regenerated("static_nerf", lambda out: write_report(out, ROOT))
+    assert regenerated == committed
+    assert ANALYSIS.read_text().strip() in regenerated  # the hand-written analysis, as it is
+
+
+def test_the_committed_dynamic_report_regenerates_from_its_records_unchanged():
+    from studies.dynamic.report import write_report
+
+    committed, regenerated = _regenerated("dynamic", lambda out: write_report(out, ROOT))
+    assert regenerated == committed
+
+
+def test_the_committed_image_fit_report_regenerates_from_its_runs_unchanged():
+    from studies.image_fit.report import write_report
+
+    committed, regenerated = _regenerated("image_fit", lambda out: write_report(["skimage:astronaut", "skimage:text"],
+                                                                                out))
+    # the header names the --out it was generated into: the copy's, here
+    assert regenerated.split("\n", 3)[3] == committed.split("\n", 3)[3]

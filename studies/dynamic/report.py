@@ -131,14 +131,18 @@ def write_report(out: Path, root: Path | None = None) -> Path:
                  "(`pipeline.evaluate.camera_motion`):", "", *motion, ""]
     text += ["## Analysis", "", "Written by hand from the tables above (`studies/dynamic/analysis.md`).", "",
              ANALYSIS.read_text().strip(), ""]
-    missing = [f"`{m}` (`bench/dynamic.py --models {m}`)" for m in ("tnerf", "dnerf")
-               if not any(pick(results, m, s) for s in SCENES)]
-    missing += ["the ablations (`bench/dynamic.py --ablations`)"] if not ablations else []
-    missing += ["the time-interpolation check (`--holdout-times`)"] if not interpolation else []
-    missing += ["the real video (`bench/dynamic_video.py`)"] if not video else []
-    missing += ["renders of the current `fastdyn` runs (their run folders are gone: rerun `bench/dynamic.py "
-                "--force`)"] if not have_renders and any(pick(results, NEW_MODEL, s) for s in SCENES) else []
-    if missing:
-        text += ["## Not measured yet", "", *(f"- {item}" for item in missing), ""]
+    text += not_measured(results, bool(ablations), bool(interpolation), video is not None, have_renders)
     atomic_write_bytes(out / "README.md", "\n".join(text).encode())
     return out / "README.md"
+
+
+def not_measured(results: list[dict], ablations: bool, interpolation: bool, video: bool, renders: bool) -> list[str]:
+    """The "Not measured yet" section: which benchmarks have no records (and the command that makes them)."""
+    missing = [f"`{m}` (`bench/dynamic.py --models {m}`)" for m in ("tnerf", "dnerf")
+               if not any(pick(results, m, s) for s in SCENES)]
+    missing += [] if ablations else ["the ablations (`bench/dynamic.py --ablations`)"]
+    missing += [] if interpolation else ["the time-interpolation check (`--holdout-times`)"]
+    missing += [] if video else ["the real video (`bench/dynamic_video.py`)"]
+    missing += ["renders of the current `fastdyn` runs (their run folders are gone: rerun `bench/dynamic.py "
+                "--force`)"] if not renders and any(pick(results, NEW_MODEL, s) for s in SCENES) else []
+    return ["## Not measured yet", "", *(f"- {item}" for item in missing), ""] if missing else []

@@ -1,0 +1,1 @@
+"""The image-fitting study: ``variants``, ``study`` (the fits) and ``report``."""

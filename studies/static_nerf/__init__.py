@@ -1,0 +1,1 @@
+"""The static NeRF study: ``study`` (the ablation runs) and ``report``."""
