@@ -36,7 +36,7 @@ sys.path.insert(0, str(ROOT))
 
 from models import fused  # noqa: E402
 from models.presets import PRESETS  # noqa: E402
-from pipeline.datasets import load_dataset  # noqa: E402
+from pipeline.data.datasets import load_dataset  # noqa: E402
 from pipeline.evaluate import camera_motion, evaluate  # noqa: E402
 from pipeline.io import atomic_write_json  # noqa: E402
 from pipeline.train import TrainConfig, train  # noqa: E402

@@ -18,12 +18,13 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from pipeline.datasets import load_dataset  # noqa: E402
-from pipeline.evaluate import OrbitConfig, camera_motion, evaluate, render_orbit  # noqa: E402
-from pipeline.ingest import IngestConfig, ingest  # noqa: E402
-from pipeline.io import atomic_write_json  # noqa: E402
-from pipeline.train import TrainConfig, train  # noqa: E402
 from models import fused  # noqa: E402
+from pipeline.data.datasets import load_dataset  # noqa: E402
+from pipeline.evaluate import camera_motion, evaluate  # noqa: E402
+from pipeline.ingest.ingest import IngestConfig, ingest  # noqa: E402
+from pipeline.io import atomic_write_json  # noqa: E402
+from pipeline.render import OrbitConfig, render_orbit  # noqa: E402
+from pipeline.train import TrainConfig, train  # noqa: E402
 
 CAT = ROOT / ".." / "shared" / "data" / "videos" / "cat.mp4"
 

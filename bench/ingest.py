@@ -17,9 +17,9 @@ import os
 import time
 from pathlib import Path
 
-from pipeline.ingest import IngestConfig, ingest, pose_accuracy
+from pipeline.ingest.ingest import IngestConfig, ingest, pose_accuracy
+from pipeline.ingest.sfm import SfmConfig
 from pipeline.io import atomic_write_json
-from pipeline.sfm import SfmConfig
 
 ROOT = Path(__file__).resolve().parents[1]
 DATA = ROOT / ".." / "shared" / "data"
@@ -64,7 +64,8 @@ def train_and_orbit(dataset: Path, minutes: float, strip_path: Path) -> dict:
     import imageio.v3 as iio
     import numpy as np
 
-    from pipeline.evaluate import OrbitConfig, evaluate, render_orbit
+    from pipeline.evaluate import evaluate
+    from pipeline.render import OrbitConfig, render_orbit
     from pipeline.train import TrainConfig, train
 
     run = ROOT / "runs" / dataset.name

@@ -33,8 +33,8 @@ sys.path.insert(0, str(ROOT))
 
 from bench.cpu import cpu_record  # noqa: E402
 from geometry.errors import InputError  # noqa: E402
+from pipeline.data.synthetic import SyntheticConfig, make_synthetic_dataset  # noqa: E402
 from pipeline.io import atomic_write_json  # noqa: E402
-from pipeline.synthetic import SyntheticConfig, make_synthetic_dataset  # noqa: E402
 from pipeline.run import load_checkpoint, read_log  # noqa: E402
 
 TRAIN = ["--model", "fast", "--preset", "small", "--batch-rays", "1024", "--quiet"]

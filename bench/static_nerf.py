@@ -18,8 +18,9 @@ from pathlib import Path
 import torch
 
 from models import fused
-from pipeline.evaluate import OrbitConfig, evaluate, render_orbit
+from pipeline.evaluate import evaluate
 from pipeline.io import atomic_write_json
+from pipeline.render import OrbitConfig, render_orbit
 from pipeline.train import TrainConfig, train
 
 ROOT = Path(__file__).resolve().parents[1]

@@ -33,7 +33,7 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 from models import fused  # noqa: E402
-from pipeline.datasets import load_dataset, sample_batch  # noqa: E402
+from pipeline.data.datasets import load_dataset, sample_batch  # noqa: E402
 from pipeline.io import atomic_write_json  # noqa: E402
 from pipeline.train import TrainConfig, _init_state, _train_step, read_run_config, training_background  # noqa: E402
 

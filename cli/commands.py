@@ -17,7 +17,7 @@ def add_synth(sub) -> None:
     p.add_argument("--quiet", action="store_true", help="no progress bar")
 
     def run(args: argparse.Namespace) -> str:
-        from pipeline.synthetic import SyntheticConfig, make_synthetic_dataset
+        from pipeline.data.synthetic import SyntheticConfig, make_synthetic_dataset
 
         config = SyntheticConfig(num_frames=args.frames, width=args.width, height=args.height, dynamic=not args.static)
         path = make_synthetic_dataset(config, args.out, overwrite=args.overwrite, show_progress=not args.quiet)
@@ -68,8 +68,8 @@ def add_ingest(sub) -> None:
     def run(args: argparse.Namespace) -> str:
         import sys
 
-        from pipeline.ingest import IngestConfig, ingest
-        from pipeline.sfm import SfmConfig
+        from pipeline.ingest.ingest import IngestConfig, ingest
+        from pipeline.ingest.sfm import SfmConfig
 
         sfm = SfmConfig(camera_model=args.camera_model, matcher=args.matcher, mapper=args.mapper,
                         max_features=args.max_features, seed=args.seed, deterministic=not args.nondeterministic)
@@ -293,7 +293,7 @@ def add_render_orbit(sub) -> None:
     p.add_argument("--quiet", action="store_true")
 
     def run(args: argparse.Namespace) -> str:
-        from pipeline.evaluate import OrbitConfig, render_orbit
+        from pipeline.render import OrbitConfig, render_orbit
 
         config = OrbitConfig(frames=args.frames, fps=args.fps, radius=args.radius, elevation_deg=args.elevation,
                              time=args.time, scale=args.scale, time_sweep=args.time_sweep,

@@ -12,10 +12,11 @@ from __future__ import annotations
 from pathlib import Path
 
 from geometry.errors import InputError
-from pipeline.evaluate import OrbitConfig, evaluate, render_orbit
-from pipeline.ingest import IngestConfig, ingest, pose_accuracy
+from pipeline.data.synthetic import SyntheticConfig, make_synthetic_dataset
+from pipeline.evaluate import evaluate
+from pipeline.ingest.ingest import IngestConfig, ingest, pose_accuracy
 from pipeline.outputs import check_output, write_marker
-from pipeline.synthetic import SyntheticConfig, make_synthetic_dataset
+from pipeline.render import OrbitConfig, render_orbit
 from pipeline.train import TrainConfig, train
 
 DEMO_VIDEO = SyntheticConfig(num_frames=48, width=320, height=240, dynamic=True)

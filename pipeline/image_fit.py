@@ -24,10 +24,11 @@ from geometry.errors import InputError, RunError
 from models.coordinate import CoordinateMLP
 from models.encodings import make_encoding
 from models.mlp import count_parameters
-from pipeline.images import SKIMAGE_PREFIX, load_rgb, save_rgb
+from pipeline.data.images import SKIMAGE_PREFIX, load_rgb, save_rgb
 from pipeline.io import atomic_write_json
 from pipeline.metrics import mse_to_psnr
 from pipeline.outputs import check_output, staged_output
+from pipeline.plots import plot_curves
 from pipeline.progress import progress
 
 PROTOCOLS = ("all", "holdout")
@@ -152,33 +153,6 @@ def fit_image(config: ImageFitConfig, show_progress: bool = True) -> FitResult:
         "protocol": config.protocol,
     }
     return FitResult(config, target, reconstruction.reshape(height, width, 3), metrics, curve)
-
-
-def plot_curves(path: Path, lines: dict[str, tuple[list, list]], ylabel: str = "PSNR (dB)", title: str = "",
-                xlabel: str = "step") -> None:
-    """One line per ``name: (steps, values)``, written atomically as PNG."""
-    import io
-
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    from pipeline.io import atomic_write_bytes
-
-    fig, ax = plt.subplots(figsize=(5, 3.2), dpi=100)
-    for name, (xs, ys) in lines.items():
-        ax.plot(xs, ys, label=name, linewidth=1.2)
-    ax.set_xlabel(xlabel)
-    ax.set_ylabel(ylabel)
-    ax.set_title(title, fontsize=9)
-    ax.grid(alpha=0.3)
-    ax.legend(fontsize=7, ncol=2)
-    fig.tight_layout()
-    buffer = io.BytesIO()
-    fig.savefig(buffer, format="png")
-    plt.close(fig)
-    atomic_write_bytes(path, buffer.getvalue())
 
 
 def write_fit(result: FitResult, out: Path, overwrite: bool = False, inputs=()) -> Path:

@@ -28,7 +28,7 @@ from torch import Tensor
 from geometry.errors import InputError, Interrupted, RunError
 from models import fused
 from models.registry import ModelConfig, build_model, describe
-from pipeline.datasets import Dataset, load_dataset, sample_batch
+from pipeline.data.datasets import Dataset, load_dataset, sample_batch
 from pipeline.io import atomic_write_json
 from pipeline.metrics import mse_to_psnr
 from pipeline.outputs import check_output, check_output_path, locked, owned, remove_leftovers, user_entries, write_marker

@@ -18,8 +18,8 @@ import numpy as np
 import pytest
 
 from cli.main import main
+from pipeline.data.synthetic import SyntheticConfig, render_synthetic_video, write_synthetic_video
 from pipeline.outputs import LOCK, locked
-from pipeline.synthetic import SyntheticConfig, render_synthetic_video, write_synthetic_video
 
 TRAIN = ["--model", "fast", "--preset", "small", "--batch-rays", "64", "--quiet"]
 
@@ -381,7 +381,7 @@ def test_an_interrupted_overwrite_after_a_kill_brings_the_old_run_back(world, tm
 
 def test_a_truncated_video_warns_with_the_numbers_and_fails_when_most_is_missing():
     from geometry.errors import InputError
-    from pipeline.frames import decode_outcome
+    from pipeline.ingest.frames import decode_outcome
 
     assert decode_outcome(24, 24, Path("a.mp4")) == [] and decode_outcome(24, None, Path("a.mp4")) == []
     assert decode_outcome(23, 24, Path("a.mp4")) == []  # containers are often a frame off

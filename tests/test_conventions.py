@@ -6,8 +6,8 @@ import math
 
 import pycolmap
 import torch
-
 from conftest import random_c2w
+
 from geometry import (
     c2w_to_colmap,
     c2w_to_rigid3d,

@@ -3,9 +3,9 @@
 from __future__ import annotations
 
 import json
+import math
 import re
 import shutil
-import math
 from pathlib import Path
 
 import imageio.v3 as iio
@@ -13,14 +13,14 @@ import numpy as np
 import pytest
 import torch
 
-from cli.main import main
-from geometry import InputError, RunError, image_rays
 import models.presets as presets
 import models.registry as registry
+from cli.main import main
+from geometry import InputError, RunError, image_rays
 from models.fast import FastFieldConfig
-from pipeline.datasets import load_dataset
+from pipeline.data.datasets import load_dataset
+from pipeline.data.synthetic import SyntheticConfig, render_synthetic_video, write_synthetic_video
 from pipeline.evaluate import load_run
-from pipeline.synthetic import SyntheticConfig, render_synthetic_video, write_synthetic_video
 from pipeline.train import TrainConfig, train
 
 SHARED = Path(__file__).resolve().parents[1] / ".." / "shared" / "data"

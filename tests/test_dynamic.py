@@ -129,7 +129,7 @@ def test_the_mlp_models_learn_the_motion_and_beat_a_static_nerf_on_held_out_time
 
 
 def test_npz_near_and_far_are_read_when_given(moving_ball, tmp_path):
-    from pipeline.datasets import load_dataset
+    from pipeline.data.datasets import load_dataset
 
     assert (load_dataset(moving_ball).near, load_dataset(moving_ball).far) == (2.0, 6.0)  # Blender's
     tight = load_dataset(_write_scene(tmp_path, near=1.2, far=3.8))  # cameras 2.5 from the centre
@@ -173,7 +173,7 @@ def test_a_dataset_without_times_is_refused_by_dynamic_models(tmp_path):
 def test_time_sweeps_render_from_a_trained_dynamic_run_and_are_refused_for_static_ones(moving_ball, tmp_path):
     import json
 
-    from pipeline.evaluate import OrbitConfig, render_orbit
+    from pipeline.render import OrbitConfig, render_orbit
 
     for model in ("fastdyn", "fast"):
         train(TrainConfig(data=moving_ball, model=model, preset="small", steps=2, checkpoint_every=10**6),
@@ -198,7 +198,7 @@ def test_time_sweeps_render_from_a_trained_dynamic_run_and_are_refused_for_stati
 
 
 def test_holding_out_times_moves_every_kth_training_time_out_of_training(moving_ball, tmp_path):
-    from pipeline.datasets import HELD_OUT_TIMES, load_dataset
+    from pipeline.data.datasets import HELD_OUT_TIMES, load_dataset
 
     full = load_dataset(moving_ball)
     held = load_dataset(moving_ball, holdout_times=4)
@@ -218,7 +218,7 @@ def test_holding_out_times_moves_every_kth_training_time_out_of_training(moving_
 
 
 def test_random_training_backgrounds_only_for_rgba_data(moving_ball):
-    from pipeline.datasets import load_dataset
+    from pipeline.data.datasets import load_dataset
     from pipeline.train import training_background
 
     rgb = load_dataset(moving_ball)  # the npz is RGB: its background is baked into the pixels
@@ -294,7 +294,7 @@ def test_fastdef_renders_its_canonical_scene_and_the_deformation_size():
 def test_a_fastdef_run_renders_its_canonical_scene_and_deformation_videos(moving_ball, tmp_path):
     from pathlib import Path
 
-    from pipeline.evaluate import OrbitConfig, render_orbit
+    from pipeline.render import OrbitConfig, render_orbit
 
     run = tmp_path / "fastdef"
     train(TrainConfig(data=moving_ball, model="fastdef", preset="small", steps=2, checkpoint_every=10**6), run,
@@ -306,7 +306,8 @@ def test_a_fastdef_run_renders_its_canonical_scene_and_deformation_videos(moving
     moving = render_orbit(run, config, show_progress=False)
     assert Path(moving["deformation"]).stat().st_size > 0
     # the colour scale's top is the largest |dx| a pixel of the video saw (1.0 when nothing moved at all)
-    from pipeline.evaluate import load_run, orbit_cameras, render_view
+    from pipeline.evaluate import load_run, render_view
+    from pipeline.render import orbit_cameras
 
     loaded = load_run(run)
     cameras = orbit_cameras(loaded, config)

@@ -13,10 +13,10 @@ import pytest
 import torch
 
 from geometry import Cameras, OrbitSpec, RayBundle, image_rays, orbit
+from pipeline.data.synthetic import transforms_payload
 from pipeline.evaluate import load_run, render_view
 from pipeline.io import atomic_write_json
 from pipeline.metrics import psnr
-from pipeline.synthetic import transforms_payload
 from pipeline.train import TrainConfig, train
 
 RADIUS = 0.8

@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 
 from geometry import InputError
-from pipeline.frames import (
+from pipeline.ingest.frames import (
     drop_near_duplicates,
     iter_frames,
     pick_sharpest,

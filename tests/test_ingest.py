@@ -15,10 +15,10 @@ from cli.main import EXIT_BAD_INPUT, EXIT_RUN_FAILED, main
 from geometry import Cameras, RunError, compare_trajectories, look_at, opengl_to_opencv_c2w, rays_from_pixels
 from geometry.normalization import normalize_scene, rotation_between
 from geometry.poses import Sim3
-from pipeline.datasets import load_dataset
-from pipeline.ingest import IngestConfig, colmap_camera_fields, registration_outcome, write_colmap_mask
-from pipeline.sfm import SfmConfig, SfmResult, extract_features
-from pipeline.synthetic import SyntheticConfig, make_synthetic_dataset
+from pipeline.data.datasets import load_dataset
+from pipeline.data.synthetic import SyntheticConfig, make_synthetic_dataset
+from pipeline.ingest.ingest import IngestConfig, colmap_camera_fields, registration_outcome, write_colmap_mask
+from pipeline.ingest.sfm import SfmConfig, SfmResult, extract_features
 
 VIDEO = SyntheticConfig(num_frames=36, width=320, height=240, supersample=1)
 

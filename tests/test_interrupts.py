@@ -12,8 +12,8 @@ from pathlib import Path
 import pytest
 import torch
 
+from pipeline.data.synthetic import SyntheticConfig, make_synthetic_dataset
 from pipeline.run import load_checkpoint, read_log
-from pipeline.synthetic import SyntheticConfig, make_synthetic_dataset
 
 pytestmark = pytest.mark.slow  # real processes: start-up, training and SfM
 ROOT = Path(__file__).resolve().parents[1]

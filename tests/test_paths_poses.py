@@ -6,9 +6,9 @@ import math
 
 import pytest
 import torch
+from conftest import random_c2w
 from kornia.geometry.conversions import axis_angle_to_rotation_matrix
 
-from conftest import random_c2w
 from geometry import (
     InputError,
     OrbitSpec,
@@ -90,7 +90,7 @@ def test_orbit_videos_pan_over_a_one_sided_capture_unless_asked_for_the_full_cir
     from types import SimpleNamespace
 
     from geometry import Cameras
-    from pipeline.evaluate import OrbitConfig, orbit_cameras
+    from pipeline.render import OrbitConfig, orbit_cameras
 
     spec = OrbitSpec(center=torch.zeros(3), radius=3.0, up=torch.tensor([0.0, 0.0, 1.0]), elevation_deg=10.0)
     c2w = orbit(spec, 360)[:60]  # 60 degrees of a circle

@@ -4,8 +4,8 @@ from __future__ import annotations
 
 import pytest
 import torch
-
 from conftest import random_cameras
+
 from geometry import Cameras, InputError, image_rays, pixel_grid, rays_from_pixels, sample_pixels
 
 

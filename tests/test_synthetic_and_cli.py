@@ -12,7 +12,7 @@ import torch
 
 from cli.main import main
 from geometry import Cameras, RayBundle, opengl_to_opencv_c2w
-from pipeline.synthetic import STATIC_SPHERES, SyntheticConfig, render_synthetic_video, trace, write_synthetic_video
+from pipeline.data.synthetic import STATIC_SPHERES, SyntheticConfig, render_synthetic_video, trace, write_synthetic_video
 
 
 def _ray(origin, direction) -> RayBundle:

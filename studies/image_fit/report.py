@@ -7,9 +7,10 @@ import json
 from pathlib import Path
 
 from geometry.errors import InputError
-from pipeline.image_fit import PROTOCOLS, plot_curves
-from pipeline.images import load_rgb, read_float_rgb, save_montage
+from pipeline.data.images import load_rgb, read_float_rgb, save_montage
+from pipeline.image_fit import PROTOCOLS
 from pipeline.io import atomic_write_bytes
+from pipeline.plots import plot_curves
 from studies.image_fit.variants import FREQUENCIES, image_slug, study_variants
 
 ANALYSIS = Path(__file__).with_name("analysis.md")

@@ -14,8 +14,8 @@ from dataclasses import asdict, replace
 from pathlib import Path
 
 from geometry.errors import InputError
+from pipeline.data.images import load_rgb
 from pipeline.image_fit import PROTOCOLS, ImageFitConfig, fit_image, write_fit
-from pipeline.images import load_rgb
 from studies.image_fit.report import write_report
 from studies.image_fit.variants import image_slug, study_variants
 

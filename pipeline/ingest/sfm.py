@@ -112,7 +112,7 @@ def extract_features(image_dir: Path, database: Path, config: SfmConfig, mask_di
     if config.first_octave is not None:
         extraction.sift.first_octave = config.first_octave
     else:
-        from pipeline.images import read_image
+        from pipeline.data.images import read_image
 
         long_side = max(read_image(Path(image_dir) / names[0], "image").shape[:2])
         extraction.sift.first_octave = -1 if long_side <= SMALL_IMAGE else 0

@@ -29,7 +29,7 @@ from geometry import (
     rigid3d_to_c2w,
 )
 from geometry.normalization import SceneNormalization, normalize_scene
-from pipeline.frames import (
+from pipeline.ingest.frames import (
     VIDEO_SUFFIXES,
     decode_outcome,
     iter_frames,
@@ -39,10 +39,10 @@ from pipeline.frames import (
     select_frames,
     video_fps,
 )
+from pipeline.ingest.sfm import SfmConfig, SfmResult, run_sfm
 from pipeline.io import atomic_write_json, write_ply
 from pipeline.outputs import check_output, staged_output
 from pipeline.progress import progress
-from pipeline.sfm import SfmConfig, SfmResult, run_sfm
 
 REPORT_NAME = "ingest_report.json"
 
@@ -138,7 +138,7 @@ def write_colmap_mask(mask_path: Path, out: Path, width: int, height: int) -> No
     """COLMAP's mask for one image: 0 where the user's mask is non-zero (excluded), 255 elsewhere."""
     import cv2
 
-    from pipeline.images import read_image
+    from pipeline.data.images import read_image
 
     mask = read_image(mask_path, "mask")
     mask = mask.max(axis=-1) if mask.ndim == 3 else mask

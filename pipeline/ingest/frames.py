@@ -89,7 +89,7 @@ def iter_frames(source: Path, wanted: set[int] | None = None, stride: int = 1) -
 
     source = Path(source)
     if source.is_dir():
-        from pipeline.images import read_rgb8
+        from pipeline.data.images import read_rgb8
 
         for i, path in enumerate(list_images(source)):
             if (wanted is None or i in wanted) and i % stride == 0:

@@ -26,7 +26,7 @@ from torch import Tensor
 
 from geometry import Cameras, InputError, RayBundle, opengl_to_opencv_c2w, orbit_from_cameras, rays_from_pixels
 from geometry.rays import sample_pixels
-from pipeline.images import read_image
+from pipeline.data.images import read_image
 
 BACKGROUNDS = {"white": (1.0, 1.0, 1.0), "black": (0.0, 0.0, 0.0)}
 # "auto": what the literature composites Blender RGBA over, and what the tiny npz has baked into its RGB.

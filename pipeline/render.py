@@ -1,0 +1,164 @@
+"""``vidnerf render-orbit``: videos of a trained run from a novel camera path (an orbit, or a pan over the captured
+arc), at a frozen time, while time runs, or from a fixed training camera; depth (and, for deformation models,
+the deformation's size) beside every RGB video. Frames are rendered in chunks without gradients, as ``eval``.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import asdict, dataclass, replace
+from pathlib import Path
+
+import numpy as np
+import torch
+from torch import Tensor
+
+from geometry import Cameras, InputError, OrbitSpec, arc, captured_arc_deg, orbit, orbit_from_cameras
+from models.dynamic import canonical_renderer
+from models.registry import deformation_models
+from pipeline.data.images import save_rgb
+from pipeline.evaluate import DEFAULT_CHUNK, LoadedRun, check_chunk, colorize_depth, load_run, render_view, require_run
+from pipeline.io import atomic_write_json
+from pipeline.outputs import locked, remove_leftovers
+from pipeline.progress import progress
+from pipeline.train import resolve_device
+
+
+@dataclass(frozen=True)
+class OrbitConfig:
+    frames: int = 120
+    fps: int = 30
+    radius: float | None = None
+    elevation_deg: float | None = None
+    time: float | None = None  # frozen time for dynamic models (default 0, the canonical time)
+    scale: float = 1.0  # resolution relative to the training images
+    time_sweep: bool = False  # dynamic: the camera circles while time runs 0 -> 1
+    fixed_camera: int | None = None  # dynamic: training camera K stays put while time runs 0 -> 1
+    canonical: bool = False  # deformation models: the canonical scene itself, no deformation applied
+    full_circle: bool = False  # False: cameras that covered one side only (a handheld video) give a pan over it
+
+
+def frame_times(config: OrbitConfig, dynamic: bool) -> list[float | None]:
+    """The time of each rendered frame; refuses a sweep of a static model and times outside [0, 1]."""
+    sweep = config.time_sweep or config.fixed_camera is not None
+    if config.time is not None and not 0 <= config.time <= 1:
+        raise InputError(f"--time must lie in [0, 1], got {config.time}")
+    if sweep and not dynamic:
+        raise InputError("--time-sweep and --fixed-camera need a dynamic model (fastdyn, tnerf, dnerf); this run "
+                         "is static")
+    if sweep and config.time is not None:
+        raise InputError("--time freezes time; it cannot be combined with --time-sweep or --fixed-camera")
+    if config.canonical and (sweep or config.time is not None):
+        raise InputError("--canonical renders the canonical scene, which has no time; drop --time, --time-sweep "
+                         "and --fixed-camera")
+    if sweep:
+        return [i / max(1, config.frames - 1) for i in range(config.frames)]
+    if not dynamic:
+        return [None] * config.frames
+    return [0.0 if config.time is None else config.time] * config.frames
+
+
+def output_stem(config: OrbitConfig) -> str:
+    """``orbit`` (frozen time), ``orbit_sweep`` (time runs while circling), ``cameraK_sweep`` or
+    ``orbit_canonical``."""
+    if config.canonical:
+        return "orbit_canonical"
+    if config.fixed_camera is not None:
+        return f"camera{config.fixed_camera}_sweep"
+    return "orbit_sweep" if config.time_sweep else "orbit"
+
+
+def orbit_cameras(loaded: LoadedRun, config: OrbitConfig) -> Cameras:
+    train = loaded.dataset.split("train").cameras
+    if config.fixed_camera is not None:
+        if not 0 <= config.fixed_camera < len(train):
+            raise InputError(f"--fixed-camera must index a training camera, 0..{len(train) - 1}; got "
+                             f"{config.fixed_camera}")
+        train = train.scaled(config.scale) if config.scale != 1 else train
+        return train[[config.fixed_camera] * config.frames]
+    spec = orbit_from_cameras(train.c2w)
+    spec = OrbitSpec(spec.center, spec.radius if config.radius is None else config.radius, spec.up,
+                     spec.elevation_deg if config.elevation_deg is None else config.elevation_deg)
+    captured = None if config.full_circle else captured_arc_deg(train.c2w, spec)
+    c2w = (orbit(spec, config.frames) if captured is None else arc(spec, config.frames, *captured)).float()
+    K = train.K[0]
+    s = config.scale
+    width, height = int(train.width[0]), int(train.height[0])
+    return Cameras.from_params(K[0, 0] * s, K[1, 1] * s, K[0, 2] * s, K[1, 2] * s, round(width * s),
+                               round(height * s), c2w)
+
+
+def _write_video(path: Path, frames: list[np.ndarray], fps: int) -> None:
+    import imageio.v3 as iio
+
+    from pipeline.outputs import leftover_token
+
+    tmp = path.with_name(f".{path.stem}.{leftover_token()}.tmp{path.suffix}")  # FFmpeg picks the format by suffix
+    try:
+        iio.imwrite(tmp, np.stack(frames), fps=fps, codec="libx264", quality=8, macro_block_size=1)
+        tmp.replace(path)
+    finally:
+        tmp.unlink(missing_ok=True)
+
+
+def _write_deformation(run: Path, stem: str, magnitudes: list[Tensor], fps: int) -> dict:
+    """``{stem}_deformation.mp4`` (+ frame-0 PNG): |dx| per pixel (weights-averaged, world units), turbo from 0
+    to the largest value in the video (recorded in the summary as ``deformation_max``)."""
+    top = max(float(m.max()) for m in magnitudes) or 1.0
+    frames = [(colorize_depth(m, 0.0, top).numpy() * 255 + 0.5).astype(np.uint8) for m in magnitudes]
+    _write_video(run / f"{stem}_deformation.mp4", frames, fps)
+    save_rgb(run / f"{stem}_deformation_frame0.png", torch.from_numpy(frames[0].astype(np.float32) / 255))
+    return {"deformation": str(run / f"{stem}_deformation.mp4"), "deformation_max": top}
+
+
+def check_orbit(config: OrbitConfig) -> None:
+    if config.frames < 1 or config.fps < 1 or not config.scale > 0:
+        raise InputError("--frames and --fps must be at least 1 and --scale positive")
+    if config.radius is not None and not (math.isfinite(config.radius) and config.radius > 0):
+        raise InputError(f"--radius must be a positive distance, got {config.radius}; leave it out for the "
+                         f"training cameras' mean distance")
+    if config.elevation_deg is not None and not -90 < config.elevation_deg < 90:
+        raise InputError(f"--elevation must lie strictly between -90 and 90 degrees, got {config.elevation_deg}")
+    if config.time is not None and not 0 <= config.time <= 1:
+        raise InputError(f"--time must lie in [0, 1], got {config.time}")
+
+
+def render_orbit(run: Path, config: OrbitConfig, device: str = "auto", chunk: int = DEFAULT_CHUNK,
+                 show_progress: bool = True) -> dict:
+    check_orbit(config)
+    check_chunk(chunk)
+    resolve_device(device)
+    require_run(Path(run))
+    with locked(Path(run), "render-orbit"):
+        remove_leftovers(Path(run))
+        return _render_orbit_locked(Path(run), config, device, chunk, show_progress)
+
+
+def _render_orbit_locked(run: Path, config: OrbitConfig, device: str, chunk: int, show_progress: bool) -> dict:
+    loaded = load_run(run, device)
+    spec = loaded.config.model_config.spec
+    times = frame_times(config, spec.dynamic)
+    if config.canonical and not spec.has_deformation:
+        raise InputError(f"--canonical needs a deformation model ({', '.join(deformation_models())}); this run is "
+                         f"{loaded.config.model}")
+    cameras = orbit_cameras(loaded, config)
+    if config.canonical:  # built once: an occupancy model's canonical renderer probes a grid of its own
+        loaded = replace(loaded, model=canonical_renderer(loaded.model))
+    to_uint8 = lambda x: (x.clamp(0, 1).numpy() * 255 + 0.5).astype(np.uint8)  # noqa: E731
+    rgb_frames, depth_frames, deformation = [], [], []
+    for i in progress(range(config.frames), "render-orbit", enabled=show_progress):
+        result = render_view(loaded, cameras, i, times[i], chunk)
+        rgb_frames.append(to_uint8(result.rgb))
+        depth_frames.append(to_uint8(colorize_depth(result.depth, loaded.dataset.near, loaded.dataset.far)))
+        if result.deformation_magnitude is not None:
+            deformation.append(result.deformation_magnitude)
+    run, stem = Path(run), output_stem(config)
+    _write_video(run / f"{stem}.mp4", rgb_frames, config.fps)
+    _write_video(run / f"{stem}_depth.mp4", depth_frames, config.fps)
+    save_rgb(run / f"{stem}_frame0.png", torch.from_numpy(rgb_frames[0].astype(np.float32) / 255))
+    summary = {"orbit": str(run / f"{stem}.mp4"), "depth": str(run / f"{stem}_depth.mp4"), "times": times,
+               **asdict(config)}
+    if deformation:  # deformation models: how far each pixel's surface moved from the canonical scene
+        summary.update(_write_deformation(run, stem, deformation, config.fps))
+    atomic_write_json(run / f"{stem}.json", summary)
+    return summary
