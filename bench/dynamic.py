@@ -40,7 +40,11 @@ from pipeline.data.datasets import load_dataset  # noqa: E402
 from pipeline.evaluate import camera_motion, evaluate  # noqa: E402
 from pipeline.io import atomic_write_json  # noqa: E402
 from pipeline.train import TrainConfig, train  # noqa: E402
-from studies.dynamic.records import EVAL_SPLIT, SCENES  # noqa: E402
+
+# The D-NeRF scenes this benchmark runs, and the split each is scored on (the community scores lego on val: its
+# test scene is known to differ from its training one).
+SCENES = ("bouncingballs", "hellwarrior", "hook", "jumpingjacks", "lego", "standup")
+EVAL_SPLIT = {"lego": "val"}
 
 DNERF = ROOT / ".." / "shared" / "data" / "dnerf"
 RESULTS = ROOT / "bench" / "results" / "dynamic"

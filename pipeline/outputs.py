@@ -36,15 +36,18 @@ PREVIOUS = ".previous-run"  # an overwritten run, kept until the new one's first
 OWN_FILES = {MARKER, LOCK, PREVIOUS}
 
 
-def write_marker(folder: Path, command: str) -> None:
+def vidnerf_version() -> str:
     from importlib.metadata import PackageNotFoundError, version
 
     try:
-        written_by = version("vidnerf")
+        return version("vidnerf")
     except PackageNotFoundError:
-        written_by = "unknown"
+        return "unknown"
+
+
+def write_marker(folder: Path, command: str) -> None:
     atomic_write_json(Path(folder) / MARKER, {
-        "written_by": f"vidnerf {command}", "version": written_by,
+        "written_by": f"vidnerf {command}", "version": vidnerf_version(),
         "created": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"),
     })
 

@@ -31,7 +31,16 @@ from models.registry import ModelConfig, build_model, describe
 from pipeline.data.datasets import Dataset, load_dataset, sample_batch
 from pipeline.io import atomic_write_json
 from pipeline.metrics import mse_to_psnr
-from pipeline.outputs import check_output, check_output_path, locked, owned, remove_leftovers, user_entries, write_marker
+from pipeline.outputs import (
+    check_output,
+    check_output_path,
+    locked,
+    owned,
+    remove_leftovers,
+    user_entries,
+    vidnerf_version,
+    write_marker,
+)
 from pipeline.progress import progress
 from pipeline.run import (
     CHECKPOINT,
@@ -148,10 +157,18 @@ def read_run_config(run: Path) -> TrainConfig:
         raise InputError(f"{run} is not a training run (no config.json)")
     try:
         payload = json.loads(path.read_text())
-        # the model is rebuilt from what the run recorded, not from today's preset (see ModelConfig.saved)
-        return TrainConfig(**{**payload["train"], "model_saved": payload.get("model", {}).get("resolved")})
-    except (json.JSONDecodeError, KeyError, TypeError, AttributeError) as error:
+    except (json.JSONDecodeError, UnicodeDecodeError) as error:
         raise InputError(f"{path} is not a vidnerf run config ({error})") from None
+    try:
+        # the model is rebuilt from what the run recorded, not from today's preset (see ModelConfig.saved); a
+        # setting added since the run was written takes its default (the behaviour before it)
+        return TrainConfig(**{**payload["train"], "model_saved": payload.get("model", {}).get("resolved")})
+    except TypeError as error:  # settings this version does not know: a newer vidnerf wrote it
+        written = payload.get("vidnerf", "a version before 0.1.0") if isinstance(payload, dict) else "?"
+        raise InputError(f"{path} was written by vidnerf {written} and names settings vidnerf {vidnerf_version()} "
+                         f"does not know ({error}); use that version, or train again") from None
+    except (KeyError, AttributeError) as error:
+        raise InputError(f"{path} is not a vidnerf run config (no {error})") from None
 
 
 @dataclass
@@ -229,7 +246,7 @@ def _write_config(run: Path, config: TrainConfig, dataset: Dataset) -> None:
         "dataset": {"format": dataset.format, "near": dataset.near, "far": dataset.far,
                     "aabb": dataset.aabb.tolist(), "splits": {k: len(v) for k, v in dataset.splits.items()},
                     "resolution": list(dataset.split("train").images.shape[1:3][::-1])},
-        "torch": torch.__version__, "threads": torch.get_num_threads(),
+        "torch": torch.__version__, "threads": torch.get_num_threads(), "vidnerf": vidnerf_version(),
         "plane_kernel": fused.kernel_name(),  # the same numbers; the speed differs
     })
 

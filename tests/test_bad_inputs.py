@@ -402,3 +402,21 @@ def test_an_unwritable_out_is_refused_before_any_work(tmp_path, capsys):
         assert "permission denied" in err and ".partial" not in err, err
     finally:
         locked_away.chmod(0o700)
+
+
+def test_a_run_written_by_a_newer_version_names_it_and_an_older_one_loads(world, tmp_path, capsys):
+    newer = tmp_path / "newer"
+    shutil.copytree(world["run"], newer)
+    config = json.loads((newer / "config.json").read_text())
+    config["vidnerf"] = "9.0.0"
+    config["train"]["a_setting_from_the_future"] = 1
+    (newer / "config.json").write_text(json.dumps(config))
+    assert main(["eval", str(newer), "--quiet"]) == 2
+    err = capsys.readouterr().err
+    assert "written by vidnerf 9.0.0" in err and "a_setting_from_the_future" in err, err
+    older = tmp_path / "older"
+    shutil.copytree(world["run"], older)
+    config = json.loads((older / "config.json").read_text())
+    del config["train"]["checkpoint_minutes"], config["vidnerf"]  # as a run written before these existed
+    (older / "config.json").write_text(json.dumps(config))
+    assert main(["eval", str(older), "--split", "train", "--quiet"]) == 0

@@ -16,12 +16,12 @@ import numpy as np
 
 from geometry.errors import InputError
 
-SCENES = ("bouncingballs", "hellwarrior", "hook", "jumpingjacks", "lego", "standup")
-# Pumarola et al. 2021, Table 1 (400x400): T-NeRF and D-NeRF PSNR / SSIM
+# Pumarola et al. 2021, Table 1 (400x400): PSNR of T-NeRF and of D-NeRF
 PUBLISHED = {"bouncingballs": (37.81, 38.93), "hellwarrior": (23.19, 25.02), "hook": (27.21, 29.25),
              "jumpingjacks": (32.01, 32.80), "lego": (23.82, 21.64), "standup": (31.24, 32.79)}
 MODELS = ("fastdyn", "fastdef", "tnerf", "dnerf")
-EVAL_SPLIT = {"lego": "val"}  # the community scores D-NeRF lego on val (bench/dynamic.py uses this too)
+PAPER_MODELS = ("tnerf", "dnerf")  # the published models, run here at the same budget
+SCENES = tuple(PUBLISHED)  # the published table's scenes, in its order: the headline table's rows
 NEW_MODEL = "fastdyn"
 # The preset's earlier headline runs, kept under these tags when the headline moved on, newest first: `ch8`, the
 # fused kernel's runs with 8 channels a plane; `grid-sample`, those from before the fused kernel.

@@ -12,7 +12,7 @@ from pathlib import Path
 from geometry.errors import InputError
 from pipeline.io import atomic_write_bytes
 from studies.dynamic.figures import current_renders, psnr_over_time_figure, renders_figure, video_strip
-from studies.dynamic.records import NEW_MODEL, SCENES, load_colour_health, load_results, pick
+from studies.dynamic.records import NEW_MODEL, PAPER_MODELS, SCENES, load_colour_health, load_results, pick
 from studies.dynamic.tables import (
     camera_motion_rows,
     colour_rows,
@@ -138,7 +138,7 @@ def write_report(out: Path, root: Path | None = None) -> Path:
 
 def not_measured(results: list[dict], ablations: bool, interpolation: bool, video: bool, renders: bool) -> list[str]:
     """The "Not measured yet" section: which benchmarks have no records (and the command that makes them)."""
-    missing = [f"`{m}` (`bench/dynamic.py --models {m}`)" for m in ("tnerf", "dnerf")
+    missing = [f"`{m}` (`bench/dynamic.py --models {m}`)" for m in PAPER_MODELS
                if not any(pick(results, m, s) for s in SCENES)]
     missing += [] if ablations else ["the ablations (`bench/dynamic.py --ablations`)"]
     missing += [] if interpolation else ["the time-interpolation check (`--holdout-times`)"]

@@ -6,7 +6,6 @@ import numpy as np
 
 from studies.dynamic.records import (
     DEAD_SHARE,
-    EVAL_SPLIT,
     HEADLINE_COPIES,
     MODELS,
     PUBLISHED,
@@ -30,7 +29,7 @@ def headline_rows(results: list[dict]) -> tuple[list[str], dict[str, float]]:
     averages = {}
     for scene in SCENES:
         picks = [pick(results, m, scene) for m in models]
-        split = next((p["split"] for p in picks if p), EVAL_SPLIT.get(scene, "test"))
+        split = next((p["split"] for p in picks if p), "no run")
         rows.append(f"| {scene} ({split}) | " + " | ".join(cell(p) for p in picks)
                     + f" | {PUBLISHED[scene][0]:.2f} / {PUBLISHED[scene][1]:.2f} |")
     for model in models:

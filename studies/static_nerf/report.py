@@ -21,6 +21,7 @@ from pipeline.plots import plot_curves
 from studies.static_nerf.ablations import ABLATIONS, FAST_BASE, NERF_BASE
 
 ANALYSIS = Path(__file__).with_name("analysis.md")
+ORBIT_MODEL = "fast"  # whose benchmark orbit the strip shows (the caption names it)
 
 
 def _read_json(path: Path) -> dict:
@@ -118,7 +119,7 @@ def _orbit_strip(out: Path, root: Path, benchmarks: list[dict], frames: int = 6)
 
     for b in benchmarks:
         video = root / b["run"] / "orbit.mp4"
-        if b["model"] == "fast" and video.exists():
+        if b["model"] == ORBIT_MODEL and video.exists():
             all_frames = iio.imread(video)
             pick = np.linspace(0, len(all_frames) - 1, frames + 1)[:-1].round().astype(int)
             strip = [torch.from_numpy(all_frames[i].astype(np.float32) / 255.0) for i in pick]
