@@ -20,7 +20,7 @@ from models.fast import FastField, FastFieldConfig
 from models.nerf import NeRFField, NeRFFieldConfig
 from models.occupancy import OccupancyGrid
 from models.presets import PRESETS
-from models.rendering import HierarchicalRenderer, OccupancyRenderer
+from models.rendering import HierarchicalRenderer, LossConfig, OccupancyRenderer
 
 
 @dataclass(frozen=True)
@@ -67,9 +67,10 @@ def _occupancy(deformed: bool) -> Callable[[dict, Tensor], nn.Module]:
         return OccupancyRenderer(field, grid, values["steps_per_cell"],
                                  update_every=values["update_every"] if values["occupancy"] else 0,
                                  probe_fraction=values["probe_fraction"],
-                                 regularization={"tv": values["tv_weight"],
-                                                 "time_smoothness": values.get("time_smoothness_weight", 0.0),
-                                                 "time_staticness": values.get("time_staticness_weight", 0.0)},
+                                 loss=LossConfig(regularizers={
+                                     "tv": values["tv_weight"],
+                                     "time_smoothness": values.get("time_smoothness_weight", 0.0),
+                                     "time_staticness": values.get("time_staticness_weight", 0.0)}),
                                  early_stop=values["early_stop"], skip_factor=values["skip_factor"])
 
     return build

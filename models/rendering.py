@@ -66,21 +66,39 @@ def mse(prediction: Tensor, target: Tensor) -> Tensor:
     return torch.mean((prediction - target) ** 2)
 
 
+@dataclass(frozen=True)
+class LossConfig:
+    """The weights of a renderer's named training losses (from the model's preset, see models.registry)."""
+    rgb: float = 1.0  # photometric MSE of the rendered colour
+    coarse_rgb: float = 1.0  # hierarchical sampling: the coarse pass's MSE (NeRF Eq. 6)
+    # the field's regularisers by name (FastField: "tv", "time_smoothness", "time_staticness"); zero: not computed
+    regularizers: dict[str, float] = field(default_factory=dict)
+
+
 class Renderer(nn.Module):
     """What every renderer is to the trainer and the evaluator (see the module docstring)."""
+
+    def __init__(self, loss: LossConfig | None = None):
+        super().__init__()
+        self.loss = loss or LossConfig()
 
     def before_step(self, step: int) -> None:
         """Called before training step ``step`` (an occupancy grid refreshes here); nothing by default."""
 
     def losses(self, output: RenderOutput, target: Tensor) -> dict[str, Tensor]:
         """Weighted losses by name: the photometric MSE (``rgb``), the coarse pass's, the regularisers'."""
-        losses = {"rgb": mse(output.rgb, target)}
-        if output.coarse_rgb is not None:
-            losses["coarse_rgb"] = mse(output.coarse_rgb, target)
-        return {**losses, **self.weighted_regularizers()}
+        losses = {"rgb": self.loss.rgb * mse(output.rgb, target)}
+        if output.coarse_rgb is not None and self.loss.coarse_rgb:
+            losses["coarse_rgb"] = self.loss.coarse_rgb * mse(output.coarse_rgb, target)
+        weights = {name: w for name, w in self.loss.regularizers.items() if w > 0}
+        if weights:
+            values = self.regularized_field().regularizers(set(weights))
+            losses.update({name: weights[name] * value for name, value in values.items()})
+        return losses
 
-    def weighted_regularizers(self) -> dict[str, Tensor]:
-        return {}
+    def regularized_field(self) -> RadianceField:
+        """The field whose regularisers the losses weight."""
+        raise NotImplementedError(f"{type(self).__name__} has no field to regularise; give it no regularizer weights")
 
 
 def composite_samples(density: Tensor, rgb: Tensor, t: Tensor, rays: RayBundle, background: Tensor | None,
@@ -114,8 +132,9 @@ def render_samples(field: RadianceField, rays: RayBundle, t: Tensor, background:
 class HierarchicalRenderer(Renderer):
     """Coarse field on ``num_coarse`` stratified samples; fine field (if any) on coarse + ``num_fine``."""
 
-    def __init__(self, coarse: RadianceField, fine: RadianceField | None, num_coarse: int, num_fine: int):
-        super().__init__()
+    def __init__(self, coarse: RadianceField, fine: RadianceField | None, num_coarse: int, num_fine: int,
+                 loss: LossConfig | None = None):
+        super().__init__(loss)
         self.coarse, self.fine = coarse, fine
         self.num_coarse, self.num_fine = num_coarse, num_fine
 
@@ -162,17 +181,14 @@ class OccupancyRenderer(Renderer):
     """
 
     def __init__(self, field: RadianceField, grid, steps_per_cell: float = 2.0, update_every: int = 16,
-                 probe_fraction: float = 0.125, regularization: dict[str, float] | None = None, early_stop: float = 1e-4,
+                 probe_fraction: float = 0.125, loss: LossConfig | None = None, early_stop: float = 1e-4,
                  segment: int = 32, skip_factor: int = 4):
-        super().__init__()
+        super().__init__(loss)
         self.field, self.grid = field, grid
         self.step_size = float(grid.cell_size.min()) / steps_per_cell
         diagonal = float((grid.aabb[1] - grid.aabb[0]).norm())
         self.max_samples = int(diagonal / self.step_size) + 1
         self.update_every, self.probe_fraction = update_every, probe_fraction
-        # weights of the field's named regularisers (FastField: "tv", "time_smoothness", "time_staticness"); zero
-        # ones are skipped
-        self.regularization_weights = {k: w for k, w in (regularization or {}).items() if w > 0}
         self.early_stop, self.segment = early_stop, segment
         # empty-space skipping on a coarse grid of skip_factor^3-cell blocks (0: off, every step is looked up).
         # A block of steps is skipped when the coarse grid is empty at its middle: safe while half a block
@@ -187,12 +203,8 @@ class OccupancyRenderer(Renderer):
         if self.update_every and step % self.update_every == 0:
             self.grid.update(self.field.density, self.step_size, self.probe_fraction)
 
-    def weighted_regularizers(self) -> dict[str, Tensor]:
-        """The field's regularisers that have a weight, times it."""
-        if not self.regularization_weights:
-            return {}
-        values = self.field.regularizers(set(self.regularization_weights))
-        return {name: self.regularization_weights[name] * value for name, value in values.items()}
+    def regularized_field(self) -> RadianceField:
+        return self.field
 
     def march(self, rays: RayBundle, randomized: bool) -> tuple[Tensor, Tensor, Tensor | None]:
         """Packed samples in occupied cells, ``ray_ids [M]`` (sorted by ray, then along it) and ``t [M]``, and

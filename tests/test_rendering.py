@@ -182,3 +182,23 @@ def test_coarse_blocks_are_empty_only_with_nothing_occupied_within_the_factor():
     index, _ = grid.cell_index(points[free])  # clamped into the box, as the march's samples are
     gap = (index[:, None].float() - cells[None]).abs().amax(dim=-1)  # per axis, in cells
     assert bool((gap > 3).all())  # every occupied cell is more than `factor` cells away along some axis
+
+
+def test_a_renderers_losses_are_its_named_terms_times_their_weights():
+    from models.registry import ModelConfig, build_model
+    from models.rendering import LossConfig, RenderOutput
+
+    box = torch.tensor([[-1.0] * 3, [1.0] * 3])
+    renderer = build_model(ModelConfig("fast", "small", {"tv_weight": 0.5}), box)
+    target = torch.full((4, 3), 0.5)
+    output = RenderOutput(torch.zeros(4, 3), torch.zeros(4, 1), torch.zeros(4, 1), coarse_rgb=torch.ones(4, 3))
+    losses = renderer.losses(output, target)
+    tv = renderer.field.regularizers({"tv"})["tv"]
+    # rgb: (0 - 0.5)^2 = 0.25; coarse: (1 - 0.5)^2 = 0.25 at weight 1; tv at weight 0.5
+    assert set(losses) == {"rgb", "coarse_rgb", "tv"}
+    torch.testing.assert_close(losses["rgb"], torch.tensor(0.25))
+    torch.testing.assert_close(losses["coarse_rgb"], torch.tensor(0.25))
+    torch.testing.assert_close(losses["tv"], 0.5 * tv)
+    renderer.loss = LossConfig(rgb=2.0, coarse_rgb=0.0)  # no regulariser, no coarse term
+    assert set(renderer.losses(output, target)) == {"rgb"}
+    torch.testing.assert_close(renderer.losses(output, target)["rgb"], torch.tensor(0.5))
