@@ -14,6 +14,7 @@ import io
 import json
 import os
 import shutil
+from dataclasses import replace
 from pathlib import Path
 
 import torch
@@ -154,3 +155,27 @@ def kept_message(run: Path, step: int) -> str:
     if step > 0 and (run / CHECKPOINT).exists():
         return f"checkpoint of step {step} kept: continue with vidnerf train --out {run} --resume"
     return "no checkpoint had been saved, so nothing of this run is kept"
+
+
+# With --resume: these extend the run (recorded in config.json); these say how to run, not what: free to change.
+EXTENDING = frozenset({"steps", "max_minutes"})
+HOW_TO_RUN = frozenset({"device", "checkpoint_every", "checkpoint_minutes", "log_every"})
+
+
+def resume_config(saved, requested, given: set[str]) -> tuple:
+    """The run's own train config (``saved``, a dataclass) with the ``given`` extensions and run-time settings of
+    ``requested``; InputError listing every given flag that contradicts the run's config.json. Returns the config
+    and what changed."""
+    def same(name: str) -> bool:
+        ours, theirs = getattr(requested, name), getattr(saved, name)
+        if name == "data":
+            return Path(ours).expanduser().resolve() == Path(theirs).expanduser().resolve()
+        return ours == theirs
+
+    conflicts = [f"--{name.replace('_', '-')} {getattr(requested, name)} (the run has {getattr(saved, name)})"
+                 for name in sorted(given - EXTENDING - HOW_TO_RUN) if not same(name)]
+    if conflicts:
+        raise InputError(f"--resume continues the run as its config.json says, but {'; '.join(conflicts)}: drop "
+                         f"these flags, or train a new run into another --out")
+    changed = {name: getattr(requested, name) for name in sorted(given & (EXTENDING | HOW_TO_RUN)) if not same(name)}
+    return replace(saved, **changed), changed

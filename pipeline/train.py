@@ -19,7 +19,7 @@ import json
 import math
 import shutil
 import time
-from dataclasses import asdict, dataclass, field, replace
+from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
 import torch
@@ -51,6 +51,7 @@ from pipeline.run import (
     load_weights,
     old_run_kept_until_first_checkpoint,
     restore_previous,
+    resume_config,
     run_artifacts,
     save_checkpoint,
     truncate_log,
@@ -253,29 +254,6 @@ def _write_config(run: Path, config: TrainConfig, dataset: Dataset) -> None:
 
 def _recorded(config: TrainConfig) -> dict:
     return {k: v for k, v in asdict(config).items() if k != "model_saved"}  # that is "model"'s "resolved"
-
-
-# With --resume: these extend the run (recorded in config.json); these say how to run, not what: free to change.
-EXTENDING = frozenset({"steps", "max_minutes"})
-HOW_TO_RUN = frozenset({"device", "checkpoint_every", "checkpoint_minutes", "log_every"})
-
-
-def resume_config(saved: TrainConfig, requested: TrainConfig, given: set[str]) -> tuple[TrainConfig, dict]:
-    """The run's own config with the ``given`` extensions and run-time settings of ``requested``; InputError
-    listing every given flag that contradicts the run's config.json. Returns the config and what changed."""
-    def same(name: str) -> bool:
-        ours, theirs = getattr(requested, name), getattr(saved, name)
-        if name == "data":
-            return Path(ours).expanduser().resolve() == Path(theirs).expanduser().resolve()
-        return ours == theirs
-
-    conflicts = [f"--{name.replace('_', '-')} {getattr(requested, name)} (the run has {getattr(saved, name)})"
-                 for name in sorted(given - EXTENDING - HOW_TO_RUN) if not same(name)]
-    if conflicts:
-        raise InputError(f"--resume continues the run as its config.json says, but {'; '.join(conflicts)}: drop "
-                         f"these flags, or train a new run into another --out")
-    changed = {name: getattr(requested, name) for name in sorted(given & (EXTENDING | HOW_TO_RUN)) if not same(name)}
-    return replace(saved, **changed), changed
 
 
 def _record_resume(run: Path, config: TrainConfig, step: int, changed: dict) -> None:
