@@ -16,3 +16,9 @@ class RunError(RuntimeError):
 class Interrupted(KeyboardInterrupt):
     """Ctrl-C or a termination signal (SIGTERM, SIGHUP), raised where the program was so cleanup runs; the
     message says what was kept."""
+
+
+def require_choice(flag: str, value, choices) -> None:
+    """InputError naming ``flag`` and its ``choices`` unless ``value`` is one of them."""
+    if value not in choices:
+        raise InputError(f"{flag} must be one of {', '.join(map(str, choices))}, got {value!r}")

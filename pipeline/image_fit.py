@@ -20,7 +20,7 @@ import torch
 from torch import Tensor
 
 from geometry import pixel_grid
-from geometry.errors import InputError, RunError
+from geometry.errors import InputError, RunError, require_choice
 from models.coordinate import CoordinateMLP
 from models.encodings import make_encoding
 from models.mlp import count_parameters
@@ -53,10 +53,8 @@ class ImageFitConfig:
     eval_every: int = 25
 
     def validate(self) -> None:
-        if self.protocol not in PROTOCOLS:
-            raise InputError(f"--protocol must be one of {', '.join(PROTOCOLS)}, got {self.protocol!r}")
-        if self.precision not in PRECISIONS:
-            raise InputError(f"--precision must be one of {', '.join(PRECISIONS)}, got {self.precision!r}")
+        require_choice("--protocol", self.protocol, PROTOCOLS)
+        require_choice("--precision", self.precision, PRECISIONS)
         if self.frequencies < 0:
             raise InputError(f"--frequencies L must be >= 0, got {self.frequencies}")
         if self.encoding == "pe" and self.frequencies == 0:

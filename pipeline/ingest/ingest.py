@@ -289,8 +289,6 @@ def pose_accuracy(dataset: Path, reference_json: Path, by_name: bool = False) ->
 def ingest(source: Path, out: Path, config: IngestConfig = IngestConfig(), overwrite: bool = False,
            show_progress: bool = True) -> dict:
     """Build the dataset at ``out`` from ``source`` (video file or image folder); returns the report."""
-    import pycolmap
-
     config.validate()
     source, out = Path(source), Path(out)
     if not source.exists():
@@ -330,20 +328,32 @@ def ingest(source: Path, out: Path, config: IngestConfig = IngestConfig(), overw
         shutil.rmtree(work)
         seconds["write"] = time.perf_counter() - start_write
         seconds["total"] = time.perf_counter() - start
-        report = {
-            "source": str(source), **source_info,
-            "frames_extracted": len(frames), "frames_registered": len(names),
-            "registered_fraction": len(names) / len(frames),
-            "mean_reprojection_error": float(rec.compute_mean_reprojection_error()),
-            "mean_track_length": float(tracks.mean()) if len(tracks) else 0.0,
-            "num_points3D": int(rec.num_points3D()),
-            "num_models": sfm.num_models, "matcher": sfm.matcher, "mapper": config.sfm.mapper,
-            "image_size": list(size),
-            "camera": {"model": camera.model.name, "params": [float(v) for v in camera.params]},
-            "undistortion": "kept: rays are generated through the OPENCV distortion; images are not resampled",
-            "seconds": {k: round(v, 3) for k, v in seconds.items()},
-            "warnings": warnings, "unregistered": unregistered,
-            "pycolmap": pycolmap.__version__, "config": asdict(config),
-        }
+        report = ingest_report(source, source_info, frames, names, sfm, tracks, size, seconds, warnings, unregistered,
+                               config)
         atomic_write_json(tmp / REPORT_NAME, report)
     return report
+
+
+def ingest_report(source: Path, source_info: dict, frames: list[ChosenFrame], names: list[str], sfm: SfmResult,
+                  tracks: np.ndarray, size: tuple[int, int], seconds: dict, warnings: list[str],
+                  unregistered: list[str], config: IngestConfig) -> dict:
+    """What ``ingest_report.json`` records: the frames, the registration's quality, the time of each stage."""
+    import pycolmap
+
+    rec = sfm.reconstruction
+    camera = rec.cameras[next(iter(rec.cameras))]
+    return {
+        "source": str(source), **source_info,
+        "frames_extracted": len(frames), "frames_registered": len(names),
+        "registered_fraction": len(names) / len(frames),
+        "mean_reprojection_error": float(rec.compute_mean_reprojection_error()),
+        "mean_track_length": float(tracks.mean()) if len(tracks) else 0.0,
+        "num_points3D": int(rec.num_points3D()),
+        "num_models": sfm.num_models, "matcher": sfm.matcher, "mapper": config.sfm.mapper,
+        "image_size": list(size),
+        "camera": {"model": camera.model.name, "params": [float(v) for v in camera.params]},
+        "undistortion": "kept: rays are generated through the OPENCV distortion; images are not resampled",
+        "seconds": {k: round(v, 3) for k, v in seconds.items()},
+        "warnings": warnings, "unregistered": unregistered,
+        "pycolmap": pycolmap.__version__, "config": asdict(config),
+    }

@@ -12,7 +12,7 @@ import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from geometry.errors import InputError, RunError
+from geometry.errors import InputError, RunError, require_choice
 from pipeline.progress import progress
 
 CAMERA_MODELS = ("OPENCV", "SIMPLE_RADIAL", "PINHOLE", "SIMPLE_PINHOLE")
@@ -44,12 +44,9 @@ class SfmConfig:
     deterministic: bool = True
 
     def validate(self) -> None:
-        if self.camera_model not in CAMERA_MODELS:
-            raise InputError(f"--camera-model must be one of {', '.join(CAMERA_MODELS)}, got {self.camera_model!r}")
-        if self.matcher not in MATCHERS:
-            raise InputError(f"--matcher must be one of {', '.join(MATCHERS)}, got {self.matcher!r}")
-        if self.mapper not in MAPPERS:
-            raise InputError(f"--mapper must be one of {', '.join(MAPPERS)}, got {self.mapper!r}")
+        require_choice("--camera-model", self.camera_model, CAMERA_MODELS)
+        require_choice("--matcher", self.matcher, MATCHERS)
+        require_choice("--mapper", self.mapper, MAPPERS)
         if self.max_features < 256:
             raise InputError(f"--max-features must be at least 256, got {self.max_features}")
         if self.overlap < 1:
