@@ -92,13 +92,15 @@ class Renderer(nn.Module):
             losses["coarse_rgb"] = self.loss.coarse_rgb * mse(output.coarse_rgb, target)
         weights = {name: w for name, w in self.loss.regularizers.items() if w > 0}
         if weights:
-            values = self.regularized_field().regularizers(set(weights))
-            losses.update({name: weights[name] * value for name, value in values.items()})
+            field = self.regularized_field()
+            if field is None:
+                raise ValueError(f"{type(self).__name__} has no field to regularise; give it no regularizer weights")
+            losses.update({name: weights[name] * value for name, value in field.regularizers(set(weights)).items()})
         return losses
 
-    def regularized_field(self) -> RadianceField:
-        """The field whose regularisers the losses weight."""
-        raise NotImplementedError(f"{type(self).__name__} has no field to regularise; give it no regularizer weights")
+    def regularized_field(self) -> RadianceField | None:
+        """The field whose regularisers the losses weight (None: this renderer has none to offer)."""
+        return None
 
 
 def composite_samples(density: Tensor, rgb: Tensor, t: Tensor, rays: RayBundle, background: Tensor | None,

@@ -94,6 +94,26 @@ def write_report(out: Path, root: Path | None = None) -> Path:
     if have_curve:
         text += ["PSNR of each evaluation view against its time (`fastdyn`):", "", "![psnr vs time](psnr_vs_time.png)",
                  ""]
+    text += run_sections(results, root)
+    if video:
+        text += video_section(out, root, video)
+    motion = camera_motion_rows(results, video)
+    if motion:
+        text += ["## Camera motion of the captures", "",
+                 "How far the camera turns around the scene centre between consecutive frames in time order "
+                 "(`pipeline.evaluate.camera_motion`):", "", *motion, ""]
+    text += ["## Analysis", "", "Written by hand from the tables above (`studies/dynamic/analysis.md`).", "",
+             ANALYSIS.read_text().strip(), ""]
+    text += not_measured(results, bool(variant_rows(results, "abl-")), bool(interpolation_rows(results)),
+                         video is not None, have_renders)
+    atomic_write_bytes(out / "README.md", "\n".join(text).encode())
+    return out / "README.md"
+
+
+def run_sections(results: list[dict], root: Path) -> list[str]:
+    """The sections of the D-NeRF runs beyond the headline: time interpolation, ablations, 15-minute comparisons,
+    colour collapse, tuning (each only when it has records)."""
+    text = []
     interpolation = interpolation_rows(results)
     if interpolation:
         text += ["## Time interpolation", "",
@@ -122,18 +142,7 @@ def write_report(out: Path, root: Path | None = None) -> Path:
                  "`config.json` records every value) at a short budget, to choose the preset "
                  "(`bench/dynamic.py --tag tune-... --overrides ...`); the same caveat on fixed budgets applies.", "",
                  *tuning, ""]
-    if video:
-        text += video_section(out, root, video)
-    motion = camera_motion_rows(results, video)
-    if motion:
-        text += ["## Camera motion of the captures", "",
-                 "How far the camera turns around the scene centre between consecutive frames in time order "
-                 "(`pipeline.evaluate.camera_motion`):", "", *motion, ""]
-    text += ["## Analysis", "", "Written by hand from the tables above (`studies/dynamic/analysis.md`).", "",
-             ANALYSIS.read_text().strip(), ""]
-    text += not_measured(results, bool(ablations), bool(interpolation), video is not None, have_renders)
-    atomic_write_bytes(out / "README.md", "\n".join(text).encode())
-    return out / "README.md"
+    return text
 
 
 def not_measured(results: list[dict], ablations: bool, interpolation: bool, video: bool, renders: bool) -> list[str]:
