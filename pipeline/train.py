@@ -293,14 +293,22 @@ def train(config: TrainConfig, run: Path, resume: bool = False, overwrite: bool 
         config = config.with_preset_defaults()
         config.validate()
     check_output_path(run, overwrite, [config.data])
-    created = not run.exists()
-    run.mkdir(parents=True, exist_ok=True)
+    try:
+        run.mkdir(parents=True)
+        created = True
+    except FileExistsError:
+        created = False
     try:
         with locked(run, "train"):
-            return _train_locked(config, run, resume, overwrite, show_progress, given, created)
-    except BaseException:
-        if created and not (run / CHECKPOINT).exists():
-            shutil.rmtree(run, ignore_errors=True)  # our own folder, and it never got a checkpoint
+            try:
+                return _train_locked(config, run, resume, overwrite, show_progress, given, created)
+            except BaseException:
+                if created and not (run / CHECKPOINT).exists():
+                    shutil.rmtree(run, ignore_errors=True)  # our own folder (we hold its lock) and no checkpoint
+                raise
+    except InputError:
+        if created and run.is_dir() and not any(run.iterdir()):
+            run.rmdir()  # made by us a moment ago, and nothing else has written there
         raise
 
 
