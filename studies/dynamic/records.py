@@ -15,11 +15,12 @@ from pathlib import Path
 import numpy as np
 
 from geometry.errors import InputError
+from models.registry import dynamic_models
 
 # Pumarola et al. 2021, Table 1 (400x400): PSNR of T-NeRF and of D-NeRF
 PUBLISHED = {"bouncingballs": (37.81, 38.93), "hellwarrior": (23.19, 25.02), "hook": (27.21, 29.25),
              "jumpingjacks": (32.01, 32.80), "lego": (23.82, 21.64), "standup": (31.24, 32.79)}
-MODELS = ("fastdyn", "fastdef", "tnerf", "dnerf")
+MODELS = dynamic_models()  # the registry's dynamic models, in its order: the headline table's columns
 PAPER_MODELS = ("tnerf", "dnerf")  # the published models, run here at the same budget
 SCENES = tuple(PUBLISHED)  # the published table's scenes, in its order: the headline table's rows
 NEW_MODEL = "fastdyn"
