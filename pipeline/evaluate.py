@@ -22,7 +22,7 @@ from models.rendering import RenderOutput, render_chunked
 from pipeline.data.datasets import Dataset, load_dataset
 from pipeline.data.images import save_rgb
 from pipeline.io import atomic_write_json
-from pipeline.metrics import psnr
+from pipeline.metrics import mse, mse_to_psnr, pooled_psnr
 from pipeline.outputs import locked, remove_leftovers, staged_output
 from pipeline.progress import progress
 from pipeline.run import load_checkpoint, load_weights
@@ -88,12 +88,21 @@ def colorize_depth(depth: Tensor, near: float, far: float) -> Tensor:
     return torch.from_numpy(colormaps["turbo"](normalized)[..., :3].astype(np.float32))
 
 
-def ssim(prediction: Tensor, target: Tensor) -> float:
-    """SSIM (11x11 Gaussian window) from kornia, on ``[H, W, 3]`` images in [0, 1]."""
+def ssim(prediction: Tensor, target: Tensor, padding: str = "same") -> float:
+    """SSIM (11x11 Gaussian window, sigma 1.5) from kornia, on ``[H, W, 3]`` images in [0, 1]; ``padding``
+    ``same`` (reflected borders) or ``valid`` (only windows inside the image: D-NeRF's and TiNeuVox's)."""
     from kornia.metrics import ssim as kornia_ssim
 
     to_bchw = lambda x: x.permute(2, 0, 1)[None].float()  # noqa: E731
-    return float(kornia_ssim(to_bchw(prediction), to_bchw(target), window_size=11).mean())
+    return float(kornia_ssim(to_bchw(prediction), to_bchw(target), window_size=11, padding=padding).mean())
+
+
+# What each metric of metrics.json is (the published D-NeRF numbers are psnr_pooled and ssim_valid).
+METRIC_PROTOCOL = {
+    "psnr": "mean of per-image PSNRs", "psnr_pooled": "PSNR of the MSE pooled over all pixels of all images",
+    "ssim": "mean SSIM, 11x11 Gaussian window, reflected ('same') borders",
+    "ssim_valid": "mean SSIM, 11x11 Gaussian window (sigma 1.5), no padding ('valid')",
+}
 
 
 def require_run(run: Path) -> None:
@@ -135,14 +144,19 @@ def _evaluate_into(out: Path, loaded: LoadedRun, data, split: str, every: int, c
         save_rgb(out / f"{name}_rgb.png", result.rgb)
         save_rgb(out / f"{name}_depth.png", colorize_depth(result.depth, loaded.dataset.near, loaded.dataset.far))
         save_rgb(out / f"{name}_opacity.png", result.opacity.expand(*result.opacity.shape[:-1], 3))
-        entry = {"name": name, "psnr": psnr(result.rgb, target), "ssim": ssim(result.rgb, target)}
+        error = mse(result.rgb, target)
+        entry = {"name": name, "psnr": mse_to_psnr(error), "mse": error, "ssim": ssim(result.rgb, target),
+                 "ssim_valid": ssim(result.rgb, target, "valid")}
         if data.times is not None:
             entry["time"] = float(data.times[i])
         per_image.append(entry)
     height, width = data.images.shape[1:3]
     metrics = {
         "split": split, "psnr": float(np.mean([e["psnr"] for e in per_image])),
-        "ssim": float(np.mean([e["ssim"] for e in per_image])), "num_images": len(per_image),
+        "ssim": float(np.mean([e["ssim"] for e in per_image])),
+        "psnr_pooled": pooled_psnr([e["mse"] for e in per_image]),
+        "ssim_valid": float(np.mean([e["ssim_valid"] for e in per_image])), "protocol": METRIC_PROTOCOL,
+        "num_images": len(per_image),
         "every": every, "resolution": [int(width), int(height)], "step": loaded.step,
         "seconds_per_image": round((time.perf_counter() - start) / len(per_image), 3), "per_image": per_image,
     }

@@ -13,5 +13,15 @@ def mse_to_psnr(mse: float) -> float:
     return math.inf if mse <= 0 else -10.0 * math.log10(mse)
 
 
+def mse(prediction: Tensor, target: Tensor) -> float:
+    return float(torch.mean((prediction.float() - target.float()) ** 2))
+
+
 def psnr(prediction: Tensor, target: Tensor) -> float:
-    return mse_to_psnr(float(torch.mean((prediction.float() - target.float()) ** 2)))
+    return mse_to_psnr(mse(prediction, target))
+
+
+def pooled_psnr(mses: list[float]) -> float:
+    """One PSNR from the MSE pooled over all pixels of equally sized images (D-NeRF's metrics notebook and
+    TiNeuVox's ``metric.py``), not the mean of per-image PSNRs: ``-10 log10(mean of the images' MSEs)``."""
+    return mse_to_psnr(sum(mses) / len(mses))

@@ -215,6 +215,14 @@ def test_holding_out_times_moves_every_kth_training_time_out_of_training(moving_
                       checkpoint_every=10**6), tmp_path / "run", show_progress=False)
     metrics = evaluate(tmp_path / "run", HELD_OUT_TIMES, show_progress=False)
     assert metrics["num_images"] == len(held_times)
+    # both protocols in metrics.json: the mean of per-image PSNRs and the PSNR of the pooled MSE (D-NeRF's)
+    from pipeline.metrics import mse_to_psnr, pooled_psnr
+
+    views = metrics["per_image"]
+    assert metrics["psnr"] == pytest.approx(float(np.mean([mse_to_psnr(v["mse"]) for v in views])))
+    assert metrics["psnr_pooled"] == pytest.approx(pooled_psnr([v["mse"] for v in views]))
+    assert metrics["psnr_pooled"] <= metrics["psnr"] + 1e-9  # Jensen: pooling never scores higher
+    assert {"ssim_valid", "protocol"} <= set(metrics) and all("ssim_valid" in v for v in views)
 
 
 def test_random_training_backgrounds_only_for_rgba_data(moving_ball):
