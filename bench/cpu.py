@@ -5,21 +5,15 @@ from __future__ import annotations
 
 import os
 import platform
-from pathlib import Path
+
+from models.fused import cpu_fields
 
 FLAGS_THAT_MATTER = ("avx2", "fma", "avx512f", "avx512_bf16", "avx512_vnni", "amx_tile", "amx_bf16", "f16c")
 
 
 def cpu_record() -> dict:
-    model, flags = platform.processor() or platform.machine(), set()
-    try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            key, _, value = line.partition(":")
-            if key.strip() == "model name" and model in ("", platform.machine(), platform.processor()):
-                model = value.strip()
-            elif key.strip() == "flags" and not flags:
-                flags = set(value.split())
-    except OSError:
-        pass
-    return {"model": model, "machine": platform.machine(), "cores": os.cpu_count(),
+    fields = cpu_fields()
+    flags = set((fields.get("flags") or fields.get("Features", "")).split())
+    return {"model": fields.get("model name") or platform.processor() or platform.machine(),
+            "machine": platform.machine(), "cores": os.cpu_count(),
             "flags": [f for f in FLAGS_THAT_MATTER if f in flags]}

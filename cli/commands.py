@@ -229,19 +229,14 @@ def add_train(sub) -> None:
 
     def run(args: argparse.Namespace) -> str:
         from geometry.errors import InputError
-        from pipeline.train import TrainConfig, read_run_config, train
+        from pipeline.train import TrainConfig, train
 
         given = {name: getattr(args, name) for name in TRAIN_FLAGS if getattr(args, name) is not None}
-        if args.out is None and given.get("data") is None:
-            raise InputError("train needs --data DATASET (and --out RUN; with --resume, --out alone)")
+        if "data" not in given and not (args.resume and args.out):
+            raise InputError("train needs --data DATASET (with --resume, --out RUN is enough)")
         out = args.out or Path("runs") / Path(given["data"]).resolve().stem
-        if args.resume and "data" not in given:
-            given_data = read_run_config(out).data
-        else:
-            given_data = given.get("data")
-        if given_data is None:
-            raise InputError("train needs --data DATASET")
-        config = TrainConfig(**{"model": "fast", **given, "data": given_data})  # the CLI's default model: fast
+        # the CLI's default model is fast; with --resume and no --data, train() takes the run's own data
+        config = TrainConfig(**{"model": "fast", "data": "", **given})
         s = train(config, out, resume=args.resume, overwrite=args.overwrite, show_progress=not args.quiet,
                   given=set(given))
         return (f"{s['run']}: step {s['step']}, {s['seconds']} s, last batch PSNR {s['last_psnr']:.2f} dB, "

@@ -33,22 +33,33 @@ def cache_dir() -> Path:
     return Path(os.environ.get("XDG_CACHE_HOME", Path.home() / ".cache")) / "vidnerf"
 
 
-def cpu_signature() -> str:
-    """What ``-march=native`` compiles for: the CPU's model name and instruction-set flags (``/proc/cpuinfo``;
-    elsewhere the platform's processor string). Part of the cache key, so a home folder shared by machines with
-    different CPUs never loads a kernel built for another one."""
-    import platform
+CPU_FIELDS = ("model name", "flags", "Features", "CPU implementer", "CPU part")  # x86 and ARM names
 
+
+def cpu_fields() -> dict[str, str]:
+    """The first core's ``CPU_FIELDS`` from ``/proc/cpuinfo`` (flags sorted); empty where there is none."""
     try:
         text = Path("/proc/cpuinfo").read_text()
     except OSError:
-        return f"{platform.machine()} {platform.processor()}"
+        return {}
     fields = {}
     for line in text.splitlines():
         key, _, value = line.partition(":")
         key = key.strip()
-        if key in ("model name", "flags", "Features", "CPU implementer", "CPU part") and key not in fields:
-            fields[key] = " ".join(sorted(value.split()))
+        if key in CPU_FIELDS and key not in fields:
+            fields[key] = " ".join(sorted(value.split())) if key in ("flags", "Features") else value.strip()
+    return fields
+
+
+def cpu_signature() -> str:
+    """What ``-march=native`` compiles for: the CPU's model name and instruction-set flags (elsewhere the
+    platform's processor string). Part of the cache key, so a home folder shared by machines with different CPUs
+    never loads a kernel built for another one."""
+    import platform
+
+    fields = cpu_fields()
+    if not fields:
+        return f"{platform.machine()} {platform.processor()}"
     return f"{platform.machine()} " + " | ".join(f"{k}: {v}" for k, v in sorted(fields.items()))
 
 

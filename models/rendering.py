@@ -164,10 +164,9 @@ def render_chunked(renderer: nn.Module, rays: RayBundle, chunk: int, background:
         for start in range(0, flat.shape[0], chunk):
             parts.append(renderer(flat[start:start + chunk], randomized=False, background=background))
     cat = lambda tensors: torch.cat(tensors).reshape(*shape, -1)  # noqa: E731
-    names = parts[0].per_ray() if parts else {}
+    per_ray = [p.per_ray() for p in parts]
     return parts[0].with_per_ray(cat([p.rgb for p in parts]), cat([p.depth for p in parts]),
-                                 cat([p.opacity for p in parts]),
-                                 {k: cat([p.per_ray()[k] for p in parts]) for k in names})
+                                 cat([p.opacity for p in parts]), {k: cat([r[k] for r in per_ray]) for k in per_ray[0]})
 
 
 class OccupancyRenderer(Renderer):

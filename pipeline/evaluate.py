@@ -7,6 +7,7 @@ Images are rendered in chunks of rays (bounded memory at any resolution) without
 
 from __future__ import annotations
 
+import contextlib
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -23,7 +24,7 @@ from pipeline.data.datasets import Dataset, load_dataset
 from pipeline.data.images import save_rgb
 from pipeline.io import atomic_write_json
 from pipeline.metrics import mse, mse_to_psnr, pooled_psnr
-from pipeline.outputs import locked, remove_leftovers, staged_output
+from pipeline.outputs import locked, staged_output
 from pipeline.progress import progress
 from pipeline.run import load_checkpoint, load_weights
 from pipeline.train import TrainConfig, read_run_config, resolve_device
@@ -111,9 +112,16 @@ def require_run(run: Path) -> None:
         raise InputError(f"{run} is not a training run (no config.json); train first (vidnerf train --out {run})")
 
 
-def check_chunk(chunk: int) -> None:
+@contextlib.contextmanager
+def run_for_rendering(run: Path, command: str, device: str, chunk: int):
+    """The checks every rendering command makes before any work (``--chunk``, ``--device``, a run folder), then
+    the run loaded while its folder's lock is held for ``command``."""
     if chunk < 1:
         raise InputError(f"--chunk must be at least 1 ray, got {chunk}")
+    resolve_device(device)
+    require_run(Path(run))
+    with locked(Path(run), command):
+        yield load_run(run, device)
 
 
 def evaluate(run: Path, split: str = "test", every: int = 1, device: str = "auto", chunk: int = DEFAULT_CHUNK,
@@ -122,12 +130,7 @@ def evaluate(run: Path, split: str = "test", every: int = 1, device: str = "auto
     (built beside it and swapped in when complete: a failed evaluation keeps the previous one)."""
     if every < 1:
         raise InputError(f"--every must be at least 1, got {every}")
-    check_chunk(chunk)
-    resolve_device(device)
-    require_run(Path(run))
-    with locked(Path(run), "eval"):
-        remove_leftovers(Path(run))
-        loaded = load_run(run, device)
+    with run_for_rendering(run, "eval", device, chunk) as loaded:
         data = loaded.dataset.split(split)
         with staged_output(Path(run) / "eval" / split, "eval", overwrite=True) as out:
             return _evaluate_into(out, loaded, data, split, every, chunk, show_progress)

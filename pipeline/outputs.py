@@ -63,14 +63,12 @@ def leftover_token() -> str:
 
 
 def _pid_alive(pid: int) -> bool:
-    if pid == os.getpid():
-        return True
     try:
-        os.kill(pid, 0)
+        os.kill(pid, 0)  # signal 0: only asks whether the process exists
     except ProcessLookupError:
         return False
-    except PermissionError:
-        return True
+    except PermissionError:  # it exists, under another user
+        pass
     return True
 
 
@@ -80,20 +78,21 @@ def is_leftover(path: Path, alive_too: bool = False) -> bool:
     return bool(match) and (alive_too or not _pid_alive(int(match["pid"])))
 
 
-def remove_leftovers(folder: Path) -> list[str]:
-    """Remove what killed processes left in ``folder`` (staged folders, temporaries); returns their names."""
-    folder, removed = Path(folder), []
-    if not folder.is_dir():
-        return removed
-    for entry in folder.iterdir():
-        if is_leftover(entry):
-            if entry.is_dir() and not entry.is_symlink():
-                shutil.rmtree(entry, ignore_errors=True)
-            else:
-                with contextlib.suppress(FileNotFoundError):
-                    entry.unlink()
-            removed.append(entry.name)
-    return removed
+def remove_path(path: Path) -> None:
+    """Remove a file, link or folder (a link is removed, never followed); absent is fine."""
+    if path.is_dir() and not path.is_symlink():
+        shutil.rmtree(path, ignore_errors=True)
+    else:
+        path.unlink(missing_ok=True)
+
+
+def remove_leftovers(folder: Path) -> None:
+    """Remove what killed processes left in ``folder`` (staged folders, temporaries)."""
+    folder = Path(folder)
+    if folder.is_dir():
+        for entry in folder.iterdir():
+            if is_leftover(entry):
+                remove_path(entry)
 
 
 def user_entries(folder: Path) -> list[Path]:
@@ -176,8 +175,8 @@ def swap_in(staged: Path, out: Path) -> None:
                 target.unlink()
             _replace_dir(entry, target)
         else:
-            if target.is_dir() and not target.is_symlink():
-                shutil.rmtree(target)
+            if target.is_dir():
+                remove_path(target)
             os.replace(entry, target)
     shutil.rmtree(staged, ignore_errors=True)
 
@@ -208,7 +207,8 @@ def staged_output(out: Path, command: str, overwrite: bool = False, inputs=(), f
 
 @contextlib.contextmanager
 def locked(folder: Path, command: str):
-    """Hold the folder's lock for the block; a second holder gets :class:`InputError` naming the first's PID."""
+    """Hold the folder's lock for the block; a second holder gets :class:`InputError` naming the first's PID.
+    Once held, what killed processes left in the folder is removed (nobody else can be writing there)."""
     folder = Path(folder)
     path = folder / LOCK
     try:
@@ -225,6 +225,7 @@ def locked(folder: Path, command: str):
     try:
         os.ftruncate(fd, 0)
         os.pwrite(fd, f"PID {os.getpid()}, vidnerf {command}\n".encode(), 0)
+        remove_leftovers(folder)
         yield
     finally:
         with contextlib.suppress(OSError):

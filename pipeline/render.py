@@ -17,11 +17,9 @@ from geometry import Cameras, InputError, OrbitSpec, arc, captured_arc_deg, orbi
 from models.dynamic import canonical_renderer
 from models.registry import deformation_models
 from pipeline.data.images import save_rgb
-from pipeline.evaluate import DEFAULT_CHUNK, LoadedRun, check_chunk, colorize_depth, load_run, render_view, require_run
+from pipeline.evaluate import DEFAULT_CHUNK, LoadedRun, colorize_depth, render_view, run_for_rendering
 from pipeline.io import atomic_write_json
-from pipeline.outputs import locked, remove_leftovers
 from pipeline.progress import progress
-from pipeline.train import resolve_device
 
 
 @dataclass(frozen=True)
@@ -39,10 +37,9 @@ class OrbitConfig:
 
 
 def frame_times(config: OrbitConfig, dynamic: bool) -> list[float | None]:
-    """The time of each rendered frame; refuses a sweep of a static model and times outside [0, 1]."""
+    """The time of each rendered frame; refuses a sweep of a static model (``check_orbit`` refused times
+    outside [0, 1])."""
     sweep = config.time_sweep or config.fixed_camera is not None
-    if config.time is not None and not 0 <= config.time <= 1:
-        raise InputError(f"--time must lie in [0, 1], got {config.time}")
     if sweep and not dynamic:
         raise InputError("--time-sweep and --fixed-camera need a dynamic model (fastdyn, tnerf, dnerf); this run "
                          "is static")
@@ -126,16 +123,11 @@ def check_orbit(config: OrbitConfig) -> None:
 def render_orbit(run: Path, config: OrbitConfig, device: str = "auto", chunk: int = DEFAULT_CHUNK,
                  show_progress: bool = True) -> dict:
     check_orbit(config)
-    check_chunk(chunk)
-    resolve_device(device)
-    require_run(Path(run))
-    with locked(Path(run), "render-orbit"):
-        remove_leftovers(Path(run))
-        return _render_orbit_locked(Path(run), config, device, chunk, show_progress)
+    with run_for_rendering(run, "render-orbit", device, chunk) as loaded:
+        return _render_orbit_of(loaded, Path(run), config, chunk, show_progress)
 
 
-def _render_orbit_locked(run: Path, config: OrbitConfig, device: str, chunk: int, show_progress: bool) -> dict:
-    loaded = load_run(run, device)
+def _render_orbit_of(loaded: LoadedRun, run: Path, config: OrbitConfig, chunk: int, show_progress: bool) -> dict:
     spec = loaded.config.model_config.spec
     times = frame_times(config, spec.dynamic)
     if config.canonical and not spec.has_deformation:
@@ -152,7 +144,7 @@ def _render_orbit_locked(run: Path, config: OrbitConfig, device: str, chunk: int
         depth_frames.append(to_uint8(colorize_depth(result.depth, loaded.dataset.near, loaded.dataset.far)))
         if result.deformation_magnitude is not None:
             deformation.append(result.deformation_magnitude)
-    run, stem = Path(run), output_stem(config)
+    stem = output_stem(config)
     _write_video(run / f"{stem}.mp4", rgb_frames, config.fps)
     _write_video(run / f"{stem}_depth.mp4", depth_frames, config.fps)
     save_rgb(run / f"{stem}_frame0.png", torch.from_numpy(rgb_frames[0].astype(np.float32) / 255))

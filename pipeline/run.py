@@ -21,7 +21,7 @@ import torch
 
 from geometry.errors import InputError
 from pipeline.io import atomic_write_bytes
-from pipeline.outputs import PREVIOUS, owned
+from pipeline.outputs import PREVIOUS, owned, remove_path
 
 CHECKPOINT = "checkpoint.pt"
 LOG = "train_log.jsonl"
@@ -72,13 +72,6 @@ def run_artifacts(run: Path) -> list[Path]:
     return found + sorted({p for pattern in RUN_ARTIFACT_PATTERNS for p in run.glob(pattern)})
 
 
-def _remove(path: Path) -> None:
-    if path.is_dir() and not path.is_symlink():
-        shutil.rmtree(path)
-    else:
-        path.unlink(missing_ok=True)
-
-
 def restore_previous(run: Path) -> None:
     """Undo an --overwrite whose new run never saved a checkpoint (killed with SIGKILL, power loss): the
     previous run comes back. When the new run did save one, the previous run is dropped."""
@@ -89,7 +82,7 @@ def restore_previous(run: Path) -> None:
         shutil.rmtree(previous)
         return
     for path in run_artifacts(run):
-        _remove(path)
+        remove_path(path)
     for path in previous.iterdir():
         os.replace(path, run / path.name)
     previous.rmdir()
@@ -99,21 +92,22 @@ def restore_previous(run: Path) -> None:
 def old_run_kept_until_first_checkpoint(run: Path, replacing: bool):
     """Move an old run's artifacts into ``.previous-run/``; yield ``commit`` (called after each checkpoint), which
     drops them. A failure before the first commit removes the new artifacts and puts the old ones back."""
-    previous, committed = run / PREVIOUS, [not replacing]
+    previous, committed = run / PREVIOUS, not replacing
     if replacing:
         previous.mkdir()
         for path in run_artifacts(run):
             os.replace(path, previous / path.name)
 
     def commit() -> None:
-        if not committed[0]:
+        nonlocal committed
+        if not committed:
             shutil.rmtree(previous, ignore_errors=True)
-            committed[0] = True
+            committed = True
 
     try:
         yield commit
     except BaseException:
-        if not committed[0]:
+        if not committed:
             restore_previous(run)
         raise
 

@@ -19,7 +19,7 @@ import json
 import math
 import shutil
 import time
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 
 import torch
@@ -36,7 +36,6 @@ from pipeline.outputs import (
     check_output_path,
     locked,
     owned,
-    remove_leftovers,
     user_entries,
     vidnerf_version,
     write_marker,
@@ -104,11 +103,7 @@ class TrainConfig:
         for name in ("max_minutes", "schedule_minutes", "checkpoint_minutes"):
             if getattr(self, name) is not None and not getattr(self, name) > 0:
                 raise InputError(f"--{name.replace('_', '-')} must be positive, got {getattr(self, name)}")
-        if self.device not in ("auto", "cpu", "cuda"):
-            raise InputError(f"--device must be auto, cpu or cuda, got {self.device!r}")
-        resolve_device(self.device)
-        if self.downscale < 1 or int(self.downscale) != self.downscale:
-            raise InputError(f"--downscale must be a whole number >= 1, got {self.downscale}")
+        resolve_device(self.device)  # --downscale: load_dataset checks it before reading an image
         if self.holdout_times < 0:
             raise InputError(f"--holdout-times must be 0 (off) or at least 2, got {self.holdout_times}")
         self.model_config.resolved()
@@ -242,7 +237,7 @@ def _train_step(state: TrainState, config: TrainConfig, dataset: Dataset, device
 
 def _write_config(run: Path, config: TrainConfig, dataset: Dataset) -> None:
     atomic_write_json(run / "config.json", {
-        "train": _recorded(config),
+        "train": recorded_settings(config),
         "model": describe(config.model_config),
         "dataset": {"format": dataset.format, "near": dataset.near, "far": dataset.far,
                     "aabb": dataset.aabb.tolist(), "splits": {k: len(v) for k, v in dataset.splits.items()},
@@ -252,15 +247,16 @@ def _write_config(run: Path, config: TrainConfig, dataset: Dataset) -> None:
     })
 
 
-def _recorded(config: TrainConfig) -> dict:
-    return {k: v for k, v in asdict(config).items() if k != "model_saved"}  # that is "model"'s "resolved"
+def recorded_settings(config: TrainConfig) -> dict:
+    """What config.json's ``train`` holds of a config (``model_saved`` is its ``model.resolved``)."""
+    return {k: v for k, v in asdict(config).items() if k != "model_saved"}
 
 
 def _record_resume(run: Path, config: TrainConfig, step: int, changed: dict) -> None:
     """config.json keeps the run's settings as they now are, and a line per resume that changed any."""
     path = run / "config.json"
     payload = json.loads(path.read_text())
-    payload["train"] = _recorded(config)
+    payload["train"] = recorded_settings(config)
     payload.setdefault("resumed", []).append({"at_step": step, "changed": changed})
     atomic_write_json(path, payload)
 
@@ -289,6 +285,8 @@ def train(config: TrainConfig, run: Path, resume: bool = False, overwrite: bool 
     if resume:
         if not (run / "config.json").is_file():
             raise InputError(f"--resume: {run} is not a training run (no config.json); train without --resume first")
+        if "data" not in given:
+            config = replace(config, data=read_run_config(run).data)
     else:
         config = config.with_preset_defaults()
         config.validate()
@@ -314,7 +312,6 @@ def train(config: TrainConfig, run: Path, resume: bool = False, overwrite: bool 
 
 def _train_locked(config: TrainConfig, run: Path, resume: bool, overwrite: bool, show_progress: bool,
                   given: set[str], created: bool) -> dict:
-    remove_leftovers(run)
     restore_previous(run)
     changed = {}
     if resume:

@@ -30,16 +30,21 @@ HEADLINE_COPIES = ("ch8", "grid-sample")
 DEAD_SHARE = 0.5  # a run whose dense points' colour logits are mostly beyond the live range has lost its colour
 
 
-def load_results(root: Path) -> list[dict]:
-    results = []
-    for path in sorted((root / "bench" / "results" / "dynamic").glob("*.json")):
+def _read_records(folder: Path, writer: str) -> list[tuple[Path, dict]]:
+    """Every ``*.json`` in ``folder`` (name order) and its record; one line naming ``writer`` for a broken one."""
+    records = []
+    for path in sorted(folder.glob("*.json")):
         try:
-            record = json.loads(path.read_text())
+            records.append((path, json.loads(path.read_text())))
         except (OSError, json.JSONDecodeError) as error:
-            raise InputError(f"cannot read {path} ({error}); rerun the benchmark that wrote it") from None
-        record["file"] = path.relative_to(root).as_posix()
-        results.append(record)
-    return results
+            raise InputError(f"cannot read {path} ({error}); rerun {writer}") from None
+    return records
+
+
+def load_results(root: Path) -> list[dict]:
+    """``bench/results/dynamic/*.json``, each with ``file``: its path in the repository."""
+    return [{**record, "file": path.relative_to(root).as_posix()}
+            for path, record in _read_records(root / "bench" / "results" / "dynamic", "the benchmark that wrote it")]
 
 
 def pick(results: list[dict], model: str, scene: str, tag: str = "") -> dict | None:
@@ -65,14 +70,8 @@ def end_gap(record: dict) -> float | None:
 
 def load_colour_health(root: Path) -> dict[str, dict]:
     """``bench/results/colour_health/*.json`` (``bench/colour_health.py``) by the run folder they looked into."""
-    health = {}
-    for path in sorted((root / "bench" / "results" / "colour_health").glob("*.json")):
-        try:
-            record = json.loads(path.read_text())
-        except (OSError, json.JSONDecodeError) as error:
-            raise InputError(f"cannot read {path} ({error}); rerun bench/colour_health.py on its run") from None
-        health[record["run"]] = record
-    return health
+    folder = root / "bench" / "results" / "colour_health"
+    return {record["run"]: record for _, record in _read_records(folder, "bench/colour_health.py on its run")}
 
 
 def checked(record: dict, health: dict[str, dict]) -> bool:

@@ -71,7 +71,7 @@ def write_report(out: Path, root: Path | None = None) -> Path:
     if not results:
         raise InputError("no dynamic results under bench/results/dynamic; run bench/dynamic.py first")
     out.mkdir(parents=True, exist_ok=True)
-    rows, _ = headline_rows(results)
+    rows = headline_rows(results)
     have_curve = psnr_over_time_figure(out, results) or (out / "psnr_vs_time.png").exists()
     have_renders = renders_figure(out, root, results) or current_renders(out, results)
     video_path = root / "bench" / "results" / "dynamic_video.json"

@@ -21,8 +21,8 @@ def cell(record: dict | None) -> str:
     return f"{record['psnr']:.2f} / {record['ssim']:.3f}" if record else "-"
 
 
-def headline_rows(results: list[dict]) -> tuple[list[str], dict[str, float]]:
-    """Per-scene PSNR / SSIM of each model beside the published numbers; the averages over the six scenes."""
+def headline_rows(results: list[dict]) -> list[str]:
+    """Per-scene PSNR / SSIM of each model beside the published numbers, and each model's average over the six."""
     models = [m for m in MODELS if any(pick(results, m, s) for s in SCENES)]
     rows = ["| scene (split) | " + " | ".join(f"`{m}` PSNR / SSIM" for m in models)
             + " | published T-NeRF / D-NeRF PSNR |", "|---" * (len(models) + 2) + "|"]
@@ -40,7 +40,7 @@ def headline_rows(results: list[dict]) -> tuple[list[str], dict[str, float]]:
     rows.append("| **average of the six** | " + " | ".join(
         f"**{averages[m]:.2f}**" if m in averages else "(not all scenes)" for m in models)
         + f" | {pub[0]:.2f} / {pub[1]:.2f} |")
-    return rows, averages
+    return rows
 
 
 def subset_note(results: list[dict]) -> list[str]:

@@ -9,12 +9,11 @@ then evaluated on the test split.
 from __future__ import annotations
 
 import json
-from dataclasses import asdict
 from pathlib import Path
 
 from geometry.errors import InputError
 from pipeline.evaluate import evaluate
-from pipeline.train import TrainConfig, train
+from pipeline.train import TrainConfig, recorded_settings, train
 from studies.static_nerf.ablations import ABLATIONS, Ablation
 from studies.static_nerf.report import write_report
 
@@ -31,7 +30,7 @@ def _existing(run: Path, config: TrainConfig) -> bool:
     and evaluated."""
     try:
         saved = json.loads((run / "config.json").read_text())["train"]
-        wanted = json.loads(json.dumps({k: v for k, v in asdict(config).items() if k != "model_saved"}))
+        wanted = json.loads(json.dumps(recorded_settings(config)))
         return all(saved.get(k, v) == v for k, v in wanted.items()) and (run / "eval" / "test" / "metrics.json").exists()
     except (OSError, json.JSONDecodeError, KeyError, AttributeError):
         return False
