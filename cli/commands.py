@@ -192,6 +192,22 @@ def add_report_dynamic(sub) -> None:
 REGISTRY.append(add_report_dynamic)
 
 
+def add_report_decomposition(sub) -> None:
+    p = sub.add_parser("report-decomposition",
+                       help="write reports/decomposition/README.md from bench/decomposition.py's results")
+    p.add_argument("--out", type=Path, default=Path("reports/decomposition"))
+
+    def run(args: argparse.Namespace) -> str:
+        from studies.decomposition.report import write_report
+
+        return f"wrote {write_report(args.out)}"
+
+    p.set_defaults(run=run)
+
+
+REGISTRY.append(add_report_decomposition)
+
+
 # train flags whose default is None here: whether the user named them matters (--resume refuses contradictions)
 TRAIN_FLAGS = ("data", "model", "preset", "steps", "max_minutes", "batch_rays", "lr", "lr_final", "seed", "device",
                "downscale", "background", "holdout_times", "checkpoint_every", "checkpoint_minutes", "log_every")
@@ -252,14 +268,19 @@ def add_eval(sub) -> None:
     p.add_argument("--every", type=int, default=1, help="evaluate every K-th image")
     p.add_argument("--device", default="auto", choices=["auto", "cpu", "cuda"])
     p.add_argument("--chunk", type=int, default=8192, help="rays per rendering chunk (memory bound)")
+    p.add_argument("--mask-threshold", type=float, default=0.5,
+                   help="decomp: a pixel is dynamic where its mask exceeds this (mask_iou, mask_f1 against masks/)")
     p.add_argument("--quiet", action="store_true")
 
     def run(args: argparse.Namespace) -> str:
         from pipeline.evaluate import evaluate
 
-        m = evaluate(args.run_dir, args.split, args.every, args.device, args.chunk, show_progress=not args.quiet)
+        m = evaluate(args.run_dir, args.split, args.every, args.device, args.chunk, show_progress=not args.quiet,
+                     mask_threshold=args.mask_threshold)
+        layers = "".join(f", {label} {m[key]:{fmt}}" for key, label, fmt in (
+            ("mask_iou", "mask IoU", ".3f"), ("static_psnr", "static layer PSNR", ".2f")) if m.get(key) is not None)
         return (f"{args.run_dir}/eval/{m['split']}: PSNR {m['psnr']:.2f} dB, SSIM {m['ssim']:.4f} over "
-                f"{m['num_images']} images ({m['resolution'][0]}x{m['resolution'][1]}, every {m['every']})")
+                f"{m['num_images']} images ({m['resolution'][0]}x{m['resolution'][1]}, every {m['every']}){layers}")
 
     p.set_defaults(run=run)
 
@@ -280,6 +301,9 @@ def add_render_orbit(sub) -> None:
                    help="dynamic models: training camera K stays put while time runs 0 -> 1 (cameraK_sweep.mp4)")
     p.add_argument("--canonical", action="store_true",
                    help="dnerf: render the canonical scene itself, no deformation (orbit_canonical.mp4)")
+    p.add_argument("--layer", default="full", choices=["full", "static", "dynamic"],
+                   help="decomp: the static layer (what moves removed) or the dynamic one (what moves alone); "
+                        "fastdyn: static is its space-only render")
     p.add_argument("--scale", type=float, default=1.0, help="resolution relative to the training images")
     p.add_argument("--full-circle", action="store_true",
                    help="circle all the way round even when the training cameras covered one side only")
@@ -292,7 +316,8 @@ def add_render_orbit(sub) -> None:
 
         config = OrbitConfig(frames=args.frames, fps=args.fps, radius=args.radius, elevation_deg=args.elevation,
                              time=args.time, scale=args.scale, time_sweep=args.time_sweep,
-                             fixed_camera=args.fixed_camera, canonical=args.canonical, full_circle=args.full_circle)
+                             fixed_camera=args.fixed_camera, canonical=args.canonical, full_circle=args.full_circle,
+                             layer=args.layer)
         s = render_orbit(args.run_dir, config, args.device, args.chunk, show_progress=not args.quiet)
         deformation = f"\ndeformation video: {s['deformation']}" if "deformation" in s else ""
         return f"orbit video: {s['orbit']}\ndepth video: {s['depth']}{deformation}"
@@ -301,3 +326,49 @@ def add_render_orbit(sub) -> None:
 
 
 REGISTRY.extend([add_train, add_eval, add_render_orbit])
+
+
+def add_export(sub) -> None:
+    p = sub.add_parser("export", help="a trained run as 3D files (open3d): mesh, point cloud, dynamic point "
+                                      "clouds over time, camera frustums")
+    p.add_argument("run_dir", type=Path, metavar="RUN")
+    p.add_argument("--out", type=Path, required=True, help="folder to write (PLY files and export.json)")
+    p.add_argument("--what", nargs="+", default=["mesh", "points", "cameras"],
+                   help="any of: mesh (the static scene, coloured), points (coloured point cloud with normals), "
+                        "dynamic (one point cloud per time of what moves), cameras (frustums)")
+    p.add_argument("--method", default="tsdf", choices=["tsdf", "density"],
+                   help="mesh: TSDF fusion of rendered depth from the training cameras, or marching cubes of the "
+                        "density")
+    p.add_argument("--voxels", type=int, default=256, help="mesh voxels along the scene box's longest side")
+    p.add_argument("--every", type=int, default=1, help="use every K-th training camera for the mesh and points")
+    p.add_argument("--scale", type=float, default=1.0, help="render resolution relative to the training images")
+    p.add_argument("--times", type=int, default=8, help="dynamic: point clouds at this many times in [0, 1]")
+    p.add_argument("--opacity-threshold", type=float, default=0.5, help="a pixel is a surface where its opacity "
+                                                                       "exceeds this")
+    p.add_argument("--max-points", type=int, default=1_000_000)
+    p.add_argument("--colmap-frame", action="store_true",
+                   help="write in COLMAP's frame (sparse/0 of an ingested dataset), not the normalised one")
+    p.add_argument("--overwrite", action="store_true", help="replace an earlier export in --out")
+    p.add_argument("--device", default="auto", choices=["auto", "cpu", "cuda"])
+    p.add_argument("--chunk", type=int, default=8192)
+    p.add_argument("--quiet", action="store_true")
+
+    def run(args: argparse.Namespace) -> str:
+        from pipeline.export import ExportConfig, export
+
+        config = ExportConfig(what=tuple(args.what), method=args.method, every=args.every, scale=args.scale,
+                              voxels=args.voxels, opacity_threshold=args.opacity_threshold, times=args.times,
+                              max_points=args.max_points, colmap_frame=args.colmap_frame)
+        s = export(args.run_dir, args.out, config, overwrite=args.overwrite, device=args.device, chunk=args.chunk,
+                   show_progress=not args.quiet)
+        files = s["files"]
+        parts = [f"mesh.ply ({files['mesh']['vertices']} vertices)" if "mesh" in files else "",
+                 f"points.ply ({files['points']['points']} points)" if "points" in files else "",
+                 f"{len(files['dynamic']['files'])} dynamic point clouds" if "dynamic" in files else "",
+                 "cameras.ply" if "cameras" in files else ""]
+        return f"{args.out}: {', '.join(p for p in parts if p)} ({s['layer']} layer, {s['seconds']['total']:.0f} s)"
+
+    p.set_defaults(run=run)
+
+
+REGISTRY.append(add_export)

@@ -23,9 +23,8 @@ from torch import Tensor, nn
 from geometry.boxes import normalize_to_box
 from geometry.errors import InputError
 from models.encodings import PositionalEncoding
-from models.field import FieldOutput, RadianceField, encode_time, require_times
+from models.field import FieldOutput, RadianceField, encode_time, require_times, summed_regularizers
 from models.mlp import MLP
-from models.occupancy import OccupancyGrid
 from models.planes import TimePlanes, TriPlaneEncoding, space_time_features
 from models.rendering import HierarchicalRenderer, OccupancyRenderer
 
@@ -127,11 +126,7 @@ class DeformedField(RadianceField):
     def regularizers(self, names: set[str]) -> dict[str, Tensor]:
         """Each named regulariser summed over the parts that have it (the canonical field's TV, the
         deformation's temporal terms)."""
-        total: dict[str, Tensor] = {}
-        for part in (self.canonical, self.deformation):
-            for name, value in part.regularizers(names).items():
-                total[name] = total[name] + value if name in total else value
-        return total
+        return summed_regularizers((self.canonical, self.deformation), names)
 
 
 def canonical_renderer(renderer: HierarchicalRenderer | OccupancyRenderer
@@ -141,12 +136,7 @@ def canonical_renderer(renderer: HierarchicalRenderer | OccupancyRenderer
     An occupancy renderer gets a grid of its own, probed from the canonical density: the model's grid holds
     where things are over the clip in world space, not where the canonical scene is."""
     if isinstance(renderer, OccupancyRenderer) and isinstance(renderer.field, DeformedField):
-        canonical, old = renderer.field.canonical, renderer.grid
-        grid = OccupancyGrid(old.aabb, old.resolution, old.decay, old.threshold, old.dilate).to(old.aabb.device)
-        grid.update(lambda points, times: canonical.density(points), renderer.step_size)
-        return OccupancyRenderer(canonical, grid, float(grid.cell_size.min()) / renderer.step_size, update_every=0,
-                                 early_stop=renderer.early_stop, segment=renderer.segment,
-                                 skip_factor=renderer.skip_factor)
+        return renderer.over(renderer.field.canonical, own_grid=True)
     if not isinstance(renderer, HierarchicalRenderer) or \
             not all(isinstance(f, DeformedField) for f in (renderer.coarse, renderer.fine) if f is not None):
         raise InputError("only deformation models (dnerf, fastdef) have a canonical scene to render")

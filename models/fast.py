@@ -46,6 +46,9 @@ class FastFieldConfig:
     # set: the space-time planes of the finer levels have at most this many cells in space (the level's space
     # planes keep theirs): fine detail is static, shared by every frame's view, and moves only as coarse cells
     time_max_resolution: int | None = None
+    # > 0: the colour MLP also outputs this many values in [0, 1] (sigmoid), as ``extras["aux"] [..., k]`` (the
+    # decomposition's dynamic field carries its shadow there)
+    aux_outputs: int = 0
 
 
 LIVE_LOGIT = 10.0  # colour logits beyond +-10 are as good as saturated; color_activation's leak starts there
@@ -86,15 +89,15 @@ class FastField(RadianceField):
         self.direction_encoding = None if config.direction_frequencies is None else \
             PositionalEncoding(3, config.direction_frequencies, include_input=True)
         directions = 0 if self.direction_encoding is None else self.direction_encoding.out_dim
-        self.color_mlp = MLP(config.geometry_features + directions, 3, config.hidden, depth=2)
+        self.color_mlp = MLP(config.geometry_features + directions, 3 + config.aux_outputs, config.hidden, depth=2)
 
     def _autocast(self, like: Tensor) -> torch.autocast:
         return torch.autocast(like.device.type, dtype=torch.bfloat16, enabled=self.config.precision == "bf16")
 
-    def _geometry(self, positions: Tensor, times: Tensor | None) -> tuple[Tensor, Tensor]:
+    def _geometry(self, positions: Tensor, times: Tensor | None, space_only: bool = False) -> tuple[Tensor, Tensor]:
         shape = positions.shape[:-1]
         normalized = normalize_to_box(positions.reshape(-1, 3), self.aabb)
-        if self.time_planes is None:
+        if self.time_planes is None or space_only:  # space_only: the space-time planes read as 1 (K-Planes)
             features = self.encoding(normalized)
         else:  # the six-plane product: space planes x space-time planes, per level
             features = space_time_features(self.encoding, self.time_planes, normalized,
@@ -106,21 +109,32 @@ class FastField(RadianceField):
         density = torch.where((normalized.abs() <= 1).all(dim=-1), density, torch.zeros_like(density))
         return density.reshape(shape), raw[:, 1:].reshape(*shape, raw.shape[-1] - 1)
 
-    def logits(self, positions: Tensor, viewdirs: Tensor, times: Tensor | None = None) -> tuple[Tensor, Tensor]:
-        """Density ``[...]`` and the colour MLP's raw output ``[..., 3]``, before :func:`color_activation`."""
-        density, geometry = self._geometry(positions, times)
+    def _raw(self, positions: Tensor, viewdirs: Tensor, times: Tensor | None, space_only: bool = False
+             ) -> tuple[Tensor, Tensor]:
+        """Density ``[...]`` and the colour MLP's whole raw output ``[..., 3 + aux_outputs]``."""
+        density, geometry = self._geometry(positions, times, space_only)
         with self._autocast(positions):
             inputs = geometry if self.direction_encoding is None else \
                 torch.cat([geometry, self.direction_encoding(viewdirs)], dim=-1)
             raw = self.color_mlp(inputs)
         return density, raw.float()
 
-    def forward(self, positions: Tensor, viewdirs: Tensor, times: Tensor | None = None) -> FieldOutput:
-        density, raw = self.logits(positions, viewdirs, times)
-        return FieldOutput(density=density, rgb=color_activation(raw, self.config.color_padding, self.config.color_leak))
+    def logits(self, positions: Tensor, viewdirs: Tensor, times: Tensor | None = None) -> tuple[Tensor, Tensor]:
+        """Density ``[...]`` and the colour logits ``[..., 3]``, before :func:`color_activation`."""
+        density, raw = self._raw(positions, viewdirs, times)
+        return density, raw[..., :3]
 
-    def density(self, positions: Tensor, times: Tensor | None = None) -> Tensor:
-        return self._geometry(positions, times)[0]
+    def forward(self, positions: Tensor, viewdirs: Tensor, times: Tensor | None = None,
+                space_only: bool = False) -> FieldOutput:
+        """``space_only``: a dynamic field's K-Planes "space-only" render, its space-time planes read as 1 (no
+        time needed), what is the same in every frame."""
+        density, raw = self._raw(positions, viewdirs, times, space_only)
+        rgb = color_activation(raw[..., :3], self.config.color_padding, self.config.color_leak)
+        extras = {"aux": torch.sigmoid(raw[..., 3:])} if self.config.aux_outputs else {}
+        return FieldOutput(density=density, rgb=rgb, extras=extras)
+
+    def density(self, positions: Tensor, times: Tensor | None = None, space_only: bool = False) -> Tensor:
+        return self._geometry(positions, times, space_only)[0]
 
     def regularizers(self, names: set[str]) -> dict[str, Tensor]:
         """``tv`` of the space planes; ``time_smoothness`` and ``time_staticness`` of the space-time planes (a

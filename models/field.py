@@ -27,6 +27,15 @@ def encode_time(encoding: nn.Module, times: Tensor) -> Tensor:
     return encoding(times * 2 - 1)
 
 
+def summed_regularizers(parts, names: set[str]) -> dict[str, Tensor]:
+    """Each named regulariser summed over the ``parts`` (fields or deformations) that have it."""
+    total: dict[str, Tensor] = {}
+    for part in parts:
+        for name, value in part.regularizers(names).items():
+            total[name] = total[name] + value if name in total else value
+    return total
+
+
 @dataclass
 class FieldOutput:
     density: Tensor  # [...]

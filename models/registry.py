@@ -15,6 +15,7 @@ from torch import Tensor, nn
 
 from geometry.boxes import enclosing_cube
 from geometry.errors import InputError
+from models.decomposition import DecomposedField, DecompositionLoss, DecompositionRenderer
 from models.dynamic import DeformationConfig, DeformationField, DeformedField, GridDeformation, GridDeformationConfig
 from models.fast import FastField, FastFieldConfig
 from models.nerf import NeRFField, NeRFFieldConfig
@@ -33,6 +34,7 @@ class ModelSpec:
     build: Callable[[dict, Tensor], nn.Module]  # (resolved preset values, scene box [2, 3]) -> renderer
     dynamic: bool = False  # needs frame times
     has_deformation: bool = False  # a canonical scene seen through a deformation (--canonical renders it)
+    layered: bool = False  # static and dynamic layers and a dynamic mask (eval writes them, --layer renders one)
 
 
 def _hierarchical(deformed: bool) -> Callable[[dict, Tensor], nn.Module]:
@@ -55,25 +57,50 @@ def _hierarchical(deformed: bool) -> Callable[[dict, Tensor], nn.Module]:
 def _occupancy(deformed: bool) -> Callable[[dict, Tensor], nn.Module]:
     """The CPU path: a plane field (optionally seen through a grid deformation) marched through an occupancy grid."""
     def build(values: dict, aabb: Tensor) -> nn.Module:
-        field_config = FastFieldConfig(**{**values["field"], "resolutions": tuple(values["field"]["resolutions"])})
-        field = FastField(field_config, aabb)
+        field = FastField(_fast_config(values["field"]), aabb)
         if deformed:
             deformation = values["deformation"]
             field = DeformedField(field, GridDeformation(GridDeformationConfig(
                 **{**deformation, "resolutions": tuple(deformation["resolutions"])}), aabb))
-        # cells beyond the box are empty at once; one grid per stretch of time for a dynamic field
-        grid = OccupancyGrid(enclosing_cube(aabb), values["grid_resolution"], time_bins=values["time_bins"])
-        # occupancy=False (an ablation): the grid is never probed, so every cell stays occupied
-        return OccupancyRenderer(field, grid, values["steps_per_cell"],
-                                 update_every=values["update_every"] if values["occupancy"] else 0,
-                                 probe_fraction=values["probe_fraction"],
-                                 loss=LossConfig(regularizers={
-                                     "tv": values["tv_weight"],
-                                     "time_smoothness": values.get("time_smoothness_weight", 0.0),
-                                     "time_staticness": values.get("time_staticness_weight", 0.0)}),
-                                 early_stop=values["early_stop"], skip_factor=values["skip_factor"])
+        return OccupancyRenderer(field, _grid(values, aabb), **_occupancy_settings(values))
 
     return build
+
+
+def _fast_config(values: dict) -> FastFieldConfig:
+    return FastFieldConfig(**{**values, "resolutions": tuple(values["resolutions"])})
+
+
+def _grid(values: dict, aabb: Tensor) -> OccupancyGrid:
+    """Cells beyond the box are empty at once; one grid per stretch of time for a dynamic field."""
+    return OccupancyGrid(enclosing_cube(aabb), values["grid_resolution"], time_bins=values["time_bins"])
+
+
+def _occupancy_settings(values: dict) -> dict:
+    """An occupancy renderer's settings from a preset (occupancy=False, an ablation: the grid is never probed,
+    so every cell stays occupied)."""
+    return dict(steps_per_cell=values["steps_per_cell"],
+                update_every=values["update_every"] if values["occupancy"] else 0,
+                probe_fraction=values["probe_fraction"],
+                loss=LossConfig(regularizers={"tv": values["tv_weight"],
+                                              "time_smoothness": values.get("time_smoothness_weight", 0.0),
+                                              "time_staticness": values.get("time_staticness_weight", 0.0)}),
+                early_stop=values["early_stop"], skip_factor=values["skip_factor"])
+
+
+def _decomposition(values: dict, aabb: Tensor) -> nn.Module:
+    """D²NeRF's two fields (static fast planes + a space-time plane field) through one occupancy grid."""
+    static = FastField(_fast_config(values["field"]), aabb)
+    shadow = bool(values["shadow"])
+    dynamic = FastField(_fast_config({**values["dynamic"], "aux_outputs": int(shadow)}), aabb)
+    loss = DecompositionLoss(entropy=values["entropy_weight"], entropy_skew=values["entropy_skew"],
+                             entropy_ramp=values["entropy_ramp"], dynamic_area=values["dynamic_area_weight"],
+                             shadow=values["shadow_weight"] if shadow else 0.0,
+                             persistence=values["persistence_weight"], mask_entropy=values["mask_entropy_weight"],
+                             static_delay=values["static_delay"])
+    field = DecomposedField(static, dynamic, shadow, persistence=values["persistence_weight"] > 0)
+    return DecompositionRenderer(field, _grid(values, aabb), loss,
+                                 **_occupancy_settings(values))
 
 
 MODELS: dict[str, ModelSpec] = {spec.name: spec for spec in (
@@ -89,6 +116,8 @@ MODELS: dict[str, ModelSpec] = {spec.name: spec for spec in (
               _hierarchical(deformed=False), dynamic=True),
     ModelSpec("dnerf", "dynamic: D-NeRF (canonical NeRF + deformation MLP)", NeRFFieldConfig, PRESETS["dnerf"],
               "paper", _hierarchical(deformed=True), dynamic=True, has_deformation=True),
+    ModelSpec("decomp", "dynamic: D2NeRF-style static + dynamic fields (layers full/static/dynamic, a mask)",
+              FastFieldConfig, PRESETS["decomp"], "default", _decomposition, dynamic=True, layered=True),
 )}
 
 

@@ -8,7 +8,7 @@
 Chunking for images of any size is :func:`render_chunked`.
 
 The contract the trainer and the evaluator rely on (:class:`Renderer`): ``forward(rays [R], randomized,
-background, generator) -> RenderOutput``; ``before_step(step)`` before each training step (nothing by default);
+background, generator) -> RenderOutput``; ``before_step(step, progress)`` before each training step (nothing by default);
 ``losses(output, target) -> dict[str, Tensor]``, already weighted, whose sum is the training loss (``rgb``, the
 photometric MSE, is always there). A field's regularisers come from ``RadianceField.regularizers(names)``.
 """
@@ -36,7 +36,7 @@ from geometry import (
     stratified_t,
     weights_from_density,
 )
-from models.field import RadianceField
+from models.field import FieldOutput, RadianceField
 
 
 @dataclass
@@ -49,6 +49,8 @@ class RenderOutput:
     marched_per_ray: Tensor | None = None  # [R, 1] occupancy renderer: steps marched per ray, on average
     deformation_magnitude: Tensor | None = None  # [R, 1] deformation models: |dx| weighted along the ray
     layers: dict[str, Tensor] = field(default_factory=dict)  # [R, k] per-ray outputs of layered models
+    # training only: scalars over the batch's samples that a renderer's losses weight (a decomposition's entropy)
+    terms: dict[str, Tensor] = field(default_factory=dict)
 
     PER_RAY = ("coarse_rgb", "samples_per_ray", "marched_per_ray", "deformation_magnitude")
 
@@ -82,8 +84,9 @@ class Renderer(nn.Module):
         super().__init__()
         self.loss = loss or LossConfig()
 
-    def before_step(self, step: int) -> None:
-        """Called before training step ``step`` (an occupancy grid refreshes here); nothing by default."""
+    def before_step(self, step: int, progress: float = 0.0) -> None:
+        """Called before training step ``step``, ``progress`` in [0, 1] of the way through training (an occupancy
+        grid refreshes here, a loss weight ramps); nothing by default."""
 
     def losses(self, output: RenderOutput, target: Tensor) -> dict[str, Tensor]:
         """Weighted losses by name: the photometric MSE (``rgb``), the coarse pass's, the regularisers'."""
@@ -199,13 +202,25 @@ class OccupancyRenderer(Renderer):
         while skip_factor and self.skip_block * 2 <= skip_factor * steps_per_cell and segment % (self.skip_block * 2) == 0:
             self.skip_block *= 2
 
-    def before_step(self, step: int) -> None:
+    def before_step(self, step: int, progress: float = 0.0) -> None:
         """Refresh the occupancy grid every ``update_every`` steps (never if 0), probing a share of its cells."""
         if self.update_every and step % self.update_every == 0:
             self.grid.update(self.field.density, self.step_size, self.probe_fraction)
 
     def regularized_field(self) -> RadianceField:
         return self.field
+
+    def over(self, field: RadianceField, own_grid: bool) -> "OccupancyRenderer":
+        """A renderer like this one (step, early stopping, skipping; never refreshed) over another ``field``
+        sharing its weights: through this renderer's grid, or with ``own_grid`` through a time-independent
+        grid probed once from ``field``'s density, for a field whose content lies elsewhere (a canonical space,
+        a space-only render)."""
+        grid = self.grid
+        if own_grid:
+            grid = type(grid)(grid.aabb, grid.resolution, grid.decay, grid.threshold, grid.dilate).to(grid.aabb.device)
+            grid.update(lambda points, times: field.density(points), self.step_size)
+        return OccupancyRenderer(field, grid, float(grid.cell_size.min()) / self.step_size, update_every=0,
+                                 early_stop=self.early_stop, segment=self.segment, skip_factor=self.skip_factor)
 
     def march(self, rays: RayBundle, randomized: bool) -> tuple[Tensor, Tensor, Tensor | None]:
         """Packed samples in occupied cells, ``ray_ids [M]`` (sorted by ray, then along it) and ``t [M]``, and
@@ -282,22 +297,37 @@ class OccupancyRenderer(Renderer):
                 keep = transmittance > self.early_stop
                 ray_ids, t = ray_ids[keep], t[keep]
             out = self.field(*self._inputs(rays, ray_ids, t))
-            weights, _, _ = packed_weights(out.density.float(), torch.full_like(t, self.step_size), ray_ids)
-            seen_weights, seen_ids = weights, ray_ids
+            weights, transmittance, _ = packed_weights(out.density.float(), torch.full_like(t, self.step_size), ray_ids)
+            seen = Seen(ray_ids, weights, transmittance)
         else:  # rendering: colour only where a sample contributes; the weights are the first pass's
             keep = weights > self.early_stop
             out = self.field(*self._inputs(rays, ray_ids[keep], t[keep]))
-            seen_weights, seen_ids = weights[keep], ray_ids[keep]
-        rgb = packed_accumulate(seen_weights, seen_ids, num_rays, out.rgb.float())
-        counts = torch.bincount(seen_ids, minlength=num_rays)
+            seen = Seen(ray_ids[keep], weights[keep], transmittance[keep])
+        rgb, layers, terms = self.shade(out, seen, num_rays)
+        counts = torch.bincount(seen.ray_ids, minlength=num_rays)
         opacity = packed_accumulate(weights, ray_ids, num_rays)
         if background is not None:
             rgb = rgb + (1.0 - opacity) * background.to(rgb)
         depth = packed_accumulate(weights, ray_ids, num_rays, t[:, None])
         magnitude = None
         if "deformation" in out.extras:  # the expected displacement a pixel sees [R, 1], as composite_samples
-            magnitude = packed_accumulate(seen_weights, seen_ids, num_rays,
+            magnitude = packed_accumulate(seen.weights, seen.ray_ids, num_rays,
                                           out.extras["deformation"].norm(dim=-1, keepdim=True))
         return RenderOutput(rgb, depth, opacity, samples_per_ray=counts.float()[:, None],
                             marched_per_ray=torch.full((num_rays, 1), marched / max(num_rays, 1), device=t.device),
-                            deformation_magnitude=magnitude)
+                            deformation_magnitude=magnitude, layers=layers, terms=terms)
+
+    def shade(self, out: FieldOutput, seen: "Seen", num_rays: int
+              ) -> tuple[Tensor, dict[str, Tensor], dict[str, Tensor]]:
+        """The colour ``[R, 3]`` (before the background) from the field's output at the ``seen`` samples, with
+        any per-ray layers ``[R, k]`` and training terms (scalars) a subclass adds; here the plain composite."""
+        return packed_accumulate(seen.weights, seen.ray_ids, num_rays, out.rgb.float()), {}, {}
+
+
+@dataclass
+class Seen:
+    """The packed samples the field was evaluated at: ``ray_ids [M]``, their ``weights [M]`` and
+    ``transmittance [M]`` (of the total density)."""
+    ray_ids: Tensor
+    weights: Tensor
+    transmittance: Tensor

@@ -9,7 +9,7 @@ from __future__ import annotations
 
 import contextlib
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 
 import numpy as np
@@ -18,10 +18,12 @@ from torch import Tensor
 
 from geometry import Cameras, InputError, image_rays
 from models import fused
+from models.decomposition import layer_renderer, layers_of, mask_scores
 from models.registry import build_model
 from models.rendering import RenderOutput, render_chunked
 from pipeline.data.datasets import Dataset, load_dataset
 from pipeline.data.images import save_rgb
+from pipeline.data.references import LayerReferences
 from pipeline.io import atomic_write_json
 from pipeline.metrics import mse, mse_to_psnr, pooled_psnr
 from pipeline.outputs import locked, staged_output
@@ -30,6 +32,7 @@ from pipeline.run import load_checkpoint, load_weights
 from pipeline.train import TrainConfig, read_run_config, resolve_device
 
 DEFAULT_CHUNK = 8192
+DEFAULT_MASK_THRESHOLD = 0.5  # a pixel is dynamic where the decomposition's mask exceeds this
 
 
 @dataclass
@@ -103,7 +106,81 @@ METRIC_PROTOCOL = {
     "psnr": "mean of per-image PSNRs", "psnr_pooled": "PSNR of the MSE pooled over all pixels of all images",
     "ssim": "mean SSIM, 11x11 Gaussian window, reflected ('same') borders",
     "ssim_valid": "mean SSIM, 11x11 Gaussian window (sigma 1.5), no padding ('valid')",
+    "mask_iou": "IoU of the dynamic mask (> mask_threshold) with masks/, pixels pooled over the split",
+    "mask_f1": "F1 of the dynamic mask (> mask_threshold) with masks/, pixels pooled over the split",
+    "static_psnr": "mean per-image PSNR of the static layer against static/ (static_psnr_pooled: pooled MSE)",
 }
+
+
+def evaluated_layers(loaded: LoadedRun, references: LayerReferences) -> dict[str, torch.nn.Module]:
+    """The layer renderers eval uses beyond the full render: every layer of a layered model (decomp); the
+    space-only static layer of a fastdyn run only where the dataset has ``static/`` to score it against."""
+    names = [n for n in layers_of(loaded.model) if n != "full"]
+    if not loaded.config.model_config.spec.layered and "static" not in references.files:
+        names = []
+    return {name: layer_renderer(loaded.model, name) for name in names}
+
+
+def _evaluate_layers(out: Path, loaded: LoadedRun, layers: dict, references: LayerReferences, data, i: int,
+                     full: RenderOutput, chunk: int, mask_threshold: float) -> dict:
+    """Render and save the other layers (and the mask) of view ``i``; their per-image scores."""
+    ds, name = loaded.dataset, data.names[i]
+    height, width = data.images.shape[1:3]
+    time_value = None if data.times is None else float(data.times[i])
+    entry = {}
+    for layer, renderer in layers.items():
+        result = render_view(replace(loaded, model=renderer), data.cameras, i, time_value, chunk)
+        save_rgb(out / f"{name}_{layer}_rgb.png", result.rgb)
+        save_rgb(out / f"{name}_{layer}_depth.png", colorize_depth(result.depth, ds.near, ds.far))
+        truth = references.load(layer, name, width, height) if layer == "static" else None
+        if truth is not None:
+            error = mse(result.rgb, truth)
+            entry.update(static_psnr=mse_to_psnr(error), static_mse=error, static_ssim=ssim(result.rgb, truth),
+                         static_ssim_valid=ssim(result.rgb, truth, "valid"))
+    if "mask" in full.layers:
+        mask = full.layers["mask"]
+        save_rgb(out / f"{name}_mask.png", mask.clamp(0, 1).expand(*mask.shape[:-1], 3))
+        truth = references.load("mask", name, width, height)
+        if truth is not None:
+            scores = mask_scores(mask[..., 0] > mask_threshold, truth)
+            both = int(((mask[..., 0] > mask_threshold) & truth).sum())
+            entry.update(mask_iou=scores["iou"], mask_f1=scores["f1"], mask_true_pixels=scores["true_pixels"],
+                         mask_predicted_pixels=scores["predicted_pixels"], mask_both_pixels=both)
+    return entry
+
+
+def layer_metrics(per_image: list[dict], references: LayerReferences, layers: set[str], mask_threshold: float
+                  ) -> dict:
+    """Split-level decomposition metrics: ``mask_iou`` and ``mask_f1`` pooled over every pixel of the split,
+    ``static_psnr`` (mean of per-image, and pooled) and ``static_ssim``; a metric without its reference is
+    None, with the reason under ``skipped``."""
+    metrics, skipped = {"mask_threshold": mask_threshold}, {}
+    if "mask" in layers:
+        scored = [e for e in per_image if "mask_iou" in e]
+        if scored:
+            both = sum(e["mask_both_pixels"] for e in scored)
+            true, predicted = (sum(e[k] for e in scored) for k in ("mask_true_pixels", "mask_predicted_pixels"))
+            either = true + predicted - both
+            metrics.update(mask_iou=both / either if either else 1.0,
+                           mask_f1=2 * both / (true + predicted) if true + predicted else 1.0,
+                           mask_iou_mean=float(np.mean([e["mask_iou"] for e in scored])), mask_images=len(scored))
+        else:
+            metrics.update(mask_iou=None, mask_f1=None)
+            skipped["mask"] = references.missing.get("mask", "no mask in masks/ matches an evaluated image")
+    if "static" in layers:
+        scored = [e for e in per_image if "static_psnr" in e]
+        if scored:
+            metrics.update(static_psnr=float(np.mean([e["static_psnr"] for e in scored])),
+                           static_psnr_pooled=pooled_psnr([e["static_mse"] for e in scored]),
+                           static_ssim=float(np.mean([e["static_ssim"] for e in scored])),
+                           static_ssim_valid=float(np.mean([e["static_ssim_valid"] for e in scored])),
+                           static_images=len(scored))
+        else:
+            metrics.update(static_psnr=None, static_ssim=None)
+            skipped["static"] = references.missing.get("static", "no image in static/ matches an evaluated image")
+    if skipped:
+        metrics["skipped"] = skipped
+    return metrics
 
 
 def require_run(run: Path) -> None:
@@ -125,23 +202,30 @@ def run_for_rendering(run: Path, command: str, device: str, chunk: int):
 
 
 def evaluate(run: Path, split: str = "test", every: int = 1, device: str = "auto", chunk: int = DEFAULT_CHUNK,
-             show_progress: bool = True) -> dict:
+             show_progress: bool = True, mask_threshold: float = DEFAULT_MASK_THRESHOLD) -> dict:
     """Render every ``every``-th image of ``split``; writes images and ``metrics.json`` to ``RUN/eval/<split>/``
-    (built beside it and swapped in when complete: a failed evaluation keeps the previous one)."""
+    (built beside it and swapped in when complete: a failed evaluation keeps the previous one). A layered model
+    also writes its static and dynamic layers and its mask, scored against the dataset's ``masks/`` and
+    ``static/`` where it has them (``mask_threshold``: a pixel is dynamic where the mask exceeds it)."""
     if every < 1:
         raise InputError(f"--every must be at least 1, got {every}")
+    if not 0 < mask_threshold < 1:
+        raise InputError(f"--mask-threshold must lie strictly between 0 and 1, got {mask_threshold}")
     with run_for_rendering(run, "eval", device, chunk) as loaded:
         data = loaded.dataset.split(split)
         with staged_output(Path(run) / "eval" / split, "eval", overwrite=True) as out:
-            return _evaluate_into(out, loaded, data, split, every, chunk, show_progress)
+            return _evaluate_into(out, loaded, data, split, every, chunk, show_progress, mask_threshold)
 
 
 def _evaluate_into(out: Path, loaded: LoadedRun, data, split: str, every: int, chunk: int,
-                   show_progress: bool) -> dict:
+                   show_progress: bool, mask_threshold: float) -> dict:
     per_image, start = [], time.perf_counter()
     indices = list(range(0, len(data), every))
+    references = LayerReferences.find(loaded.dataset.root)
+    layers = evaluated_layers(loaded, references)
     for i in progress(indices, f"eval {split}", enabled=show_progress):
-        result = render_view(loaded, data.cameras, i, None if data.times is None else float(data.times[i]), chunk)
+        time_value = None if data.times is None else float(data.times[i])
+        result = render_view(loaded, data.cameras, i, time_value, chunk)
         target = data.colors(i, loaded.dataset.background)
         name = data.names[i]
         save_rgb(out / f"{name}_rgb.png", result.rgb)
@@ -152,6 +236,8 @@ def _evaluate_into(out: Path, loaded: LoadedRun, data, split: str, every: int, c
                  "ssim_valid": ssim(result.rgb, target, "valid")}
         if data.times is not None:
             entry["time"] = float(data.times[i])
+        if layers:
+            entry.update(_evaluate_layers(out, loaded, layers, references, data, i, result, chunk, mask_threshold))
         per_image.append(entry)
     height, width = data.images.shape[1:3]
     metrics = {
@@ -163,6 +249,9 @@ def _evaluate_into(out: Path, loaded: LoadedRun, data, split: str, every: int, c
         "every": every, "resolution": [int(width), int(height)], "step": loaded.step,
         "seconds_per_image": round((time.perf_counter() - start) / len(per_image), 3), "per_image": per_image,
     }
+    if layers:
+        metrics.update(layer_metrics(per_image, references, set(layers) | ({"mask"} if "dynamic" in layers else set()),
+                                     mask_threshold))
     if data.times is not None:  # dynamic data: how the error moves through the clip
         from pipeline.plots import plot_curves
 

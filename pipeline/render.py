@@ -14,6 +14,8 @@ import torch
 from torch import Tensor
 
 from geometry import Cameras, InputError, OrbitSpec, arc, captured_arc_deg, orbit, orbit_from_cameras
+from geometry.errors import require_choice
+from models.decomposition import LAYERS, layer_renderer, layers_of
 from models.dynamic import canonical_renderer
 from models.registry import deformation_models
 from pipeline.data.images import save_rgb
@@ -34,6 +36,7 @@ class OrbitConfig:
     fixed_camera: int | None = None  # dynamic: training camera K stays put while time runs 0 -> 1
     canonical: bool = False  # deformation models: the canonical scene itself, no deformation applied
     full_circle: bool = False  # False: cameras that covered one side only (a handheld video) give a pan over it
+    layer: str = "full"  # decomp: full, static (what moves removed) or dynamic (what moves alone)
 
 
 def frame_times(config: OrbitConfig, dynamic: bool) -> list[float | None]:
@@ -57,12 +60,13 @@ def frame_times(config: OrbitConfig, dynamic: bool) -> list[float | None]:
 
 def output_stem(config: OrbitConfig) -> str:
     """``orbit`` (frozen time), ``orbit_sweep`` (time runs while circling), ``cameraK_sweep`` or
-    ``orbit_canonical``."""
+    ``orbit_canonical``; a layer other than ``full`` adds ``_static`` or ``_dynamic``."""
+    suffix = "" if config.layer == "full" else f"_{config.layer}"
     if config.canonical:
         return "orbit_canonical"
     if config.fixed_camera is not None:
-        return f"camera{config.fixed_camera}_sweep"
-    return "orbit_sweep" if config.time_sweep else "orbit"
+        return f"camera{config.fixed_camera}_sweep{suffix}"
+    return ("orbit_sweep" if config.time_sweep else "orbit") + suffix
 
 
 def orbit_cameras(loaded: LoadedRun, config: OrbitConfig) -> Cameras:
@@ -118,6 +122,7 @@ def check_orbit(config: OrbitConfig) -> None:
         raise InputError(f"--elevation must lie strictly between -90 and 90 degrees, got {config.elevation_deg}")
     if config.time is not None and not 0 <= config.time <= 1:
         raise InputError(f"--time must lie in [0, 1], got {config.time}")
+    require_choice("--layer", config.layer, LAYERS)
 
 
 def render_orbit(run: Path, config: OrbitConfig, device: str = "auto", chunk: int = DEFAULT_CHUNK,
@@ -136,6 +141,13 @@ def _render_orbit_of(loaded: LoadedRun, run: Path, config: OrbitConfig, chunk: i
     cameras = orbit_cameras(loaded, config)
     if config.canonical:  # built once: an occupancy model's canonical renderer probes a grid of its own
         loaded = replace(loaded, model=canonical_renderer(loaded.model))
+    if config.layer != "full":
+        if config.canonical:
+            raise InputError("--canonical and --layer cannot be combined")
+        if config.layer not in layers_of(loaded.model):
+            raise InputError(f"--layer {config.layer} needs a decomposition run (--model decomp); this run is "
+                             f"{loaded.config.model}, which has only the full render")
+        loaded = replace(loaded, model=layer_renderer(loaded.model, config.layer))
     to_uint8 = lambda x: (x.clamp(0, 1).numpy() * 255 + 0.5).astype(np.uint8)  # noqa: E731
     rgb_frames, depth_frames, deformation = [], [], []
     for i in progress(range(config.frames), "render-orbit", enabled=show_progress):

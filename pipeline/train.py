@@ -215,10 +215,11 @@ def _train_step(state: TrainState, config: TrainConfig, dataset: Dataset, device
     background = training_background(config, dataset, state.batch_rays, state.generator)
     rays, target = sample_batch(dataset.split("train"), dataset, state.batch_rays, state.generator, background)
     rays, target, background = rays.map(lambda t: t.to(device)), target.to(device), background.to(device)
+    progress = training_progress(config, state.step, state.seconds)
     for group in state.optimizer.param_groups:
-        group["lr"] = learning_rate(config, training_progress(config, state.step, state.seconds))
+        group["lr"] = learning_rate(config, progress)
     model = state.model
-    model.before_step(state.step)  # e.g. occupancy-grid refresh
+    model.before_step(state.step, progress)  # e.g. occupancy-grid refresh, a loss weight's ramp
     out = model(rays, randomized=True, background=background, generator=None)
     losses = model.losses(out, target)
     mse, loss = losses["rgb"], sum(losses.values())

@@ -33,6 +33,32 @@ def resolve_image(spec: str) -> Path:
     return path
 
 
+IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff")
+
+
+def index_by_frame(folder: Path) -> dict[str, Path]:
+    """Image files of ``folder`` by stem and by the frame number in their name (``12``, ``00012``,
+    ``frame_00012`` all -> ``#12``)."""
+    import re
+
+    index = {}
+    for path in sorted(Path(folder).iterdir()):
+        if path.is_file() and path.suffix.lower() in IMAGE_SUFFIXES:
+            index[path.stem] = path
+            digits = re.findall(r"\d+", path.stem)
+            if digits:
+                index.setdefault(f"#{int(digits[-1])}", path)
+    return index
+
+
+def frame_keys(name: str) -> list[str]:
+    """The keys of :func:`index_by_frame` an image named ``name`` (a stem) is found under, best first."""
+    import re
+
+    digits = re.findall(r"\d+", name)
+    return [name] + ([f"#{int(digits[-1])}"] if digits else [])
+
+
 def read_image(path: Path, label: str) -> np.ndarray:
     """Decode an image file as stored (any dtype, 2-D or with channels); ``label`` names it in errors."""
     import imageio.v3 as iio

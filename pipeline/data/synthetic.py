@@ -143,6 +143,7 @@ class SyntheticVideo:
     times: np.ndarray  # [N] in [0, 1]
     config: SyntheticConfig
     masks: np.ndarray | None = None  # [N, H, W] bool, the moving object's visible silhouette (dynamic only)
+    static: np.ndarray | None = None  # [N, H, W, 3] uint8, every frame without the moving object (dynamic only)
 
 
 def video_cameras(config: SyntheticConfig) -> Cameras:
@@ -161,20 +162,25 @@ def render_synthetic_video(config: SyntheticConfig, show_progress: bool = True) 
     cameras = video_cameras(config)
     times = np.linspace(0.0, 1.0, config.num_frames)
     fine = cameras.scaled(config.supersample)
-    frames, depths, masks = [], [], []
-    for i in progress(range(config.num_frames), "render synthetic video", enabled=show_progress):
-        spheres = STATIC_SPHERES + ((moving_sphere(float(times[i])),) if config.dynamic else ())
+    frames, depths, masks, static = [], [], [], []
+
+    def frame(i: int, spheres: tuple[Sphere, ...]) -> np.ndarray:
         color, _ = trace(image_rays(fine, i, near=1e-3, far=1e3), spheres)
         s = config.supersample  # box-filter the supersampled image down: anti-aliased edges
         color = color.reshape(config.height, s, config.width, s, 3).mean(dim=(1, 3))
+        return (color.numpy() * 255 + 0.5).astype(np.uint8)
+
+    for i in progress(range(config.num_frames), "render synthetic video", enabled=show_progress):
+        spheres = STATIC_SPHERES + ((moving_sphere(float(times[i])),) if config.dynamic else ())
+        frames.append(frame(i, spheres))
         rays = image_rays(cameras, i, near=1e-3, far=1e3)
         _, depth = trace(rays, spheres)
-        frames.append((color.numpy() * 255 + 0.5).astype(np.uint8))
         depths.append(depth.float().numpy())
-        if config.dynamic:
+        if config.dynamic:  # ground truth of a static/dynamic decomposition
             masks.append(moving_object_mask(rays, float(times[i])).numpy())
+            static.append(frame(i, STATIC_SPHERES))
     return SyntheticVideo(np.stack(frames), np.stack(depths), cameras, times, config,
-                          np.stack(masks) if masks else None)
+                          np.stack(masks) if masks else None, np.stack(static) if static else None)
 
 
 def transforms_payload(cameras: Cameras, file_paths: list[str], times) -> dict:
@@ -196,7 +202,8 @@ def transforms_payload(cameras: Cameras, file_paths: list[str], times) -> dict:
 
 def write_synthetic_video(video: SyntheticVideo, out: Path, overwrite: bool = False) -> Path:
     """Write ``video.mp4``, ``images/``, ``depth.npy``, ``transforms.json`` (ground truth), ``config.json`` and,
-    for the dynamic variant, ``masks/`` of the moving object."""
+    for the dynamic variant, ``masks/`` of the moving object and ``static/``, every frame without it (named as
+    ``images/``)."""
     import imageio.v3 as iio
 
     with staged_output(out, "synth", overwrite) as tmp:
@@ -212,6 +219,10 @@ def write_synthetic_video(video: SyntheticVideo, out: Path, overwrite: bool = Fa
             (tmp / "masks").mkdir()
             for i, mask in enumerate(video.masks):
                 iio.imwrite(tmp / "masks" / f"{i:05d}.png", mask.astype(np.uint8) * 255)
+        if video.static is not None:
+            (tmp / "static").mkdir()
+            for path, frame in zip(paths, video.static):
+                iio.imwrite(tmp / "static" / Path(path).name, frame)
         atomic_write_json(tmp / "transforms.json", transforms_payload(video.cameras, paths, video.times))
         atomic_write_json(tmp / "config.json", asdict(video.config))
     return Path(out) / "video.mp4"
@@ -223,3 +234,28 @@ def make_synthetic_dataset(config: SyntheticConfig, out: Path, overwrite: bool =
     config.validate()
     check_output(out, overwrite)
     return write_synthetic_video(render_synthetic_video(config, show_progress), out, overwrite)
+
+
+def static_surface_distance(points: Tensor) -> Tensor:
+    """Distance ``[N]`` of world ``points [N, 3]`` to the nearest static surface of the synthetic scene (the ground
+    square and the static spheres, known analytically): what an exported mesh of its static layer is scored by."""
+    p = points.double()
+    outside = (p[:, :2].abs() - GROUND_HALF_SIZE).clamp(min=0)  # beyond the square's edge, in x and y
+    distance = torch.sqrt(p[:, 2] ** 2 + (outside ** 2).sum(-1))
+    for sphere in STATIC_SPHERES:
+        distance = torch.minimum(distance, ((p - p.new_tensor(sphere.center)).norm(dim=-1) - sphere.radius).abs())
+    return distance
+
+
+def visible_static_points(video: SyntheticVideo, every: int = 1) -> Tensor:
+    """World points ``[M, 3]`` of the static surfaces the video's frames see (every ``every``-th frame's pixels,
+    the moving object's left out), from the exact depth: the reference an exported mesh must cover."""
+    points = []
+    for i in range(0, len(video.frames), every):
+        rays = image_rays(video.cameras, i, near=1e-3, far=1e3)
+        depth = torch.from_numpy(video.depth[i]).double()
+        keep = torch.isfinite(depth)
+        if video.masks is not None:
+            keep &= ~torch.from_numpy(video.masks[i])
+        points.append(rays.origins[keep].double() + depth[keep][:, None] * rays.directions[keep].double())
+    return torch.cat(points)

@@ -11,7 +11,6 @@ is lost or blurred. Everything is built in a staging folder and moved to ``--out
 from __future__ import annotations
 
 import json
-import re
 import shutil
 import time
 from dataclasses import asdict, dataclass, field
@@ -29,6 +28,7 @@ from geometry import (
     rigid3d_to_c2w,
 )
 from geometry.normalization import SceneNormalization, normalize_scene
+from pipeline.data.images import index_by_frame
 from pipeline.ingest.frames import (
     VIDEO_SUFFIXES,
     decode_outcome,
@@ -122,18 +122,6 @@ def sparse_points(reconstruction) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
 # ------------------------------------------------------------------------------------------------------ masks
 
 
-def _mask_index(folder: Path) -> dict[str, Path]:
-    """Mask files by stem and by the frame number in their name (``12``, ``00012``, ``frame_00012`` all -> 12)."""
-    index = {}
-    for path in sorted(Path(folder).iterdir()):
-        if path.is_file() and path.suffix.lower() in (".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff"):
-            index[path.stem] = path
-            digits = re.findall(r"\d+", path.stem)
-            if digits:
-                index.setdefault(f"#{int(digits[-1])}", path)
-    return index
-
-
 def write_colmap_mask(mask_path: Path, out: Path, width: int, height: int) -> None:
     """COLMAP's mask for one image: 0 where the user's mask is non-zero (excluded), 255 elsewhere."""
     import cv2
@@ -203,7 +191,7 @@ def _write_masks(mask_folder: Path, source: Path, frames: list[ChosenFrame], out
     """COLMAP masks for the frames that have one; warnings for those that do not."""
     if not Path(mask_folder).is_dir():
         raise InputError(f"--masks {mask_folder} is not a folder")
-    index = _mask_index(mask_folder)
+    index = index_by_frame(mask_folder)
     source_stems = None
     if source.is_dir():
         source_stems = [p.stem for p in list_images(source)]

@@ -1,0 +1,234 @@
+"""Static/dynamic decomposition of a dynamic scene (D²NeRF, Wu et al. 2022, its additive blending).
+
+Two fields share every sample: a static one, ``(sigma_s, c_s)(x, d)``, and a dynamic one,
+``(sigma_d, c_d)(x, d, t)``, optionally with a shadow ``rho(x, t)`` in [0, 1] that darkens the static colour
+only. Along a ray the densities add, and each field lends its own opacity:
+
+    T_i = exp(-sum_{j<i} (sigma_s,j + sigma_d,j) delta_j)
+    C   = sum_i T_i (alpha_s,i (1 - rho_i) c_s,i + alpha_d,i c_d,i) + T_N * background
+
+with ``alpha_k = 1 - exp(-sigma_k delta)``. The background (what the ray sees past the box, D²NeRF's last
+interval of 1e9) belongs to the static layer. Rendered alone, each field is a plain radiance field: the static
+layer is the scene with what moves removed, the dynamic layer what moves. The per-pixel dynamic mask is the
+dynamic share of the pixel's colour, ``sum_i T_i alpha_d,i``.
+
+Nothing in the photometric loss says which field should explain a pixel; D²NeRF's regularisers do:
+- a skewed binary entropy on each sample's dynamic share ``w = sigma_d / (sigma_s + sigma_d)``, ``H(w^k)``: a
+  sample is one or the other, not a blend; ``k > 1`` moves the entropy's peak above 1/2, so an undecided sample
+  falls to the static side. Its weight ramps up exponentially over training (D²NeRF ramps it too), so the
+  fields first fit the video and are then pushed apart. Ours weights each sample by what it adds to its pixel
+  (``T_i alpha_i``, no gradient): averaged over every sample, as D²NeRF does, the many samples of empty space,
+  easy to decide, outweighed the few at surfaces, which stayed half static, half dynamic;
+- the same entropy on each pixel's mask (D²NeRF's pixel-level blend loss): a pixel is static or dynamic;
+- a sparsity term on the dynamic layer's area, the mean of the mask: the dynamic field explains only what the
+  static one cannot (what moves);
+- with the shadow field, a penalty on the shadow it renders, ``sum_i T_i alpha_s,i rho_i^2``: a shadow only where
+  the static colour needs darkening.
+
+Two additions of ours make the split happen within a CPU budget of minutes rather than D²NeRF's 100k steps:
+- ``static_delay``: over the first part of training the static field does not learn, so the space-time field
+  fits the video first, moving parts included (learned the other way round, the static field, which learns
+  faster, explains a moving object as a ghost smeared over the views that saw it, and the dynamic field never
+  takes it);
+- ``persistence``: the dynamic opacity that is there at the sample's time *and* at another, random time,
+  ``sum_i T_i (1 - exp(-min(sigma_d(x, t), sigma_d(x, t')) delta))``: what the dynamic field holds at two times
+  does not move, so it is pushed out of the dynamic field and into the static one, which holds it for free.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import torch
+from torch import Tensor
+
+from geometry import alpha_from_density, packed_accumulate
+from geometry.errors import InputError
+from models.fast import FastField
+from models.field import FieldOutput, RadianceField, require_times, summed_regularizers
+from models.occupancy import OccupancyGrid
+from models.rendering import LossConfig, OccupancyRenderer, RenderOutput, Seen
+
+LAYERS = ("full", "static", "dynamic")
+ENTROPY_CLAMP = 1e-6  # H(x) is evaluated on x clamped into [eps, 1 - eps]: finite log and gradient at 0 and 1
+
+
+def skewed_binary_entropy(share: Tensor, skew: float) -> Tensor:
+    """``H(w^k)`` per element, ``H(x) = -(x log x + (1 - x) log(1 - x))`` (nats): 0 at w = 0 and w = 1, its
+    peak ``log 2`` at ``w = 2^(-1/k)``."""
+    x = share.clamp(0, 1).pow(skew).clamp(ENTROPY_CLAMP, 1 - ENTROPY_CLAMP)
+    return -(x * torch.log(x) + (1 - x) * torch.log1p(-x))
+
+
+def ramped(weight: float, start_fraction: float, progress: float) -> float:
+    """``weight * start_fraction^(1 - progress)``: ``start_fraction * weight`` at the start of training, rising
+    exponentially to ``weight`` at its end (``start_fraction`` 1: constant)."""
+    return weight * start_fraction ** (1.0 - min(max(progress, 0.0), 1.0))
+
+
+class DecomposedField(RadianceField):
+    """A static and a dynamic field summed (see the module docstring). As a plain field (``forward``) the colour
+    is the density-weighted mix ``(sigma_s c_s' + sigma_d c_d) / (sigma_s + sigma_d)``, what any renderer
+    composites the same way to first order in delta; the :class:`DecompositionRenderer` composites the parts
+    exactly from ``extras``."""
+
+    def __init__(self, static: RadianceField, dynamic: RadianceField, shadow: bool = False,
+                 persistence: bool = False):
+        super().__init__()
+        if shadow and not getattr(getattr(dynamic, "config", None), "aux_outputs", 0):
+            raise ValueError("a shadow needs a dynamic field with an auxiliary output (FastFieldConfig.aux_outputs)")
+        self.static, self.dynamic, self.shadow, self.persistence = static, dynamic, shadow, persistence
+        self.static_frozen = False  # set by the renderer early in training (DecompositionLoss.static_delay)
+
+    def forward(self, positions: Tensor, viewdirs: Tensor, times: Tensor | None = None) -> FieldOutput:
+        times = require_times(times, "the decomposition model")
+        with torch.set_grad_enabled(torch.is_grad_enabled() and not self.static_frozen):
+            static = self.static(positions, viewdirs)
+        dynamic = self.dynamic(positions, viewdirs, times)
+        static_rgb = static.rgb
+        extras = {"static_density": static.density, "dynamic_density": dynamic.density, "dynamic_rgb": dynamic.rgb}
+        if self.shadow:
+            extras["shadow"] = dynamic.extras["aux"][..., 0]
+            static_rgb = static_rgb * (1 - extras["shadow"][..., None])
+        extras["static_rgb"] = static_rgb
+        if self.persistence and torch.is_grad_enabled():  # the dynamic density at another, random time
+            extras["dynamic_density_elsewhen"] = self.dynamic.density(positions, torch.rand_like(times))
+        density = static.density + dynamic.density
+        mix = (static.density[..., None] * static_rgb + dynamic.density[..., None] * dynamic.rgb) / \
+            density.clamp(min=1e-10)[..., None]
+        return FieldOutput(density=density, rgb=mix, extras=extras)
+
+    def density(self, positions: Tensor, times: Tensor | None = None) -> Tensor:
+        return self.static.density(positions) + self.dynamic.density(positions, times)
+
+    def regularizers(self, names: set[str]) -> dict[str, Tensor]:
+        return summed_regularizers((self.static, self.dynamic), names)
+
+
+@dataclass(frozen=True)
+class DecompositionLoss:
+    """The decomposition's loss weights (the model's preset)."""
+    entropy: float = 1e-3  # skewed binary entropy of the dynamic share, at the end of the ramp
+    entropy_skew: float = 2.0  # k in H(w^k)
+    entropy_ramp: float = 1e-2  # the entropy weight starts at this fraction of its final value (1: no ramp)
+    dynamic_area: float = 1e-3  # mean dynamic mask (the share of the image the dynamic layer takes)
+    shadow: float = 1e-1  # rendered squared shadow (with the shadow field only)
+    persistence: float = 0.0  # > 0: the dynamic opacity that is there at two times (see DecompositionRenderer)
+    mask_entropy: float = 0.0  # skewed binary entropy of each pixel's mask (D²NeRF's pixel blend loss), ramped too
+    static_delay: float = 0.0  # the static field learns nothing over this first fraction of training
+
+
+class DecompositionRenderer(OccupancyRenderer):
+    """The occupancy renderer over a :class:`DecomposedField`: one grid (the union of both fields' densities),
+    one march, the parts composited as D²NeRF's additive blending; the per-ray ``mask`` layer."""
+
+    def __init__(self, field: DecomposedField, grid: OccupancyGrid, decomposition: DecompositionLoss,
+                 steps_per_cell: float = 2.0, loss: LossConfig | None = None, **kwargs):
+        super().__init__(field, grid, steps_per_cell, loss=loss, **kwargs)
+        self.decomposition = decomposition
+        self.progress = 0.0
+
+    def before_step(self, step: int, progress: float = 0.0) -> None:
+        super().before_step(step, progress)
+        self.progress = progress
+        self.field.static_frozen = progress < self.decomposition.static_delay
+
+    def shade(self, out: FieldOutput, seen: Seen, num_rays: int
+              ) -> tuple[Tensor, dict[str, Tensor], dict[str, Tensor]]:
+        extras = out.extras
+        sigma_s, sigma_d = extras["static_density"].float(), extras["dynamic_density"].float()
+        delta = torch.full_like(sigma_s, self.step_size)
+        weights_s = seen.transmittance * alpha_from_density(sigma_s, delta)
+        weights_d = seen.transmittance * alpha_from_density(sigma_d, delta)
+        rgb = packed_accumulate(weights_s, seen.ray_ids, num_rays, extras["static_rgb"].float()) + \
+            packed_accumulate(weights_d, seen.ray_ids, num_rays, extras["dynamic_rgb"].float())
+        mask = packed_accumulate(weights_d, seen.ray_ids, num_rays)
+        terms = {}
+        if torch.is_grad_enabled():
+            share = sigma_d / (sigma_s + sigma_d).clamp(min=1e-10)
+            entropy = skewed_binary_entropy(share, self.decomposition.entropy_skew)
+            # weighted by what each sample adds to its pixel: empty space, where either field is free to be
+            # anything, does not dilute the term at the surfaces that are seen
+            terms["entropy"] = packed_accumulate(seen.weights.detach() * entropy, seen.ray_ids, num_rays).mean()
+            terms["mask_entropy"] = skewed_binary_entropy(mask.clamp(0, 1), self.decomposition.entropy_skew).mean()
+            terms["dynamic_area"] = mask.mean()
+            if "dynamic_density_elsewhen" in extras:  # what the dynamic field holds at both times is static
+                persistent = alpha_from_density(torch.minimum(sigma_d, extras["dynamic_density_elsewhen"].float()), delta)
+                terms["persistence"] = packed_accumulate(persistent, seen.ray_ids, num_rays).mean()
+            if "shadow" in extras:
+                terms["shadow"] = packed_accumulate(weights_s, seen.ray_ids, num_rays,
+                                                    extras["shadow"].float()[:, None] ** 2).mean()
+        return rgb, {"mask": mask}, terms
+
+    def losses(self, output: RenderOutput, target: Tensor) -> dict[str, Tensor]:
+        losses = super().losses(output, target)
+        d = self.decomposition
+        weights = {"entropy": ramped(d.entropy, d.entropy_ramp, self.progress), "dynamic_area": d.dynamic_area,
+                   "shadow": d.shadow, "persistence": d.persistence,
+                   "mask_entropy": ramped(d.mask_entropy, d.entropy_ramp, self.progress)}
+        losses.update({name: weights[name] * value for name, value in output.terms.items() if weights[name] > 0})
+        return losses
+
+
+class SpaceOnlyField(RadianceField):
+    """K-Planes' "space-only" render of a dynamic plane field (``fastdyn``): its space-time planes read as 1, so
+    what is left is what every frame shares, the naive static layer a decomposition is compared with."""
+
+    def __init__(self, field: FastField):
+        super().__init__()
+        self.field = field
+
+    def forward(self, positions: Tensor, viewdirs: Tensor, times: Tensor | None = None) -> FieldOutput:
+        return self.field(positions, viewdirs, None, space_only=True)
+
+    def density(self, positions: Tensor, times: Tensor | None = None) -> Tensor:
+        return self.field.density(positions, None, space_only=True)
+
+
+def layer_renderer(renderer, layer: str):
+    """The renderer of one ``layer`` (``full``, ``static``, ``dynamic``) of a model, sharing its weights: for a
+    decomposition the static or the dynamic field alone through the model's grid; ``static`` of a ``fastdyn``
+    model is its space-only render (its own grid). Anything else has no layers but ``full``."""
+    if layer not in LAYERS:
+        raise InputError(f"unknown layer {layer!r}; choose one of: {', '.join(LAYERS)}")
+    if layer == "full":
+        return renderer
+    if isinstance(renderer, DecompositionRenderer):
+        part = renderer.field.static if layer == "static" else renderer.field.dynamic
+        return renderer.over(part, own_grid=False)
+    field = getattr(renderer, "field", None)
+    if layer == "static" and isinstance(renderer, OccupancyRenderer) and isinstance(field, FastField) \
+            and field.time_planes is not None:
+        return renderer.over(SpaceOnlyField(field), own_grid=True)
+    raise InputError(f"--layer {layer} needs the decomposition model (decomp){' or fastdyn' if layer == 'static' else ''}"
+                     f"; this run has only the full render")
+
+
+def layers_of(renderer) -> tuple[str, ...]:
+    """The layers ``renderer`` can render (always ``full``)."""
+    if isinstance(renderer, DecompositionRenderer):
+        return LAYERS
+    field = getattr(renderer, "field", None)
+    if isinstance(renderer, OccupancyRenderer) and isinstance(field, FastField) and field.time_planes is not None:
+        return ("full", "static")
+    return ("full",)
+
+
+def mask_scores(predicted: Tensor, truth: Tensor) -> dict[str, float]:
+    """IoU and F1 of boolean masks (any shape): ``|P & T| / |P | T|`` and ``2 |P & T| / (|P| + |T|)``; both 1
+    when both masks are empty (nothing to find, nothing found)."""
+    p, t = predicted.bool(), truth.bool()
+    both, either = float((p & t).sum()), float((p | t).sum())
+    total = float(p.sum() + t.sum())
+    return {"iou": both / either if either else 1.0, "f1": 2 * both / total if total else 1.0,
+            "true_pixels": int(t.sum()), "predicted_pixels": int(p.sum())}
+
+
+def chance_iou(truth: Tensor, predicted_fraction: float) -> float:
+    """The IoU a mask of ``predicted_fraction`` of the pixels, placed at random, scores on average against
+    ``truth`` (the chance level a test compares with)."""
+    t = float(truth.float().mean())
+    both = t * predicted_fraction
+    either = t + predicted_fraction - both
+    return both / either if either > 0 else math.nan

@@ -1,0 +1,229 @@
+"""``vidnerf report-decomposition``: ``reports/decomposition/README.md`` from ``bench/decomposition.py``'s records.
+
+Tables come from the records in ``bench/results/decomposition/``; the strips (input | full | static | dynamic |
+mask) and the mesh views are made from the benchmark's runs under ``runs/bench_decomposition`` when they are on
+this machine (else the committed pictures are kept); the analysis is prose written by hand from the numbers,
+``analysis.md`` beside this file, included verbatim. Nothing here trains.
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+
+from geometry.errors import InputError
+from pipeline.io import atomic_write_bytes
+
+ANALYSIS = Path(__file__).with_name("analysis.md")
+RESULTS = Path("bench") / "results" / "decomposition"
+RUNS = Path("runs") / "bench_decomposition"
+VARIANT_NOTES = {
+    "decomp": "the default preset",
+    "entropy0": "no skewed entropy",
+    "skew1": "entropy skew k = 1 (plain binary entropy)",
+    "no_persistence": "no persistence term",
+    "no_static_delay": "static field learns from the first step",
+    "shadow": "with the shadow field",
+    "fastdyn": "fastdyn; its static layer is the space-only render (time planes = 1)",
+}
+
+
+def load_records(root: Path) -> dict[str, dict]:
+    folder = root / RESULTS
+    return {p.stem: json.loads(p.read_text()) for p in sorted(folder.glob("*.json"))} if folder.is_dir() else {}
+
+
+def _fmt(value, digits: int = 2) -> str:
+    return "-" if value is None else f"{value:.{digits}f}"
+
+
+def synthetic_rows(records: dict[str, dict]) -> list[str]:
+    rows = ["| variant | what | steps | PSNR (mean / pooled) | SSIM | mask IoU | mask F1 | static PSNR | static SSIM |",
+            "|---|---|---:|---:|---:|---:|---:|---:|---:|"]
+    for variant, note in VARIANT_NOTES.items():
+        record = records.get(f"synthetic_{variant}")
+        if record is None:
+            continue
+        m = record["metrics"]
+        rows.append(f"| `{variant}` | {note} | {record['train']['step']} | {_fmt(m['psnr'])} / {_fmt(m['psnr_pooled'])} | "
+                    f"{_fmt(m['ssim'], 3)} | {_fmt(m.get('mask_iou'), 3)} | {_fmt(m.get('mask_f1'), 3)} | "
+                    f"{_fmt(m.get('static_psnr'))} | {_fmt(m.get('static_ssim'), 3)} |")
+    return rows
+
+
+def cat_rows(records: dict[str, dict]) -> list[str]:
+    rows = ["| model | minutes | steps | PSNR (mean / pooled) | SSIM | rays/s |", "|---|---:|---:|---:|---:|---:|"]
+    for model in ("decomp", "fastdyn"):
+        record = records.get(f"cat_{model}")
+        if record is None:
+            continue
+        m, t = record["metrics"], record["train"]
+        rows.append(f"| `{model}` | {record['minutes']:g} | {t['step']} | {_fmt(m['psnr'])} / {_fmt(m['psnr_pooled'])} | "
+                    f"{_fmt(m['ssim'], 3)} | {t['rays_per_second']:.0f} |")
+    return rows
+
+
+def export_rows(records: dict[str, dict]) -> list[str]:
+    rows = ["| run | layer | mesh vertices | triangles | points | dynamic clouds (points each) | render s | mesh s | "
+            "points s | total s |", "|---|---|---:|---:|---:|---|---:|---:|---:|---:|"]
+    for key, label in (("synthetic_decomp", "synthetic, decomp"), ("cat_decomp", "cat.mp4, decomp"),
+                       ("lego_export", "lego 400x400, fast")):
+        record = records.get(key)
+        if record is None or "export" not in record:
+            continue
+        summary = record["export"].get("summary", record["export"])
+        files, seconds = summary["files"], summary["seconds"]
+        dynamic = files.get("dynamic")
+        clouds = "-" if dynamic is None else f"{len(dynamic['files'])} ({', '.join(str(n) for n in dynamic['points'])})"
+        rows.append(f"| {label} | {summary['layer']} | {files.get('mesh', {}).get('vertices', '-')} | "
+                    f"{files.get('mesh', {}).get('triangles', '-')} | {files.get('points', {}).get('points', '-')} | "
+                    f"{clouds} | {_fmt(seconds.get('render'), 1)} | {_fmt(seconds.get('mesh'), 1)} | "
+                    f"{_fmt(seconds.get('points'), 1)} | {_fmt(seconds.get('total'), 1)} |")
+    return rows
+
+
+def chamfer_lines(records: dict[str, dict]) -> list[str]:
+    record = records.get("synthetic_decomp", {}).get("export")
+    if not record or "chamfer" not in record:
+        return []
+    c = record["chamfer"]
+    return [f"Chamfer distance of the exported static mesh to the true surfaces: **{c['chamfer']:.4f}** world units, "
+            f"{100 * record['chamfer_fraction_of_extent']:.2f} % of the scene's extent ({record['extent']:g}); "
+            f"mesh -> truth (accuracy) {c['accuracy']:.4f} (95th percentile {c['accuracy_p95']:.4f}), truth -> mesh "
+            f"(completeness, {c['truth_points']} visible true points) {c['completeness']:.4f} (95th percentile "
+            f"{c['completeness_p95']:.4f}).", ""]
+
+
+def _load(path: Path) -> np.ndarray:
+    import imageio.v3 as iio
+
+    image = iio.imread(path)
+    return image[..., :3] if image.ndim == 3 else np.repeat(image[..., None], 3, axis=-1)
+
+
+def strip_figure(out: Path, name: str, eval_dir: Path, truth_dir: Path | None, frames: list[str]) -> bool:
+    """``name``: one row per frame, input | full | static | dynamic | mask (the layers the run has), from an eval
+    folder; the input from the dataset's ``images/``."""
+    import imageio.v3 as iio
+
+    if not eval_dir.is_dir():
+        return False
+    rows = []
+    kinds = [k for k in ("rgb", "static_rgb", "dynamic_rgb", "mask") if frames and
+             (eval_dir / f"{frames[0]}_{k}.png").is_file()]
+    for frame in frames:
+        tiles = [eval_dir / f"{frame}_{kind}.png" for kind in kinds]
+        if not tiles or not all(t.is_file() for t in tiles):
+            continue
+        images = [_load(t) for t in tiles]
+        h, w = images[0].shape[:2]
+        source = None
+        if truth_dir is not None:
+            for candidate in (truth_dir / "images" / f"{frame}.png", truth_dir / "images" / f"{frame}.jpg"):
+                if candidate.is_file():
+                    source = _load(candidate)
+        if source is not None:
+            import cv2
+
+            images.insert(0, cv2.resize(source, (w, h), interpolation=cv2.INTER_AREA))
+        rows.append(np.concatenate(images, axis=1))
+    if not rows:
+        return False
+    width = max(r.shape[1] for r in rows)
+    rows = [np.pad(r, ((0, 0), (0, width - r.shape[1]), (0, 0)), constant_values=255) for r in rows]
+    atomic_write_bytes(out / name, iio.imwrite("<bytes>", np.concatenate(rows, axis=0), extension=".jpg", quality=85))
+    return True
+
+
+def mesh_figure(out: Path, name: str, export_dir: Path) -> bool:
+    """Views of an export's static mesh (vertex colours) and of its dynamic point clouds, with matplotlib."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    import open3d as o3d
+
+    mesh_path = export_dir / "mesh.ply"
+    if not mesh_path.is_file():
+        return False
+    mesh = o3d.io.read_triangle_mesh(str(mesh_path))
+    vertices, colors = np.asarray(mesh.vertices), np.asarray(mesh.vertex_colors)
+    pick = np.random.default_rng(0).permutation(len(vertices))[:60000]
+    clouds = sorted(export_dir.glob("dynamic_t*.ply"))
+    fig = plt.figure(figsize=(10, 4.5))
+    ax = fig.add_subplot(1, 2, 1, projection="3d")
+    ax.scatter(*vertices[pick].T, c=colors[pick] if len(colors) else "grey", s=0.3, depthshade=False)
+    ax.set_title(f"static mesh ({len(vertices)} vertices)")
+    ax.view_init(elev=35, azim=-60)
+    ax.set_axis_off()
+    ax2 = fig.add_subplot(1, 2, 2, projection="3d")
+    ax2.scatter(*vertices[pick[:15000]].T, c="lightgrey", s=0.2, depthshade=False)
+    cmap = plt.get_cmap("viridis")
+    for k, path in enumerate(clouds):
+        points = np.asarray(o3d.io.read_point_cloud(str(path)).points)
+        if len(points):
+            sub = points[np.random.default_rng(k).permutation(len(points))[:3000]]
+            ax2.scatter(*sub.T, color=cmap(k / max(1, len(clouds) - 1)), s=0.6, depthshade=False)
+    ax2.set_title(f"dynamic point clouds over time ({len(clouds)} times, dark -> light)")
+    ax2.view_init(elev=35, azim=-60)
+    ax2.set_axis_off()
+    fig.tight_layout()
+    import io
+
+    buffer = io.BytesIO()
+    fig.savefig(buffer, format="png", dpi=80)
+    plt.close(fig)
+    atomic_write_bytes(out / name, buffer.getvalue())
+    return True
+
+
+def write_report(out: Path, root: Path | None = None) -> Path:
+    out = Path(out)
+    root = Path(root) if root else Path(__file__).resolve().parents[2]
+    records = load_records(root)
+    if not records:
+        raise InputError("no decomposition results under bench/results/decomposition; run bench/decomposition.py")
+    out.mkdir(parents=True, exist_ok=True)
+    runs = root / RUNS
+    synthetic_frames = [f"frame_{i:05d}" for i in (7, 23, 39)]
+    strip_figure(out, "synthetic_decomp.jpg", runs / "synthetic_decomp" / "eval" / "test", runs / "synthetic",
+                 synthetic_frames)
+    strip_figure(out, "synthetic_fastdyn.jpg", runs / "synthetic_fastdyn" / "eval" / "test", runs / "synthetic",
+                 synthetic_frames)
+    cat_eval = runs / "cat_decomp" / "eval" / "test"
+    cat_frames = sorted(p.name.removesuffix("_mask.png") for p in cat_eval.glob("*_mask.png"))[::3] \
+        if cat_eval.is_dir() else []
+    strip_figure(out, "cat_decomp.jpg", cat_eval, runs / "cat_data", cat_frames[:3])
+    mesh_figure(out, "synthetic_mesh.png", runs / "synthetic_decomp_export")
+    mesh_figure(out, "cat_mesh.png", runs / "cat_decomp_export")
+    cpu = next(iter(records.values())).get("cpu", {})
+    figure = lambda name, caption: [f"{caption}:", "", f"![{caption}]({name})", ""] if (out / name).exists() else []  # noqa: E731
+    text = [
+        "# Static/dynamic decomposition (`decomp`) and 3D export", "",
+        "Generated by `vidnerf report-decomposition` from `bench/results/decomposition/*.json` "
+        "(`bench/decomposition.py`); the analysis below the tables is written by hand from these numbers. "
+        f"CPU: {cpu.get('model', '?')}, {cpu.get('cores', '?')} cores, flags {', '.join(cpu.get('flags', []))}.", "",
+        "## Synthetic video (ground truth for both layers)", "",
+        "The demo's synthetic video (48 frames, trained and scored at 160x120 on its exact cameras; every 8th frame "
+        "held out: novel views at novel times), 5 minutes of training each. Mask IoU/F1 pool every pixel of the "
+        "held-out frames (mask > 0.5 against `masks/`); the static layer is scored against `static/`, the frames "
+        "rendered without the moving sphere. PSNR: mean of per-image PSNRs / PSNR of the pooled MSE.", "",
+        *synthetic_rows(records), "",
+        *figure("synthetic_decomp.jpg", "`decomp` on held-out frames: input | full | static | dynamic | mask"),
+        *figure("synthetic_fastdyn.jpg", "`fastdyn`: input | full | naive static layer (space-only render)"),
+        *chamfer_lines(records),
+        *figure("synthetic_mesh.png", "exported static mesh (TSDF of the static layer) and dynamic point clouds"),
+        "## cat.mp4 (a real monocular video)", "",
+        "`vidnerf ingest` then 10 minutes of training each; held-out frames (every 8th). No ground truth of the "
+        "layers exists, so only the full render is scored.", "",
+        *cat_rows(records), "",
+        *figure("cat_decomp.jpg", "`decomp` on cat.mp4's held-out frames: input | full | static | dynamic | mask"),
+        *figure("cat_mesh.png", "cat.mp4: exported static mesh and dynamic point clouds"),
+        "## Export", "",
+        *export_rows(records), "",
+        ANALYSIS.read_text().strip() if ANALYSIS.exists() else "", "",
+    ]
+    atomic_write_bytes(out / "README.md", "\n".join(text).encode())
+    return out / "README.md"

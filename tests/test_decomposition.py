@@ -1,0 +1,271 @@
+"""The static/dynamic decomposition (models.decomposition): compositing against a slow reference and the
+single-field formula, each loss at known values, the mask metrics, the layers, and the ground truth synth writes."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+import torch
+
+from geometry import InputError, RayBundle
+from models.decomposition import (
+    DecomposedField,
+    DecompositionLoss,
+    DecompositionRenderer,
+    SpaceOnlyField,
+    chance_iou,
+    layer_renderer,
+    layers_of,
+    mask_scores,
+    ramped,
+    skewed_binary_entropy,
+)
+from models.field import FieldOutput, RadianceField
+from models.occupancy import OccupancyGrid
+from models.registry import ModelConfig, build_model
+from models.rendering import OccupancyRenderer
+
+BOX = torch.tensor([[-1.0, -1.0, -1.0], [1.0, 1.0, 1.0]])
+
+
+class BlobField(RadianceField):
+    """Density ``scale * exp(-|x - centre|^2 / 0.2)`` (times ``1 + t`` when ``moving``), a constant colour."""
+
+    def __init__(self, centre, scale: float, colour, moving: bool = False):
+        super().__init__()
+        self.centre, self.scale, self.colour, self.moving = torch.tensor(centre), scale, torch.tensor(colour), moving
+
+    def forward(self, positions, viewdirs, times=None) -> FieldOutput:
+        density = self.density(positions, times)
+        return FieldOutput(density, self.colour.expand(*positions.shape[:-1], 3))
+
+    def density(self, positions, times=None):
+        d = self.scale * torch.exp(-((positions - self.centre) ** 2).sum(-1) / 0.2)
+        return d * (1 + times[..., 0]) if self.moving and times is not None else d
+
+
+def _rays(n: int = 64, time: float = 0.3) -> RayBundle:
+    g = torch.Generator().manual_seed(0)
+    origins = torch.tensor([0.0, 0.0, -3.0]).expand(n, 3)
+    directions = torch.nn.functional.normalize(torch.cat([0.3 * (torch.rand(n, 2, generator=g) - 0.5),
+                                                          torch.ones(n, 1)], dim=-1), dim=-1)
+    return RayBundle(origins, directions, directions, torch.full((n, 1), 1.0), torch.full((n, 1), 5.0),
+                     torch.full((n, 1), time))
+
+
+def _renderer(static: RadianceField, dynamic: RadianceField, loss: DecompositionLoss | None = None,
+              shadow: bool = False) -> DecompositionRenderer:
+    grid = OccupancyGrid(BOX, 16)  # never probed: every cell occupied
+    return DecompositionRenderer(DecomposedField(static, dynamic, shadow), grid, loss or DecompositionLoss(),
+                                 steps_per_cell=4.0, update_every=0, early_stop=0.0)
+
+
+def test_compositing_matches_a_slow_reference_of_the_additive_formula():
+    """C = sum_i T_i (alpha_s c_s + alpha_d c_d) + T_N bg with T from the summed density, ray by ray in a loop;
+    the mask is sum_i T_i alpha_d, depth and opacity those of the total density."""
+    static, dynamic = BlobField([0.0, 0.0, 0.2], 6.0, [0.9, 0.2, 0.1]), BlobField([0.1, 0.0, -0.3], 4.0, [0.1, 0.3, 0.8], True)
+    renderer = _renderer(static, dynamic)
+    rays, background = _rays(), torch.tensor([1.0, 1.0, 0.0])
+    with torch.no_grad():
+        out = renderer(rays, randomized=False, background=background)
+        ray_ids, t, _ = renderer.march(rays, randomized=False)
+    delta = renderer.step_size
+    for r in range(rays.shape[0]):
+        ts = t[ray_ids == r].double()
+        points = rays.origins[r].double() + ts[:, None] * rays.directions[r].double()
+        sigma_s = static.density(points.float()).double()
+        sigma_d = dynamic.density(points.float(), torch.full((len(ts), 1), 0.3)).double()
+        colour, mask, transmittance, depth = torch.zeros(3, dtype=torch.float64), 0.0, 1.0, 0.0
+        for i in range(len(ts)):
+            a_s, a_d = 1 - math.exp(-sigma_s[i] * delta), 1 - math.exp(-sigma_d[i] * delta)
+            colour += transmittance * (a_s * static.colour.double() + a_d * dynamic.colour.double())
+            mask += transmittance * a_d
+            depth += transmittance * (1 - math.exp(-(sigma_s[i] + sigma_d[i]) * delta)) * float(ts[i])
+            transmittance *= math.exp(-(sigma_s[i] + sigma_d[i]) * delta)
+        colour += transmittance * background.double()
+        assert torch.allclose(out.rgb[r].double(), colour, atol=1e-5)
+        assert out.layers["mask"][r, 0] == pytest.approx(mask, abs=1e-5)
+        assert out.opacity[r, 0] == pytest.approx(1 - transmittance, abs=1e-5)
+        assert out.depth[r, 0] == pytest.approx(depth, abs=1e-4)
+    assert 0.05 < float(out.layers["mask"].mean()) < 0.95  # both fields are seen
+
+
+@pytest.mark.parametrize("empty", ["static", "dynamic"])
+def test_compositing_reduces_to_the_single_field_formula_when_one_density_is_zero(empty):
+    """With one field empty the decomposition renders exactly what the other renders alone (the background
+    included, which with the dynamic field alone is still composited over what it leaves)."""
+    solid = BlobField([0.0, 0.0, 0.0], 5.0, [0.7, 0.6, 0.1], moving=empty == "static")  # a static field has no t
+    nothing = BlobField([0.0, 0.0, 0.0], 0.0, [0.0, 1.0, 0.0])
+    static, dynamic = (nothing, solid) if empty == "static" else (solid, nothing)
+    renderer = _renderer(static, dynamic)
+    alone = OccupancyRenderer(solid, renderer.grid, 4.0, update_every=0, early_stop=0.0)
+    rays, background = _rays(), torch.tensor([0.2, 0.4, 1.0])
+    with torch.no_grad():
+        both, single = renderer(rays, False, background), alone(rays, False, background)
+    for name in ("rgb", "depth", "opacity"):
+        assert torch.allclose(getattr(both, name), getattr(single, name), atol=1e-6), name
+    expected_mask = single.opacity if empty == "static" else torch.zeros_like(single.opacity)
+    assert torch.allclose(both.layers["mask"], expected_mask, atol=1e-6)
+
+
+def test_the_background_belongs_to_the_static_layer():
+    """A ray that misses every density sees the background: in the full render and in the static layer, never
+    in the dynamic layer's mask; the static layer alone is the static field composited over the background."""
+    static, dynamic = BlobField([0.0, 0.0, 0.0], 5.0, [1.0, 0.0, 0.0]), BlobField([0.0, 0.0, 0.0], 5.0, [0.0, 0.0, 1.0], True)
+    renderer = _renderer(static, dynamic)
+    rays = _rays()
+    up = torch.tensor([[0.0, 0.0, 1.0]])
+    miss = RayBundle(torch.tensor([[5.0, 5.0, -3.0]]), up, up, torch.ones(1, 1), torch.full((1, 1), 5.0),
+                     torch.full((1, 1), 0.3))
+    background = torch.tensor([0.0, 1.0, 0.0])
+    with torch.no_grad():
+        out = renderer(miss, False, background)
+        assert torch.allclose(out.rgb, background[None]) and float(out.layers["mask"]) == 0
+        static_layer = layer_renderer(renderer, "static")(rays, False, background)
+        plain = OccupancyRenderer(static, renderer.grid, 4.0, update_every=0, early_stop=0.0)(rays, False, background)
+    assert torch.allclose(static_layer.rgb, plain.rgb, atol=1e-4)
+
+
+def test_skewed_binary_entropy_at_known_shares():
+    shares = torch.tensor([0.0, 0.5, 1.0])
+    plain = skewed_binary_entropy(shares, 1.0)
+    assert plain[0] < 1e-4 and plain[2] < 1e-4 and plain[1] == pytest.approx(math.log(2), abs=1e-6)
+    skewed = skewed_binary_entropy(torch.tensor([0.5, 2 ** -0.5]), 2.0)  # H(0.25) and the peak H(0.5)
+    assert skewed[0] == pytest.approx(-(0.25 * math.log(0.25) + 0.75 * math.log(0.75)), abs=1e-6)
+    assert skewed[1] == pytest.approx(math.log(2), abs=1e-6)
+    share = torch.tensor([0.3], requires_grad=True)  # the gradient at 0 and 1 is finite
+    skewed_binary_entropy(torch.cat([share, torch.zeros(1), torch.ones(1)]), 2.0).sum().backward()
+    assert torch.isfinite(share.grad).all()
+
+
+def test_entropy_weight_ramps_exponentially():
+    assert ramped(1e-3, 1e-2, 0.0) == pytest.approx(1e-5)
+    assert ramped(1e-3, 1e-2, 0.5) == pytest.approx(1e-4)
+    assert ramped(1e-3, 1e-2, 1.0) == pytest.approx(1e-3)
+    assert ramped(1e-3, 1.0, 0.3) == pytest.approx(1e-3)
+
+
+def test_training_terms_and_their_weights():
+    """Each term at a known value: with equal densities the share is 1/2 everywhere, so the visibility-weighted
+    entropy is H(2^-k) times the mean opacity; the area term is the mean mask, the mask entropy H(mask^k)."""
+    static, dynamic = BlobField([0.0, 0.0, 0.0], 5.0, [1.0, 0.0, 0.0]), BlobField([0.0, 0.0, 0.0], 5.0, [0.0, 0.0, 1.0])
+    loss = DecompositionLoss(entropy=2.0, entropy_skew=2.0, entropy_ramp=1.0, dynamic_area=3.0, shadow=0.0)
+    renderer = _renderer(static, dynamic, loss)
+    rays = _rays()
+    out = renderer(rays, randomized=False, background=torch.ones(3))
+    h = -(0.25 * math.log(0.25) + 0.75 * math.log(0.75))  # H(w^2) at w = 1/2
+    # each sample's entropy weighted by what it adds to its pixel: H times the mean opacity
+    assert float(out.terms["entropy"]) == pytest.approx(h * float(out.opacity.mean()), abs=1e-5)
+    assert float(out.terms["dynamic_area"]) == pytest.approx(float(out.layers["mask"].mean()), abs=1e-6)
+    expected_mask_entropy = skewed_binary_entropy(out.layers["mask"].detach(), 2.0).mean()
+    assert float(out.terms["mask_entropy"]) == pytest.approx(float(expected_mask_entropy), abs=1e-6)
+    losses = renderer.losses(out, torch.zeros(rays.shape[0], 3))
+    assert float(losses["entropy"]) == pytest.approx(2.0 * float(out.terms["entropy"]))
+    assert float(losses["dynamic_area"]) == pytest.approx(3.0 * float(out.terms["dynamic_area"]))
+    assert "shadow" not in losses and "shadow" not in out.terms
+
+
+def test_shadow_darkens_only_the_static_colour_and_is_penalised():
+    torch.manual_seed(0)
+    model = build_model(ModelConfig("decomp", "shadow"), BOX)
+    field = model.field
+    assert field.shadow and field.dynamic.config.aux_outputs == 1
+    points, dirs = torch.rand(50, 3) * 2 - 1, torch.nn.functional.normalize(torch.randn(50, 3), dim=-1)
+    times = torch.full((50, 1), 0.4)
+    out = field(points, dirs, times)
+    rho = out.extras["shadow"]
+    assert torch.allclose(out.extras["static_rgb"], field.static(points, dirs).rgb * (1 - rho[:, None]), atol=1e-6)
+    assert torch.allclose(out.extras["dynamic_rgb"], field.dynamic(points, dirs, times).rgb, atol=1e-6)
+    assert torch.allclose(out.density, field.static.density(points) + field.dynamic.density(points, times), atol=1e-5)
+    # the penalty, for a shadow field that outputs a constant rho = sigmoid(b)
+    model.field.dynamic.color_mlp.output.weight.data[3] = 0
+    model.field.dynamic.color_mlp.output.bias.data[3] = 0.0  # rho = 1/2
+    grid_free = DecompositionRenderer(model.field, OccupancyGrid(BOX, 16), model.decomposition, 4.0,
+                                      update_every=0, early_stop=0.0)
+    with torch.no_grad():
+        static_weight = layer_renderer(grid_free, "static")(_rays(), False, torch.ones(3)).opacity
+    with torch.enable_grad():
+        result = grid_free(_rays(), randomized=False, background=torch.ones(3))
+    assert float(result.terms["shadow"].detach()) > 0
+    assert float(result.terms["shadow"].detach()) <= 0.25 * float(static_weight.mean()) + 1e-6
+
+
+def test_mask_scores_and_chance():
+    truth = torch.zeros(10, 10, dtype=torch.bool)
+    truth[:, :5] = True  # half the image
+    assert mask_scores(truth, truth)["iou"] == 1.0 and mask_scores(truth, truth)["f1"] == 1.0
+    assert mask_scores(~truth, truth)["iou"] == 0.0
+    half = torch.zeros_like(truth)
+    half[:, :3] = True  # 30 of the 50 true pixels
+    scores = mask_scores(half, truth)
+    assert scores["iou"] == pytest.approx(30 / 50) and scores["f1"] == pytest.approx(2 * 30 / 80)
+    empty = torch.zeros_like(truth)
+    assert mask_scores(empty, empty)["iou"] == 1.0
+    assert chance_iou(truth, 0.5) == pytest.approx(0.25 / 0.75)
+
+
+def test_space_only_render_of_fastdyn_is_the_field_while_its_time_planes_are_one():
+    torch.manual_seed(0)
+    model = build_model(ModelConfig("fastdyn", "small"), BOX)
+    points, dirs = torch.rand(40, 3) * 2 - 1, torch.nn.functional.normalize(torch.randn(40, 3), dim=-1)
+    space_only = SpaceOnlyField(model.field)
+    for time in (0.0, 0.8):
+        times = torch.full((40, 1), time)
+        assert torch.allclose(space_only(points, dirs, times).rgb, model.field(points, dirs, times).rgb, atol=1e-6)
+    with torch.no_grad():
+        for planes in model.field.time_planes.planes:
+            planes.mul_(1.5)
+    assert not torch.allclose(space_only.density(points), model.field.density(points, torch.full((40, 1), 0.8)))
+    assert layers_of(model) == ("full", "static") and layers_of(build_model(ModelConfig("decomp"), BOX)) == \
+        ("full", "static", "dynamic")
+
+
+def test_layers_a_model_does_not_have_are_refused():
+    fast = build_model(ModelConfig("fast", "small"), BOX)
+    with pytest.raises(InputError, match="needs the decomposition model"):
+        layer_renderer(fast, "dynamic")
+    with pytest.raises(InputError, match="needs the decomposition model"):
+        layer_renderer(fast, "static")
+    with pytest.raises(InputError, match="unknown layer"):
+        layer_renderer(fast, "shadow")
+    assert layer_renderer(fast, "full") is fast
+
+
+def test_synth_writes_the_static_frames_the_moving_sphere_leaves(tmp_path):
+    """static/ is every frame without the moving sphere: equal to the video wherever the sphere is not seen (a
+    pixel's supersamples away from its silhouette), different where it is."""
+    import imageio.v3 as iio
+    from scipy.ndimage import binary_dilation
+
+    from pipeline.data.synthetic import SyntheticConfig, make_synthetic_dataset
+
+    make_synthetic_dataset(SyntheticConfig(num_frames=4, width=48, height=36), tmp_path / "v", show_progress=False)
+    for i in range(4):
+        frame = iio.imread(tmp_path / "v" / "images" / f"frame_{i:05d}.png").astype(int)
+        static = iio.imread(tmp_path / "v" / "static" / f"frame_{i:05d}.png").astype(int)
+        mask = iio.imread(tmp_path / "v" / "masks" / f"{i:05d}.png") > 0
+        near = binary_dilation(mask, iterations=2)
+        assert mask.any() and np.array_equal(frame[~near], static[~near])
+        assert np.abs(frame[mask] - static[mask]).mean() > 5
+
+
+def test_layer_references_are_found_by_name_or_number_and_resized(tmp_path):
+    import imageio.v3 as iio
+
+    from pipeline.data.references import LayerReferences
+
+    (tmp_path / "masks").mkdir()
+    (tmp_path / "static").mkdir()
+    mask = np.zeros((8, 12), np.uint8)
+    mask[:4, :6] = 255
+    iio.imwrite(tmp_path / "masks" / "00003.png", mask)
+    iio.imwrite(tmp_path / "static" / "frame_00003.png", np.full((8, 12, 3), 51, np.uint8))
+    refs = LayerReferences.find(tmp_path)
+    loaded = refs.load("mask", "frame_00003", 6, 4)
+    assert loaded.shape == (4, 6) and loaded.dtype == torch.bool and int(loaded.sum()) == 6
+    assert torch.allclose(refs.load("static", "frame_00003", 6, 4), torch.full((4, 6, 3), 0.2))
+    assert refs.load("mask", "frame_00004", 6, 4) is None
+    (tmp_path / "bare").mkdir()
+    assert LayerReferences.find(tmp_path / "bare").missing.keys() == {"mask", "static"}
