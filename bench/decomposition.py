@@ -4,8 +4,8 @@ Cases (each skipped when its result file exists; ``--force`` reruns):
 - ``synthetic_<variant>``: the demo's synthetic video (48 frames, 320x240, trained at 160x120 on its exact
   cameras) for ``--minutes`` of training; eval of the test frames (every 8th: novel views at novel times) with
   mask IoU/F1 against ``masks/`` and the static layer against ``static/``. Variants: ``decomp`` (the default
-  preset), ablations of the entropy (weight 0, skew 1), the persistence term and the static delay, the shadow
-  preset, and ``fastdyn`` whose space-only render is the naive static layer. ``decomp`` is also exported (TSDF
+  preset), ablations of the entropy (weights 0, skew 1), the static delay with the persistence term, the
+  shadow preset, and ``fastdyn`` whose space-only render is the naive static layer. ``decomp`` is also exported (TSDF
   mesh of the static layer) and the mesh scored by its Chamfer distance to the true surfaces.
 - ``cat_decomp`` / ``cat_fastdyn``: ``../shared/data/videos/cat.mp4`` ingested, trained ``--cat-minutes``,
   evaluated; the decomposition exported (mesh, points, dynamic point clouds).
@@ -48,14 +48,15 @@ DOWNSCALE = 2  # trained and scored at 160x120
 # variant -> (model, preset, model overrides)
 VARIANTS = {
     "decomp": ("decomp", None, {}),
-    "entropy0": ("decomp", None, {"entropy_weight": 0.0}),
+    "entropy0": ("decomp", None, {"entropy_weight": 0.0, "mask_entropy_weight": 0.0}),
     "skew1": ("decomp", None, {"entropy_skew": 1.0}),
-    "no_persistence": ("decomp", None, {"persistence_weight": 0.0}),
-    "no_static_delay": ("decomp", None, {"static_delay": 0.0}),
+    "delay_persistence": ("decomp", None, {"static_delay": 0.25, "persistence_weight": 3e-3}),
     "shadow": ("decomp", "shadow", {}),
     "fastdyn": ("fastdyn", None, {}),
 }
-CASES = [f"synthetic_{v}" for v in VARIANTS] + ["cat_decomp", "cat_fastdyn", "lego_export"]
+# the headline cases first, the ablations last
+CASES = ["synthetic_decomp", "synthetic_fastdyn", "cat_decomp", "cat_fastdyn", "lego_export"] + \
+    [f"synthetic_{v}" for v in VARIANTS if v not in ("decomp", "fastdyn")]
 
 
 def synthetic_video() -> Path:
@@ -133,7 +134,7 @@ def main() -> None:
     parser.add_argument("--cases", nargs="*", default=CASES, choices=CASES)
     parser.add_argument("--minutes", type=float, default=5.0, help="synthetic cases' training time")
     parser.add_argument("--cat-minutes", type=float, default=10.0)
-    parser.add_argument("--lego-minutes", type=float, default=10.0)
+    parser.add_argument("--lego-minutes", type=float, default=5.0, help="the lego run whose export is timed")
     parser.add_argument("--force", action="store_true")
     args = parser.parse_args()
     RESULTS.mkdir(parents=True, exist_ok=True)

@@ -301,8 +301,8 @@ def add_render_orbit(sub) -> None:
                    help="dynamic models: training camera K stays put while time runs 0 -> 1 (cameraK_sweep.mp4)")
     p.add_argument("--canonical", action="store_true",
                    help="dnerf: render the canonical scene itself, no deformation (orbit_canonical.mp4)")
-    p.add_argument("--layer", default="full", choices=["full", "static", "dynamic"],
-                   help="decomp: the static layer (what moves removed) or the dynamic one (what moves alone); "
+    p.add_argument("--layer", default="full",
+                   help="full (default); decomp: static (what moves removed) or dynamic (what moves alone); "
                         "fastdyn: static is its space-only render")
     p.add_argument("--scale", type=float, default=1.0, help="resolution relative to the training images")
     p.add_argument("--full-circle", action="store_true",

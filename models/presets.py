@@ -78,15 +78,15 @@ PRESETS = {
 }
 
 # decomp: D²NeRF-style static + dynamic fields (models.decomposition). "field" is the static field (fast's
-# planes, no time), "dynamic" the space-time field's settings; the dynamic density starts low (density_bias) so
-# that the static field takes the video first and the dynamic one grows only where the static cannot fit.
-# entropy_*, dynamic_area_weight, shadow_weight: models.decomposition.DecompositionLoss.
-DECOMP_DYNAMIC = dict(resolutions=(32, 64, 128), channels=8, hidden=32, time_resolution=32, density_bias=-4.0,
-                      color_padding=1e-3, color_leak=1e-2)
+# planes, no time), "dynamic" the space-time field's settings; DecompositionLoss holds the loss weights. No
+# colour leak in either field: in an additive blend a colour below 0 subtracts the other field's light. The
+# screening runs behind each value are in docs/experiments.md.
+DECOMP_DYNAMIC = dict(resolutions=(32, 64, 128), channels=8, hidden=32, time_resolution=32, density_bias=-1.0)
 PRESETS["decomp"] = {
-    "default": _with(FAST["default"], {"resolutions": (32, 64, 128, 256), "color_padding": 1e-3, "color_leak": 1e-2},
-                     dynamic=DECOMP_DYNAMIC, shadow=False, entropy_weight=1e-3, entropy_skew=2.0, entropy_ramp=1e-2,
-                     dynamic_area_weight=1e-3, shadow_weight=1e-1, persistence_weight=0.0, mask_entropy_weight=0.0, static_delay=0.0, time_smoothness_weight=1e-2,
-                     time_staticness_weight=0.0, target_samples=2**15, steps_per_cell=2.0),
+    "default": _with(FAST["default"], {"resolutions": (32, 64, 128, 256), "color_padding": 1e-3},
+                     dynamic=DECOMP_DYNAMIC, shadow=False, entropy_weight=1e-2, entropy_skew=2.0, entropy_ramp=1e-2,
+                     mask_entropy_weight=1e-2, dynamic_area_weight=1e-3, shadow_weight=1e-1, persistence_weight=0.0,
+                     static_delay=0.0, time_smoothness_weight=1e-2, time_staticness_weight=0.0,
+                     target_samples=2**15, steps_per_cell=2.0),
 }
 PRESETS["decomp"]["shadow"] = _with(PRESETS["decomp"]["default"], shadow=True)

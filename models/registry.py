@@ -90,6 +90,10 @@ def _occupancy_settings(values: dict) -> dict:
 
 def _decomposition(values: dict, aabb: Tensor) -> nn.Module:
     """D²NeRF's two fields (static fast planes + a space-time plane field) through one occupancy grid."""
+    for part in ("field", "dynamic"):
+        if values[part].get("color_leak", 0.0) > 0:
+            raise InputError(f"decomp's {part} needs colours in [0, 1] (color_leak 0): in an additive blend a colour "
+                             f"below 0 subtracts the other field's light")
     static = FastField(_fast_config(values["field"]), aabb)
     shadow = bool(values["shadow"])
     dynamic = FastField(_fast_config({**values["dynamic"], "aux_outputs": int(shadow)}), aabb)

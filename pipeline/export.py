@@ -266,8 +266,9 @@ def _export_into(tmp: Path, out: Path, run: Path, loaded: LoadedRun, config: Exp
             t0 = time.perf_counter()
             mesh = _mesh(loaded, renderer, config, frames, aabb, extent, show_progress)
             if len(mesh.vertices) == 0:
+                other = "density" if config.method == "tsdf" else "tsdf"
                 raise InputError(f"the {layer} layer gave an empty mesh (nothing above the opacity or density "
-                                 f"threshold); train longer or try --method {'density' if config.method == 'tsdf' else 'tsdf'}")
+                                 f"threshold); train longer or try --method {other}")
             o3d.io.write_triangle_mesh(str(tmp / "mesh.ply"), finish(mesh))
             summary["files"]["mesh"] = {"file": "mesh.ply", "vertices": len(mesh.vertices),
                                         "triangles": len(mesh.triangles), "method": config.method}

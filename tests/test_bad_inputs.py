@@ -140,7 +140,7 @@ CASES = [
     ("render-layer-dynamic-of-static", lambda w, t: ["render-orbit", str(w["run"]), "--layer", "dynamic", "--quiet"],
      2, "needs a decomposition run"),
     ("render-layer-unknown", lambda w, t: ["render-orbit", str(w["run"]), "--layer", "shadow", "--quiet"], 2,
-     "invalid choice"),
+     "--layer must be one of full, static, dynamic"),
     ("eval-mask-threshold-1", lambda w, t: ["eval", str(w["run"]), "--mask-threshold", "1", "--quiet"], 2,
      "--mask-threshold"),
     # export

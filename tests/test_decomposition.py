@@ -65,7 +65,8 @@ def _renderer(static: RadianceField, dynamic: RadianceField, loss: Decomposition
 def test_compositing_matches_a_slow_reference_of_the_additive_formula():
     """C = sum_i T_i (alpha_s c_s + alpha_d c_d) + T_N bg with T from the summed density, ray by ray in a loop;
     the mask is sum_i T_i alpha_d, depth and opacity those of the total density."""
-    static, dynamic = BlobField([0.0, 0.0, 0.2], 6.0, [0.9, 0.2, 0.1]), BlobField([0.1, 0.0, -0.3], 4.0, [0.1, 0.3, 0.8], True)
+    static = BlobField([0.0, 0.0, 0.2], 6.0, [0.9, 0.2, 0.1])
+    dynamic = BlobField([0.1, 0.0, -0.3], 4.0, [0.1, 0.3, 0.8], moving=True)
     renderer = _renderer(static, dynamic)
     rays, background = _rays(), torch.tensor([1.0, 1.0, 0.0])
     with torch.no_grad():
@@ -113,7 +114,8 @@ def test_compositing_reduces_to_the_single_field_formula_when_one_density_is_zer
 def test_the_background_belongs_to_the_static_layer():
     """A ray that misses every density sees the background: in the full render and in the static layer, never
     in the dynamic layer's mask; the static layer alone is the static field composited over the background."""
-    static, dynamic = BlobField([0.0, 0.0, 0.0], 5.0, [1.0, 0.0, 0.0]), BlobField([0.0, 0.0, 0.0], 5.0, [0.0, 0.0, 1.0], True)
+    static = BlobField([0.0, 0.0, 0.0], 5.0, [1.0, 0.0, 0.0])
+    dynamic = BlobField([0.0, 0.0, 0.0], 5.0, [0.0, 0.0, 1.0], moving=True)
     renderer = _renderer(static, dynamic)
     rays = _rays()
     up = torch.tensor([[0.0, 0.0, 1.0]])
@@ -269,3 +271,4 @@ def test_layer_references_are_found_by_name_or_number_and_resized(tmp_path):
     assert refs.load("mask", "frame_00004", 6, 4) is None
     (tmp_path / "bare").mkdir()
     assert LayerReferences.find(tmp_path / "bare").missing.keys() == {"mask", "static"}
+

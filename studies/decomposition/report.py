@@ -21,10 +21,9 @@ RESULTS = Path("bench") / "results" / "decomposition"
 RUNS = Path("runs") / "bench_decomposition"
 VARIANT_NOTES = {
     "decomp": "the default preset",
-    "entropy0": "no skewed entropy",
+    "entropy0": "no entropy (sample and mask)",
     "skew1": "entropy skew k = 1 (plain binary entropy)",
-    "no_persistence": "no persistence term",
-    "no_static_delay": "static field learns from the first step",
+    "delay_persistence": "static field frozen for the first 25 %, persistence term 3e-3",
     "shadow": "with the shadow field",
     "fastdyn": "fastdyn; its static layer is the space-only render (time planes = 1)",
 }
