@@ -68,3 +68,11 @@ def test_the_committed_image_fit_report_regenerates_from_its_runs_unchanged():
                                                                                 out))
     # the header names the --out it was generated into: the copy's, here
     assert regenerated.split("\n", 3)[3] == committed.split("\n", 3)[3]
+
+
+def test_the_committed_decomposition_report_regenerates_from_its_records_unchanged():
+    from studies.decomposition.report import ANALYSIS, write_report
+
+    committed, regenerated = _regenerated("decomposition", lambda out: write_report(out, ROOT))
+    assert regenerated == committed
+    assert ANALYSIS.read_text().strip() in regenerated

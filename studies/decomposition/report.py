@@ -17,6 +17,7 @@ from geometry.errors import InputError
 from pipeline.io import atomic_write_bytes
 
 ANALYSIS = Path(__file__).with_name("analysis.md")
+MAX_STRIP_WIDTH = 900
 RESULTS = Path("bench") / "results" / "decomposition"
 RUNS = Path("runs") / "bench_decomposition"
 VARIANT_NOTES = {
@@ -132,7 +133,13 @@ def strip_figure(out: Path, name: str, eval_dir: Path, truth_dir: Path | None, f
         return False
     width = max(r.shape[1] for r in rows)
     rows = [np.pad(r, ((0, 0), (0, width - r.shape[1]), (0, 0)), constant_values=255) for r in rows]
-    atomic_write_bytes(out / name, iio.imwrite("<bytes>", np.concatenate(rows, axis=0), extension=".jpg", quality=85))
+    strip = np.concatenate(rows, axis=0)
+    if strip.shape[1] > MAX_STRIP_WIDTH:  # committed media stay small
+        import cv2
+
+        scale = MAX_STRIP_WIDTH / strip.shape[1]
+        strip = cv2.resize(strip, (MAX_STRIP_WIDTH, round(strip.shape[0] * scale)), interpolation=cv2.INTER_AREA)
+    atomic_write_bytes(out / name, iio.imwrite("<bytes>", strip, extension=".jpg", quality=85))
     return True
 
 
@@ -155,6 +162,8 @@ def mesh_figure(out: Path, name: str, export_dir: Path) -> bool:
     ax = fig.add_subplot(1, 2, 1, projection="3d")
     ax.scatter(*vertices[pick].T, c=colors[pick] if len(colors) else "grey", s=0.3, depthshade=False)
     ax.set_title(f"static mesh ({len(vertices)} vertices)")
+    aspect = np.ptp(vertices, axis=0) if len(vertices) else np.ones(3)
+    ax.set_box_aspect(np.maximum(aspect, 1e-3 * aspect.max()))
     ax.view_init(elev=35, azim=-60)
     ax.set_axis_off()
     ax2 = fig.add_subplot(1, 2, 2, projection="3d")
@@ -165,6 +174,7 @@ def mesh_figure(out: Path, name: str, export_dir: Path) -> bool:
         if len(points):
             sub = points[np.random.default_rng(k).permutation(len(points))[:3000]]
             ax2.scatter(*sub.T, color=cmap(k / max(1, len(clouds) - 1)), s=0.6, depthshade=False)
+    ax2.set_box_aspect(np.maximum(aspect, 1e-3 * aspect.max()))
     ax2.set_title(f"dynamic point clouds over time ({len(clouds)} times, dark -> light)")
     ax2.view_init(elev=35, azim=-60)
     ax2.set_axis_off()
