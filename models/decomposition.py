@@ -37,7 +37,6 @@ Two additions of ours make the split happen within a CPU budget of minutes rathe
 
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass
 
 import torch
@@ -222,13 +221,5 @@ def mask_scores(predicted: Tensor, truth: Tensor) -> dict[str, float]:
     both, either = float((p & t).sum()), float((p | t).sum())
     total = float(p.sum() + t.sum())
     return {"iou": both / either if either else 1.0, "f1": 2 * both / total if total else 1.0,
-            "true_pixels": int(t.sum()), "predicted_pixels": int(p.sum())}
+            "true_pixels": int(t.sum()), "predicted_pixels": int(p.sum()), "both_pixels": int(both)}
 
-
-def chance_iou(truth: Tensor, predicted_fraction: float) -> float:
-    """The IoU a mask of ``predicted_fraction`` of the pixels, placed at random, scores on average against
-    ``truth`` (the chance level a test compares with)."""
-    t = float(truth.float().mean())
-    both = t * predicted_fraction
-    either = t + predicted_fraction - both
-    return both / either if either > 0 else math.nan

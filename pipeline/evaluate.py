@@ -143,9 +143,7 @@ def _evaluate_layers(out: Path, loaded: LoadedRun, layers: dict, references: Lay
         truth = references.load("mask", name, width, height)
         if truth is not None:
             scores = mask_scores(mask[..., 0] > mask_threshold, truth)
-            both = int(((mask[..., 0] > mask_threshold) & truth).sum())
-            entry.update(mask_iou=scores["iou"], mask_f1=scores["f1"], mask_true_pixels=scores["true_pixels"],
-                         mask_predicted_pixels=scores["predicted_pixels"], mask_both_pixels=both)
+            entry.update({f"mask_{key}": value for key, value in scores.items()})
     return entry
 
 

@@ -167,11 +167,6 @@ def camera_lines(cameras: Cameras, scale: float):
     return lines
 
 
-def transform_geometry(geometry, matrix: np.ndarray):
-    """``geometry`` mapped by the 4x4 similarity ``matrix`` (in place; returned)."""
-    return geometry.transform(matrix)
-
-
 def write_cloud(path: Path, cloud) -> None:
     """A point cloud as PLY; an empty one too (open3d refuses to write those, a reader still wants the file)."""
     import open3d as o3d
@@ -246,7 +241,7 @@ def _export_into(tmp: Path, out: Path, run: Path, loaded: LoadedRun, config: Exp
     layer, renderer = _surface_renderer(loaded)
     summary = {"run": str(run), "out": str(out), "config": {**asdict(config), "what": list(config.what)},
                "layer": layer, "frame": "colmap" if back is not None else "dataset", "files": {}, "seconds": {}}
-    finish = (lambda g: transform_geometry(g, back)) if back is not None else (lambda g: g)  # noqa: E731
+    finish = (lambda g: g.transform(back)) if back is not None else (lambda g: g)  # noqa: E731  in place, returned
 
     if "mesh" in config.what or "points" in config.what:
         t0 = time.perf_counter()

@@ -15,7 +15,6 @@ from models.decomposition import (
     DecompositionLoss,
     DecompositionRenderer,
     SpaceOnlyField,
-    chance_iou,
     layer_renderer,
     layers_of,
     mask_scores,
@@ -194,7 +193,7 @@ def test_shadow_darkens_only_the_static_colour_and_is_penalised():
     assert float(result.terms["shadow"].detach()) <= 0.25 * float(static_weight.mean()) + 1e-6
 
 
-def test_mask_scores_and_chance():
+def test_mask_scores():
     truth = torch.zeros(10, 10, dtype=torch.bool)
     truth[:, :5] = True  # half the image
     assert mask_scores(truth, truth)["iou"] == 1.0 and mask_scores(truth, truth)["f1"] == 1.0
@@ -204,8 +203,7 @@ def test_mask_scores_and_chance():
     scores = mask_scores(half, truth)
     assert scores["iou"] == pytest.approx(30 / 50) and scores["f1"] == pytest.approx(2 * 30 / 80)
     empty = torch.zeros_like(truth)
-    assert mask_scores(empty, empty)["iou"] == 1.0
-    assert chance_iou(truth, 0.5) == pytest.approx(0.25 / 0.75)
+    assert mask_scores(empty, empty)["iou"] == 1.0 and scores["both_pixels"] == 30
 
 
 def test_space_only_render_of_fastdyn_is_the_field_while_its_time_planes_are_one():
