@@ -9,7 +9,8 @@ Cases (each skipped when its result file exists; ``--force`` reruns):
   mesh of the static layer) and the mesh scored by its Chamfer distance to the true surfaces.
 - ``cat_decomp`` / ``cat_fastdyn``: ``../shared/data/videos/cat.mp4`` ingested, trained ``--cat-minutes``,
   evaluated; the decomposition exported (mesh, points, dynamic point clouds).
-- ``lego_export``: lego at 400x400 trained with ``fast`` for ``--lego-minutes``, exported (mesh and points), timed.
+- ``lego_export``: lego at 400x400 trained with ``fast`` for ``--lego-minutes`` (scored on every 8th test view),
+  exported (mesh and points from all 100 training views), timed.
 
     .venv/bin/python bench/decomposition.py                       # everything (about 80 minutes)
     .venv/bin/python bench/decomposition.py --cases synthetic_decomp synthetic_fastdyn --minutes 5
@@ -67,13 +68,13 @@ def synthetic_video() -> Path:
 
 
 def train_and_eval(data: Path, run: Path, model: str, preset, overrides: dict, minutes: float, downscale: int,
-                   split: str = "test") -> dict:
+                   split: str = "test", every: int = 1) -> dict:
     start = time.perf_counter()
     summary = train(TrainConfig(data=str(data), model=model, preset=preset, model_overrides=overrides,
                                 downscale=downscale, max_minutes=minutes, steps=1_000_000), run, overwrite=True,
                     show_progress=False)
     trained = time.perf_counter() - start
-    metrics = evaluate(run, split, show_progress=False)
+    metrics = evaluate(run, split, every, show_progress=False)
     return {"train": summary, "train_wall_seconds": round(trained, 1),
             "metrics": {k: v for k, v in metrics.items() if k != "protocol"}}
 
@@ -121,7 +122,7 @@ def lego_case(minutes: float) -> dict:
     run = WORK / "lego_fast"
     data = SHARED / "nerf_synthetic" / "lego"
     record = {"case": "lego_export", "model": "fast", "minutes": minutes,
-              **train_and_eval(data, run, "fast", None, {}, minutes, 2, split="test")}
+              **train_and_eval(data, run, "fast", None, {}, minutes, 2, split="test", every=8)}
     start = time.perf_counter()
     record["export"] = export(run, WORK / "lego_export", ExportConfig(what=("mesh", "points")), overwrite=True,
                               show_progress=False)

@@ -25,7 +25,8 @@ Nothing in the photometric loss says which field should explain a pixel; D²NeRF
 - with the shadow field, a penalty on the shadow it renders, ``sum_i T_i alpha_s,i rho_i^2``: a shadow only where
   the static colour needs darkening.
 
-Two additions of ours make the split happen within a CPU budget of minutes rather than D²NeRF's 100k steps:
+Two options of ours, off in the default preset, aim at a split within a CPU budget of minutes rather than
+D²NeRF's 100k steps (neither got there yet: docs/experiments.md, reports/decomposition):
 - ``static_delay``: over the first part of training the static field does not learn, so the space-time field
   fits the video first, moving parts included (learned the other way round, the static field, which learns
   faster, explains a moving object as a ghost smeared over the views that saw it, and the dynamic field never
