@@ -192,21 +192,19 @@ def layer_renderer(renderer, layer: str):
     model is its space-only render (its own grid). Anything else has no layers but ``full``."""
     if layer not in LAYERS:
         raise InputError(f"unknown layer {layer!r}; choose one of: {', '.join(LAYERS)}")
+    if layer not in layers_of(renderer):
+        raise InputError(f"--layer {layer} needs the decomposition model (decomp)"
+                         f"{' or fastdyn' if layer == 'static' else ''}; this run has only the full render")
     if layer == "full":
         return renderer
     if isinstance(renderer, DecompositionRenderer):
-        part = renderer.field.static if layer == "static" else renderer.field.dynamic
-        return renderer.over(part, own_grid=False)
-    field = getattr(renderer, "field", None)
-    if layer == "static" and isinstance(renderer, OccupancyRenderer) and isinstance(field, FastField) \
-            and field.time_planes is not None:
-        return renderer.over(SpaceOnlyField(field), own_grid=True)
-    raise InputError(f"--layer {layer} needs the decomposition model (decomp){' or fastdyn' if layer == 'static' else ''}"
-                     f"; this run has only the full render")
+        return renderer.over(renderer.field.static if layer == "static" else renderer.field.dynamic, own_grid=False)
+    return renderer.over(SpaceOnlyField(renderer.field), own_grid=True)
 
 
 def layers_of(renderer) -> tuple[str, ...]:
-    """The layers ``renderer`` can render (always ``full``)."""
+    """The layers ``renderer`` can render (always ``full``): all three for a decomposition, ``static`` (the
+    space-only render) too for an occupancy renderer over a space-time plane field (fastdyn)."""
     if isinstance(renderer, DecompositionRenderer):
         return LAYERS
     field = getattr(renderer, "field", None)

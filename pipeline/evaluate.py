@@ -122,11 +122,10 @@ def evaluated_layers(loaded: LoadedRun, references: LayerReferences) -> dict[str
 
 
 def _evaluate_layers(out: Path, loaded: LoadedRun, layers: dict, references: LayerReferences, data, i: int,
-                     full: RenderOutput, chunk: int, mask_threshold: float) -> dict:
+                     time_value: float | None, full: RenderOutput, chunk: int, mask_threshold: float) -> dict:
     """Render and save the other layers (and the mask) of view ``i``; their per-image scores."""
     ds, name = loaded.dataset, data.names[i]
     height, width = data.images.shape[1:3]
-    time_value = None if data.times is None else float(data.times[i])
     entry = {}
     for layer, renderer in layers.items():
         result = render_view(replace(loaded, model=renderer), data.cameras, i, time_value, chunk)
@@ -151,9 +150,10 @@ def layer_metrics(per_image: list[dict], references: LayerReferences, layers: se
                   ) -> dict:
     """Split-level decomposition metrics: ``mask_iou`` and ``mask_f1`` pooled over every pixel of the split,
     ``static_psnr`` (mean of per-image, and pooled) and ``static_ssim``; a metric without its reference is
-    None, with the reason under ``skipped``."""
+    None, with the reason under ``skipped``. ``layers``: those rendered besides the full one (a ``dynamic``
+    layer comes with a mask)."""
     metrics, skipped = {"mask_threshold": mask_threshold}, {}
-    if "mask" in layers:
+    if "dynamic" in layers:
         scored = [e for e in per_image if "mask_iou" in e]
         if scored:
             both = sum(e["mask_both_pixels"] for e in scored)
@@ -232,10 +232,11 @@ def _evaluate_into(out: Path, loaded: LoadedRun, data, split: str, every: int, c
         error = mse(result.rgb, target)
         entry = {"name": name, "psnr": mse_to_psnr(error), "mse": error, "ssim": ssim(result.rgb, target),
                  "ssim_valid": ssim(result.rgb, target, "valid")}
-        if data.times is not None:
-            entry["time"] = float(data.times[i])
+        if time_value is not None:
+            entry["time"] = time_value
         if layers:
-            entry.update(_evaluate_layers(out, loaded, layers, references, data, i, result, chunk, mask_threshold))
+            entry.update(_evaluate_layers(out, loaded, layers, references, data, i, time_value, result, chunk,
+                                          mask_threshold))
         per_image.append(entry)
     height, width = data.images.shape[1:3]
     metrics = {
@@ -248,8 +249,7 @@ def _evaluate_into(out: Path, loaded: LoadedRun, data, split: str, every: int, c
         "seconds_per_image": round((time.perf_counter() - start) / len(per_image), 3), "per_image": per_image,
     }
     if layers:
-        metrics.update(layer_metrics(per_image, references, set(layers) | ({"mask"} if "dynamic" in layers else set()),
-                                     mask_threshold))
+        metrics.update(layer_metrics(per_image, references, set(layers), mask_threshold))
     if data.times is not None:  # dynamic data: how the error moves through the clip
         from pipeline.plots import plot_curves
 
