@@ -34,6 +34,7 @@ import torch
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
+from bench.cpu import cpu_record  # noqa: E402
 from models import fused  # noqa: E402
 from models.presets import PRESETS  # noqa: E402
 from pipeline.data.datasets import load_dataset  # noqa: E402
@@ -99,7 +100,7 @@ def run_one(args: argparse.Namespace, model: str, scene: str) -> dict:
     metrics = evaluate(run, split, every=args.every)
     saved = json.loads((run / "config.json").read_text())
     record = {
-        "model": model, "scene": scene, "tag": args.tag, "overrides": {**overrides, **train_overrides},
+        "cpu": cpu_record(), "model": model, "scene": scene, "tag": args.tag, "overrides": {**overrides, **train_overrides},
         "preset": saved["train"]["preset"], "field": saved["model"]["resolved"]["field"],  # every field setting
         "run": os.path.relpath(run, ROOT), "split": split, "resolution": metrics["resolution"],
         "train_minutes": args.minutes, "steps": summary["step"], "train_seconds": summary["seconds"],

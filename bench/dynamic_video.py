@@ -18,6 +18,7 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
+from bench.cpu import cpu_record  # noqa: E402
 from models import fused  # noqa: E402
 from pipeline.data.datasets import load_dataset  # noqa: E402
 from pipeline.evaluate import camera_motion, evaluate  # noqa: E402
@@ -50,7 +51,7 @@ def main() -> None:
     sweep = render_orbit(run, OrbitConfig(frames=args.frames, fps=8, scale=args.scale, time_sweep=True))
     rel = lambda p: os.path.relpath(Path(p).resolve(), ROOT)  # noqa: E731
     result = {
-        "source": rel(args.video), "dataset": rel(dataset), "run": rel(run), "model": args.model,
+        "cpu": cpu_record(), "source": rel(args.video), "dataset": rel(dataset), "run": rel(run), "model": args.model,
         "ingest": {"frames": report["frames_extracted"], "registered": report["frames_registered"],
                    "seconds": round(ingest_seconds, 1), "camera": report["camera"],
                    "mean_reprojection_error": report["mean_reprojection_error"]},

@@ -11,13 +11,13 @@ short run. L = 7 because the held-out protocol's training grid (2-pixel spacing)
 from __future__ import annotations
 
 import argparse
-import platform
 import time
 from dataclasses import asdict
 from pathlib import Path
 
 import torch
 
+from bench.cpu import cpu_record
 from pipeline.image_fit import ImageFitConfig, fit_image
 from pipeline.io import atomic_write_json
 
@@ -46,7 +46,7 @@ def main() -> None:
     parser.add_argument("--out", type=Path, default=Path("bench/results/image_fit.json"))
     args = parser.parse_args()
     base = ImageFitConfig(image=args.image, size=512, layers=4, width=256, steps=args.steps, protocol="holdout")
-    results = {"machine": {"cpu": platform.processor() or platform.machine(), "threads": torch.get_num_threads(),
+    results = {"machine": {"cpu": cpu_record(), "threads": torch.get_num_threads(),
                            "torch": torch.__version__}, "runs": {}}
     precision_steps = min(300, args.steps)
     for precision in ("fp32", "bf16"):

@@ -17,6 +17,7 @@ import os
 import time
 from pathlib import Path
 
+from bench.cpu import cpu_record
 from pipeline.ingest.ingest import IngestConfig, ingest, pose_accuracy
 from pipeline.ingest.sfm import SfmConfig
 from pipeline.io import atomic_write_json
@@ -44,7 +45,7 @@ def main() -> None:
         start = time.perf_counter()
         report = ingest(source, dataset, config, overwrite=True)
         entry = {"source": os.path.relpath(source.resolve(), ROOT), "dataset": os.path.relpath(dataset, ROOT),
-                 "wall_seconds": time.perf_counter() - start, "threads": os.cpu_count(),
+                 "wall_seconds": time.perf_counter() - start, "threads": os.cpu_count(), "cpu": cpu_record(),
                  **{k: report[k] for k in ("frames_extracted", "frames_registered", "registered_fraction",
                                            "mean_reprojection_error", "mean_track_length", "num_points3D",
                                            "num_models", "matcher", "mapper", "camera", "image_size", "seconds",

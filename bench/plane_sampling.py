@@ -32,6 +32,7 @@ from torch import Tensor
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
+from bench.cpu import cpu_record  # noqa: E402
 from pipeline.io import atomic_write_json  # noqa: E402
 
 
@@ -142,7 +143,7 @@ def main() -> None:
         print(method, timings[method], flush=True)
     result = {"points": args.points, "resolutions": resolutions, "channels": args.channels, "planes_per_level": 3,
               "repeats": args.repeats, "ms_per_level_set": timings, "torch": torch.__version__,
-              "threads": torch.get_num_threads()}
+              "threads": torch.get_num_threads(), "cpu": cpu_record()}
     out = ROOT / "bench" / "results" / f"plane_sampling{'_' + args.tag if args.tag else ''}.json"
     atomic_write_json(out, result)
     print(json.dumps(result, indent=2))

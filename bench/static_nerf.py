@@ -17,6 +17,7 @@ from pathlib import Path
 
 import torch
 
+from bench.cpu import cpu_record
 from models import fused
 from pipeline.evaluate import evaluate
 from pipeline.io import atomic_write_json
@@ -68,7 +69,7 @@ def main() -> None:
         render_orbit(run, OrbitConfig(frames=args.orbit_frames))
     log = [json.loads(line) for line in (run / "train_log.jsonl").read_text().splitlines()]
     result = {
-        "model": args.model, "preset": json.loads((run / "config.json").read_text())["train"]["preset"],
+        "cpu": cpu_record(), "model": args.model, "preset": json.loads((run / "config.json").read_text())["train"]["preset"],
         "data": _relative(args.data), "run": _relative(run), "resolution": metrics["resolution"],
         "train_minutes": args.minutes, "steps": summary["step"], "train_seconds": summary["seconds"],
         "train_rays_per_second": summary["rays_per_second"],

@@ -32,6 +32,7 @@ import torch
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
+from bench.cpu import cpu_record  # noqa: E402
 from models import fused  # noqa: E402
 from pipeline.data.datasets import load_dataset, sample_batch  # noqa: E402
 from pipeline.io import atomic_write_json  # noqa: E402
@@ -154,7 +155,7 @@ def main() -> None:
     model = state.model
     operators = top_operators(state, config, dataset, device, args.steps, args.ops) if args.ops else None
     result = {
-        "model": args.model, "scene": args.scene, "overrides": config.model_overrides,
+        "cpu": cpu_record(), "model": args.model, "scene": args.scene, "overrides": config.model_overrides,
         "resumed_from": None if args.resume is None else str(args.resume), "start_step": start_step,
         "warmup_steps": args.warmup, "warmup_seconds": round(warmup_seconds, 1), "steps": args.steps,
         "ms_per_step": round(1000 * total / args.steps, 1),

@@ -105,8 +105,9 @@ def add_fit_image(sub) -> None:
     p.add_argument("--gauss-features", type=int, default=256)
     p.add_argument("--gauss-scale", type=float, default=5.0,
                    help="std of the random frequencies in cycles per unit (5 here = Tancik's 10 on [0, 1])")
-    p.add_argument("--precision", choices=["bf16", "fp32"], default="bf16",
-                   help="bf16: bfloat16 matmuls with fp32 weights (about 2x faster on CPUs with AVX-512/AMX)")
+    p.add_argument("--precision", choices=["auto", "bf16", "fp32"], default="auto",
+                   help="bf16: bfloat16 matmuls with fp32 weights (2.5x faster on CPUs with native bf16: AVX-512 "
+                        "BF16, AMX; several times slower where it is emulated); auto (default): bf16 only there")
     p.add_argument("--overwrite", action="store_true")
     p.add_argument("--quiet", action="store_true")
 
@@ -132,7 +133,8 @@ def add_ablate_image(sub) -> None:
     p.add_argument("--out", type=Path, default=Path("reports/image_fit"))
     p.add_argument("--size", type=int, default=256)
     p.add_argument("--steps", type=int, default=500)
-    p.add_argument("--precision", choices=["bf16", "fp32"], default="bf16")
+    p.add_argument("--precision", choices=["auto", "bf16", "fp32"], default="auto",
+                   help="as fit-image's (auto: bf16 only on a CPU with native bf16)")
     p.add_argument("--report-only", action="store_true", help="regenerate README.md from existing runs")
     p.add_argument("--quiet", action="store_true")
 

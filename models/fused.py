@@ -26,29 +26,13 @@ from pathlib import Path
 import torch
 from torch import Tensor
 
+from models.hardware import cpu_fields
+
 SOURCE = Path(__file__).parent / "csrc" / "plane_product.cpp"
 
 
 def cache_dir() -> Path:
     return Path(os.environ.get("XDG_CACHE_HOME", Path.home() / ".cache")) / "vidnerf"
-
-
-CPU_FIELDS = ("model name", "flags", "Features", "CPU implementer", "CPU part")  # x86 and ARM names
-
-
-def cpu_fields() -> dict[str, str]:
-    """The first core's ``CPU_FIELDS`` from ``/proc/cpuinfo`` (flags sorted); empty where there is none."""
-    try:
-        text = Path("/proc/cpuinfo").read_text()
-    except OSError:
-        return {}
-    fields = {}
-    for line in text.splitlines():
-        key, _, value = line.partition(":")
-        key = key.strip()
-        if key in CPU_FIELDS and key not in fields:
-            fields[key] = " ".join(sorted(value.split())) if key in ("flags", "Features") else value.strip()
-    return fields
 
 
 def cpu_signature() -> str:

@@ -13,7 +13,7 @@ from __future__ import annotations
 
 import math
 import time
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 
 import torch
@@ -23,6 +23,7 @@ from geometry import pixel_grid
 from geometry.errors import InputError, RunError, require_choice
 from models.coordinate import CoordinateMLP
 from models.encodings import make_encoding
+from models.hardware import PRECISIONS, choose_precision, cpu_record
 from models.mlp import count_parameters
 from pipeline.data.images import SKIMAGE_PREFIX, load_rgb, save_rgb
 from pipeline.io import atomic_write_json
@@ -32,7 +33,6 @@ from pipeline.plots import plot_curves
 from pipeline.progress import progress
 
 PROTOCOLS = ("all", "holdout")
-PRECISIONS = ("fp32", "bf16")
 
 
 @dataclass(frozen=True)
@@ -49,7 +49,8 @@ class ImageFitConfig:
     seed: int = 0
     gauss_features: int = 256
     gauss_scale: float = 5.0  # std of B in cycles per unit; 5 on [-1, 1] is Tancik's 10 on [0, 1]
-    precision: str = "bf16"  # bf16: matmuls in bfloat16 autocast, weights and optimiser in fp32
+    # bf16: matmuls in bfloat16 autocast, weights and optimiser in fp32; auto: bf16 where the CPU has it natively
+    precision: str = "auto"
     eval_every: int = 25
 
     def validate(self) -> None:
@@ -98,7 +99,10 @@ def _autocast(precision: str):
 
 
 def fit_image(config: ImageFitConfig, show_progress: bool = True) -> FitResult:
+    """Fit ``config.image``; the result's config has the precision ``auto`` resolved to (its metrics say why)."""
     config.validate()
+    precision, precision_reason = choose_precision(config.precision)
+    config = replace(config, precision=precision)
     target = load_rgb(config.image, config.size)
     height, width = target.shape[:2]
     torch.manual_seed(config.seed)
@@ -149,6 +153,9 @@ def fit_image(config: ImageFitConfig, show_progress: bool = True) -> FitResult:
         "num_train_pixels": int(train_idx.numel()),
         "num_test_pixels": int(test_idx.numel()),
         "protocol": config.protocol,
+        "precision": precision,
+        "precision_reason": precision_reason,
+        "cpu": cpu_record(),
     }
     return FitResult(config, target, reconstruction.reshape(height, width, 3), metrics, curve)
 
@@ -156,7 +163,8 @@ def fit_image(config: ImageFitConfig, show_progress: bool = True) -> FitResult:
 def write_fit(result: FitResult, out: Path, overwrite: bool = False, inputs=()) -> Path:
     """``metrics.json``, ``config.json``, ``curve.json``, ``reconstruction.png``, ``psnr_curve.png`` in ``out``."""
     with staged_output(out, "fit-image", overwrite, inputs) as tmp:
-        atomic_write_json(tmp / "config.json", asdict(result.config))
+        atomic_write_json(tmp / "config.json", {**asdict(result.config), "precision_reason":
+                                                result.metrics["precision_reason"], "cpu": result.metrics["cpu"]})
         atomic_write_json(tmp / "metrics.json", result.metrics)
         atomic_write_json(tmp / "curve.json", result.curve)
         save_rgb(tmp / "reconstruction.png", result.reconstruction)

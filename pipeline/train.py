@@ -27,6 +27,7 @@ from torch import Tensor
 
 from geometry.errors import InputError, Interrupted, RunError
 from models import fused
+from models.hardware import cpu_record
 from models.registry import ModelConfig, build_model, describe
 from pipeline.data.datasets import Dataset, load_dataset, sample_batch
 from pipeline.io import atomic_write_json
@@ -245,6 +246,7 @@ def _write_config(run: Path, config: TrainConfig, dataset: Dataset) -> None:
                     "resolution": list(dataset.split("train").images.shape[1:3][::-1])},
         "torch": torch.__version__, "threads": torch.get_num_threads(), "vidnerf": vidnerf_version(),
         "plane_kernel": fused.kernel_name(),  # the same numbers; the speed differs
+        "cpu": cpu_record(),  # the CPU and the flags that set its speed (and precision choices)
     })
 
 

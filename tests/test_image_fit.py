@@ -12,6 +12,7 @@ import torch
 
 from cli.main import main
 from models.encodings import GaussianFourierEncoding, PositionalEncoding
+from models.hardware import choose_precision
 from pipeline.image_fit import ImageFitConfig, fit_image, pixel_coordinates, split_masks
 from pipeline.metrics import psnr
 
@@ -84,7 +85,11 @@ def test_fit_image_cli_writes_its_outputs(tmp_path):
                  "--layers", "1", "--quiet"]) == 0
     metrics = json.loads((out / "metrics.json").read_text())
     assert {"psnr_train", "psnr_test", "steps", "seconds", "params"} <= metrics.keys() and metrics["steps"] == 5
-    assert json.loads((out / "config.json").read_text())["steps"] == 5
+    config = json.loads((out / "config.json").read_text())
+    assert config["steps"] == 5
+    # the default precision is resolved for this CPU and recorded with the reason and the CPU
+    assert config["precision"] == choose_precision("auto")[0] == metrics["precision"]
+    assert config["precision_reason"].startswith("auto:") and config["cpu"]["model"]
     assert (out / "reconstruction.png").exists() and (out / "psnr_curve.png").exists()
 
 

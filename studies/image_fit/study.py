@@ -14,6 +14,7 @@ from dataclasses import asdict, replace
 from pathlib import Path
 
 from geometry.errors import InputError
+from models.hardware import choose_precision
 from pipeline.data.images import load_rgb
 from pipeline.image_fit import PROTOCOLS, ImageFitConfig, fit_image, write_fit
 from studies.image_fit.report import write_report
@@ -21,13 +22,17 @@ from studies.image_fit.variants import image_slug, study_variants
 
 
 def _existing(run_dir: Path, config: ImageFitConfig) -> bool:
+    """Whether ``run_dir`` holds a finished fit of ``config`` (its precision as ``auto`` resolves on this machine;
+    the record of why and of the CPU aside)."""
+    resolved = asdict(replace(config, precision=choose_precision(config.precision)[0]))
     try:
-        return json.loads((run_dir / "config.json").read_text()) == asdict(config) and (run_dir / "metrics.json").exists()
+        saved = json.loads((run_dir / "config.json").read_text())
     except (OSError, json.JSONDecodeError):
         return False
+    return {k: v for k, v in saved.items() if k in resolved} == resolved and (run_dir / "metrics.json").exists()
 
 
-def run_study(images: list[str], out: Path, size: int, steps: int, precision: str = "bf16",
+def run_study(images: list[str], out: Path, size: int, steps: int, precision: str = "auto",
               show_progress: bool = True) -> Path:
     if len(images) < 1:
         raise InputError("ablate-image needs at least one image")
