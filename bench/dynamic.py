@@ -1,10 +1,10 @@
 """Benchmark: dynamic models on the shared D-NeRF scenes (400x400) -> bench/results/dynamic/<model>_<scene>.json.
 
 Each (model, scene) trains for ``--minutes`` of training time, then renders the scene's evaluation split (``test``:
-novel views at novel times; ``val`` for lego, whose test scene is known to differ) and records PSNR, SSIM,
-training rays/s, peak resident memory and rendering seconds per frame. Every pair runs in its own process, so
-peak memory is that run's. Pairs with a result file are skipped (``--force`` reruns them), so an interrupted
-benchmark resumes where it stopped.
+novel views at novel times, as the published numbers; lego's ``val`` too, kept beside) and records PSNR (mean
+and pooled), SSIM (same and valid padding), training rays/s, peak resident memory and rendering seconds per frame.
+Every pair runs in its own process, so peak memory is that run's. Pairs with a result file are skipped
+(``--force`` reruns them), so an interrupted benchmark resumes where it stopped.
 
     .venv/bin/python bench/dynamic.py --models fastdyn --minutes 15
     .venv/bin/python bench/dynamic.py --models tnerf,dnerf --scenes hook,standup --minutes 15 --every 4
@@ -42,10 +42,10 @@ from pipeline.evaluate import camera_motion, evaluate  # noqa: E402
 from pipeline.io import atomic_write_json  # noqa: E402
 from pipeline.train import TrainConfig, train  # noqa: E402
 
-# The D-NeRF scenes this benchmark runs, and the split each is scored on (the community scores lego on val: its
-# test scene is known to differ from its training one).
+# The D-NeRF scenes this benchmark runs. Each is scored on test, as the published numbers are; lego also on val
+# (its test scene is known to differ from its training one, and some later works report val), kept beside.
 SCENES = ("bouncingballs", "hellwarrior", "hook", "jumpingjacks", "lego", "standup")
-EVAL_SPLIT = {"lego": "val"}
+ALSO_SCORED = {"lego": "val"}
 
 DNERF = ROOT / ".." / "shared" / "data" / "dnerf"
 RESULTS = ROOT / "bench" / "results" / "dynamic"
@@ -96,7 +96,7 @@ def run_one(args: argparse.Namespace, model: str, scene: str) -> dict:
                          model_overrides=overrides, **train_overrides)
     start = time.perf_counter()
     summary = train(config, run, overwrite=True)
-    split = EVAL_SPLIT.get(scene, "test")
+    split = "test"
     metrics = evaluate(run, split, every=args.every)
     saved = json.loads((run / "config.json").read_text())
     record = {
@@ -105,10 +105,15 @@ def run_one(args: argparse.Namespace, model: str, scene: str) -> dict:
         "run": os.path.relpath(run, ROOT), "split": split, "resolution": metrics["resolution"],
         "train_minutes": args.minutes, "steps": summary["step"], "train_seconds": summary["seconds"],
         "train_rays_per_second": summary["rays_per_second"],
-        "psnr": metrics["psnr"], "ssim": metrics["ssim"], "eval_images": metrics["num_images"], "every": args.every,
+        "psnr": metrics["psnr"], "psnr_pooled": metrics["psnr_pooled"], "ssim": metrics["ssim"],
+        "ssim_valid": metrics["ssim_valid"], "eval_images": metrics["num_images"], "every": args.every,
         "render_seconds_per_image": metrics["seconds_per_image"],
         "per_image": metrics["per_image"], **camera_motion(load_dataset(DNERF / scene, downscale=8)),  # cameras only
     }
+    if scene in ALSO_SCORED:
+        other = evaluate(run, ALSO_SCORED[scene], every=args.every)
+        record["also_scored"] = {ALSO_SCORED[scene]: {k: other[k] for k in ("psnr", "psnr_pooled", "ssim", "ssim_valid",
+                                                                          "num_images", "per_image")}}
     if args.holdout_times:  # the time-interpolation check: frames at training times never seen
         held = evaluate(run, "heldout_times", every=1)
         record.update(holdout_times=args.holdout_times, heldout_times_psnr=held["psnr"],

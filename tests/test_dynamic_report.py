@@ -5,7 +5,7 @@ from __future__ import annotations
 
 import json
 
-from studies.dynamic.records import SCENES
+from studies.dynamic.records import SCENES, pooled_psnr
 from studies.dynamic.report import ANALYSIS, write_report
 
 
@@ -48,8 +48,9 @@ def test_the_report_is_computed_from_the_result_files(tmp_path):
     _write_results(results, records)
     text = write_report(tmp_path / "reports" / "dynamic", tmp_path).read_text()
     # the headline table: each scene's cell and the average of the six (26 + 27 + ... + 31) / 6 = 28.5
-    assert "| hook (test) | 28.00 / 0.900 | 20.00 / 0.900 | 27.21 / 29.25 |" in text
-    assert "| **average of the six** | **28.50** | (not all scenes) | 29.21 / 30.07 |" in text
+    # pooled: the views' PSNRs are 28 +- 0.5 and +- 1 dB, so their MSEs average to 10^(-2.7943): 27.94 dB
+    assert "| hook (test) | 28.00 / 27.94 / 0.900 | 20.00 / 19.94 / 0.900 | 27.21 / 29.25 |" in text
+    assert "| **average of the six** | 28.50 / **28.44** | (not all scenes) | 29.21 / 30.07 |" in text
     assert "Cells of `tnerf` (every 4th view) average only those views" in text
     assert "| no-smoothness (`fastdyn`) | standup 400x400 | `time_smoothness_weight=0.0` | 1000 | 10,000 | 24.00 |" in text
     assert "| ab-centred-time | hook | - | centred | grid_sample | 1000 | 10,000 | 29.00 | 0.900 | 0.50 dB |" in text
@@ -113,3 +114,11 @@ def test_the_colour_collapse_table_joins_each_checked_run_to_its_result(tmp_path
     for path in health_dir.glob("*.json"):
         path.unlink()
     assert "## Colour collapse" not in write_report(tmp_path / "reports" / "dynamic", tmp_path).read_text()
+
+
+def test_pooled_psnr_is_that_of_the_mean_mse_not_the_mean_of_psnrs():
+    """Two images of MSE 1e-2 (20 dB) and 1e-4 (40 dB): the mean PSNR is 30 dB, the pooled one
+    -10 log10(0.00505) = 22.97 dB; a record without MSEs gets the same from the PSNRs."""
+    with_mse = {"per_image": [{"psnr": 20.0, "mse": 1e-2}, {"psnr": 40.0, "mse": 1e-4}]}
+    assert abs(pooled_psnr(with_mse) - 22.9671) < 1e-4
+    assert abs(pooled_psnr({"per_image": [{"psnr": 20.0}, {"psnr": 40.0}]}) - 22.9671) < 1e-4

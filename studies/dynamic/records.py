@@ -51,6 +51,14 @@ def pick(results: list[dict], model: str, scene: str, tag: str = "") -> dict | N
     return next((r for r in results if r["model"] == model and r["scene"] == scene and r.get("tag", "") == tag), None)
 
 
+def pooled_psnr(record: dict) -> float:
+    """The PSNR of the MSE pooled over a record's evaluation images (D-NeRF's and TiNeuVox's protocol, the one the
+    published numbers use): from each image's ``mse``, or from its PSNR in records that kept no MSE (every image
+    of a split has the same size, so pooling pixels is averaging the images' MSEs)."""
+    errors = [e["mse"] if "mse" in e else 10 ** (-e["psnr"] / 10) for e in record["per_image"]]
+    return float(-10 * np.log10(np.mean(errors)))
+
+
 def plane_kernel(record: dict) -> str:
     """The plane kernel that trained a run (records from before the fused kernel name none: grid_sample)."""
     return record.get("plane_kernel", "grid_sample")

@@ -83,8 +83,12 @@ def write_report(out: Path, root: Path | None = None) -> Path:
         + ") and `bench/dynamic_video.py`. All timings are wall-clock on this 2-core CPU without a GPU; each "
         "result file records its command's settings, the torch version and thread count.", "",
         "## Headline", "", *rows, "", *subset_note(results),
-        "Published numbers: Pumarola et al. 2021, Table 1 (400x400, about a day of GPU training each). "
-        "lego is scored on `val` (its test scene is known to differ).", "",
+        "Published numbers: Pumarola et al. 2021, Table 1 (400x400, white background, about a day of GPU training "
+        "each), computed as D-NeRF's metrics notebook does: one PSNR from the MSE pooled over all test images. "
+        "Compare them with the pooled column; the mean of per-image PSNRs is beside it for our earlier tables. "
+        "SSIM is as each record computed it. The split is named in each row: the published lego figures are on "
+        "`test`, and a lego record scored on `val` (its test scene is known to differ; the benchmark's split before "
+        "issue 25) is not comparable with them.", "",
         "### Speed and memory", "", *speed_rows(results), "",
     ]
     if have_renders:

@@ -14,18 +14,21 @@ from studies.dynamic.records import (
     end_gap,
     pick,
     plane_kernel,
+    pooled_psnr,
 )
 
 
 def cell(record: dict | None) -> str:
-    return f"{record['psnr']:.2f} / {record['ssim']:.3f}" if record else "-"
+    """``mean / pooled PSNR / SSIM`` of a record (``-`` without one)."""
+    return f"{record['psnr']:.2f} / {pooled_psnr(record):.2f} / {record['ssim']:.3f}" if record else "-"
 
 
 def headline_rows(results: list[dict]) -> list[str]:
-    """Per-scene PSNR / SSIM of each model beside the published numbers, and each model's average over the six."""
+    """Per-scene PSNR (mean of the images' and pooled) and SSIM of each model beside the published numbers, and
+    each model's averages over the six."""
     models = [m for m in MODELS if any(pick(results, m, s) for s in SCENES)]
-    rows = ["| scene (split) | " + " | ".join(f"`{m}` PSNR / SSIM" for m in models)
-            + " | published T-NeRF / D-NeRF PSNR |", "|---" * (len(models) + 2) + "|"]
+    rows = ["| scene (split) | " + " | ".join(f"`{m}` PSNR mean / pooled / SSIM" for m in models)
+            + " | published T-NeRF / D-NeRF PSNR (pooled) |", "|---" * (len(models) + 2) + "|"]
     averages = {}
     for scene in SCENES:
         picks = [pick(results, m, scene) for m in models]
@@ -35,10 +38,10 @@ def headline_rows(results: list[dict]) -> list[str]:
     for model in models:
         done = [pick(results, model, s) for s in SCENES]
         if all(done):
-            averages[model] = float(np.mean([d["psnr"] for d in done]))
+            averages[model] = (float(np.mean([d["psnr"] for d in done])), float(np.mean([pooled_psnr(d) for d in done])))
     pub = [float(np.mean([PUBLISHED[s][i] for s in SCENES])) for i in (0, 1)]
     rows.append("| **average of the six** | " + " | ".join(
-        f"**{averages[m]:.2f}**" if m in averages else "(not all scenes)" for m in models)
+        f"{averages[m][0]:.2f} / **{averages[m][1]:.2f}**" if m in averages else "(not all scenes)" for m in models)
         + f" | {pub[0]:.2f} / {pub[1]:.2f} |")
     return rows
 
