@@ -4,9 +4,10 @@ Cases (each skipped when its result file exists; ``--force`` reruns):
 - ``synthetic_<variant>``: the demo's synthetic video (48 frames, 320x240, trained at 160x120 on its exact
   cameras) for ``--minutes`` of training; eval of the test frames (every 8th: novel views at novel times) with
   mask IoU/F1 against ``masks/`` and the static layer against ``static/``. Variants: ``decomp`` (the default
-  preset), ablations of the entropy (weights 0, skew 1), the static delay with the persistence term, the
-  shadow preset, and ``fastdyn`` whose space-only render is the naive static layer. ``decomp`` is also exported (TSDF
-  mesh of the static layer) and the mesh scored by its Chamfer distance to the true surfaces.
+  preset), ablations of the entropy (weights 0, skew 1), of the robust static field (off, with the area and
+  persistence weights it had before: the previous preset), the shadow preset, and ``fastdyn`` whose space-only
+  render is the naive static layer. ``decomp`` is also exported (TSDF mesh of the static layer) and the mesh
+  scored by its Chamfer distance to the true surfaces.
 - ``cat_decomp`` / ``cat_fastdyn``: ``../shared/data/videos/cat.mp4`` ingested, trained ``--cat-minutes``,
   evaluated; the decomposition exported (mesh, points, dynamic point clouds).
 - ``lego_export``: lego at 400x400 trained with ``fast`` for ``--lego-minutes`` (scored on every 8th test view),
@@ -51,7 +52,8 @@ VARIANTS = {
     "decomp": ("decomp", None, {}),
     "entropy0": ("decomp", None, {"entropy_weight": 0.0, "mask_entropy_weight": 0.0}),
     "skew1": ("decomp", None, {"entropy_skew": 1.0}),
-    "delay_persistence": ("decomp", None, {"static_delay": 0.25, "persistence_weight": 3e-3}),
+    # the preset before the robust static field (screening run L, docs/experiments.md)
+    "robust0": ("decomp", None, {"robust_static": 0.0, "dynamic_area_weight": 1e-3, "persistence_weight": 0.0}),
     "shadow": ("decomp", "shadow", {}),
     "fastdyn": ("fastdyn", None, {}),
 }
@@ -75,7 +77,8 @@ def train_and_eval(data: Path, run: Path, model: str, preset, overrides: dict, m
                     show_progress=False)
     trained = time.perf_counter() - start
     metrics = evaluate(run, split, every, show_progress=False)
-    return {"train": summary, "train_wall_seconds": round(trained, 1),
+    resolved = json.loads((run / "config.json").read_text())["model"]["resolved"]
+    return {"train": summary, "resolved": resolved, "train_wall_seconds": round(trained, 1),
             "metrics": {k: v for k, v in metrics.items() if k != "protocol"}}
 
 
@@ -102,7 +105,7 @@ def synthetic_case(variant: str, minutes: float) -> dict:
     return record
 
 
-def cat_case(model: str, minutes: float) -> dict:
+def cat_case(model: str, minutes: float, export_layers: bool = True) -> dict:
     from pipeline.ingest.ingest import IngestConfig, ingest
 
     data = WORK / "cat_data"
@@ -111,7 +114,9 @@ def cat_case(model: str, minutes: float) -> dict:
     run = WORK / f"cat_{model}"
     record = {"case": f"cat_{model}", "model": model, "minutes": minutes,
               **train_and_eval(data, run, model, None, {}, minutes, 1)}
-    if model == "decomp":
+    if model == "decomp" and not export_layers:
+        record["export_skipped"] = "--cat-no-export"
+    elif model == "decomp":
         record["export"] = export(run, WORK / "cat_decomp_export",
                                   ExportConfig(what=("mesh", "points", "dynamic", "cameras"), every=2),
                                   overwrite=True, show_progress=False)
@@ -136,6 +141,8 @@ def main() -> None:
     parser.add_argument("--minutes", type=float, default=5.0, help="synthetic cases' training time")
     parser.add_argument("--cat-minutes", type=float, default=10.0)
     parser.add_argument("--lego-minutes", type=float, default=5.0, help="the lego run whose export is timed")
+    parser.add_argument("--cat-no-export", action="store_true",
+                        help="cat_decomp without its export (about 20 minutes of rendering on 2 cores)")
     parser.add_argument("--force", action="store_true")
     args = parser.parse_args()
     RESULTS.mkdir(parents=True, exist_ok=True)
@@ -148,7 +155,7 @@ def main() -> None:
         if case.startswith("synthetic_"):
             record = synthetic_case(case.removeprefix("synthetic_"), args.minutes)
         elif case.startswith("cat_"):
-            record = cat_case(case.removeprefix("cat_"), args.cat_minutes)
+            record = cat_case(case.removeprefix("cat_"), args.cat_minutes, not args.cat_no_export)
         else:
             record = lego_case(args.lego_minutes)
         record.update(cpu=cpu_record(), wall_seconds=round(time.perf_counter() - start, 1))

@@ -25,15 +25,20 @@ Nothing in the photometric loss says which field should explain a pixel; D²NeRF
 - with the shadow field, a penalty on the shadow it renders, ``sum_i T_i alpha_s,i rho_i^2``: a shadow only where
   the static colour needs darkening.
 
-Two options of ours, off in the default preset, aim at a split within a CPU budget of minutes rather than
-D²NeRF's 100k steps (neither got there yet: docs/experiments.md, reports/decomposition):
-- ``static_delay``: over the first part of training the static field does not learn, so the space-time field
-  fits the video first, moving parts included (learned the other way round, the static field, which learns
-  faster, explains a moving object as a ghost smeared over the views that saw it, and the dynamic field never
-  takes it);
-- ``persistence``: the dynamic opacity that is there at the sample's time *and* at another, random time,
-  ``sum_i T_i (1 - exp(-min(sigma_d(x, t), sigma_d(x, t')) delta))``: what the dynamic field holds at two times
-  does not move, so it is pushed out of the dynamic field and into the static one, which holds it for free.
+Three options of ours aim at a split within a CPU budget of minutes rather than D²NeRF's 100k steps
+(docs/experiments.md, reports/decomposition):
+- ``robust_static`` (on in the default preset, 0.9): the static field learns from its own render only, with
+  RobustNeRF's trimmed loss: the rays whose error is above the batch's 0.9 quantile do not pull on it. A moving
+  object is what a static field cannot fit from every view, so its rays are trimmed and the static field never
+  takes it as a ghost. The full render trains the dynamic field alone (the static field's outputs detached), so
+  it explains what the static field cannot: what moves (the entropy and area terms move the dynamic field
+  only). Without it the static field, which learns faster,
+  explained the moving sphere as a ghost smeared over the views that saw it, and the dynamic field never took it;
+- ``persistence`` (on, 3e-3): the dynamic opacity that is there at the sample's time *and* at another, random
+  time, ``sum_i T_i (1 - exp(-min(sigma_d(x, t), sigma_d(x, t')) delta))``: what the dynamic field holds at two
+  times does not move, so it is pushed out of the dynamic field (the static one holds it);
+- ``static_delay`` (off): over the first part of training the static field does not learn, so the space-time
+  field fits the video first, moving parts included.
 """
 
 from __future__ import annotations
@@ -43,7 +48,7 @@ from dataclasses import dataclass
 import torch
 from torch import Tensor
 
-from geometry import alpha_from_density, packed_accumulate
+from geometry import RayBundle, alpha_from_density, packed_accumulate, packed_weights
 from geometry.errors import InputError
 from models.fast import FastField
 from models.field import FieldOutput, RadianceField, require_times, summed_regularizers
@@ -59,6 +64,15 @@ def skewed_binary_entropy(share: Tensor, skew: float) -> Tensor:
     peak ``log 2`` at ``w = 2^(-1/k)``."""
     x = share.clamp(0, 1).pow(skew).clamp(ENTROPY_CLAMP, 1 - ENTROPY_CLAMP)
     return -(x * torch.log(x) + (1 - x) * torch.log1p(-x))
+
+
+def trimmed_mse(prediction: Tensor, target: Tensor, quantile: float) -> Tensor:
+    """The MSE ``[R, 3]`` over the rays whose squared error is at most its ``quantile`` over the batch
+    (RobustNeRF's trimmed loss, per ray): what the prediction cannot explain, beyond that share of the rays,
+    does not pull on it. The threshold carries no gradient."""
+    error = ((prediction - target) ** 2).mean(-1)
+    inlier = error <= torch.quantile(error.detach(), quantile)
+    return error[inlier].mean()
 
 
 def ramped(weight: float, start_fraction: float, progress: float) -> float:
@@ -117,6 +131,11 @@ class DecompositionLoss:
     persistence: float = 0.0  # > 0: the dynamic opacity that is there at two times (see DecompositionRenderer)
     mask_entropy: float = 0.0  # skewed binary entropy of each pixel's mask (D²NeRF's pixel blend loss), ramped too
     static_delay: float = 0.0  # the static field learns nothing over this first fraction of training
+    # in (0, 1): the static field learns from its own render only, on the rays whose error is below this quantile
+    # of the batch's (RobustNeRF's trimmed loss); the full render trains the dynamic field alone. 0: off
+    robust_static: float = 0.0
+    robust_until: float = 1.0  # the robust static field lasts this first fraction of training; then both fields
+    # learn from the full render, as without it (the dynamic field holds what moves by then)
 
 
 class DecompositionRenderer(OccupancyRenderer):
@@ -134,14 +153,38 @@ class DecompositionRenderer(OccupancyRenderer):
         self.progress = progress
         self.field.static_frozen = progress < self.decomposition.static_delay
 
+    def forward(self, rays: RayBundle, randomized: bool, background: Tensor | None = None,
+                generator: torch.Generator | None = None) -> RenderOutput:
+        # the background goes in here, not in the base class: with a robust static field the full render's
+        # opacity must not carry the static field's gradient, and the static field's own render needs it too
+        out = super().forward(rays, randomized, None, generator)
+        full_opacity = out.layers.pop("full_opacity", out.opacity)
+        if background is not None:
+            out.rgb = out.rgb + (1.0 - full_opacity) * background.to(out.rgb)
+            if "static_alone_rgb" in out.layers:
+                out.layers["static_alone_rgb"] = out.layers["static_alone_rgb"] + \
+                    (1.0 - out.layers["static_alone_opacity"]) * background.to(out.rgb)
+        return out
+
     def shade(self, out: FieldOutput, seen: Seen, num_rays: int
               ) -> tuple[Tensor, dict[str, Tensor], dict[str, Tensor]]:
         extras = out.extras
         sigma_s, sigma_d = extras["static_density"].float(), extras["dynamic_density"].float()
+        static_rgb = extras["static_rgb"].float()
         delta = torch.full_like(sigma_s, self.step_size)
-        weights_s = seen.transmittance * alpha_from_density(sigma_s, delta)
-        weights_d = seen.transmittance * alpha_from_density(sigma_d, delta)
-        rgb = packed_accumulate(weights_s, seen.ray_ids, num_rays, extras["static_rgb"].float()) + \
+        transmittance, layers = seen.transmittance, {}
+        robust = torch.is_grad_enabled() and self.decomposition.robust_static > 0 and \
+            self.progress < self.decomposition.robust_until
+        if robust:  # the static field learns from its own render alone (losses), the full render trains the dynamic
+            weights_alone, _, _ = packed_weights(sigma_s, delta, seen.ray_ids)
+            layers["static_alone_rgb"] = packed_accumulate(weights_alone, seen.ray_ids, num_rays, static_rgb)
+            layers["static_alone_opacity"] = packed_accumulate(weights_alone, seen.ray_ids, num_rays)
+            sigma_s, static_rgb = sigma_s.detach(), static_rgb.detach()
+            weights_full, transmittance, _ = packed_weights(sigma_s + sigma_d, delta, seen.ray_ids)
+            layers["full_opacity"] = packed_accumulate(weights_full, seen.ray_ids, num_rays)
+        weights_s = transmittance * alpha_from_density(sigma_s, delta)
+        weights_d = transmittance * alpha_from_density(sigma_d, delta)
+        rgb = packed_accumulate(weights_s, seen.ray_ids, num_rays, static_rgb) + \
             packed_accumulate(weights_d, seen.ray_ids, num_rays, extras["dynamic_rgb"].float())
         mask = packed_accumulate(weights_d, seen.ray_ids, num_rays)
         terms = {}
@@ -159,11 +202,13 @@ class DecompositionRenderer(OccupancyRenderer):
             if "shadow" in extras:
                 terms["shadow"] = packed_accumulate(weights_s, seen.ray_ids, num_rays,
                                                     extras["shadow"].float()[:, None] ** 2).mean()
-        return rgb, {"mask": mask}, terms
+        return rgb, {"mask": mask, **layers}, terms
 
     def losses(self, output: RenderOutput, target: Tensor) -> dict[str, Tensor]:
         losses = super().losses(output, target)
         d = self.decomposition
+        if "static_alone_rgb" in output.layers:
+            losses["static_robust"] = trimmed_mse(output.layers["static_alone_rgb"], target, d.robust_static)
         weights = {"entropy": ramped(d.entropy, d.entropy_ramp, self.progress), "dynamic_area": d.dynamic_area,
                    "shadow": d.shadow, "persistence": d.persistence,
                    "mask_entropy": ramped(d.mask_entropy, d.entropy_ramp, self.progress)}

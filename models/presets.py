@@ -81,12 +81,15 @@ PRESETS = {
 # planes, no time), "dynamic" the space-time field's settings; DecompositionLoss holds the loss weights. No
 # colour leak in either field: in an additive blend a colour below 0 subtracts the other field's light. The
 # screening runs behind each value are in docs/experiments.md.
+# robust_static 0.9: the static field learns from its own render, the worst tenth of each batch's rays trimmed
+# (validation mask IoU 0.36-0.53 against 0.21 without; 0.8 and 0.99 lower); dynamic_area 1e-2 and persistence
+# 3e-3 with it (runs R-W)
 DECOMP_DYNAMIC = dict(resolutions=(32, 64, 128), channels=8, hidden=32, time_resolution=32, density_bias=-1.0)
 PRESETS["decomp"] = {
     "default": _with(FAST["default"], {"resolutions": (32, 64, 128, 256), "color_padding": 1e-3},
                      dynamic=DECOMP_DYNAMIC, shadow=False, entropy_weight=1e-2, entropy_skew=2.0, entropy_ramp=1e-2,
-                     mask_entropy_weight=1e-2, dynamic_area_weight=1e-3, shadow_weight=1e-1, persistence_weight=0.0,
-                     static_delay=0.0, time_smoothness_weight=1e-2, time_staticness_weight=0.0,
-                     target_samples=2**15, steps_per_cell=2.0),
+                     mask_entropy_weight=1e-2, dynamic_area_weight=1e-2, shadow_weight=1e-1, persistence_weight=3e-3,
+                     static_delay=0.0, robust_static=0.9, robust_until=1.0, time_smoothness_weight=1e-2,
+                     time_staticness_weight=0.0, target_samples=2**15, steps_per_cell=2.0),
 }
 PRESETS["decomp"]["shadow"] = _with(PRESETS["decomp"]["default"], shadow=True)

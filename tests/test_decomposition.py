@@ -20,6 +20,7 @@ from models.decomposition import (
     mask_scores,
     ramped,
     skewed_binary_entropy,
+    trimmed_mse,
 )
 from models.field import FieldOutput, RadianceField
 from models.occupancy import OccupancyGrid
@@ -193,6 +194,53 @@ def test_shadow_darkens_only_the_static_colour_and_is_penalised():
     assert float(result.terms["shadow"].detach()) <= 0.25 * float(static_weight.mean()) + 1e-6
 
 
+def test_trimmed_mse_ignores_the_rays_beyond_its_quantile():
+    """Per-ray errors 0, 1, 4 and 100 (a channel's squared error, the same in all three): the median is 2.5, so
+    the 0.5 quantile keeps the first two rays (MSE 0.5) and the outliers get no gradient."""
+    target = torch.zeros(4, 3)
+    prediction = torch.tensor([0.0, 1.0, 2.0, 10.0])[:, None].repeat(1, 3).requires_grad_()
+    loss = trimmed_mse(prediction, target, 0.5)
+    assert float(loss.detach()) == pytest.approx(0.5)
+    loss.backward()
+    assert (prediction.grad[2:] == 0).all() and (prediction.grad[1] != 0).all()
+    assert float(trimmed_mse(prediction.detach(), target, 1.0)) == pytest.approx((0 + 1 + 4 + 100) / 4)
+
+
+def test_robust_static_trains_each_field_from_its_own_render():
+    """With ``robust_static`` the full render (the same colour as without it) trains the dynamic field only and
+    the static field learns from its own render, which is the static layer composited over the background."""
+    torch.manual_seed(0)
+    model = build_model(ModelConfig("decomp", overrides={"robust_static": 0.9}), BOX)
+    renderer = DecompositionRenderer(model.field, OccupancyGrid(BOX, 16), model.decomposition, 4.0,
+                                     update_every=0, early_stop=0.0)
+    plain = DecompositionRenderer(model.field, renderer.grid, DecompositionLoss(), 4.0, update_every=0, early_stop=0.0)
+    rays, background = _rays(), torch.tensor([0.2, 0.5, 0.9])
+    with torch.no_grad():
+        static_layer = layer_renderer(renderer, "static")(rays, False, background)
+        reference = plain(rays, False, background)
+    out = renderer(rays, randomized=False, background=background)
+    assert torch.allclose(out.rgb, reference.rgb, atol=1e-5)
+    assert torch.allclose(out.layers["static_alone_rgb"], static_layer.rgb, atol=1e-5)
+    losses = renderer.losses(out, torch.rand(rays.shape[0], 3, generator=torch.Generator().manual_seed(1)))
+
+    def grads(loss, part):
+        model.zero_grad()
+        loss.backward(retain_graph=True)
+        return sum(float(p.grad.abs().sum()) for p in part.parameters() if p.grad is not None)
+
+    assert grads(losses["rgb"], model.field.static) == 0 and grads(losses["rgb"], model.field.dynamic) > 0
+    assert grads(losses["static_robust"], model.field.dynamic) == 0
+    assert grads(losses["static_robust"], model.field.static) > 0
+    for name in ("entropy", "mask_entropy", "dynamic_area"):
+        assert grads(losses[name], model.field.static) == 0, name
+    # past robust_until both fields learn from the full render again, and the static field's own loss is gone
+    late = DecompositionRenderer(model.field, renderer.grid, DecompositionLoss(robust_static=0.9, robust_until=0.5),
+                                 4.0, update_every=0, early_stop=0.0)
+    late.before_step(100, progress=0.6)
+    late_losses = late.losses(late(rays, False, background), torch.rand(rays.shape[0], 3))
+    assert "static_robust" not in late_losses and grads(late_losses["rgb"], model.field.static) > 0
+
+
 def test_mask_scores():
     truth = torch.zeros(10, 10, dtype=torch.bool)
     truth[:, :5] = True  # half the image
@@ -270,3 +318,24 @@ def test_layer_references_are_found_by_name_or_number_and_resized(tmp_path):
     (tmp_path / "bare").mkdir()
     assert LayerReferences.find(tmp_path / "bare").missing.keys() == {"mask", "static"}
 
+
+
+@pytest.mark.slow
+def test_a_short_decomp_run_puts_the_moving_sphere_in_its_dynamic_layer(tmp_path):
+    """End to end on a tiny synthetic video (24 frames, 80x60, 300 steps, about a minute): on the held-out test
+    frames the dynamic layer's mask overlaps the moving sphere's true mask far above chance. A mask that covers
+    the whole image scores IoU = the sphere's share of the pixels (about 1 %); a mask elsewhere scores 0. Two
+    seeds gave 0.45 and 0.38."""
+    from pipeline.data.synthetic import SyntheticConfig, make_synthetic_dataset
+    from pipeline.evaluate import evaluate
+    from pipeline.train import TrainConfig, train
+
+    data = tmp_path / "video"
+    make_synthetic_dataset(SyntheticConfig(num_frames=24, width=80, height=60, supersample=1), data,
+                           show_progress=False)
+    train(TrainConfig(data=str(data), model="decomp", steps=300), tmp_path / "run", show_progress=False)
+    metrics = evaluate(tmp_path / "run", "test", 1, show_progress=False)
+    width, height = metrics["resolution"]
+    chance = sum(e["mask_true_pixels"] for e in metrics["per_image"]) / (width * height * len(metrics["per_image"]))
+    assert chance < 0.05
+    assert metrics["mask_iou"] > max(0.15, 10 * chance), metrics["mask_iou"]

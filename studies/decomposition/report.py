@@ -21,10 +21,10 @@ MAX_STRIP_WIDTH = 900
 RESULTS = Path("bench") / "results" / "decomposition"
 RUNS = Path("runs") / "bench_decomposition"
 VARIANT_NOTES = {
-    "decomp": "the default preset",
+    "decomp": "the default preset (robust static field, trimmed at the 0.9 quantile)",
     "entropy0": "no entropy (sample and mask)",
     "skew1": "entropy skew k = 1 (plain binary entropy)",
-    "delay_persistence": "static field frozen for the first 25 %, persistence term 3e-3",
+    "robust0": "no robust static field (it learns from the full render; area 1e-3, no persistence: the previous preset)",
     "shadow": "with the shadow field",
     "fastdyn": "fastdyn; its static layer is the space-only render (time planes = 1)",
 }
