@@ -244,8 +244,13 @@ def add_train(sub) -> None:
     p.add_argument("--overwrite", action="store_true",
                    help="replace the run in --out (the old one is kept until the new one's first checkpoint)")
     p.add_argument("--quiet", action="store_true")
+    p.add_argument("--nproc", type=int, default=None, metavar="N",
+                   help="train with N processes on this machine (torchrun --standalone --nproc-per-node N; "
+                        "--batch-rays is the total over them, see docs/DISTRIBUTED.md)")
 
-    def run(args: argparse.Namespace) -> str:
+    def run(args: argparse.Namespace) -> str | None:
+        import os
+
         from geometry.errors import InputError
         from pipeline.train import TrainConfig, train
 
@@ -255,12 +260,54 @@ def add_train(sub) -> None:
         out = args.out or Path("runs") / Path(given["data"]).resolve().stem
         # the CLI's default model is fast; with --resume and no --data, train() takes the run's own data
         config = TrainConfig(**{"model": "fast", "data": "", **given})
+        if args.nproc is not None and args.nproc != 1:
+            return _train_through_torchrun(args, config)
         s = train(config, out, resume=args.resume, overwrite=args.overwrite, show_progress=not args.quiet,
                   given=set(given))
+        if int(os.environ.get("RANK", "0")) > 0:
+            return None  # under torchrun, rank 0 says how training went
         return (f"{s['run']}: step {s['step']}, {s['seconds']} s, last batch PSNR {s['last_psnr']:.2f} dB, "
                 f"{s['rays_per_second']} rays/s")
 
     p.set_defaults(run=run)
+
+
+def train_argv(args: argparse.Namespace) -> list[str]:
+    """The ``train`` arguments that parse back to ``args``, without ``--nproc``."""
+    argv = ["train"]
+    for name in (*TRAIN_FLAGS, "out"):
+        if getattr(args, name) is not None:
+            argv += [f"--{name.replace('_', '-')}", str(getattr(args, name))]
+    return argv + [f"--{name}" for name in ("resume", "overwrite", "quiet") if getattr(args, name)]
+
+
+def _train_through_torchrun(args: argparse.Namespace, config) -> None:
+    """``train --nproc N``: the same command again under torchrun with N processes on this machine; exits with
+    torchrun's status (a signal that stops this process is passed on to torchrun, which passes it to each).
+    A new run's settings are checked here first (one line, exit 2, rather than one per process)."""
+    import os
+    import signal
+    import subprocess
+    import sys
+
+    from geometry.errors import InputError
+
+    if args.nproc < 1:
+        raise InputError(f"--nproc must be at least 1, got {args.nproc}")
+    if int(os.environ.get("WORLD_SIZE", "1") or "1") > 1:
+        raise InputError("--nproc starts torchrun itself; under torchrun leave --nproc out")
+    if not args.resume:  # with --resume the run's own settings apply: rank 0 checks them
+        config.with_preset_defaults().validate(args.nproc)
+    command = [sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc-per-node", str(args.nproc),
+               "-m", "cli.main", *train_argv(args)]
+    process = subprocess.Popen(command)
+    try:
+        code = process.wait()
+    except KeyboardInterrupt:
+        process.send_signal(signal.SIGTERM)
+        code = process.wait()
+    if code:
+        raise SystemExit(code)
 
 
 def add_eval(sub) -> None:

@@ -105,6 +105,13 @@ class OccupancyGrid(nn.Module):
         current = self.density.view(-1)
         old = current[flat]
         current[flat] = torch.where(old < 0, probed, (old * self.decay).maximum(probed))
+        self.refresh_occupancy(step_size)
+
+    @torch.no_grad()
+    def refresh_occupancy(self, step_size: float) -> None:
+        """Occupancy from the cells' ``density`` as it now is (after a probe, or after the densities of several
+        training processes were combined): a cell is occupied where its opacity over one step exceeds the
+        threshold (or the mean, if lower), or where it was never probed; dilated by a cell with ``dilate``."""
         known = self.density >= 0
         alpha = 1 - torch.exp(-self.density.clamp(min=0) * step_size)
         occupied = ~known | (alpha > min(self.threshold, float(alpha[known].mean())))

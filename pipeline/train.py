@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import json
 import math
+import os
 import shutil
 import time
 from dataclasses import asdict, dataclass, field, replace
@@ -30,6 +31,7 @@ from models import fused
 from models.hardware import cpu_record
 from models.registry import ModelConfig, build_model, describe
 from pipeline.data.datasets import Dataset, load_dataset, sample_batch
+from pipeline.distributed import TrainSync, check_devices, process_group, split
 from pipeline.io import atomic_write_json
 from pipeline.metrics import mse_to_psnr
 from pipeline.outputs import (
@@ -94,7 +96,8 @@ class TrainConfig:
         filled = {k: values.get(k) for k in keys if getattr(self, k) is None}
         return TrainConfig(**{**asdict(self), **filled, "preset": self.model_config.preset_name})
 
-    def validate(self) -> None:
+    def validate(self, world: int = 1) -> None:
+        """InputError for a setting that cannot be used; ``world``: the processes the batch is split over."""
         if None in (self.batch_rays, self.lr, self.lr_final):
             raise InputError("internal: call with_preset_defaults() before validate()")
         if self.steps < 1 or self.batch_rays < 1 or self.log_every < 1 or self.checkpoint_every < 1:
@@ -108,10 +111,20 @@ class TrainConfig:
         if self.holdout_times < 0:
             raise InputError(f"--holdout-times must be 0 (off) or at least 2, got {self.holdout_times}")
         self.model_config.resolved()
+        per_rank(self, world)
 
     @property
     def model_config(self) -> ModelConfig:
         return ModelConfig(self.model, self.preset, dict(self.model_overrides), self.model_saved)
+
+
+def per_rank(config: TrainConfig, world: int) -> TrainConfig:
+    """The config one of ``world`` processes trains with: ``batch_rays`` and ``target_samples`` are global
+    figures, split evenly over the processes (InputError when ``world`` does not divide them)."""
+    if world == 1:
+        return config
+    samples = config.target_samples and split(config.target_samples, world, "the preset's target_samples")
+    return replace(config, batch_rays=split(config.batch_rays, world, "--batch-rays"), target_samples=samples)
 
 
 def resolve_device(name: str) -> torch.device:
@@ -184,7 +197,9 @@ class TrainState:
                 "torch_rng": torch.get_rng_state(), "batch_rays": self.batch_rays}
 
 
-def _init_state(config: TrainConfig, dataset: Dataset, device: torch.device, run: Path, resume: bool) -> TrainState:
+def _init_state(config: TrainConfig, dataset: Dataset, device: torch.device, run: Path, resume: bool,
+                sync: TrainSync | None = None) -> TrainState:
+    sync = sync or TrainSync()  # one process (bench/step_profile.py calls this directly)
     if device.type == "cpu":  # builds the fused plane kernel if needed: before the clock starts
         fused.flush_denormals()
     torch.manual_seed(config.seed)
@@ -192,16 +207,17 @@ def _init_state(config: TrainConfig, dataset: Dataset, device: torch.device, run
     preset = config.model_config.resolved()  # presets that name Adam's betas/eps override make_adam's defaults
     optimizer = make_adam(model.parameters(), config.lr, **{
         name: preset[key] for key, name in (("adam_betas", "betas"), ("adam_eps", "eps")) if key in preset})
-    generator = torch.Generator().manual_seed(config.seed)
+    generator = torch.Generator().manual_seed(sync.seed_this_rank(config.seed))  # the same model, own rays
     state = TrainState(model, optimizer, generator, batch_rays=config.batch_rays)
     if resume:
         saved = load_checkpoint(run, device)
         load_weights(model, saved["model"], run)
         load_weights(optimizer, saved["optimizer"], run, "optimizer")
-        generator.set_state(saved["generator"].cpu())
-        torch.set_rng_state(saved["torch_rng"].cpu())
+        rng = sync.resumed_rng(saved, config.seed)
+        generator.set_state(rng["generator"].cpu())
+        torch.set_rng_state(rng["torch_rng"].cpu())
         state.step, state.seconds = int(saved["step"]), float(saved["seconds"])
-        state.batch_rays = int(saved["batch_rays"])
+        state.batch_rays = sync.local_batch(int(saved["batch_rays"]))
     return state
 
 
@@ -212,7 +228,9 @@ def training_background(config: TrainConfig, dataset: Dataset, num_rays: int, ge
     return dataset.background
 
 
-def _train_step(state: TrainState, config: TrainConfig, dataset: Dataset, device: torch.device) -> tuple[float, float]:
+def _train_step(state: TrainState, config: TrainConfig, dataset: Dataset, device: torch.device,
+                sync: TrainSync | None = None) -> tuple[float, float]:
+    sync = sync or TrainSync()  # one process (bench/step_profile.py calls this directly)
     background = training_background(config, dataset, state.batch_rays, state.generator)
     rays, target = sample_batch(dataset.split("train"), dataset, state.batch_rays, state.generator, background)
     rays, target, background = rays.map(lambda t: t.to(device)), target.to(device), background.to(device)
@@ -220,15 +238,18 @@ def _train_step(state: TrainState, config: TrainConfig, dataset: Dataset, device
     for group in state.optimizer.param_groups:
         group["lr"] = learning_rate(config, progress)
     model = state.model
-    model.before_step(state.step, progress)  # e.g. occupancy-grid refresh, a loss weight's ramp
+    sync.before_step(model, state.step, progress)  # e.g. occupancy-grid refresh, a loss weight's ramp
     out = model(rays, randomized=True, background=background, generator=None)
     losses = model.losses(out, target)
     mse, loss = losses["rgb"], sum(losses.values())
-    if not torch.isfinite(loss):
-        raise RunError(f"loss became {float(loss.detach())} at step {state.step + 1}: lower --lr (now {config.lr}) "
+    finite = bool(torch.isfinite(loss))
+    if not sync.all_finite(finite):
+        value = float(loss.detach()) if not finite else "non-finite in another process"
+        raise RunError(f"loss became {value} at step {state.step + 1}: lower --lr (now {config.lr}) "
                        f"or check the data")
     state.optimizer.zero_grad(set_to_none=True)
     loss.backward()
+    sync.average_gradients(model.parameters())
     state.optimizer.step()
     if config.target_samples and out.samples_per_ray is not None:
         # Constant work per step (instant-ngp's trick): many rays once empty space is skipped, few before.
@@ -237,7 +258,7 @@ def _train_step(state: TrainState, config: TrainConfig, dataset: Dataset, device
     return float(loss.detach()), float(mse.detach())
 
 
-def _write_config(run: Path, config: TrainConfig, dataset: Dataset) -> None:
+def _write_config(run: Path, config: TrainConfig, dataset: Dataset, sync: TrainSync) -> None:
     atomic_write_json(run / "config.json", {
         "train": recorded_settings(config),
         "model": describe(config.model_config),
@@ -247,6 +268,7 @@ def _write_config(run: Path, config: TrainConfig, dataset: Dataset) -> None:
         "torch": torch.__version__, "threads": torch.get_num_threads(), "vidnerf": vidnerf_version(),
         "plane_kernel": fused.kernel_name(),  # the same numbers; the speed differs
         "cpu": cpu_record(),  # the CPU and the flags that set its speed (and precision choices)
+        **sync.record(config),  # several processes: how many, the backend, the per-process batch
     })
 
 
@@ -280,8 +302,23 @@ def train(config: TrainConfig, run: Path, resume: bool = False, overwrite: bool 
     """Train (or resume) into ``run``; returns a summary (steps, seconds, last PSNR, rays/s).
 
     ``given``: the settings the user named (the CLI's flags); with ``resume`` the others come from the run's
-    config.json. ``None`` (a library call): ``steps`` and ``max_minutes`` are taken from ``config``."""
-    run = Path(run)
+    config.json. ``None`` (a library call): ``steps`` and ``max_minutes`` are taken from ``config``.
+
+    Under torchrun (``WORLD_SIZE`` > 1, see docs/DISTRIBUTED.md) every process calls this: rank 0 does all of
+    the above and alone writes into ``run``; the others wait for it, then train beside it (:func:`_follow`)."""
+    with process_group() as group:
+        sync = TrainSync(group)
+        if not sync.is_main:
+            return _follow(Path(run), resume, sync)
+        try:
+            return _train_main(config, Path(run), resume, overwrite, show_progress, given, sync)
+        except BaseException as error:
+            sync.abort(error)  # before training started: the other ranks stop with this error, not a timeout
+            raise
+
+
+def _train_main(config: TrainConfig, run: Path, resume: bool, overwrite: bool, show_progress: bool,
+                given: set[str] | None, sync: TrainSync) -> dict:
     if resume and overwrite:
         raise InputError("--resume continues a run and --overwrite replaces it; use one of them")
     given = {"steps", "max_minutes"} if given is None else set(given)
@@ -292,7 +329,7 @@ def train(config: TrainConfig, run: Path, resume: bool = False, overwrite: bool 
             config = replace(config, data=read_run_config(run).data)
     else:
         config = config.with_preset_defaults()
-        config.validate()
+        config.validate(sync.world)
     check_output_path(run, overwrite, [config.data])
     try:
         run.mkdir(parents=True)
@@ -302,7 +339,7 @@ def train(config: TrainConfig, run: Path, resume: bool = False, overwrite: bool 
     try:
         with locked(run, "train"):
             try:
-                return _train_locked(config, run, resume, overwrite, show_progress, given, created)
+                return _train_locked(config, run, resume, overwrite, show_progress, given, created, sync)
             except BaseException:
                 if created and not (run / CHECKPOINT).exists():
                     shutil.rmtree(run, ignore_errors=True)  # our own folder (we hold its lock) and no checkpoint
@@ -314,20 +351,16 @@ def train(config: TrainConfig, run: Path, resume: bool = False, overwrite: bool 
 
 
 def _train_locked(config: TrainConfig, run: Path, resume: bool, overwrite: bool, show_progress: bool,
-                  given: set[str], created: bool) -> dict:
+                  given: set[str], created: bool, sync: TrainSync) -> dict:
     restore_previous(run)
     changed = {}
     if resume:
         config, changed = resume_config(read_run_config(run), config, given)
-        config.validate()
+        config.validate(sync.world)
     elif not created:
         _check_run_folder(run, overwrite)
-    dataset = load_dataset(Path(config.data), config.downscale, config.background, config.holdout_times)
-    if config.model_config.spec.dynamic and not dataset.has_times:
-        raise InputError(f"--model {config.model} is dynamic but {config.data} has no frame times; train a static "
-                         f"model (--model fast or nerf) or give every frame a 'time' in [0, 1]")
-    device = resolve_device(config.device)
-    state = _init_state(config, dataset, device, run, resume)
+    dataset, device = _data_and_device(config, sync)
+    state = _init_state(per_rank(config, sync.world), dataset, device, run, resume, sync)
     if resume:
         if state.step >= config.steps or (config.max_minutes and state.seconds >= 60 * config.max_minutes):
             raise InputError(f"{run} already finished (step {state.step} of {config.steps}, {state.seconds / 60:.1f} "
@@ -335,18 +368,41 @@ def _train_locked(config: TrainConfig, run: Path, resume: bool, overwrite: bool,
         truncate_log(run, state.step)
         if changed:
             _record_resume(run, config, state.step, changed)
-        return _loop(state, config, dataset, device, run, show_progress)
+        sync.start(config)
+        return _loop(state, per_rank(config, sync.world), dataset, device, run, show_progress, sync)
     # the marker (--overwrite may clear the folder) only where nothing but runs lives
     ours = created or owned(run) or not set(user_entries(run)) - set(run_artifacts(run))
     with old_run_kept_until_first_checkpoint(run, replacing=bool(run_artifacts(run))) as commit:
         if ours and not owned(run):
             write_marker(run, "train")
-        _write_config(run, config, dataset)
-        return _loop(state, config, dataset, device, run, show_progress, commit)
+        _write_config(run, config, dataset, sync)
+        sync.start(config)
+        return _loop(state, per_rank(config, sync.world), dataset, device, run, show_progress, sync, commit)
+
+
+def _data_and_device(config: TrainConfig, sync: TrainSync) -> tuple[Dataset, torch.device]:
+    dataset = load_dataset(Path(config.data), config.downscale, config.background, config.holdout_times)
+    if config.model_config.spec.dynamic and not dataset.has_times:
+        raise InputError(f"--model {config.model} is dynamic but {config.data} has no frame times; train a static "
+                         f"model (--model fast or nerf) or give every frame a 'time' in [0, 1]")
+    device = resolve_device(config.device)
+    check_devices(device, sync.group)
+    return dataset, device
+
+
+def _follow(run: Path, resume: bool, sync: TrainSync) -> dict:
+    """A rank other than 0: once rank 0 has prepared ``run`` (and, resuming, checked its checkpoint), train the
+    config it sends beside it. Writes nothing: no lock, no log, no checkpoint."""
+    config = sync.wait_for_start()
+    dataset, device = _data_and_device(config, sync)
+    local = per_rank(config, sync.world)
+    return _loop(_init_state(local, dataset, device, run, resume, sync), local, dataset, device, run, False, sync)
 
 
 def _loop(state: TrainState, config: TrainConfig, dataset: Dataset, device: torch.device, run: Path,
-          show_progress: bool, on_checkpoint=lambda: None) -> dict:
+          show_progress: bool, sync: TrainSync, on_checkpoint=lambda: None) -> dict:
+    """Train from ``state`` to the end of ``config`` (this process's share of the batch); rank 0 alone writes."""
+    sync.start_model(state.model)
     limit = math.inf if config.max_minutes is None else config.max_minutes * 60
     start_step, start_seconds, clock, rays_seen = state.step, state.seconds, time.perf_counter(), 0
     # With --max-minutes the bar counts seconds of the budget (its ETA is the budget's, not that of 10^7 steps)
@@ -358,16 +414,18 @@ def _loop(state: TrainState, config: TrainConfig, dataset: Dataset, device: torc
         bar.unit = "s"
     saved_at = [time.perf_counter(), start_step]
 
-    def save() -> None:
-        save_checkpoint(run, state.checkpoint())
+    def save(gather: bool = True) -> None:  # gather: a collective, every rank saves at the same step
+        payload = sync.checkpoint(state.checkpoint(), gather)
+        if sync.is_main:
+            save_checkpoint(run, payload)
+            on_checkpoint()
         saved_at[:] = [time.perf_counter(), state.step]
-        on_checkpoint()
 
-    psnr, log = float("nan"), open(run / LOG, "a")
+    psnr, log = float("nan"), open(run / LOG if sync.is_main else os.devnull, "a")
     try:
         while state.step < config.steps:
-            rays_seen += state.batch_rays
-            loss, mse = _train_step(state, config, dataset, device)
+            rays_seen += state.batch_rays * sync.world
+            loss, mse = _train_step(state, config, dataset, device, sync)
             state.step += 1
             state.seconds = start_seconds + time.perf_counter() - clock
             bar.update(int(min(state.seconds, limit)) - bar.n if by_time else 1)
@@ -375,17 +433,19 @@ def _loop(state: TrainState, config: TrainConfig, dataset: Dataset, device: torc
                 psnr = mse_to_psnr(mse)
                 log.write(json.dumps({"step": state.step, "seconds": round(state.seconds, 3), "loss": loss,
                                       "psnr": psnr, "lr": state.optimizer.param_groups[0]["lr"],
-                                      "batch_rays": state.batch_rays}) + "\n")
+                                      "batch_rays": state.batch_rays * sync.world}) + "\n")
                 log.flush()
                 bar.set_postfix_str(f"step {state.step}, PSNR {psnr:.2f} dB")
-            if (state.step % config.checkpoint_every == 0
-                    or time.perf_counter() - saved_at[0] >= 60 * config.checkpoint_minutes):
+            due = (state.step % config.checkpoint_every == 0
+                   or time.perf_counter() - saved_at[0] >= 60 * config.checkpoint_minutes)
+            state.seconds, due = sync.agree(state.seconds, due)  # rank 0's clock: every rank stops, saves alike
+            if due:
                 save()
             if state.seconds >= limit:
                 break
     except KeyboardInterrupt as interrupt:
         if state.step > saved_at[1]:
-            save()
+            save(gather=False)  # the other ranks are stopping too, each at its own point
         raise Interrupted(f"{interrupt or 'Ctrl-C'}; {kept_message(run, saved_at[1])}") from None
     except RunError as error:
         raise RunError(f"{error} ({kept_message(run, saved_at[1])})") from None
