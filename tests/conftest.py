@@ -2,10 +2,13 @@
 
 from __future__ import annotations
 
+from pathlib import Path
+
 import pytest
 import torch
 
 from geometry import Cameras, look_at
+from pipeline.data.synthetic import SyntheticConfig, render_synthetic_video, write_synthetic_video
 
 DEVICES = ["cpu"] + (["cuda"] if torch.cuda.is_available() else [])
 
@@ -13,6 +16,15 @@ DEVICES = ["cpu"] + (["cuda"] if torch.cuda.is_available() else [])
 @pytest.fixture(params=DEVICES)
 def device(request) -> str:
     return request.param
+
+
+@pytest.fixture(scope="module")
+def synthetic_scene(tmp_path_factory) -> Path:
+    """A tiny static synthetic dataset (8 frames, 32x24, exact cameras), written once per test module."""
+    out = tmp_path_factory.mktemp("scene") / "scene"
+    video = render_synthetic_video(SyntheticConfig(num_frames=8, width=32, height=24, dynamic=False), False)
+    write_synthetic_video(video, out)
+    return out
 
 
 def random_c2w(n: int, generator: torch.Generator, dtype=torch.float64) -> torch.Tensor:

@@ -19,20 +19,11 @@ from cli.main import main
 from geometry import InputError, RunError, image_rays
 from models.fast import FastFieldConfig
 from pipeline.data.datasets import load_dataset
-from pipeline.data.synthetic import SyntheticConfig, render_synthetic_video, write_synthetic_video
 from pipeline.evaluate import load_run
 from pipeline.train import TrainConfig, train
 
 SHARED = Path(__file__).resolve().parents[1] / ".." / "shared" / "data"
 LEGO = SHARED / "nerf_synthetic" / "lego"
-
-
-@pytest.fixture(scope="module")
-def synthetic_scene(tmp_path_factory) -> Path:
-    out = tmp_path_factory.mktemp("scene") / "scene"
-    video = render_synthetic_video(SyntheticConfig(num_frames=8, width=32, height=24, dynamic=False), False)
-    write_synthetic_video(video, out)
-    return out
 
 
 def test_nerfstudio_loader_round_trips_what_the_synthetic_writer_wrote(synthetic_scene):

@@ -24,7 +24,6 @@ import pipeline.distributed as distributed
 from cli.main import build_parser, main
 from geometry import InputError, RunError
 from models.occupancy import OccupancyGrid
-from pipeline.data.synthetic import SyntheticConfig, render_synthetic_video, write_synthetic_video
 from pipeline.train import TrainConfig, train
 
 COLLECTIVE_TIMEOUT_S = 20  # per collective, in the ranks
@@ -79,11 +78,8 @@ def ok(results: list) -> list:
 
 
 @pytest.fixture(scope="module")
-def scene(tmp_path_factory) -> Path:
-    out = tmp_path_factory.mktemp("scene") / "scene"
-    video = render_synthetic_video(SyntheticConfig(num_frames=8, width=32, height=24, dynamic=False), False)
-    write_synthetic_video(video, out)
-    return out
+def scene(synthetic_scene) -> Path:
+    return synthetic_scene  # conftest's tiny static scene
 
 
 def _config(scene: Path, **kw) -> TrainConfig:
