@@ -36,7 +36,8 @@ from bench.cpu import cpu_record  # noqa: E402
 from models import fused  # noqa: E402
 from pipeline.data.datasets import load_dataset, sample_batch  # noqa: E402
 from pipeline.io import atomic_write_json  # noqa: E402
-from pipeline.train import TrainConfig, _init_state, _train_step, read_run_config, training_background  # noqa: E402
+from pipeline.train_config import TrainConfig, read_run_config  # noqa: E402
+from pipeline.train_loop import init_state, train_step, training_background  # noqa: E402
 
 DNERF = ROOT / ".." / "shared" / "data" / "dnerf"
 
@@ -77,7 +78,7 @@ def top_operators(state, config: TrainConfig, dataset, device: torch.device, ste
 
     with profile(activities=[ProfilerActivity.CPU]) as profiler:
         for _ in range(steps):
-            _train_step(state, config, dataset, device)
+            train_step(state, config, dataset, device)
             state.step += 1
     rows = sorted(profiler.key_averages(), key=lambda row: row.self_cpu_time_total, reverse=True)[:count]
     return {row.key: {"ms": round(row.self_cpu_time_total / 1000 / steps, 1), "calls": row.count // steps}
@@ -143,12 +144,12 @@ def main() -> None:
         config = TrainConfig(data=str(DNERF / args.scene), model=args.model, steps=10**6,
                              model_overrides=overrides).with_preset_defaults()
     dataset = load_dataset(config.data)
-    state = _init_state(config, dataset, device, args.resume or ROOT / "runs" / "step_profile",
+    state = init_state(config, dataset, device, args.resume or ROOT / "runs" / "step_profile",
                         resume=args.resume is not None)
     start_step = state.step
     start = time.perf_counter()
     for _ in range(args.warmup):
-        _train_step(state, config, dataset, device)
+        train_step(state, config, dataset, device)
         state.step += 1
     warmup_seconds = time.perf_counter() - start
     total, seconds, counts = timed_steps(state, config, dataset, args.steps)

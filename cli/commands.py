@@ -261,7 +261,9 @@ def add_train(sub) -> None:
         # the CLI's default model is fast; with --resume and no --data, train() takes the run's own data
         config = TrainConfig(**{"model": "fast", "data": "", **given})
         if args.nproc is not None and args.nproc != 1:
-            return _train_through_torchrun(args, config)
+            from cli.launch import train_through_torchrun
+
+            return train_through_torchrun(args, config, TRAIN_FLAGS)
         s = train(config, out, resume=args.resume, overwrite=args.overwrite, show_progress=not args.quiet,
                   given=set(given))
         if int(os.environ.get("RANK", "0")) > 0:
@@ -270,44 +272,6 @@ def add_train(sub) -> None:
                 f"{s['rays_per_second']} rays/s")
 
     p.set_defaults(run=run)
-
-
-def train_argv(args: argparse.Namespace) -> list[str]:
-    """The ``train`` arguments that parse back to ``args``, without ``--nproc``."""
-    argv = ["train"]
-    for name in (*TRAIN_FLAGS, "out"):
-        if getattr(args, name) is not None:
-            argv += [f"--{name.replace('_', '-')}", str(getattr(args, name))]
-    return argv + [f"--{name}" for name in ("resume", "overwrite", "quiet") if getattr(args, name)]
-
-
-def _train_through_torchrun(args: argparse.Namespace, config) -> None:
-    """``train --nproc N``: the same command again under torchrun with N processes on this machine; exits with
-    torchrun's status (a signal that stops this process is passed on to torchrun, which passes it to each).
-    A new run's settings are checked here first (one line, exit 2, rather than one per process)."""
-    import os
-    import signal
-    import subprocess
-    import sys
-
-    from geometry.errors import InputError
-
-    if args.nproc < 1:
-        raise InputError(f"--nproc must be at least 1, got {args.nproc}")
-    if int(os.environ.get("WORLD_SIZE", "1") or "1") > 1:
-        raise InputError("--nproc starts torchrun itself; under torchrun leave --nproc out")
-    if not args.resume:  # with --resume the run's own settings apply: rank 0 checks them
-        config.with_preset_defaults().validate(args.nproc)
-    command = [sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc-per-node", str(args.nproc),
-               "-m", "cli.main", *train_argv(args)]
-    process = subprocess.Popen(command)
-    try:
-        code = process.wait()
-    except KeyboardInterrupt:
-        process.send_signal(signal.SIGTERM)
-        code = process.wait()
-    if code:
-        raise SystemExit(code)
 
 
 def add_eval(sub) -> None:

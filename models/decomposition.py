@@ -94,6 +94,10 @@ class DecomposedField(RadianceField):
             raise ValueError("a shadow needs a dynamic field with an auxiliary output (FastFieldConfig.aux_outputs)")
         self.static, self.dynamic, self.shadow, self.persistence = static, dynamic, shadow, persistence
         self.static_frozen = False  # set by the renderer early in training (DecompositionLoss.static_delay)
+        # set by the renderer for each training render while the static field is robust (DecompositionLoss.
+        # robust_static): the total density (the renderer's transmittance and opacity) then carries the dynamic
+        # field's gradient only
+        self.static_apart = False
 
     def forward(self, positions: Tensor, viewdirs: Tensor, times: Tensor | None = None) -> FieldOutput:
         times = require_times(times, "the decomposition model")
@@ -108,8 +112,11 @@ class DecomposedField(RadianceField):
         extras["static_rgb"] = static_rgb
         if self.persistence and torch.is_grad_enabled():  # the dynamic density at another, random time
             extras["dynamic_density_elsewhen"] = self.dynamic.density(positions, torch.rand_like(times))
-        density = static.density + dynamic.density
-        mix = (static.density[..., None] * static_rgb + dynamic.density[..., None] * dynamic.rgb) / \
+        sigma_s = static.density
+        if self.static_apart and torch.is_grad_enabled():
+            sigma_s, static_rgb = sigma_s.detach(), static_rgb.detach()
+        density = sigma_s + dynamic.density
+        mix = (sigma_s[..., None] * static_rgb + dynamic.density[..., None] * dynamic.rgb) / \
             density.clamp(min=1e-10)[..., None]
         return FieldOutput(density=density, rgb=mix, extras=extras)
 
@@ -155,15 +162,12 @@ class DecompositionRenderer(OccupancyRenderer):
 
     def forward(self, rays: RayBundle, randomized: bool, background: Tensor | None = None,
                 generator: torch.Generator | None = None) -> RenderOutput:
-        # the background goes in here, not in the base class: with a robust static field the full render's
-        # opacity must not carry the static field's gradient, and the static field's own render needs it too
-        out = super().forward(rays, randomized, None, generator)
-        full_opacity = out.layers.pop("full_opacity", out.opacity)
-        if background is not None:
-            out.rgb = out.rgb + (1.0 - full_opacity) * background.to(out.rgb)
-            if "static_alone_rgb" in out.layers:
-                out.layers["static_alone_rgb"] = out.layers["static_alone_rgb"] + \
-                    (1.0 - out.layers["static_alone_opacity"]) * background.to(out.rgb)
+        d = self.decomposition
+        self.field.static_apart = torch.is_grad_enabled() and d.robust_static > 0 and self.progress < d.robust_until
+        out = super().forward(rays, randomized, background, generator)
+        if background is not None and "static_alone_rgb" in out.layers:  # the static field's own render's too
+            out.layers["static_alone_rgb"] = out.layers["static_alone_rgb"] + \
+                (1.0 - out.layers["static_alone_opacity"]) * background.to(out.rgb)
         return out
 
     def shade(self, out: FieldOutput, seen: Seen, num_rays: int
@@ -173,15 +177,13 @@ class DecompositionRenderer(OccupancyRenderer):
         static_rgb = extras["static_rgb"].float()
         delta = torch.full_like(sigma_s, self.step_size)
         transmittance, layers = seen.transmittance, {}
-        robust = torch.is_grad_enabled() and self.decomposition.robust_static > 0 and \
-            self.progress < self.decomposition.robust_until
-        if robust:  # the static field learns from its own render alone (losses), the full render trains the dynamic
+        if torch.is_grad_enabled() and self.field.static_apart:
+            # the static field learns from its own render alone (losses), the full render trains the dynamic one:
+            # the field's total density already held the static part detached, so ``transmittance`` does too
             weights_alone, _, _ = packed_weights(sigma_s, delta, seen.ray_ids)
             layers["static_alone_rgb"] = packed_accumulate(weights_alone, seen.ray_ids, num_rays, static_rgb)
             layers["static_alone_opacity"] = packed_accumulate(weights_alone, seen.ray_ids, num_rays)
             sigma_s, static_rgb = sigma_s.detach(), static_rgb.detach()
-            weights_full, transmittance, _ = packed_weights(sigma_s + sigma_d, delta, seen.ray_ids)
-            layers["full_opacity"] = packed_accumulate(weights_full, seen.ray_ids, num_rays)
         weights_s = transmittance * alpha_from_density(sigma_s, delta)
         weights_d = transmittance * alpha_from_density(sigma_d, delta)
         rgb = packed_accumulate(weights_s, seen.ray_ids, num_rays, static_rgb) + \

@@ -29,7 +29,7 @@ from pipeline.metrics import mse, mse_to_psnr, pooled_psnr
 from pipeline.outputs import locked, staged_output
 from pipeline.progress import progress
 from pipeline.run import load_checkpoint, load_weights
-from pipeline.train import TrainConfig, read_run_config, resolve_device
+from pipeline.train_config import TrainConfig, read_run_config, resolve_device
 
 DEFAULT_CHUNK = 8192
 DEFAULT_MASK_THRESHOLD = 0.5  # a pixel is dynamic where the decomposition's mask exceeds this

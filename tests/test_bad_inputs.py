@@ -338,7 +338,7 @@ def test_a_resume_after_a_kill_drops_the_log_lines_past_the_checkpoint(world, tm
 
 def _poison_from_step(monkeypatch, step: int) -> None:
     """Training targets become NaN from the ``step``-th batch on: a loss that diverges there."""
-    import pipeline.train as trainer
+    import pipeline.train_loop as trainer
 
     original, calls = trainer.sample_batch, []
 

@@ -84,7 +84,7 @@ def _config(scene: Path, **kw) -> TrainConfig:
 def test_ctrl_c_saves_and_resume_continues_the_step_count_and_loss_curve_exactly(synthetic_scene, tmp_path,
                                                                                  monkeypatch):
     train(_config(synthetic_scene), tmp_path / "straight", show_progress=False)
-    import pipeline.train as trainer
+    import pipeline.train_loop as trainer
 
     original, calls = trainer.sample_batch, []
 
@@ -149,7 +149,7 @@ def test_nan_loss_stops_and_keeps_the_last_good_checkpoint(synthetic_scene, tmp_
     run = tmp_path / "run"
     train(_config(synthetic_scene, steps=4), run, show_progress=False)
     good = (run / "checkpoint.pt").read_bytes()
-    import pipeline.train as trainer
+    import pipeline.train_loop as trainer
 
     original = trainer.sample_batch
 
@@ -191,7 +191,7 @@ def test_bad_cameras_in_a_dataset_give_a_one_line_error_from_the_cli(synthetic_s
 
 
 def test_learning_rate_decays_over_the_budget_or_an_explicit_schedule():
-    from pipeline.train import learning_rate, training_progress
+    from pipeline.train_config import learning_rate, training_progress
 
     by_steps = TrainConfig(data="x", steps=100, lr=1e-2, lr_final=1e-3)
     assert training_progress(by_steps, 50, 1e6) == 0.5  # no time budget: steps decide
@@ -206,7 +206,7 @@ def test_learning_rate_decays_over_the_budget_or_an_explicit_schedule():
 
 
 def test_the_fused_adam_makes_the_same_updates_as_the_default_one():
-    from pipeline.train import make_adam
+    from pipeline.train_loop import make_adam
 
     torch.manual_seed(0)
     ours = [torch.nn.Parameter(torch.randn(50, 7)) for _ in range(3)]

@@ -143,15 +143,15 @@ def _fingerprint(model: torch.nn.Module) -> str:
 
 
 def _train_rank(rank: int, config: TrainConfig, run: Path, resume: bool) -> dict:
-    import pipeline.train as trainer
+    import pipeline.train_loop as trainer
 
-    seen, loop = {}, trainer._loop
+    seen, loop = {}, trainer.run_loop
 
     def keep_state(state, *args, **kwargs):
         seen["state"] = state
         return loop(state, *args, **kwargs)
 
-    trainer._loop = keep_state
+    trainer.run_loop = keep_state
     summary = train(config, run, resume=resume, show_progress=False, given={"steps"} if resume else None)
     return {"summary": summary, "model": _fingerprint(seen["state"].model)}
 
@@ -200,7 +200,7 @@ def test_a_one_process_run_resumes_on_two_ranks(scene, tmp_path):
 # -- 3. a dead rank ------------------------------------------------------------------------------------------------
 
 def _train_rank_dies(rank: int, config: TrainConfig, run: Path) -> dict:
-    import pipeline.train as trainer
+    import pipeline.train_loop as trainer
 
     original, calls = trainer.sample_batch, []
 
@@ -338,12 +338,13 @@ def test_train_nproc_0_is_refused_in_one_line(capsys, tmp_path):
 
 
 def test_the_torchrun_command_line_parses_back_to_the_same_arguments():
-    from cli.commands import train_argv
+    from cli.commands import TRAIN_FLAGS
+    from cli.launch import train_argv
 
     parser = build_parser()
     args = parser.parse_args(["train", "--data", "d", "--out", "r", "--steps", "7", "--lr", "0.0123456789",
                               "--max-minutes", "1.5", "--resume", "--quiet", "--nproc", "2"])
-    again = parser.parse_args(train_argv(args))
+    again = parser.parse_args(train_argv(args, TRAIN_FLAGS))
     assert {**vars(again), "run": None, "nproc": 2} == {**vars(args), "run": None}
 
 

@@ -227,7 +227,7 @@ def test_holding_out_times_moves_every_kth_training_time_out_of_training(moving_
 
 def test_random_training_backgrounds_only_for_rgba_data(moving_ball):
     from pipeline.data.datasets import load_dataset
-    from pipeline.train import training_background
+    from pipeline.train_loop import training_background
 
     rgb = load_dataset(moving_ball)  # the npz is RGB: its background is baked into the pixels
     generator = torch.Generator().manual_seed(0)

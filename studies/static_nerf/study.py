@@ -13,7 +13,8 @@ from pathlib import Path
 
 from geometry.errors import InputError
 from pipeline.evaluate import evaluate
-from pipeline.train import TrainConfig, recorded_settings, train
+from pipeline.train import TrainConfig, train
+from pipeline.train_config import recorded_settings
 from studies.static_nerf.ablations import ABLATIONS, Ablation
 from studies.static_nerf.report import write_report
 

@@ -1,0 +1,174 @@
+"""The step loop of ``vidnerf train``: the model and optimiser state, one step (a random ray batch, the losses,
+the gradients averaged over the processes, Adam), and the loop that logs, checkpoints and stops on the budget.
+The run folder around it (locks, ``--overwrite``, ``--resume``) is :mod:`pipeline.train`'s."""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import torch
+from torch import Tensor
+
+from geometry.errors import Interrupted, RunError
+from models import fused
+from models.registry import build_model
+from pipeline.data.datasets import Dataset, sample_batch
+from pipeline.distributed import TrainSync
+from pipeline.metrics import mse_to_psnr
+from pipeline.progress import progress
+from pipeline.run import LOG, kept_message, load_checkpoint, load_weights, save_checkpoint
+from pipeline.train_config import TrainConfig, learning_rate, training_progress
+
+
+def make_adam(parameters, lr: float, betas: tuple[float, float] = (0.9, 0.999), eps: float = 1e-8
+              ) -> torch.optim.Adam:
+    """Adam with the fused kernel (one pass over each tensor instead of a dozen: on a 9M-parameter plane field
+    0.03 s a step against 0.12 s on one CPU core); the same update, falling back to the default where fused is
+    not available. ``betas``/``eps`` come from the model preset (grid models may want instant-ngp's)."""
+    parameters, options = list(parameters), dict(lr=lr, betas=tuple(betas), eps=eps)
+    try:
+        return torch.optim.Adam(parameters, **options, fused=True)
+    except (RuntimeError, TypeError, ValueError):
+        return torch.optim.Adam(parameters, **options)
+
+
+@dataclass
+class TrainState:
+    model: torch.nn.Module
+    optimizer: torch.optim.Optimizer
+    generator: torch.Generator
+    step: int = 0
+    seconds: float = 0.0
+    batch_rays: int = 0  # rays in the next batch (adapts when the config has target_samples)
+
+    def checkpoint(self) -> dict:
+        return {"step": self.step, "seconds": self.seconds, "model": self.model.state_dict(),
+                "optimizer": self.optimizer.state_dict(), "generator": self.generator.get_state(),
+                # stratified sampling draws from torch's global generator: restore it too
+                "torch_rng": torch.get_rng_state(), "batch_rays": self.batch_rays}
+
+
+def init_state(config: TrainConfig, dataset: Dataset, device: torch.device, run: Path, resume: bool,
+                sync: TrainSync | None = None) -> TrainState:
+    sync = sync or TrainSync()  # one process (bench/step_profile.py calls this directly)
+    if device.type == "cpu":  # builds the fused plane kernel if needed: before the clock starts
+        fused.flush_denormals()
+    torch.manual_seed(config.seed)
+    model = build_model(config.model_config, dataset.aabb).to(device)
+    preset = config.model_config.resolved()  # presets that name Adam's betas/eps override make_adam's defaults
+    optimizer = make_adam(model.parameters(), config.lr, **{
+        name: preset[key] for key, name in (("adam_betas", "betas"), ("adam_eps", "eps")) if key in preset})
+    generator = torch.Generator().manual_seed(sync.seed_this_rank(config.seed))  # the same model, own rays
+    state = TrainState(model, optimizer, generator, batch_rays=config.batch_rays)
+    if resume:
+        saved = load_checkpoint(run, device)
+        load_weights(model, saved["model"], run)
+        load_weights(optimizer, saved["optimizer"], run, "optimizer")
+        rng = sync.resumed_rng(saved, config.seed)
+        generator.set_state(rng["generator"].cpu())
+        torch.set_rng_state(rng["torch_rng"].cpu())
+        state.step, state.seconds = int(saved["step"]), float(saved["seconds"])
+        state.batch_rays = sync.local_batch(int(saved["batch_rays"]))
+    return state
+
+
+def training_background(config: TrainConfig, dataset: Dataset, num_rays: int, generator: torch.Generator) -> Tensor:
+    """``[R, 3]`` random colours for RGBA data with ``random_background``, else the dataset's ``[3]``."""
+    if config.random_background and dataset.split("train").has_alpha:
+        return torch.rand(num_rays, 3, generator=generator)
+    return dataset.background
+
+
+def train_step(state: TrainState, config: TrainConfig, dataset: Dataset, device: torch.device,
+                sync: TrainSync | None = None) -> tuple[float, float]:
+    sync = sync or TrainSync()  # one process (bench/step_profile.py calls this directly)
+    background = training_background(config, dataset, state.batch_rays, state.generator)
+    rays, target = sample_batch(dataset.split("train"), dataset, state.batch_rays, state.generator, background)
+    rays, target, background = rays.map(lambda t: t.to(device)), target.to(device), background.to(device)
+    progress = training_progress(config, state.step, state.seconds)
+    for group in state.optimizer.param_groups:
+        group["lr"] = learning_rate(config, progress)
+    model = state.model
+    sync.before_step(model, state.step, progress)  # e.g. occupancy-grid refresh, a loss weight's ramp
+    out = model(rays, randomized=True, background=background, generator=None)
+    losses = model.losses(out, target)
+    mse, loss = losses["rgb"], sum(losses.values())
+    finite = bool(torch.isfinite(loss))
+    if not sync.all_finite(finite):
+        value = float(loss.detach()) if not finite else "non-finite in another process"
+        raise RunError(f"loss became {value} at step {state.step + 1}: lower --lr (now {config.lr}) "
+                       f"or check the data")
+    state.optimizer.zero_grad(set_to_none=True)
+    loss.backward()
+    sync.average_gradients(model.parameters())
+    state.optimizer.step()
+    if config.target_samples and out.samples_per_ray is not None:
+        # Constant work per step (instant-ngp's trick): many rays once empty space is skipped, few before.
+        per_ray = max(float(out.samples_per_ray.mean()), 1.0)
+        state.batch_rays = int(min(max(config.target_samples / per_ray, 256), 8 * config.batch_rays))
+    return float(loss.detach()), float(mse.detach())
+
+
+def run_loop(state: TrainState, config: TrainConfig, dataset: Dataset, device: torch.device, run: Path,
+          show_progress: bool, sync: TrainSync, on_checkpoint=lambda: None) -> dict:
+    """Train from ``state`` to the end of ``config`` (this process's share of the batch); rank 0 alone writes."""
+    sync.start_model(state.model)
+    limit = math.inf if config.max_minutes is None else config.max_minutes * 60
+    start_step, start_seconds, clock, rays_seen = state.step, state.seconds, time.perf_counter(), 0
+    # With --max-minutes the bar counts seconds of the budget (its ETA is the budget's, not that of 10^7 steps)
+    by_time = math.isfinite(limit)
+    bar = progress(None, f"train {config.model}", enabled=show_progress,
+                   total=round(limit) if by_time else config.steps,
+                   initial=round(state.seconds) if by_time else state.step)
+    if by_time:
+        bar.unit = "s"
+    saved_at = [time.perf_counter(), start_step]
+
+    def save(gather: bool = True) -> None:  # gather: a collective, every rank saves at the same step
+        payload = sync.checkpoint(state.checkpoint(), gather)
+        if sync.is_main:
+            save_checkpoint(run, payload)
+            on_checkpoint()
+        saved_at[:] = [time.perf_counter(), state.step]
+
+    psnr, log = float("nan"), open(run / LOG if sync.is_main else os.devnull, "a")
+    try:
+        while state.step < config.steps:
+            rays_seen += state.batch_rays * sync.world
+            loss, mse = train_step(state, config, dataset, device, sync)
+            state.step += 1
+            state.seconds = start_seconds + time.perf_counter() - clock
+            bar.update(int(min(state.seconds, limit)) - bar.n if by_time else 1)
+            if state.step % config.log_every == 0 or state.step == config.steps:
+                psnr = mse_to_psnr(mse)
+                log.write(json.dumps({"step": state.step, "seconds": round(state.seconds, 3), "loss": loss,
+                                      "psnr": psnr, "lr": state.optimizer.param_groups[0]["lr"],
+                                      "batch_rays": state.batch_rays * sync.world}) + "\n")
+                log.flush()
+                bar.set_postfix_str(f"step {state.step}, PSNR {psnr:.2f} dB")
+            due = (state.step % config.checkpoint_every == 0
+                   or time.perf_counter() - saved_at[0] >= 60 * config.checkpoint_minutes)
+            state.seconds, due = sync.agree(state.seconds, due)  # rank 0's clock: every rank stops, saves alike
+            if due:
+                save()
+            if state.seconds >= limit:
+                break
+    except KeyboardInterrupt as interrupt:
+        if state.step > saved_at[1]:
+            save(gather=False)  # the other ranks are stopping too, each at its own point
+        raise Interrupted(f"{interrupt or 'Ctrl-C'}; {kept_message(run, saved_at[1])}") from None
+    except RunError as error:
+        raise RunError(f"{error} ({kept_message(run, saved_at[1])})") from None
+    finally:
+        log.close()
+        bar.close()
+    save()
+    rays = rays_seen
+    elapsed = state.seconds - start_seconds
+    return {"run": str(run), "step": state.step, "seconds": round(state.seconds, 1), "last_psnr": psnr,
+            "rays_per_second": round(rays / elapsed, 1) if elapsed > 0 else None}
