@@ -34,10 +34,12 @@ sys.path.insert(0, str(ROOT))
 
 from bench.cpu import cpu_record  # noqa: E402
 from models import fused  # noqa: E402
-from pipeline.data.datasets import load_dataset, sample_batch  # noqa: E402
+from pipeline.data.datasets import load_dataset  # noqa: E402
+from pipeline.distributed import TrainSync  # noqa: E402
 from pipeline.io import atomic_write_json  # noqa: E402
+from pipeline.run import load_checkpoint  # noqa: E402
 from pipeline.train_config import TrainConfig, read_run_config  # noqa: E402
-from pipeline.train_loop import init_state, train_step, training_background  # noqa: E402
+from pipeline.train_loop import init_state, train_step, training_batch  # noqa: E402
 
 DNERF = ROOT / ".." / "shared" / "data" / "dnerf"
 
@@ -94,8 +96,7 @@ def timed_steps(state, config: TrainConfig, dataset, steps: int) -> tuple[float,
     start = time.perf_counter()
     for _ in range(steps):
         with timer("batch"):
-            background = training_background(config, dataset, state.batch_rays, state.generator)
-            rays, target = sample_batch(dataset.split("train"), dataset, state.batch_rays, state.generator, background)
+            rays, target, background = training_batch(state, config, dataset, TrainSync())
         with timer("grid_refresh"):
             model.before_step(state.step)
         with timer("forward"):  # the field with gradients and the compositing (the march is timed apart)
@@ -144,8 +145,8 @@ def main() -> None:
         config = TrainConfig(data=str(DNERF / args.scene), model=args.model, steps=10**6,
                              model_overrides=overrides).with_preset_defaults()
     dataset = load_dataset(config.data)
-    state = init_state(config, dataset, device, args.resume or ROOT / "runs" / "step_profile",
-                        resume=args.resume is not None)
+    saved = None if args.resume is None else load_checkpoint(args.resume, device)
+    state = init_state(config, dataset, device, saved, args.resume)
     start_step = state.step
     start = time.perf_counter()
     for _ in range(args.warmup):

@@ -285,11 +285,13 @@ def add_eval(sub) -> None:
                    help="decomp: a pixel is dynamic where its mask exceeds this (mask_iou, mask_f1 against masks/)")
     p.add_argument("--quiet", action="store_true")
 
-    def run(args: argparse.Namespace) -> str:
+    def run(args: argparse.Namespace) -> str | None:
         from pipeline.evaluate import evaluate
 
         m = evaluate(args.run_dir, args.split, args.every, args.device, args.chunk, show_progress=not args.quiet,
                      mask_threshold=args.mask_threshold)
+        if not m:
+            return None  # under torchrun, rank 0 says how evaluation went
         layers = "".join(f", {label} {m[key]:{fmt}}" for key, label, fmt in (
             ("mask_iou", "mask IoU", ".3f"), ("static_psnr", "static layer PSNR", ".2f")) if m.get(key) is not None)
         return (f"{args.run_dir}/eval/{m['split']}: PSNR {m['psnr']:.2f} dB, SSIM {m['ssim']:.4f} over "
@@ -324,7 +326,7 @@ def add_render_orbit(sub) -> None:
     p.add_argument("--chunk", type=int, default=8192)
     p.add_argument("--quiet", action="store_true")
 
-    def run(args: argparse.Namespace) -> str:
+    def run(args: argparse.Namespace) -> str | None:
         from pipeline.render import OrbitConfig, render_orbit
 
         config = OrbitConfig(frames=args.frames, fps=args.fps, radius=args.radius, elevation_deg=args.elevation,
@@ -332,6 +334,8 @@ def add_render_orbit(sub) -> None:
                              fixed_camera=args.fixed_camera, canonical=args.canonical, full_circle=args.full_circle,
                              layer=args.layer)
         s = render_orbit(args.run_dir, config, args.device, args.chunk, show_progress=not args.quiet)
+        if not s:
+            return None  # under torchrun, rank 0 says where the videos went
         deformation = f"\ndeformation video: {s['deformation']}" if "deformation" in s else ""
         return f"orbit video: {s['orbit']}\ndepth video: {s['depth']}{deformation}"
 

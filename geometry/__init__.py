@@ -32,8 +32,7 @@ from geometry.conventions import (
 )
 from geometry.encoding import encoded_size, positional_encoding
 from geometry.errors import InputError, RunError
-from geometry.paths import (OrbitSpec, angular_steps_deg, arc, captured_arc_deg, look_at, orbit, orbit_from_cameras,
-                            spiral)
+from geometry.paths import OrbitSpec, angular_steps_deg, arc, captured_arc_deg, look_at, orbit, orbit_from_cameras, spiral
 from geometry.poses import (
     Sim3,
     TrajectoryComparison,
@@ -42,5 +41,5 @@ from geometry.poses import (
     rotation_error_deg,
     umeyama,
 )
-from geometry.rays import RayBundle, image_rays, pixel_grid, rays_from_pixels, sample_pixels
+from geometry.rays import RayBundle, image_rays, pixel_grid, rays_from_pixels, sample_patches, sample_pixels
 from geometry.sampling import merge_samples, midpoints_to_bins, sample_pdf, stratified_t

@@ -30,6 +30,9 @@ class RayBundle:
     near: Tensor  # [..., 1]
     far: Tensor  # [..., 1]
     times: Tensor | None = None  # [..., 1]
+    # [..., 1] in [0, 1): where a training ray's first stratified sample sits within its first step (drawn with
+    # the batch, so a batch is one generator's draw); None: the renderer draws it
+    jitter: Tensor | None = None
 
     @property
     def shape(self) -> torch.Size:
@@ -134,15 +137,40 @@ def sample_pixels(cameras: Cameras, num_rays: int, generator: torch.Generator | 
     """
     if num_rays < 1:
         raise InputError(f"num_rays must be at least 1, got {num_rays}")
-    widths, heights = cameras.width, cameras.height
+    return _uniform_positions(cameras.width, cameras.height, num_rays, generator)
+
+
+def sample_patches(cameras: Cameras, num_patches: int, size: int, generator: torch.Generator | None = None
+                   ) -> tuple[Tensor, Tensor]:
+    """``num_patches`` squares of ``size x size`` pixels, each inside one image, their corners drawn uniformly
+    over all the places a patch fits (RobustNeRF's patch batches: a loss can tell a blob from scattered pixels).
+
+    Returns ``(camera_indices [P * size^2] long, pixel_indices [P * size^2, 2] long (x, y))``, each patch's
+    pixels consecutive and row by row; ``size`` 1 draws what :func:`sample_pixels` draws.
+    """
+    if num_patches < 1 or size < 1:
+        raise InputError(f"num_patches and size must be at least 1, got {num_patches} and {size}")
+    if bool(((cameras.width < size) | (cameras.height < size)).any()):
+        raise InputError(f"a {size}x{size} ray patch does not fit in the smallest image "
+                         f"({int(cameras.width.min())}x{int(cameras.height.min())}); use a smaller patch")
+    camera_indices, corners = _uniform_positions(cameras.width - size + 1, cameras.height - size + 1, num_patches,
+                                                 generator)
+    offsets = torch.stack(torch.meshgrid(torch.arange(size), torch.arange(size), indexing="xy"), -1).reshape(-1, 2)
+    pixels = (corners[:, None, :] + offsets[None]).reshape(-1, 2)  # [P * size^2, 2]
+    return camera_indices.repeat_interleave(size * size), pixels
+
+
+def _uniform_positions(widths: Tensor, heights: Tensor, count: int, generator: torch.Generator | None
+                       ) -> tuple[Tensor, Tensor]:
+    """``count`` positions ``(image [N], (x, y) [N, 2])`` uniform over the ``widths[i] x heights[i]`` grids."""
     counts = widths * heights
     if bool((counts == counts[0]).all()):  # common case: one image size, no search needed
-        flat = torch.randint(0, int(counts.sum()), (num_rays,), generator=generator)
+        flat = torch.randint(0, int(counts.sum()), (count,), generator=generator)
         camera_indices = flat // counts[0]
         local = flat % counts[0]
     else:
         offsets = torch.cumsum(counts, 0)
-        flat = torch.randint(0, int(offsets[-1]), (num_rays,), generator=generator)
+        flat = torch.randint(0, int(offsets[-1]), (count,), generator=generator)
         camera_indices = torch.searchsorted(offsets, flat, right=True)
         local = flat - (offsets - counts)[camera_indices]
     w = widths[camera_indices]

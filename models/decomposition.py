@@ -66,13 +66,31 @@ def skewed_binary_entropy(share: Tensor, skew: float) -> Tensor:
     return -(x * torch.log(x) + (1 - x) * torch.log1p(-x))
 
 
-def trimmed_mse(prediction: Tensor, target: Tensor, quantile: float) -> Tensor:
-    """The MSE ``[R, 3]`` over the rays whose squared error is at most its ``quantile`` over the batch
-    (RobustNeRF's trimmed loss, per ray): what the prediction cannot explain, beyond that share of the rays,
-    does not pull on it. The threshold carries no gradient."""
+def trimmed_mse(prediction: Tensor, target: Tensor, quantile: float, patch: int = 1, share: float = 0.5) -> Tensor:
+    """The MSE ``[R, 3]`` over the rays RobustNeRF's trimmed loss keeps: a ray is an outlier when its squared
+    error is above its ``quantile`` over the batch; what the prediction cannot explain, beyond that share of the
+    rays, does not pull on it. The threshold carries no gradient.
+
+    ``patch`` > 1: the rays come in ``patch x patch`` squares (consecutive, :func:`geometry.sample_patches`), and
+    an outlier counts only where at least ``share`` of its square are outliers too: a moving object is a blob of
+    outliers, while fine detail the field has not learnt yet (an edge, fur) is a few scattered ones and keeps
+    teaching it (RobustNeRF's neighbourhood rule)."""
     error = ((prediction - target) ** 2).mean(-1)
-    inlier = error <= torch.quantile(error.detach(), quantile)
-    return error[inlier].mean()
+    outlier = error > torch.quantile(error.detach(), quantile)
+    if patch > 1:
+        if error.numel() % (patch * patch):
+            raise ValueError(f"{error.numel()} rays are not whole {patch}x{patch} patches")
+        squares = outlier.reshape(-1, patch * patch)
+        crowded = squares.float().mean(-1, keepdim=True) >= share
+        outlier = (squares & crowded).reshape(-1)
+    return error[~outlier].mean()
+
+
+def masked_mse(prediction: Tensor, target: Tensor, mask: Tensor) -> Tensor:
+    """The MSE ``[R, 3]`` with each ray weighted by ``1 - mask [R, 1]`` (the share of the pixel the dynamic layer
+    does not cover), over the rays' total weight: the static field's loss once the dynamic field holds what moves."""
+    weight = (1.0 - mask.clamp(0, 1))[:, 0]
+    return (weight * ((prediction - target) ** 2).mean(-1)).sum() / weight.sum().clamp(min=1e-6)
 
 
 def ramped(weight: float, start_fraction: float, progress: float) -> float:
@@ -143,6 +161,11 @@ class DecompositionLoss:
     robust_static: float = 0.0
     robust_until: float = 1.0  # the robust static field lasts this first fraction of training; then both fields
     # learn from the full render, as without it (the dynamic field holds what moves by then)
+    robust_patch: int = 1  # > 1: training rays in squares of this side; an outlier is trimmed only in a crowd of them
+    robust_share: float = 0.5  # the share of a square's rays that must be outliers for any of them to be trimmed
+    # from this fraction of training on, the static field's rays are weighted by 1 - the dynamic mask instead of
+    # trimmed (the trim found what moves; it would keep dropping the hardest detail too). 1: never
+    robust_release: float = 1.0
 
 
 class DecompositionRenderer(OccupancyRenderer):
@@ -153,6 +176,8 @@ class DecompositionRenderer(OccupancyRenderer):
                  steps_per_cell: float = 2.0, loss: LossConfig | None = None, **kwargs):
         super().__init__(field, grid, steps_per_cell, loss=loss, **kwargs)
         self.decomposition = decomposition
+        if decomposition.robust_static > 0:
+            self.ray_patch = decomposition.robust_patch
         self.progress = 0.0
 
     def before_step(self, step: int, progress: float = 0.0) -> None:
@@ -210,7 +235,12 @@ class DecompositionRenderer(OccupancyRenderer):
         losses = super().losses(output, target)
         d = self.decomposition
         if "static_alone_rgb" in output.layers:
-            losses["static_robust"] = trimmed_mse(output.layers["static_alone_rgb"], target, d.robust_static)
+            static_rgb = output.layers["static_alone_rgb"]
+            if self.progress < d.robust_release:
+                losses["static_robust"] = trimmed_mse(static_rgb, target, d.robust_static, self.ray_patch,
+                                                      d.robust_share)
+            else:  # released: every ray teaches the static field, as much as the dynamic field does not cover it
+                losses["static_robust"] = masked_mse(static_rgb, target, output.layers["mask"].detach())
         weights = {"entropy": ramped(d.entropy, d.entropy_ramp, self.progress), "dynamic_area": d.dynamic_area,
                    "shadow": d.shadow, "persistence": d.persistence,
                    "mask_entropy": ramped(d.mask_entropy, d.entropy_ramp, self.progress)}

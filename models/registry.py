@@ -102,7 +102,8 @@ def _decomposition(values: dict, aabb: Tensor) -> nn.Module:
                              shadow=values["shadow_weight"] if shadow else 0.0,
                              persistence=values["persistence_weight"], mask_entropy=values["mask_entropy_weight"],
                              static_delay=values["static_delay"], robust_static=values["robust_static"],
-                             robust_until=values["robust_until"])
+                             robust_until=values["robust_until"], robust_patch=values["robust_patch"],
+                             robust_share=values["robust_share"], robust_release=values["robust_release"])
     field = DecomposedField(static, dynamic, shadow, persistence=values["persistence_weight"] > 0)
     return DecompositionRenderer(field, _grid(values, aabb), loss,
                                  **_occupancy_settings(values))

@@ -83,6 +83,7 @@ class Renderer(nn.Module):
     def __init__(self, loss: LossConfig | None = None):
         super().__init__()
         self.loss = loss or LossConfig()
+        self.ray_patch = 1  # training rays come in squares of this many pixels a side (a loss that needs them)
 
     def before_step(self, step: int, progress: float = 0.0) -> None:
         """Called before training step ``step``, ``progress`` in [0, 1] of the way through training (an occupancy
@@ -231,7 +232,10 @@ class OccupancyRenderer(Renderer):
         t_enter, t_exit = ray_box_interval(rays, self.grid.occupied_aabb)  # nothing to sample outside it
         dt = (self.step_size / rays.directions.norm(dim=-1, keepdim=True))[:, 0]  # world step -> ray parameter
         t_enter, t_exit = t_enter[:, 0], t_exit[:, 0]
-        offset = torch.rand_like(t_enter) if randomized else torch.full_like(t_enter, 0.5)
+        if not randomized:
+            offset = torch.full_like(t_enter, 0.5)
+        else:
+            offset = torch.rand_like(t_enter) if rays.jitter is None else rays.jitter[:, 0].to(t_enter)
         span = ((t_exit - t_enter) / dt).clamp(min=0)
         total = min(int(span.max().ceil()) if span.numel() else 0, self.max_samples)
         alive = (span > 0).nonzero()[:, 0]

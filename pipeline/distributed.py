@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import contextlib
 import os
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass
 from datetime import timedelta
 
@@ -25,9 +26,9 @@ from geometry.errors import InputError, RunError
 
 TIMEOUT_VARIABLE = "VIDNERF_DIST_TIMEOUT"
 DEFAULT_TIMEOUT_S = 300.0
-# Per-rank seeds: rank r, step s draw from seed + r * RANK_STRIDE + s * STEP_STRIDE (mod 2^63). Large odd
-# constants (the golden ratio's and splitmix64's) so nearby seeds, ranks and steps never give the same stream.
-RANK_STRIDE = 0x9E3779B97F4A7C15
+# The seeds of step s's random draws: seed + stream * STREAM_STRIDE + s * STEP_STRIDE (mod 2^63). Large odd
+# constants (the golden ratio's and splitmix64's) so nearby seeds, streams and steps never give the same stream.
+STREAM_STRIDE = 0x9E3779B97F4A7C15
 STEP_STRIDE = 0xBF58476D1CE4E5B9
 
 
@@ -131,12 +132,10 @@ def split(total: int, world: int, name: str) -> int:
     return total // world
 
 
-def rank_seed(seed: int, rank: int, step: int = 0) -> int:
-    """The seed of ``rank``'s random streams from training step ``step`` on: ``seed`` itself for rank 0 at
-    step 0 (a one-process run's streams), others apart by the odd strides above."""
-    if rank == 0 and step == 0:
-        return seed
-    return (seed + rank * RANK_STRIDE + step * STEP_STRIDE) % 2**63
+def batch_seed(seed: int, step: int, stream: int = 0) -> int:
+    """The seed of training step ``step``'s draws (stream 0: its batch; 1: the rest, e.g. an occupancy grid's
+    probes), the same in every process; ``seed`` itself for step 0's batch."""
+    return (seed + stream * STREAM_STRIDE + step * STEP_STRIDE) % 2**63
 
 
 def _first_line(error: BaseException) -> str:
@@ -164,22 +163,22 @@ def barrier(group: Group) -> None:
             dist.all_reduce(torch.zeros(1))
 
 
-def broadcast_object(value, group: Group):
+def broadcast_object(value, group: Group, what: str = "the start of training"):
     """Rank 0's ``value`` (anything picklable), on every rank."""
     if not group.active:
         return value
     box = [value if group.is_main else None]
-    with _collective(group, "the start of training"):
+    with _collective(group, what):
         dist.broadcast_object_list(box, src=0)
     return box[0]
 
 
-def gather_objects(value, group: Group) -> list | None:
+def gather_objects(value, group: Group, what: str = "a checkpoint") -> list | None:
     """Every rank's ``value``, in rank order, on rank 0 (None on the others); ``[value]`` in one process."""
     if not group.active:
         return [value]
     gathered = [None] * group.world if group.is_main else None
-    with _collective(group, "a checkpoint"):
+    with _collective(group, what):
         dist.gather_object(value, gathered, dst=0)
     return gathered
 
@@ -256,13 +255,13 @@ def combine_grid_max(grid, step_size: float, group: Group) -> None:
     grid.refresh_occupancy(step_size)
 
 
-class TrainSync:
-    """What the training loop (:mod:`pipeline.train`) asks of the other ranks. In one process (:data:`SINGLE`)
-    each method does exactly what the loop did before there were ranks: it returns its input or calls
-    ``model.before_step``, nothing else."""
+class Rendezvous:
+    """Rank 0 prepares a command's work (checks its input, takes the run folder's lock, loads) while the other
+    ranks wait; then it sends them what they need (:meth:`start`), or why it stopped (:meth:`abort`), so they
+    stop with that reason rather than a timeout. In one process every method returns at once."""
 
-    def __init__(self, group: Group = SINGLE):
-        self.group, self.started = group, False
+    def __init__(self, group: Group = SINGLE, what: str = "training"):
+        self.group, self.what, self.started = group, what, False
 
     @property
     def is_main(self) -> bool:
@@ -272,9 +271,9 @@ class TrainSync:
     def world(self) -> int:
         return self.group.world
 
-    def start(self, config) -> None:
-        """Rank 0, once the run folder is ready: send the other ranks the config to train with."""
-        broadcast_object(("ready", config), self.group)
+    def start(self, payload) -> None:
+        """Rank 0, once ready: send the other ranks ``payload`` (anything picklable)."""
+        broadcast_object(("ready", payload), self.group, f"the start of {self.what}")
         self.started = True
 
     def abort(self, error: BaseException) -> None:
@@ -282,46 +281,65 @@ class TrainSync:
         if self.group.active and self.is_main and not self.started:
             self.started = True
             with contextlib.suppress(RunError):
-                broadcast_object(("failed", f"{type(error).__name__}: {_first_line(error)}"), self.group)
+                broadcast_object(("failed", f"{type(error).__name__}: {_first_line(error)}"), self.group,
+                                 f"the start of {self.what}")
 
     def wait_for_start(self):
-        """The other ranks: rank 0's config once it has prepared the run folder; RunError if it failed."""
-        status, payload = broadcast_object(None, self.group)
+        """The other ranks: rank 0's payload once it is ready; RunError if it failed."""
+        status, payload = broadcast_object(None, self.group, f"the start of {self.what}")
         self.started = True
         if status != "ready":
-            raise RunError(f"process {self.group.rank} of {self.world}: process 0 stopped before training "
+            raise RunError(f"process {self.group.rank} of {self.world}: process 0 stopped before {self.what} "
                            f"({payload})")
         return payload
 
-    def seed_this_rank(self, seed: int) -> int:
-        """The batch generator's seed; ranks other than 0 also reseed torch's global generator with it (after
-        the model was built from ``seed``, identically on every rank)."""
-        own = rank_seed(seed, self.group.rank)
-        if own != seed:
-            torch.manual_seed(own)
-        return own
+    def in_turns(self, items: list, work: Callable) -> Iterator:
+        """``work(item)`` for every item, the ranks taking turns (round r: rank k does item ``r * world + k``);
+        rank 0 gets every result in the order of ``items``, the others none. A rank whose work raised makes every
+        rank stop at the end of that round: it with its own error, the others with a RunError."""
+        for start in range(0, len(items), self.world):
+            index = start + self.group.rank
+            failure, result = None, None
+            if index < len(items):
+                try:
+                    result = work(items[index])
+                except BaseException as error:  # told to the others below, then raised here
+                    failure = error
+            if not all_true(failure is None, self.group):
+                if failure is not None:
+                    raise failure
+                raise RunError(f"process {self.group.rank} of {self.world}: another process failed during "
+                               f"{self.what}; its own message says why")
+            gathered = gather_objects(result, self.group, self.what)
+            if self.is_main:
+                yield from gathered[:len(items) - start]
 
-    def resumed_rng(self, saved: dict, seed: int) -> dict:
-        """This rank's ``generator`` and ``torch_rng`` states to resume from: its own from a checkpoint written
-        by as many ranks, else fresh ones from (seed, rank, step)."""
-        if saved.get("world_size", 1) == self.world:  # checkpoints without world_size: one process wrote them
-            own = saved if self.is_main else (saved.get("ranks") or [None] * self.world)[self.group.rank]
-            if own is not None:
-                return {"generator": own["generator"], "torch_rng": own["torch_rng"]}
-        state = torch.Generator().manual_seed(rank_seed(seed, self.group.rank, int(saved["step"]))).get_state()
-        return {"generator": state, "torch_rng": state.clone()}
 
-    def local_batch(self, global_rays: int) -> int:
-        """This rank's rays per batch from a checkpoint's (global) figure."""
-        return max(1, global_rays // self.world)
+class TrainSync(Rendezvous):
+    """What the training loop (:mod:`pipeline.train`) asks of the other ranks. In one process (:data:`SINGLE`)
+    each method does exactly what the loop did before there were ranks: it returns its input or calls
+    ``model.before_step``, nothing else."""
 
-    def checkpoint(self, payload: dict, gather: bool = True) -> dict:
-        """The checkpoint to write: ``payload`` (rank 0's state) with the world size, the global batch and, with
-        ``gather`` (a collective: every rank must call it), every rank's random states."""
-        payload = {**payload, "world_size": self.world, "batch_rays": payload["batch_rays"] * self.world}
-        if self.group.active and gather:
-            payload["ranks"] = gather_objects({k: payload[k] for k in ("generator", "torch_rng")}, self.group)
-        return payload
+    def __init__(self, group: Group = SINGLE):
+        super().__init__(group, "training")
+
+    def share(self, num_rays: int) -> slice:
+        """This rank's slice of a batch of ``num_rays`` (a multiple of the world) that every rank drew alike."""
+        size = num_rays // self.world
+        return slice(self.group.rank * size, (self.group.rank + 1) * size)
+
+    def mean(self, value: float) -> float:
+        """The mean of ``value`` over the ranks (e.g. samples per ray, which sets the next batch's size)."""
+        if not self.group.active:
+            return value
+        total = torch.tensor([value], dtype=torch.float64)
+        with _collective(self.group, "the batch size"):
+            dist.all_reduce(total)
+        return float(total) / self.world
+
+    def checkpoint(self, payload: dict) -> dict:
+        """The checkpoint to write: ``payload`` (rank 0's state: every rank's is the same) and the world size."""
+        return {**payload, "world_size": self.world}
 
     def start_model(self, model: torch.nn.Module) -> None:
         broadcast_parameters(model, self.group)
@@ -347,8 +365,6 @@ class TrainSync:
         """What config.json says of the ranks (nothing in one process)."""
         if not self.group.active:
             return {}
-        per_rank = {"batch_rays_per_rank": config.batch_rays // self.world}
-        if config.target_samples:
-            per_rank["target_samples_per_rank"] = config.target_samples // self.world
-        return {"distributed": {"world_size": self.world, "backend": self.group.backend, **per_rank,
+        return {"distributed": {"world_size": self.world, "backend": self.group.backend,
+                                "batch_rays_per_rank": config.batch_rays // self.world,
                                 "timeout_s": self.group.timeout_s}}

@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import contextlib
 import time
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass, replace
 from pathlib import Path
 
@@ -22,9 +23,10 @@ from models.decomposition import layer_renderer, layers_of, mask_scores
 from models.registry import build_model
 from models.rendering import RenderOutput, render_chunked
 from pipeline.data.datasets import Dataset, load_dataset
-from pipeline.data.images import save_rgb
+from pipeline.data.images import encode_rgb
 from pipeline.data.references import LayerReferences
-from pipeline.io import atomic_write_json
+from pipeline.distributed import Rendezvous, process_group
+from pipeline.io import atomic_write_bytes, atomic_write_json
 from pipeline.metrics import mse, mse_to_psnr, pooled_psnr
 from pipeline.outputs import locked, staged_output
 from pipeline.progress import progress
@@ -50,13 +52,33 @@ def load_run(run: Path, device: str = "auto") -> LoadedRun:
     if not (Path(run) / "checkpoint.pt").exists():
         load_checkpoint(Path(run), dev)  # its one-line error, before the dataset is read
     dataset = load_dataset(Path(config.data), config.downscale, config.background, config.holdout_times)
-    if dev.type == "cpu":
-        fused.flush_denormals()
-    model = build_model(config.model_config, dataset.aabb).to(dev)
     state = load_checkpoint(Path(run), dev)
-    load_weights(model, state["model"], Path(run))
+    return _loaded(config, dataset, state["model"], int(state["step"]), dev, Path(run))
+
+
+def _loaded(config: TrainConfig, dataset: Dataset, weights: dict, step: int, device: torch.device, run: Path
+            ) -> LoadedRun:
+    if device.type == "cpu":
+        fused.flush_denormals()
+    model = build_model(config.model_config, dataset.aabb).to(device)
+    load_weights(model, weights, run)
     model.eval()
-    return LoadedRun(config, dataset, model, dev, int(state["step"]))
+    return LoadedRun(config, dataset, model, device, step)
+
+
+def shared_run(loaded: LoadedRun) -> dict:
+    """What the other ranks of a rendering command need of rank 0's loaded run (:func:`run_from_shared`)."""
+    return {"config": loaded.config, "step": loaded.step,
+            "weights": {k: v.cpu() for k, v in loaded.model.state_dict().items()}}
+
+
+def run_from_shared(shared: dict, device: str) -> LoadedRun:
+    """A rank other than 0: rank 0's run (its settings and weights) over this machine's copy of the dataset."""
+    config = shared["config"]
+    dataset = load_dataset(Path(config.data), config.downscale, config.background, config.holdout_times)
+    dev = resolve_device(device)
+    weights = {k: v.to(dev) for k, v in shared["weights"].items()}
+    return _loaded(config, dataset, weights, shared["step"], dev, Path("<process 0's run>"))
 
 
 def render_view(loaded: LoadedRun, cameras: Cameras, index: int, time_value: float | None = None,
@@ -121,16 +143,16 @@ def evaluated_layers(loaded: LoadedRun, references: LayerReferences) -> dict[str
     return {name: layer_renderer(loaded.model, name) for name in names}
 
 
-def _evaluate_layers(out: Path, loaded: LoadedRun, layers: dict, references: LayerReferences, data, i: int,
-                     time_value: float | None, full: RenderOutput, chunk: int, mask_threshold: float) -> dict:
-    """Render and save the other layers (and the mask) of view ``i``; their per-image scores."""
+def _evaluate_layers(files: dict[str, bytes], loaded: LoadedRun, layers: dict, references: LayerReferences, data,
+                     i: int, time_value: float | None, full: RenderOutput, chunk: int, mask_threshold: float) -> dict:
+    """Render the other layers (and the mask) of view ``i`` into ``files``; their per-image scores."""
     ds, name = loaded.dataset, data.names[i]
     height, width = data.images.shape[1:3]
     entry = {}
     for layer, renderer in layers.items():
         result = render_view(replace(loaded, model=renderer), data.cameras, i, time_value, chunk)
-        save_rgb(out / f"{name}_{layer}_rgb.png", result.rgb)
-        save_rgb(out / f"{name}_{layer}_depth.png", colorize_depth(result.depth, ds.near, ds.far))
+        files[f"{name}_{layer}_rgb.png"] = encode_rgb(result.rgb)
+        files[f"{name}_{layer}_depth.png"] = encode_rgb(colorize_depth(result.depth, ds.near, ds.far))
         truth = references.load(layer, name, width, height) if layer == "static" else None
         if truth is not None:
             error = mse(result.rgb, truth)
@@ -138,7 +160,7 @@ def _evaluate_layers(out: Path, loaded: LoadedRun, layers: dict, references: Lay
                          static_ssim_valid=ssim(result.rgb, truth, "valid"))
     if "mask" in full.layers:
         mask = full.layers["mask"]
-        save_rgb(out / f"{name}_mask.png", mask.clamp(0, 1).expand(*mask.shape[:-1], 3))
+        files[f"{name}_mask.png"] = encode_rgb(mask.clamp(0, 1).expand(*mask.shape[:-1], 3))
         truth = references.load("mask", name, width, height)
         if truth is not None:
             scores = mask_scores(mask[..., 0] > mask_threshold, truth)
@@ -199,45 +221,116 @@ def run_for_rendering(run: Path, command: str, device: str, chunk: int):
         yield load_run(run, device)
 
 
+def on_every_rank(what: str, device: str, main: Callable[[Rendezvous], dict],
+                  follow: Callable[[LoadedRun, Rendezvous], None]) -> dict:
+    """A rendering command on every rank of torchrun's group; in one process just ``main``. Rank 0 runs
+    ``main(rendezvous)``: it checks, locks and loads, calls ``rendezvous.start(shared_run(loaded))`` and renders its
+    turns through ``rendezvous.in_turns``, writing every result. The other ranks receive rank 0's run and render
+    their turns (``follow``), writing nothing; they return ``{}``, rank 0 its summary. Each rank takes its own
+    command line's settings (torchrun gives them all the same)."""
+    with process_group() as group:
+        rendezvous = Rendezvous(group, what)
+        if not rendezvous.is_main:
+            follow(run_from_shared(rendezvous.wait_for_start(), device), rendezvous)
+            return {}
+        try:
+            return main(rendezvous)
+        except BaseException as error:
+            rendezvous.abort(error)  # before start: the others stop with this reason
+            raise
+
+
 def evaluate(run: Path, split: str = "test", every: int = 1, device: str = "auto", chunk: int = DEFAULT_CHUNK,
              show_progress: bool = True, mask_threshold: float = DEFAULT_MASK_THRESHOLD) -> dict:
     """Render every ``every``-th image of ``split``; writes images and ``metrics.json`` to ``RUN/eval/<split>/``
     (built beside it and swapped in when complete: a failed evaluation keeps the previous one). A layered model
     also writes its static and dynamic layers and its mask, scored against the dataset's ``masks/`` and
-    ``static/`` where it has them (``mask_threshold``: a pixel is dynamic where the mask exceeds it)."""
+    ``static/`` where it has them (``mask_threshold``: a pixel is dynamic where the mask exceeds it).
+
+    Under torchrun the ranks take turns at the images and rank 0 writes them all (:func:`on_every_rank`): the
+    same files as one process."""
     if every < 1:
         raise InputError(f"--every must be at least 1, got {every}")
     if not 0 < mask_threshold < 1:
         raise InputError(f"--mask-threshold must lie strictly between 0 and 1, got {mask_threshold}")
-    with run_for_rendering(run, "eval", device, chunk) as loaded:
+
+    def main(rendezvous: Rendezvous) -> dict:
+        with run_for_rendering(run, "eval", device, chunk) as loaded:
+            loaded.dataset.split(split)  # an unknown split: its error before any output
+            with staged_output(Path(run) / "eval" / split, "eval", overwrite=True) as out:
+                rendezvous.start(shared_run(loaded))
+                plan = EvalPlan.of(loaded, split, every)
+                views = _views(loaded, plan, chunk, mask_threshold, rendezvous, show_progress)
+                return _write_evaluation(out, loaded, plan, views, mask_threshold)
+
+    def follow(loaded: LoadedRun, rendezvous: Rendezvous) -> None:
+        for _ in _views(loaded, EvalPlan.of(loaded, split, every), chunk, mask_threshold, rendezvous, False):
+            pass
+
+    return on_every_rank("evaluation", device, main, follow)
+
+
+@dataclass
+class EvalPlan:
+    """What an evaluation renders: the split's images ``indices``, the layers beside the full render and the
+    references they are scored against; built the same on every rank."""
+    split: str
+    every: int
+    data: object  # the split (pipeline.data.datasets.Split)
+    indices: list[int]
+    references: LayerReferences
+    layers: dict[str, torch.nn.Module]
+
+    @classmethod
+    def of(cls, loaded: LoadedRun, split: str, every: int) -> "EvalPlan":
         data = loaded.dataset.split(split)
-        with staged_output(Path(run) / "eval" / split, "eval", overwrite=True) as out:
-            return _evaluate_into(out, loaded, data, split, every, chunk, show_progress, mask_threshold)
+        references = LayerReferences.find(loaded.dataset.root)
+        with torch.random.fork_rng(devices=[]):  # a layer with a grid of its own probes it at jittered points:
+            torch.manual_seed(0)  # the same points on every rank and in every evaluation
+            layers = evaluated_layers(loaded, references)
+        return cls(split, every, data, list(range(0, len(data), every)), references, layers)
 
 
-def _evaluate_into(out: Path, loaded: LoadedRun, data, split: str, every: int, chunk: int,
-                   show_progress: bool, mask_threshold: float) -> dict:
+def _views(loaded: LoadedRun, plan: EvalPlan, chunk: int, mask_threshold: float, rendezvous: Rendezvous,
+           show_progress: bool) -> Iterator[tuple[dict, dict[str, bytes]]]:
+    """Each evaluated image's scores and files (name -> PNG bytes), in order, on rank 0 (the ranks take turns,
+    :meth:`Rendezvous.in_turns`); every rank must iterate it to the end."""
+    def one_view(i: int) -> tuple[dict, dict[str, bytes]]:
+        return _evaluate_view(loaded, plan, i, chunk, mask_threshold)
+
+    yield from progress(rendezvous.in_turns(plan.indices, one_view), f"eval {plan.split}", enabled=show_progress,
+                        total=len(plan.indices))
+
+
+def _evaluate_view(loaded: LoadedRun, plan: EvalPlan, i: int, chunk: int, mask_threshold: float
+                   ) -> tuple[dict, dict[str, bytes]]:
+    ds, data = loaded.dataset, plan.data
+    time_value = None if data.times is None else float(data.times[i])
+    result = render_view(loaded, data.cameras, i, time_value, chunk)
+    target = data.colors(i, ds.background)
+    name = data.names[i]
+    files = {f"{name}_rgb.png": encode_rgb(result.rgb),
+             f"{name}_depth.png": encode_rgb(colorize_depth(result.depth, ds.near, ds.far)),
+             f"{name}_opacity.png": encode_rgb(result.opacity.expand(*result.opacity.shape[:-1], 3))}
+    error = mse(result.rgb, target)
+    entry = {"name": name, "psnr": mse_to_psnr(error), "mse": error, "ssim": ssim(result.rgb, target),
+             "ssim_valid": ssim(result.rgb, target, "valid")}
+    if time_value is not None:
+        entry["time"] = time_value
+    if plan.layers:
+        entry.update(_evaluate_layers(files, loaded, plan.layers, plan.references, data, i, time_value, result,
+                                      chunk, mask_threshold))
+    return entry, files
+
+
+def _write_evaluation(out: Path, loaded: LoadedRun, plan: EvalPlan, views: Iterator[tuple[dict, dict[str, bytes]]],
+                      mask_threshold: float) -> dict:
     per_image, start = [], time.perf_counter()
-    indices = list(range(0, len(data), every))
-    references = LayerReferences.find(loaded.dataset.root)
-    layers = evaluated_layers(loaded, references)
-    for i in progress(indices, f"eval {split}", enabled=show_progress):
-        time_value = None if data.times is None else float(data.times[i])
-        result = render_view(loaded, data.cameras, i, time_value, chunk)
-        target = data.colors(i, loaded.dataset.background)
-        name = data.names[i]
-        save_rgb(out / f"{name}_rgb.png", result.rgb)
-        save_rgb(out / f"{name}_depth.png", colorize_depth(result.depth, loaded.dataset.near, loaded.dataset.far))
-        save_rgb(out / f"{name}_opacity.png", result.opacity.expand(*result.opacity.shape[:-1], 3))
-        error = mse(result.rgb, target)
-        entry = {"name": name, "psnr": mse_to_psnr(error), "mse": error, "ssim": ssim(result.rgb, target),
-                 "ssim_valid": ssim(result.rgb, target, "valid")}
-        if time_value is not None:
-            entry["time"] = time_value
-        if layers:
-            entry.update(_evaluate_layers(out, loaded, layers, references, data, i, time_value, result, chunk,
-                                          mask_threshold))
+    for entry, files in views:
+        for name, content in files.items():
+            atomic_write_bytes(out / name, content)
         per_image.append(entry)
+    data, split = plan.data, plan.split
     height, width = data.images.shape[1:3]
     metrics = {
         "split": split, "psnr": float(np.mean([e["psnr"] for e in per_image])),
@@ -245,11 +338,11 @@ def _evaluate_into(out: Path, loaded: LoadedRun, data, split: str, every: int, c
         "psnr_pooled": pooled_psnr([e["mse"] for e in per_image]),
         "ssim_valid": float(np.mean([e["ssim_valid"] for e in per_image])), "protocol": METRIC_PROTOCOL,
         "num_images": len(per_image),
-        "every": every, "resolution": [int(width), int(height)], "step": loaded.step,
+        "every": plan.every, "resolution": [int(width), int(height)], "step": loaded.step,
         "seconds_per_image": round((time.perf_counter() - start) / len(per_image), 3), "per_image": per_image,
     }
-    if layers:
-        metrics.update(layer_metrics(per_image, references, set(layers), mask_threshold))
+    if plan.layers:
+        metrics.update(layer_metrics(per_image, plan.references, set(plan.layers), mask_threshold))
     if data.times is not None:  # dynamic data: how the error moves through the clip
         from pipeline.plots import plot_curves
 

@@ -6,6 +6,7 @@ the deformation's size) beside every RGB video. Frames are rendered in chunks wi
 from __future__ import annotations
 
 import math
+from collections.abc import Iterator
 from dataclasses import asdict, dataclass, replace
 from pathlib import Path
 
@@ -19,7 +20,16 @@ from models.decomposition import LAYERS, layer_renderer, layers_of
 from models.dynamic import canonical_renderer
 from models.registry import deformation_models
 from pipeline.data.images import save_rgb
-from pipeline.evaluate import DEFAULT_CHUNK, LoadedRun, colorize_depth, render_view, run_for_rendering
+from pipeline.distributed import Rendezvous
+from pipeline.evaluate import (
+    DEFAULT_CHUNK,
+    LoadedRun,
+    colorize_depth,
+    on_every_rank,
+    render_view,
+    run_for_rendering,
+    shared_run,
+)
 from pipeline.io import atomic_write_json
 from pipeline.progress import progress
 
@@ -127,12 +137,31 @@ def check_orbit(config: OrbitConfig) -> None:
 
 def render_orbit(run: Path, config: OrbitConfig, device: str = "auto", chunk: int = DEFAULT_CHUNK,
                  show_progress: bool = True) -> dict:
+    """Render the orbit's videos into ``run``. Under torchrun the ranks take turns at the frames and rank 0
+    writes the videos (:func:`pipeline.evaluate.on_every_rank`): the same files as one process."""
     check_orbit(config)
-    with run_for_rendering(run, "render-orbit", device, chunk) as loaded:
-        return _render_orbit_of(loaded, Path(run), config, chunk, show_progress)
+
+    def main(rendezvous: Rendezvous) -> dict:
+        with run_for_rendering(run, "render-orbit", device, chunk) as loaded:
+            plan = _orbit_plan(loaded, config)  # its errors before the other ranks start
+            rendezvous.start(shared_run(loaded))
+            return _write_orbit(Path(run), config, plan.times, _frames(plan, chunk, rendezvous, show_progress))
+
+    def follow(loaded: LoadedRun, rendezvous: Rendezvous) -> None:
+        for _ in _frames(_orbit_plan(loaded, config), chunk, rendezvous, False):
+            pass
+
+    return on_every_rank("render-orbit", device, main, follow)
 
 
-def _render_orbit_of(loaded: LoadedRun, run: Path, config: OrbitConfig, chunk: int, show_progress: bool) -> dict:
+@dataclass
+class OrbitPlan:
+    loaded: LoadedRun  # its model the renderer of the asked layer (or of the canonical scene)
+    cameras: Cameras
+    times: list[float | None]
+
+
+def _orbit_plan(loaded: LoadedRun, config: OrbitConfig) -> OrbitPlan:
     spec = loaded.config.model_config.spec
     times = frame_times(config, spec.dynamic)
     if config.canonical and not spec.has_deformation:
@@ -140,7 +169,9 @@ def _render_orbit_of(loaded: LoadedRun, run: Path, config: OrbitConfig, chunk: i
                          f"{loaded.config.model}")
     cameras = orbit_cameras(loaded, config)
     if config.canonical:  # built once: an occupancy model's canonical renderer probes a grid of its own
-        loaded = replace(loaded, model=canonical_renderer(loaded.model))
+        with torch.random.fork_rng(devices=[]):
+            torch.manual_seed(0)  # at the same jittered points on every rank and in every render
+            loaded = replace(loaded, model=canonical_renderer(loaded.model))
     if config.layer != "full":
         if config.canonical:
             raise InputError("--canonical and --layer cannot be combined")
@@ -148,14 +179,34 @@ def _render_orbit_of(loaded: LoadedRun, run: Path, config: OrbitConfig, chunk: i
             raise InputError(f"--layer {config.layer} needs a decomposition run (--model decomp); this run is "
                              f"{loaded.config.model}, which has only the full render")
         loaded = replace(loaded, model=layer_renderer(loaded.model, config.layer))
+    return OrbitPlan(loaded, cameras, times)
+
+
+def _frames(plan: OrbitPlan, chunk: int, rendezvous: Rendezvous, show_progress: bool
+            ) -> Iterator[tuple[np.ndarray, np.ndarray, Tensor | None]]:
+    """Each frame's RGB and depth ``[H, W, 3]`` uint8 and its deformation magnitude, in order, on rank 0 (the ranks
+    take turns); every rank must iterate it to the end."""
+    loaded = plan.loaded
     to_uint8 = lambda x: (x.clamp(0, 1).numpy() * 255 + 0.5).astype(np.uint8)  # noqa: E731
+
+    def one_frame(i: int) -> tuple[np.ndarray, np.ndarray, Tensor | None]:
+        result = render_view(loaded, plan.cameras, i, plan.times[i], chunk)
+        depth = colorize_depth(result.depth, loaded.dataset.near, loaded.dataset.far)
+        return to_uint8(result.rgb), to_uint8(depth), result.deformation_magnitude
+
+    frames = list(range(len(plan.times)))
+    yield from progress(rendezvous.in_turns(frames, one_frame), "render-orbit", enabled=show_progress,
+                        total=len(frames))
+
+
+def _write_orbit(run: Path, config: OrbitConfig, times: list[float | None],
+                 frames: Iterator[tuple[np.ndarray, np.ndarray, Tensor | None]]) -> dict:
     rgb_frames, depth_frames, deformation = [], [], []
-    for i in progress(range(config.frames), "render-orbit", enabled=show_progress):
-        result = render_view(loaded, cameras, i, times[i], chunk)
-        rgb_frames.append(to_uint8(result.rgb))
-        depth_frames.append(to_uint8(colorize_depth(result.depth, loaded.dataset.near, loaded.dataset.far)))
-        if result.deformation_magnitude is not None:
-            deformation.append(result.deformation_magnitude)
+    for rgb, depth, magnitude in frames:
+        rgb_frames.append(rgb)
+        depth_frames.append(depth)
+        if magnitude is not None:
+            deformation.append(magnitude)
     stem = output_stem(config)
     _write_video(run / f"{stem}.mp4", rgb_frames, config.fps)
     _write_video(run / f"{stem}_depth.mp4", depth_frames, config.fps)

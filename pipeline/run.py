@@ -2,7 +2,7 @@
 
 - ``config.json``: every value needed to reproduce the run (written by :mod:`pipeline.train`);
 - ``train_log.jsonl``: one line per logged step (step, seconds, loss, psnr, lr, batch_rays), never a step twice;
-- ``checkpoint.pt``: model, optimiser, step, training seconds, the generators' states; written atomically;
+- ``checkpoint.pt``: model, optimiser, step, training seconds, the batch size; written atomically;
 - ``.previous-run/``: an overwritten run, kept until the new run's first checkpoint;
 - ``eval/<split>/``, ``orbit*``, ``camera*_sweep*``: what ``eval`` and ``render-orbit`` add.
 """
@@ -39,7 +39,7 @@ def load_checkpoint(run: Path, device: torch.device) -> dict:
         raise InputError(f"{run} has no {CHECKPOINT} to resume or evaluate; train first")
     try:
         state = torch.load(path, map_location=device, weights_only=True)
-        missing = {"step", "seconds", "model", "optimizer", "generator", "torch_rng", "batch_rays"} - set(state)
+        missing = {"step", "seconds", "model", "optimizer", "batch_rays"} - set(state)
     except Exception as error:  # torch raises many types for truncated or foreign files
         raise InputError(f"{path} is corrupt or not a vidnerf checkpoint ({type(error).__name__}); "
                          f"restore a good copy or train again without --resume") from None

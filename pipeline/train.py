@@ -2,8 +2,9 @@
 
 A run folder holds ``config.json`` (every value needed to reproduce the run), ``train_log.jsonl`` (one line per
 logged step: step, seconds, loss, psnr, lr) and ``checkpoint.pt`` (model, optimiser, step, elapsed seconds and
-the batch generator's state, so a resumed run continues exactly where it stopped). Checkpoints are written to a
-temporary file and renamed, so a kill during a save leaves the previous one intact; they come every
+the batch size; every random draw of a step is seeded by the seed and the step, see
+:func:`pipeline.train_loop.training_batch`, so a resumed run continues exactly where it stopped). Checkpoints are
+written to a temporary file and renamed, so a kill during a save leaves the previous one intact; they come every
 ``checkpoint_every`` steps or ``checkpoint_minutes`` minutes, whichever is first, and on Ctrl-C, SIGTERM or SIGHUP.
 
 A run folder is locked while a command writes into it (:mod:`pipeline.outputs`). ``--overwrite`` keeps the old run
@@ -34,15 +35,18 @@ from pipeline.outputs import check_output, check_output_path, locked, owned, use
 from pipeline.run import (
     CHECKPOINT,
     half_run,
+    load_checkpoint,
     old_run_kept_until_first_checkpoint,
     restore_previous,
     resume_config,
     run_artifacts,
     truncate_log,
 )
-from pipeline.train_config import TrainConfig, per_rank, read_run_config, recorded_settings, resolve_device
+from pipeline.train_config import TrainConfig, read_run_config, recorded_settings, resolve_device
 
 __all__ = ["TrainConfig", "read_run_config", "train"]
+
+RESUMED = ("step", "seconds", "model", "optimizer", "batch_rays")  # what a resumed run takes from its checkpoint
 
 
 def _write_config(run: Path, config: TrainConfig, dataset: Dataset, sync: TrainSync) -> None:
@@ -141,7 +145,8 @@ def _train_locked(config: TrainConfig, run: Path, resume: bool, overwrite: bool,
     elif not created:
         _check_run_folder(run, overwrite)
     dataset, device = _data_and_device(config, sync)
-    state = train_loop.init_state(per_rank(config, sync.world), dataset, device, run, resume, sync)
+    saved = load_checkpoint(run, device) if resume else None
+    state = train_loop.init_state(config, dataset, device, saved, run)
     if resume:
         if state.step >= config.steps or (config.max_minutes and state.seconds >= 60 * config.max_minutes):
             raise InputError(f"{run} already finished (step {state.step} of {config.steps}, {state.seconds / 60:.1f} "
@@ -149,17 +154,16 @@ def _train_locked(config: TrainConfig, run: Path, resume: bool, overwrite: bool,
         truncate_log(run, state.step)
         if changed:
             _record_resume(run, config, state.step, changed)
-        sync.start(config)
-        return train_loop.run_loop(state, per_rank(config, sync.world), dataset, device, run, show_progress, sync)
+        sync.start((config, {k: saved[k] for k in RESUMED} if sync.group.active else None))
+        return train_loop.run_loop(state, config, dataset, device, run, show_progress, sync)
     # the marker (--overwrite may clear the folder) only where nothing but runs lives
     ours = created or owned(run) or not set(user_entries(run)) - set(run_artifacts(run))
     with old_run_kept_until_first_checkpoint(run, replacing=bool(run_artifacts(run))) as commit:
         if ours and not owned(run):
             write_marker(run, "train")
         _write_config(run, config, dataset, sync)
-        sync.start(config)
-        return train_loop.run_loop(state, per_rank(config, sync.world), dataset, device, run, show_progress, sync,
-                                   commit)
+        sync.start((config, None))
+        return train_loop.run_loop(state, config, dataset, device, run, show_progress, sync, commit)
 
 
 def _data_and_device(config: TrainConfig, sync: TrainSync) -> tuple[Dataset, torch.device]:
@@ -173,11 +177,12 @@ def _data_and_device(config: TrainConfig, sync: TrainSync) -> tuple[Dataset, tor
 
 
 def _follow(run: Path, resume: bool, sync: TrainSync) -> dict:
-    """A rank other than 0: once rank 0 has prepared ``run`` (and, resuming, checked its checkpoint), train the
-    config it sends beside it. Writes nothing: no lock, no log, no checkpoint."""
-    config = sync.wait_for_start()
+    """A rank other than 0: once rank 0 has prepared ``run`` (and, resuming, read its checkpoint), train the
+    config (and from the checkpoint) it sends, beside it. Writes nothing: no lock, no log, no checkpoint."""
+    config, saved = sync.wait_for_start()  # resuming: rank 0's checkpoint, so no other machine needs the run
     dataset, device = _data_and_device(config, sync)
-    local = per_rank(config, sync.world)
-    state = train_loop.init_state(local, dataset, device, run, resume, sync)
-    return train_loop.run_loop(state, local, dataset, device, run, False, sync)
+    if saved is not None:
+        saved = {k: v.to(device) if isinstance(v, torch.Tensor) else v for k, v in saved.items()}
+    state = train_loop.init_state(config, dataset, device, saved, run)
+    return train_loop.run_loop(state, config, dataset, device, run, False, sync)
 

@@ -5,7 +5,7 @@ of the batch."""
 from __future__ import annotations
 
 import json
-from dataclasses import asdict, dataclass, field, replace
+from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
 import torch
@@ -67,20 +67,11 @@ class TrainConfig:
         if self.holdout_times < 0:
             raise InputError(f"--holdout-times must be 0 (off) or at least 2, got {self.holdout_times}")
         self.model_config.resolved()
-        per_rank(self, world)
+        split(self.batch_rays, world, "--batch-rays")  # each process its equal share
 
     @property
     def model_config(self) -> ModelConfig:
         return ModelConfig(self.model, self.preset, dict(self.model_overrides), self.model_saved)
-
-
-def per_rank(config: TrainConfig, world: int) -> TrainConfig:
-    """The config one of ``world`` processes trains with: ``batch_rays`` and ``target_samples`` are global
-    figures, split evenly over the processes (InputError when ``world`` does not divide them)."""
-    if world == 1:
-        return config
-    samples = config.target_samples and split(config.target_samples, world, "the preset's target_samples")
-    return replace(config, batch_rays=split(config.batch_rays, world, "--batch-rays"), target_samples=samples)
 
 
 def resolve_device(name: str) -> torch.device:

@@ -14,14 +14,15 @@ from pathlib import Path
 import torch
 from torch import Tensor
 
+from geometry import RayBundle
 from geometry.errors import Interrupted, RunError
 from models import fused
 from models.registry import build_model
-from pipeline.data.datasets import Dataset, sample_batch
-from pipeline.distributed import TrainSync
+from pipeline.data.datasets import Dataset, sample_batch, whole_batch
+from pipeline.distributed import TrainSync, batch_seed
 from pipeline.metrics import mse_to_psnr
 from pipeline.progress import progress
-from pipeline.run import LOG, kept_message, load_checkpoint, load_weights, save_checkpoint
+from pipeline.run import LOG, kept_message, load_weights, save_checkpoint
 from pipeline.train_config import TrainConfig, learning_rate, training_progress
 
 
@@ -41,21 +42,20 @@ def make_adam(parameters, lr: float, betas: tuple[float, float] = (0.9, 0.999), 
 class TrainState:
     model: torch.nn.Module
     optimizer: torch.optim.Optimizer
-    generator: torch.Generator
     step: int = 0
     seconds: float = 0.0
-    batch_rays: int = 0  # rays in the next batch (adapts when the config has target_samples)
+    batch_rays: int = 0  # rays in the next batch over all processes (adapts when the config has target_samples)
 
     def checkpoint(self) -> dict:
+        # no random state: every draw of a step comes from generators seeded by (seed, step), see batch_seed
         return {"step": self.step, "seconds": self.seconds, "model": self.model.state_dict(),
-                "optimizer": self.optimizer.state_dict(), "generator": self.generator.get_state(),
-                # stratified sampling draws from torch's global generator: restore it too
-                "torch_rng": torch.get_rng_state(), "batch_rays": self.batch_rays}
+                "optimizer": self.optimizer.state_dict(), "batch_rays": self.batch_rays}
 
 
-def init_state(config: TrainConfig, dataset: Dataset, device: torch.device, run: Path, resume: bool,
-                sync: TrainSync | None = None) -> TrainState:
-    sync = sync or TrainSync()  # one process (bench/step_profile.py calls this directly)
+def init_state(config: TrainConfig, dataset: Dataset, device: torch.device, saved: dict | None = None,
+               run: Path | None = None) -> TrainState:
+    """The model and optimiser built from ``config`` (seeded: the same in every process), or continuing from
+    ``saved``, a checkpoint of ``run``."""
     if device.type == "cpu":  # builds the fused plane kernel if needed: before the clock starts
         fused.flush_denormals()
     torch.manual_seed(config.seed)
@@ -63,17 +63,12 @@ def init_state(config: TrainConfig, dataset: Dataset, device: torch.device, run:
     preset = config.model_config.resolved()  # presets that name Adam's betas/eps override make_adam's defaults
     optimizer = make_adam(model.parameters(), config.lr, **{
         name: preset[key] for key, name in (("adam_betas", "betas"), ("adam_eps", "eps")) if key in preset})
-    generator = torch.Generator().manual_seed(sync.seed_this_rank(config.seed))  # the same model, own rays
-    state = TrainState(model, optimizer, generator, batch_rays=config.batch_rays)
-    if resume:
-        saved = load_checkpoint(run, device)
+    state = TrainState(model, optimizer, batch_rays=config.batch_rays)
+    if saved is not None:
         load_weights(model, saved["model"], run)
         load_weights(optimizer, saved["optimizer"], run, "optimizer")
-        rng = sync.resumed_rng(saved, config.seed)
-        generator.set_state(rng["generator"].cpu())
-        torch.set_rng_state(rng["torch_rng"].cpu())
         state.step, state.seconds = int(saved["step"]), float(saved["seconds"])
-        state.batch_rays = sync.local_batch(int(saved["batch_rays"]))
+        state.batch_rays = int(saved["batch_rays"])  # the global batch (checkpoints of any world size)
     return state
 
 
@@ -84,12 +79,33 @@ def training_background(config: TrainConfig, dataset: Dataset, num_rays: int, ge
     return dataset.background
 
 
+def training_batch(state: TrainState, config: TrainConfig, dataset: Dataset, sync: TrainSync
+                   ) -> tuple[RayBundle, Tensor, Tensor]:
+    """This process's share of step ``state.step``'s batch: rays (each with its march jitter), target colours
+    ``[R, 3]`` and background (``[R, 3]`` or ``[3]``).
+
+    The whole batch is a function of (seed, step) alone, drawn alike by every process, which keeps its slice:
+    so a run's rays do not depend on how many processes share it, a resumed run draws what it would have drawn,
+    and with ``target_samples`` off N processes train on exactly one process's batches. It holds
+    ``state.batch_rays`` rounded down to whole shares of whole patches (at least one each)."""
+    patch = state.model.ray_patch
+    num_rays = whole_batch(state.batch_rays, sync.world * patch * patch)
+    generator = torch.Generator().manual_seed(batch_seed(config.seed, state.step))
+    background = training_background(config, dataset, num_rays, generator)
+    rays, target = sample_batch(dataset.split("train"), dataset, num_rays, generator, background, patch)
+    share = sync.share(num_rays)
+    if background.ndim == 2:
+        background = background[share]
+    return rays[share], target[share], background
+
+
 def train_step(state: TrainState, config: TrainConfig, dataset: Dataset, device: torch.device,
-                sync: TrainSync | None = None) -> tuple[float, float]:
+               sync: TrainSync | None = None) -> tuple[float, float]:
     sync = sync or TrainSync()  # one process (bench/step_profile.py calls this directly)
-    background = training_background(config, dataset, state.batch_rays, state.generator)
-    rays, target = sample_batch(dataset.split("train"), dataset, state.batch_rays, state.generator, background)
+    rays, target, background = training_batch(state, config, dataset, sync)
     rays, target, background = rays.map(lambda t: t.to(device)), target.to(device), background.to(device)
+    # what else draws at random in a step (an occupancy grid's probes, a loss's random times): (seed, step) too
+    torch.manual_seed(batch_seed(config.seed, state.step, stream=1))
     progress = training_progress(config, state.step, state.seconds)
     for group in state.optimizer.param_groups:
         group["lr"] = learning_rate(config, progress)
@@ -109,14 +125,14 @@ def train_step(state: TrainState, config: TrainConfig, dataset: Dataset, device:
     state.optimizer.step()
     if config.target_samples and out.samples_per_ray is not None:
         # Constant work per step (instant-ngp's trick): many rays once empty space is skipped, few before.
-        per_ray = max(float(out.samples_per_ray.mean()), 1.0)
+        per_ray = max(sync.mean(float(out.samples_per_ray.mean())), 1.0)
         state.batch_rays = int(min(max(config.target_samples / per_ray, 256), 8 * config.batch_rays))
     return float(loss.detach()), float(mse.detach())
 
 
 def run_loop(state: TrainState, config: TrainConfig, dataset: Dataset, device: torch.device, run: Path,
           show_progress: bool, sync: TrainSync, on_checkpoint=lambda: None) -> dict:
-    """Train from ``state`` to the end of ``config`` (this process's share of the batch); rank 0 alone writes."""
+    """Train from ``state`` to the end of ``config`` (this process's share of each batch); rank 0 alone writes."""
     sync.start_model(state.model)
     limit = math.inf if config.max_minutes is None else config.max_minutes * 60
     start_step, start_seconds, clock, rays_seen = state.step, state.seconds, time.perf_counter(), 0
@@ -129,8 +145,8 @@ def run_loop(state: TrainState, config: TrainConfig, dataset: Dataset, device: t
         bar.unit = "s"
     saved_at = [time.perf_counter(), start_step]
 
-    def save(gather: bool = True) -> None:  # gather: a collective, every rank saves at the same step
-        payload = sync.checkpoint(state.checkpoint(), gather)
+    def save() -> None:
+        payload = sync.checkpoint(state.checkpoint())
         if sync.is_main:
             save_checkpoint(run, payload)
             on_checkpoint()
@@ -139,7 +155,7 @@ def run_loop(state: TrainState, config: TrainConfig, dataset: Dataset, device: t
     psnr, log = float("nan"), open(run / LOG if sync.is_main else os.devnull, "a")
     try:
         while state.step < config.steps:
-            rays_seen += state.batch_rays * sync.world
+            rays_seen += whole_batch(state.batch_rays, sync.world * state.model.ray_patch ** 2)
             loss, mse = train_step(state, config, dataset, device, sync)
             state.step += 1
             state.seconds = start_seconds + time.perf_counter() - clock
@@ -148,7 +164,7 @@ def run_loop(state: TrainState, config: TrainConfig, dataset: Dataset, device: t
                 psnr = mse_to_psnr(mse)
                 log.write(json.dumps({"step": state.step, "seconds": round(state.seconds, 3), "loss": loss,
                                       "psnr": psnr, "lr": state.optimizer.param_groups[0]["lr"],
-                                      "batch_rays": state.batch_rays * sync.world}) + "\n")
+                                      "batch_rays": state.batch_rays}) + "\n")
                 log.flush()
                 bar.set_postfix_str(f"step {state.step}, PSNR {psnr:.2f} dB")
             due = (state.step % config.checkpoint_every == 0
@@ -160,7 +176,7 @@ def run_loop(state: TrainState, config: TrainConfig, dataset: Dataset, device: t
                 break
     except KeyboardInterrupt as interrupt:
         if state.step > saved_at[1]:
-            save(gather=False)  # the other ranks are stopping too, each at its own point
+            save()  # the other ranks are stopping too, each at its own point
         raise Interrupted(f"{interrupt or 'Ctrl-C'}; {kept_message(run, saved_at[1])}") from None
     except RunError as error:
         raise RunError(f"{error} ({kept_message(run, saved_at[1])})") from None

@@ -4,6 +4,7 @@ single-field formula, each loss at known values, the mask metrics, the layers, a
 from __future__ import annotations
 
 import math
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -18,6 +19,7 @@ from models.decomposition import (
     layer_renderer,
     layers_of,
     mask_scores,
+    masked_mse,
     ramped,
     skewed_binary_entropy,
     trimmed_mse,
@@ -204,6 +206,73 @@ def test_trimmed_mse_ignores_the_rays_beyond_its_quantile():
     loss.backward()
     assert (prediction.grad[2:] == 0).all() and (prediction.grad[1] != 0).all()
     assert float(trimmed_mse(prediction.detach(), target, 1.0)) == pytest.approx((0 + 1 + 4 + 100) / 4)
+
+
+def test_masked_mse_weights_each_ray_by_what_the_dynamic_layer_leaves_uncovered():
+    """Errors 1 and 9 (per channel), masks 0 and 0.75: weights 1 and 0.25, so (1 * 1 + 0.25 * 9) / 1.25 = 2.6;
+    a fully covered ray teaches nothing."""
+    prediction, target = torch.tensor([[1.0] * 3, [3.0] * 3]).requires_grad_(), torch.zeros(2, 3)
+    loss = masked_mse(prediction, target, torch.tensor([[0.0], [0.75]]))
+    assert float(loss.detach()) == pytest.approx(2.6)
+    covered = masked_mse(prediction, target, torch.tensor([[0.0], [1.0]]))
+    covered.backward()
+    assert float(covered.detach()) == pytest.approx(1.0) and (prediction.grad[1] == 0).all()
+
+
+@pytest.fixture(scope="module")
+def synthetic_video(tmp_path_factory) -> Path:
+    """A tiny dynamic synthetic video (8 frames, 32x24, the moving sphere), written once for the module."""
+    from pipeline.data.synthetic import SyntheticConfig, render_synthetic_video, write_synthetic_video
+
+    out = tmp_path_factory.mktemp("video") / "video"
+    write_synthetic_video(render_synthetic_video(SyntheticConfig(num_frames=8, width=32, height=24), False), out)
+    return out
+
+
+def test_trimmed_mse_over_patches_trims_a_crowd_of_outliers_and_keeps_scattered_ones():
+    """Two 2x2 patches, all errors 0 but three big ones: in the first patch one outlier (a quarter of it, under
+    the share of one half: kept), in the second two (a half: trimmed). Per ray, all three would be trimmed."""
+    error = torch.tensor([0.0, 3.0, 0.0, 0.0, 5.0, 0.0, 4.0, 0.0])
+    prediction, target = error.sqrt()[:, None].repeat(1, 3).requires_grad_(), torch.zeros(8, 3)
+    loss = trimmed_mse(prediction, target, 0.5, patch=2, share=0.5)
+    assert float(loss.detach()) == pytest.approx(3.0 / 6)
+    loss.backward()
+    assert (prediction.grad[[4, 6]] == 0).all() and (prediction.grad[1] != 0).all()
+    assert float(trimmed_mse(prediction.detach(), target, 0.5)) == pytest.approx(0.0)  # per ray: all three out
+    with pytest.raises(ValueError, match="whole 2x2 patches"):
+        trimmed_mse(prediction[:6], target[:6], 0.5, patch=2)
+
+
+def test_a_patched_robust_decomposition_trains_on_whole_patches(tmp_path, synthetic_video):
+    """``robust_patch`` 3: every training batch is whole 3x3 squares of pixels, and training runs."""
+    from pipeline.data.datasets import load_dataset
+    from pipeline.train import TrainConfig, train
+    from pipeline.train_loop import init_state, train_step
+
+    config = TrainConfig(data=str(synthetic_video), model="decomp", steps=2, batch_rays=100,
+                         model_overrides={"robust_patch": 3}).with_preset_defaults()
+    dataset = load_dataset(synthetic_video)
+    state = init_state(config, dataset, torch.device("cpu"))
+    assert state.model.ray_patch == 3
+    import pipeline.train_loop as loop
+
+    seen = []
+    original = loop.sample_batch
+
+    def recording(*args, **kwargs):
+        rays, colors = original(*args, **kwargs)
+        seen.append(rays.shape[0])
+        return rays, colors
+
+    loop.sample_batch = recording
+    try:
+        train_step(state, config, dataset, torch.device("cpu"))
+    finally:
+        loop.sample_batch = original
+    assert seen[0] % 9 == 0 and seen[0] > 0
+    summary = train(TrainConfig(data=str(synthetic_video), model="decomp", steps=3,
+                                model_overrides={"robust_patch": 3}), tmp_path / "run", show_progress=False)
+    assert summary["step"] == 3
 
 
 def test_robust_static_trains_each_field_from_its_own_render():

@@ -173,8 +173,7 @@ def test_two_ranks_write_what_one_process_writes_and_the_run_resumes_on_one(scen
     assert config["distributed"]["world_size"] == 2 and config["distributed"]["batch_rays_per_rank"] == 32
     assert config["train"]["batch_rays"] == 64  # the global batch, as given
     saved = torch.load(run / "checkpoint.pt", weights_only=True)
-    assert saved["world_size"] == 2 and len(saved["ranks"]) == 2
-    assert not torch.equal(saved["ranks"][0]["generator"], saved["ranks"][1]["generator"])  # each its own rays
+    assert saved["world_size"] == 2 and "ranks" not in saved  # every rank's state is rank 0's
     assert [json.loads(line)["step"] for line in (run / "train_log.jsonl").read_text().splitlines()] == list(
         range(1, 7))
 
@@ -183,6 +182,34 @@ def test_two_ranks_write_what_one_process_writes_and_the_run_resumes_on_one(scen
     assert saved["step"] == 9 and saved["world_size"] == 1
     assert [json.loads(line)["step"] for line in (run / "train_log.jsonl").read_text().splitlines()] == list(
         range(1, 10))
+
+
+def _weights_rank(rank: int, config: TrainConfig, run: Path) -> dict:
+    train(config, run, show_progress=False)
+    return {"step": 1}  # rank 0 saved the checkpoint; the test reads it
+
+
+@pytest.mark.slow
+def test_two_ranks_train_what_one_process_trains_on_the_same_global_batches(scene, tmp_path):
+    """A step's batch is drawn from (seed, step) alone and each rank keeps its half, so with a fixed batch
+    (target_samples off) two ranks see one process's rays. The gradient average then equals the one-process
+    gradient up to float32 summation order (two means of 32 against one of 64: ~1e-7 relative), and after 20
+    Adam steps the parameters agree to 1e-4; a rank's half alone, or a sum instead of a mean, moves them by the
+    learning rate (1e-2) a step. The occupancy grid (a threshold) must not flip a cell either."""
+    from pipeline.evaluate import evaluate
+
+    config = _config(scene, steps=20, target_samples=0, checkpoint_every=20)
+    train(config, tmp_path / "one", show_progress=False)
+    ok(run_ranks(tmp_path, _weights_rank, (config, tmp_path / "two")))
+    one, two = (torch.load(tmp_path / name / "checkpoint.pt", weights_only=True) for name in ("one", "two"))
+    assert one["step"] == two["step"] == 20
+    for key, tensor in one["model"].items():
+        if tensor.is_floating_point():
+            torch.testing.assert_close(two["model"][key], tensor, rtol=0, atol=1e-4, msg=key)
+        else:
+            assert torch.equal(two["model"][key], tensor), key
+    scores = [evaluate(tmp_path / name, "test", show_progress=False)["psnr"] for name in ("one", "two")]
+    assert abs(scores[0] - scores[1]) < 0.05, scores
 
 
 @pytest.mark.slow
@@ -258,12 +285,10 @@ def test_without_torchrun_every_helper_is_a_no_op(monkeypatch):
     density, occupied = grid.density.clone(), grid.occupied
     distributed.combine_grid_max(grid, 0.05, group)
     assert grid.occupied is occupied and torch.equal(grid.density, density)
-    sync, rng = distributed.TrainSync(group), torch.get_rng_state()
-    assert sync.seed_this_rank(7) == 7 and torch.equal(torch.get_rng_state(), rng)  # rank 0 keeps the stream
-    payload = {"step": 4, "batch_rays": 64, "generator": torch.zeros(3), "torch_rng": torch.ones(3)}
+    sync = distributed.TrainSync(group)
+    payload = {"step": 4, "batch_rays": 64}
     assert sync.checkpoint(payload) == {**payload, "world_size": 1}
-    assert sync.resumed_rng(payload, 7) == {"generator": payload["generator"], "torch_rng": payload["torch_rng"]}
-    assert sync.local_batch(64) == 64 and sync.record(_config(Path("x"))) == {}
+    assert sync.share(64) == slice(0, 64) and sync.mean(2.5) == 2.5 and sync.record(_config(Path("x"))) == {}
 
 
 @pytest.mark.slow
@@ -276,7 +301,7 @@ def test_a_one_process_run_is_the_same_with_world_size_1_as_without(scene, tmp_p
     plain, world1 = (torch.load(tmp_path / name / "checkpoint.pt", weights_only=True) for name in ("plain", "world1"))
     for key, tensor in plain["model"].items():
         assert torch.equal(tensor, world1["model"][key]), key
-    assert torch.equal(plain["generator"], world1["generator"]) and torch.equal(plain["torch_rng"], world1["torch_rng"])
+    assert plain["batch_rays"] == world1["batch_rays"] and plain["step"] == world1["step"] == 4
 
 
 def test_occupancy_refreshed_from_combined_densities_marks_the_cells_above_the_threshold():
@@ -292,10 +317,10 @@ def test_occupancy_refreshed_from_combined_densities_marks_the_cells_above_the_t
             assert torch.allclose(grid.occupied_aabb, torch.tensor([[-0.25, 0.0, 0.25], [0.0, 0.25, 0.5]]))
 
 
-def test_per_rank_seeds_differ_and_rank_0_keeps_the_seed():
-    assert distributed.rank_seed(5, 0) == 5
-    seeds = {distributed.rank_seed(5, r, s) for r in range(4) for s in (0, 100)}
-    assert len(seeds) == 8 and all(0 <= s < 2**63 for s in seeds)
+def test_step_seeds_differ_and_step_0_keeps_the_seed():
+    assert distributed.batch_seed(5, 0) == 5
+    seeds = {distributed.batch_seed(5, s, stream) for stream in range(2) for s in (0, 1, 100)}
+    assert len(seeds) == 6 and all(0 <= s < 2**63 for s in seeds)
 
 
 def test_a_batch_that_does_not_split_over_the_ranks_is_refused_with_what_to_use():
@@ -363,3 +388,74 @@ def test_train_nproc_2_relaunches_through_torchrun_and_writes_one_run(scene, tmp
     assert done.stdout.count("step 4,") == 1  # rank 0 alone reports
     assert json.loads((run / "config.json").read_text())["distributed"]["world_size"] == 2
     assert torch.load(run / "checkpoint.pt", weights_only=True)["step"] == 4
+
+
+# -- 5. evaluation and orbit rendering take turns -----------------------------------------------------------------
+
+def _turns(rank: int, fail_at: int | None) -> dict:
+    """Rank k squares items k, k + 2, ...; with ``fail_at`` rank 1 raises at that item."""
+    group = distributed.init_from_environment()
+    rendezvous = distributed.Rendezvous(group, "a test")
+    done = []
+
+    def square(item: int) -> int:
+        done.append(item)
+        if rank == 1 and item == fail_at:
+            raise ValueError(f"item {item} is bad")
+        return item * item
+
+    try:
+        results = list(rendezvous.in_turns(list(range(7)), square))
+    except (ValueError, RunError) as error:
+        return {"error": f"{type(error).__name__}: {error}", "done": done}
+    return {"results": results, "done": done}
+
+
+def test_ranks_take_turns_and_rank_0_gets_every_result_in_order(tmp_path):
+    first, second = ok(run_ranks(tmp_path, _turns, (None,)))
+    assert first == {"results": [i * i for i in range(7)], "done": [0, 2, 4, 6]}
+    assert second == {"results": [], "done": [1, 3, 5]}
+    assert list(distributed.Rendezvous().in_turns([1, 2, 3], lambda x: -x)) == [-1, -2, -3]  # one process
+
+
+def test_a_rank_whose_turn_fails_stops_every_rank_at_that_round(tmp_path):
+    first, second = ok(run_ranks(tmp_path, _turns, (3,)))
+    assert second == {"error": "ValueError: item 3 is bad", "done": [1, 3]}
+    assert first["error"].startswith("RunError: process 0 of 2: another process failed during a test")
+    assert first["done"] == [0, 2]  # it stopped in the round that failed, not at a timeout later
+
+
+def _command_rank(rank: int, command: list[str]) -> int:
+    return main(command)
+
+
+@pytest.mark.slow
+def test_two_ranks_evaluate_and_render_an_orbit_as_one_process_does(scene, tmp_path):
+    import imageio.v3 as iio
+
+    run = tmp_path / "run"
+    train(_config(scene), run, show_progress=False)
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)  # as each of the two ranks on a machine of two or three cores
+    try:
+        assert main(["eval", str(run), "--split", "test", "--quiet"]) == 0
+        assert main(["render-orbit", str(run), "--frames", "5", "--quiet"]) == 0
+    finally:
+        torch.set_num_threads(threads)
+    single = {p.name: p.read_bytes() for p in (run / "eval" / "test").iterdir()}
+    videos = {name: iio.imread(run / name) for name in ("orbit.mp4", "orbit_depth.mp4")}
+    one = json.loads((run / "eval" / "test" / "metrics.json").read_text())
+    for p in run.glob("orbit*"):
+        p.unlink()
+    codes = ok(run_ranks(tmp_path, _command_rank, (["eval", str(run), "--split", "test", "--quiet"],)))
+    codes += ok(run_ranks(tmp_path, _command_rank, (["render-orbit", str(run), "--frames", "5", "--quiet"],)))
+    assert codes == [0, 0, 0, 0]
+    two = json.loads((run / "eval" / "test" / "metrics.json").read_text())
+    assert {p.name for p in (run / "eval" / "test").iterdir()} == set(single)
+    images = [name for name in single if name.endswith(".png") and "psnr_vs_time" not in name]
+    assert len(images) >= 3 and all((run / "eval" / "test" / name).read_bytes() == single[name] for name in images)
+    assert [e["name"] for e in two["per_image"]] == [e["name"] for e in one["per_image"]]
+    for key in ("psnr", "psnr_pooled", "ssim", "ssim_valid"):
+        assert two[key] == pytest.approx(one[key], abs=1e-9), key
+    for name, frames in videos.items():
+        assert frames.shape[0] == 5 and (iio.imread(run / name) == frames).all(), name

@@ -6,7 +6,7 @@ import pytest
 import torch
 from conftest import random_cameras
 
-from geometry import Cameras, InputError, image_rays, pixel_grid, rays_from_pixels, sample_pixels
+from geometry import Cameras, InputError, image_rays, pixel_grid, rays_from_pixels, sample_patches, sample_pixels
 
 
 def _point_to_ray_distance(points, origins, directions):
@@ -81,6 +81,26 @@ def test_sample_pixels_stays_inside_images_of_different_sizes():
     assert (pix[:, 0] < cameras.width[indices]).all() and (pix[:, 1] < cameras.height[indices]).all()
     # pixels are drawn uniformly over all 60 + 800 pixels: camera 1 gets ~800/860 of them
     assert abs(float((indices == 1).float().mean()) - 800 / 860) < 0.02
+
+
+def test_sample_patches_are_whole_squares_inside_their_image():
+    """Images of 10x6 and 40x20, 3x3 patches: each patch's nine pixels are one image's, consecutive and row by row,
+    the square inside the image; corners are uniform over the places a patch fits (8x4 and 38x18)."""
+    c2w = torch.eye(4).repeat(2, 1, 1)
+    cameras = Cameras.from_params(50.0, 50.0, [5.0, 20.0], [3.0, 10.0], [10, 40], [6, 20], c2w)
+    indices, pix = sample_patches(cameras, 4000, 3, generator=torch.Generator().manual_seed(0))
+    assert indices.shape == (4000 * 9,) and pix.shape == (4000 * 9, 2)
+    squares, images = pix.reshape(4000, 9, 2), indices.reshape(4000, 9)
+    assert (images == images[:, :1]).all()
+    offsets = squares - squares[:, :1]
+    assert offsets[0].tolist() == [[x, y] for y in range(3) for x in range(3)]
+    assert (offsets == offsets[:1]).all()
+    assert (pix[:, 0] < cameras.width[indices]).all() and (pix[:, 1] < cameras.height[indices]).all()
+    assert abs(float((images[:, 0] == 1).float().mean()) - 38 * 18 / (38 * 18 + 8 * 4)) < 0.02
+    corners = squares[images[:, 0] == 0, 0]  # every place a patch fits in the small image is drawn
+    assert {tuple(c) for c in corners.tolist()} == {(x, y) for x in range(8) for y in range(4)}
+    with pytest.raises(InputError, match="does not fit"):
+        sample_patches(cameras, 1, 7)
 
 
 @pytest.mark.parametrize(

@@ -17,7 +17,7 @@ from __future__ import annotations
 
 import json
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 
 import numpy as np
@@ -25,7 +25,7 @@ import torch
 from torch import Tensor
 
 from geometry import Cameras, InputError, RayBundle, opengl_to_opencv_c2w, orbit_from_cameras, rays_from_pixels
-from geometry.rays import sample_pixels
+from geometry.rays import sample_patches, sample_pixels
 from pipeline.data.images import read_image
 
 BACKGROUNDS = {"white": (1.0, 1.0, 1.0), "black": (0.0, 0.0, 0.0)}
@@ -83,15 +83,26 @@ def composite_over(rgba: Tensor, background: Tensor) -> Tensor:
     return rgba[..., :3] * alpha + background.to(rgba) * (1 - alpha)
 
 
+def whole_batch(num_rays: int, unit: int) -> int:
+    """``num_rays`` rounded down to a multiple of ``unit`` (whole patches, whole shares), at least one ``unit``."""
+    return max(num_rays // unit, 1) * unit
+
+
 def sample_batch(split: Split, dataset: Dataset, num_rays: int, generator: torch.Generator,
-                 background: Tensor | None = None) -> tuple[RayBundle, Tensor]:
-    """Random rays ``[R]`` across all images of the split and their target colours ``[R, 3]``."""
-    camera_idx, pixels = sample_pixels(split.cameras, num_rays, generator)
+                 background: Tensor | None = None, patch: int = 1) -> tuple[RayBundle, Tensor]:
+    """Random rays ``[R]`` across all images of the split, each with its march jitter, and their target colours
+    ``[R, 3]``; with ``patch`` > 1 in ``patch x patch`` squares of pixels (``R = whole_batch(num_rays, patch^2)``,
+    each square's rays consecutive, see :func:`geometry.sample_patches`)."""
+    if patch > 1:
+        camera_idx, pixels = sample_patches(split.cameras, whole_batch(num_rays, patch * patch) // patch ** 2, patch,
+                                            generator)
+    else:
+        camera_idx, pixels = sample_pixels(split.cameras, num_rays, generator)
     values = split.images[camera_idx, pixels[:, 1], pixels[:, 0]].float() / 255.0
     colors = composite_over(values, dataset.background if background is None else background)
     times = None if split.times is None else split.times[camera_idx][:, None]
     rays = rays_from_pixels(split.cameras, camera_idx, pixels.float() + 0.5, dataset.near, dataset.far, times)
-    return rays, colors
+    return replace(rays, jitter=torch.rand(rays.shape[0], 1, generator=generator)), colors
 
 
 # ---------------------------------------------------------------------------------------------------- readers

@@ -115,16 +115,21 @@ def load_rgb(spec: str, size: int | None = None) -> Tensor:
     return torch.from_numpy(np.clip(image, 0, 1).copy())
 
 
-def save_rgb(path: Path, image: Tensor) -> None:
-    """Write ``[H, W, 3]`` in [0, 1] as PNG or JPEG (by suffix), atomically."""
+def encode_rgb(image: Tensor, extension: str = ".png") -> bytes:
+    """``[H, W, 3]`` in [0, 1] as the bytes of a PNG or JPEG file (``extension``)."""
     import imageio.v3 as iio
 
+    array = (image.detach().clamp(0, 1).cpu().numpy() * 255 + 0.5).astype(np.uint8)
+    extension = extension.lower()
+    kwargs = {"quality": 85} if extension in (".jpg", ".jpeg") else {}
+    return iio.imwrite("<bytes>", array, extension=extension, **kwargs)
+
+
+def save_rgb(path: Path, image: Tensor) -> None:
+    """Write ``[H, W, 3]`` in [0, 1] as PNG or JPEG (by suffix), atomically."""
     from pipeline.io import atomic_write_bytes
 
-    array = (image.detach().clamp(0, 1).cpu().numpy() * 255 + 0.5).astype(np.uint8)
-    extension = Path(path).suffix.lower()
-    kwargs = {"quality": 85} if extension in (".jpg", ".jpeg") else {}
-    atomic_write_bytes(Path(path), iio.imwrite("<bytes>", array, extension=extension, **kwargs))
+    atomic_write_bytes(Path(path), encode_rgb(image, Path(path).suffix))
 
 
 def read_float_rgb(path: Path) -> Tensor:
