@@ -64,7 +64,7 @@ def measure(kind: str, processes: int, run: Path, args: argparse.Namespace) -> d
     result = ROOT / "runs" / "bench_distributed" / f"{kind}_{processes}.json"
     result.parent.mkdir(parents=True, exist_ok=True)
     result.unlink(missing_ok=True)
-    own = [str(Path(__file__).resolve()), "--worker", kind, "--run", str(run), "--result", str(result),
+    own = [str(Path(__file__).resolve()), "--worker", kind, "--run-folder", str(run), "--result", str(result),
            "--minutes", str(args.minutes), "--score-every", str(args.score_every), "--data", str(args.data)]
     if processes == 1:
         command = [sys.executable, *own]
@@ -85,7 +85,7 @@ def main() -> None:
     parser.add_argument("--data", type=Path, default=LEGO)
     parser.add_argument("--skip-eval", action="store_true", help="training only (no 200-view evaluations)")
     parser.add_argument("--worker", choices=["train", "eval"], default=None, help=argparse.SUPPRESS)
-    parser.add_argument("--run", type=Path, default=None, help=argparse.SUPPRESS)
+    parser.add_argument("--run-folder", dest="run", type=Path, default=None, help=argparse.SUPPRESS)  # not --run: torchrun takes it for --run-path
     parser.add_argument("--result", type=Path, default=None, help=argparse.SUPPRESS)
     args = parser.parse_args()
     if args.worker:

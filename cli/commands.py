@@ -244,6 +244,9 @@ def add_train(sub) -> None:
     p.add_argument("--overwrite", action="store_true",
                    help="replace the run in --out (the old one is kept until the new one's first checkpoint)")
     p.add_argument("--quiet", action="store_true")
+    p.add_argument("--view", action="store_true",
+                   help="serve the web viewer (vidnerf view) while training, from the latest weights")
+    p.add_argument("--view-port", type=int, default=8080, help="the viewer's port with --view (0: any free port)")
     p.add_argument("--nproc", type=int, default=None, metavar="N",
                    help="train with N processes on this machine (torchrun --standalone --nproc-per-node N; "
                         "--batch-rays is the total over them, see docs/DISTRIBUTED.md)")
@@ -264,8 +267,13 @@ def add_train(sub) -> None:
             from cli.launch import train_through_torchrun
 
             return train_through_torchrun(args, config, TRAIN_FLAGS)
+        view = None
+        if args.view:
+            view = {"port": args.view_port,
+                    "announce": lambda url: print(f"vidnerf train: viewer at {url} (ssh -L to reach it from elsewhere)",
+                                                  flush=True)}
         s = train(config, out, resume=args.resume, overwrite=args.overwrite, show_progress=not args.quiet,
-                  given=set(given))
+                  given=set(given), view=view)
         if int(os.environ.get("RANK", "0")) > 0:
             return None  # under torchrun, rank 0 says how training went
         return (f"{s['run']}: step {s['step']}, {s['seconds']} s, last batch PSNR {s['last_psnr']:.2f} dB, "
@@ -322,6 +330,8 @@ def add_render_orbit(sub) -> None:
     p.add_argument("--scale", type=float, default=1.0, help="resolution relative to the training images")
     p.add_argument("--full-circle", action="store_true",
                    help="circle all the way round even when the training cameras covered one side only")
+    p.add_argument("--start-azimuth", type=float, default=None, metavar="DEG",
+                   help="a full circle starting at this azimuth (degrees around the orbit's up axis)")
     p.add_argument("--device", default="auto", choices=["auto", "cpu", "cuda"])
     p.add_argument("--chunk", type=int, default=8192)
     p.add_argument("--quiet", action="store_true")
@@ -332,7 +342,7 @@ def add_render_orbit(sub) -> None:
         config = OrbitConfig(frames=args.frames, fps=args.fps, radius=args.radius, elevation_deg=args.elevation,
                              time=args.time, scale=args.scale, time_sweep=args.time_sweep,
                              fixed_camera=args.fixed_camera, canonical=args.canonical, full_circle=args.full_circle,
-                             layer=args.layer)
+                             layer=args.layer, start_azimuth_deg=args.start_azimuth)
         s = render_orbit(args.run_dir, config, args.device, args.chunk, show_progress=not args.quiet)
         if not s:
             return None  # under torchrun, rank 0 says where the videos went
@@ -343,6 +353,32 @@ def add_render_orbit(sub) -> None:
 
 
 REGISTRY.extend([add_train, add_eval, add_render_orbit])
+
+
+def add_view(sub) -> None:
+    p = sub.add_parser("view", help="a live web viewer of a trained run (viser): the scene and its cameras in 3D, "
+                                    "a render of the browser's camera, time and layer controls")
+    p.add_argument("run_dir", type=Path, metavar="RUN")
+    p.add_argument("--port", type=int, default=8080, help="default 8080; 0: any free port")
+    p.add_argument("--host", default="127.0.0.1",
+                   help="default 127.0.0.1 (this machine only; from another one: ssh -L 8080:127.0.0.1:8080 HOST, "
+                        "then open http://127.0.0.1:8080 there)")
+    p.add_argument("--allow-remote", action="store_true", help="let a --host other than this machine's serve it")
+    p.add_argument("--device", default="auto", choices=["auto", "cpu", "cuda"])
+    p.add_argument("--chunk", type=int, default=8192)
+
+    def run(args: argparse.Namespace) -> str:
+        from pipeline.viewer import open_viewer, serve_until_stopped
+
+        viewer = open_viewer(args.run_dir, args.host, args.port, args.allow_remote, args.device, args.chunk)
+        print(f"vidnerf view: {viewer.url} (Ctrl-C stops it)", flush=True)
+        serve_until_stopped(viewer)
+        return "viewer stopped"
+
+    p.set_defaults(run=run)
+
+
+REGISTRY.append(add_view)
 
 
 def add_export(sub) -> None:

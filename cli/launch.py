@@ -17,7 +17,8 @@ def train_argv(args: argparse.Namespace, flags: tuple[str, ...]) -> list[str]:
     for name in (*flags, "out"):
         if getattr(args, name) is not None:
             argv += [f"--{name.replace('_', '-')}", str(getattr(args, name))]
-    return argv + [f"--{name}" for name in ("resume", "overwrite", "quiet") if getattr(args, name)]
+    argv += [f"--{name}" for name in ("resume", "overwrite", "quiet") if getattr(args, name)]
+    return argv + (["--view", "--view-port", str(args.view_port)] if getattr(args, "view", False) else [])
 
 
 def train_through_torchrun(args: argparse.Namespace, config, flags: tuple[str, ...]) -> None:

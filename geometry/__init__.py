@@ -23,16 +23,30 @@ from geometry.compositing import (
 from geometry.conventions import (
     c2w_to_colmap,
     c2w_to_rigid3d,
+    c2w_to_viser,
     colmap_to_c2w,
     make_transform,
     opencv_to_opengl_c2w,
     opengl_to_opencv_c2w,
+    pinhole_from_fov,
     rigid3d_to_c2w,
     rigid_inverse,
+    vertical_fov,
+    viser_to_c2w,
 )
 from geometry.encoding import encoded_size, positional_encoding
 from geometry.errors import InputError, RunError
-from geometry.paths import OrbitSpec, angular_steps_deg, arc, captured_arc_deg, look_at, orbit, orbit_from_cameras, spiral
+from geometry.paths import (
+    OrbitSpec,
+    angular_steps_deg,
+    arc,
+    captured_arc_deg,
+    look_at,
+    orbit,
+    orbit_from_cameras,
+    orbit_through,
+    spiral,
+)
 from geometry.poses import (
     Sim3,
     TrajectoryComparison,

@@ -5,7 +5,9 @@ as written in ``docs/CONVENTIONS.md``. Files from other tools are converted at t
 
 - OpenGL / Blender / nerfstudio / instant-ngp ``c2w`` (x right, y up, z backward) <-> OpenCV ``c2w``;
 - COLMAP ``cam_from_world`` (world-to-camera; quaternion ``(w, x, y, z)`` + translation, or a
-  ``pycolmap.Rigid3d``) <-> OpenCV ``c2w``.
+  ``pycolmap.Rigid3d``) <-> OpenCV ``c2w``;
+- viser's browser camera (``wxyz`` and ``position``: camera-to-world in OpenCV axes already, with a vertical field
+  of view and an aspect ratio, no principal-point offset) <-> OpenCV ``c2w`` and a pinhole ``K``.
 
 All functions take and return tensors with arbitrary leading batch dimensions.
 """
@@ -91,3 +93,35 @@ def c2w_to_rigid3d(c2w: Tensor):
     qvec_wxyz, tvec = c2w_to_colmap(c2w.to(torch.float64))
     w, x, y, z = qvec_wxyz.tolist()
     return pycolmap.Rigid3d(pycolmap.Rotation3d(np.array([x, y, z, w])), np.asarray(tvec.tolist()))
+
+
+def viser_to_c2w(wxyz: Tensor, position: Tensor) -> Tensor:
+    """viser's camera, ``wxyz [..., 4]`` (the R of ``P_world = R p_camera + t``, OpenCV axes: +z looks, -y is up)
+    and ``position [..., 3]`` (t), -> OpenCV ``c2w [..., 4, 4]``. The quaternion need not be unit length."""
+    if wxyz.shape[-1] != 4 or position.shape[-1] != 3:
+        raise InputError(f"a viser camera needs wxyz [...,4] and position [...,3], got {tuple(wxyz.shape)} and "
+                         f"{tuple(position.shape)}")
+    rotation = quaternion_to_rotation_matrix(wxyz / wxyz.norm(dim=-1, keepdim=True))
+    return make_transform(rotation, position.to(rotation.dtype))
+
+
+def c2w_to_viser(c2w: Tensor) -> tuple[Tensor, Tensor]:
+    """OpenCV ``c2w [..., 4, 4]`` -> viser's ``(wxyz [..., 4] with w >= 0, position [..., 3])``."""
+    wxyz = rotation_matrix_to_quaternion(c2w[..., :3, :3].contiguous())
+    wxyz = torch.where(wxyz[..., :1] < 0, -wxyz, wxyz)
+    return wxyz, c2w[..., :3, 3].clone()
+
+
+def pinhole_from_fov(fov_y: float, aspect: float, width: int) -> tuple[float, float, float, float, int, int]:
+    """A centred pinhole of ``width`` pixels with vertical field of view ``fov_y`` (radians) and ``aspect`` (width /
+    height) -> ``(fx, fy, cx, cy, width, height)`` with square pixels; what a browser's camera shows."""
+    if not 0 < fov_y < torch.pi or not aspect > 0 or width < 1:
+        raise InputError(f"need 0 < fov < pi, aspect > 0 and width >= 1, got {fov_y}, {aspect}, {width}")
+    height = max(1, round(width / aspect))
+    focal = height / (2.0 * float(torch.tan(torch.tensor(fov_y / 2.0, dtype=torch.float64))))
+    return focal, focal, width / 2.0, height / 2.0, int(width), int(height)
+
+
+def vertical_fov(fy: float, height: int) -> float:
+    """The vertical field of view (radians) of a pinhole with focal ``fy`` over ``height`` pixels."""
+    return 2.0 * float(torch.atan(torch.tensor(height / (2.0 * fy), dtype=torch.float64)))

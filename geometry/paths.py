@@ -93,6 +93,20 @@ def captured_arc_deg(c2w: Tensor, spec: OrbitSpec, min_gap_deg: float = 90.0) ->
     return float(azimuths[(widest + 1) % len(azimuths)]), 360.0 - float(gaps[widest])
 
 
+def orbit_through(spec: OrbitSpec, position: Tensor) -> tuple[OrbitSpec, float]:
+    """The orbit around ``spec``'s centre and up that passes through ``position [3]`` (its radius and elevation),
+    and the azimuth (degrees, in :func:`orbit`'s basis) where it does: ``orbit(through, n, azimuth)[0]`` sits at
+    ``position``."""
+    a, b, up = _basis(spec.up.double())
+    offset = position.double() - spec.center.double()
+    radius = float(offset.norm())
+    if radius < 1e-9:
+        raise InputError("an orbit cannot pass through its own centre; move the camera away from it")
+    elevation = math.degrees(math.asin(max(-1.0, min(1.0, float(offset @ up) / radius))))
+    azimuth = math.degrees(math.atan2(float(offset @ b), float(offset @ a)))
+    return OrbitSpec(spec.center, radius, spec.up, elevation), azimuth
+
+
 def _steps(spec: OrbitSpec, num_frames: int) -> Tensor:
     if num_frames < 1:
         raise InputError(f"a camera path needs at least 1 frame, got {num_frames}")

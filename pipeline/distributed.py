@@ -13,6 +13,7 @@ tensors through NCCL (the backend ``cpu:gloo,cuda:nccl`` where CUDA is present, 
 
 from __future__ import annotations
 
+import atexit
 import contextlib
 import os
 from collections.abc import Callable, Iterator
@@ -95,6 +96,7 @@ def init_from_environment() -> Group:
     if not dist.is_initialized():
         try:
             dist.init_process_group(backend, rank=rank, world_size=world, timeout=timedelta(seconds=timeout))
+            atexit.register(_destroy_at_exit)
         except (RuntimeError, ValueError) as error:  # DistStoreError, DistNetworkError: no rendezvous in time
             raise RunError(f"process {rank} of {world} could not reach the rendezvous at {environ['MASTER_ADDR']}:"
                            f"{environ['MASTER_PORT']} within {timeout:g} s ({_first_line(error)}); check that every "
@@ -104,14 +106,15 @@ def init_from_environment() -> Group:
 
 @contextlib.contextmanager
 def process_group():
-    """:func:`init_from_environment` for the length of a ``with``; the process group it created is destroyed
-    after (one already there is left alone)."""
-    existed = dist.is_available() and dist.is_initialized()
-    group = init_from_environment()
-    try:
-        yield group
-    finally:
-        if group.active and not existed and dist.is_initialized():
+    """:func:`init_from_environment` for a ``with`` block. The process group, once made, lives as long as the
+    process (destroyed at its exit): a second group made after destroying the first, under the same torchrun
+    store, reads the first one's stale addresses and hangs (seen with ``train`` then ``eval`` in one process)."""
+    yield init_from_environment()
+
+
+def _destroy_at_exit() -> None:
+    if dist.is_available() and dist.is_initialized():
+        with contextlib.suppress(RuntimeError, ValueError):
             dist.destroy_process_group()
 
 

@@ -47,6 +47,7 @@ class OrbitConfig:
     canonical: bool = False  # deformation models: the canonical scene itself, no deformation applied
     full_circle: bool = False  # False: cameras that covered one side only (a handheld video) give a pan over it
     layer: str = "full"  # decomp: full, static (what moves removed) or dynamic (what moves alone)
+    start_azimuth_deg: float | None = None  # a full circle starting there (the viewer's "render orbit here")
 
 
 def frame_times(config: OrbitConfig, dynamic: bool) -> list[float | None]:
@@ -90,8 +91,11 @@ def orbit_cameras(loaded: LoadedRun, config: OrbitConfig) -> Cameras:
     spec = orbit_from_cameras(train.c2w)
     spec = OrbitSpec(spec.center, spec.radius if config.radius is None else config.radius, spec.up,
                      spec.elevation_deg if config.elevation_deg is None else config.elevation_deg)
-    captured = None if config.full_circle else captured_arc_deg(train.c2w, spec)
-    c2w = (orbit(spec, config.frames) if captured is None else arc(spec, config.frames, *captured)).float()
+    if config.start_azimuth_deg is not None:
+        c2w = orbit(spec, config.frames, config.start_azimuth_deg).float()
+    else:
+        captured = None if config.full_circle else captured_arc_deg(train.c2w, spec)
+        c2w = (orbit(spec, config.frames) if captured is None else arc(spec, config.frames, *captured)).float()
     K = train.K[0]
     s = config.scale
     width, height = int(train.width[0]), int(train.height[0])
@@ -130,6 +134,8 @@ def check_orbit(config: OrbitConfig) -> None:
                          f"training cameras' mean distance")
     if config.elevation_deg is not None and not -90 < config.elevation_deg < 90:
         raise InputError(f"--elevation must lie strictly between -90 and 90 degrees, got {config.elevation_deg}")
+    if config.start_azimuth_deg is not None and not math.isfinite(config.start_azimuth_deg):
+        raise InputError(f"--start-azimuth must be a finite angle in degrees, got {config.start_azimuth_deg}")
     if config.time is not None and not 0 <= config.time <= 1:
         raise InputError(f"--time must lie in [0, 1], got {config.time}")
     require_choice("--layer", config.layer, LAYERS)

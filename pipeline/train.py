@@ -16,6 +16,7 @@ it (recorded in ``config.json``), and flags that contradict the run's ``config.j
 
 from __future__ import annotations
 
+import contextlib
 import json
 import shutil
 from dataclasses import replace
@@ -83,11 +84,13 @@ def _check_run_folder(run: Path, overwrite: bool) -> None:
 
 
 def train(config: TrainConfig, run: Path, resume: bool = False, overwrite: bool = False,
-          show_progress: bool = True, given: set[str] | None = None) -> dict:
+          show_progress: bool = True, given: set[str] | None = None, view: dict | None = None) -> dict:
     """Train (or resume) into ``run``; returns a summary (steps, seconds, last PSNR, rays/s).
 
     ``given``: the settings the user named (the CLI's flags); with ``resume`` the others come from the run's
     config.json. ``None`` (a library call): ``steps`` and ``max_minutes`` are taken from ``config``.
+    ``view``: serve the web viewer (:mod:`pipeline.viewer`, e.g. ``{"port": 8080}``) during training, rendering
+    from the latest weights between steps.
 
     Under torchrun (``WORLD_SIZE`` > 1, see docs/DISTRIBUTED.md) every process calls this: rank 0 does all of
     the above and alone writes into ``run``; the others wait for it, then train beside it (:func:`_follow`)."""
@@ -96,14 +99,14 @@ def train(config: TrainConfig, run: Path, resume: bool = False, overwrite: bool 
         if not sync.is_main:
             return _follow(Path(run), resume, sync)
         try:
-            return _train_main(config, Path(run), resume, overwrite, show_progress, given, sync)
+            return _train_main(config, Path(run), resume, overwrite, show_progress, given, sync, view)
         except BaseException as error:
             sync.abort(error)  # before training started: the other ranks stop with this error, not a timeout
             raise
 
 
 def _train_main(config: TrainConfig, run: Path, resume: bool, overwrite: bool, show_progress: bool,
-                given: set[str] | None, sync: TrainSync) -> dict:
+                given: set[str] | None, sync: TrainSync, view: dict | None = None) -> dict:
     if resume and overwrite:
         raise InputError("--resume continues a run and --overwrite replaces it; use one of them")
     given = {"steps", "max_minutes"} if given is None else set(given)
@@ -124,7 +127,7 @@ def _train_main(config: TrainConfig, run: Path, resume: bool, overwrite: bool, s
     try:
         with locked(run, "train"):
             try:
-                return _train_locked(config, run, resume, overwrite, show_progress, given, created, sync)
+                return _train_locked(config, run, resume, overwrite, show_progress, given, created, sync, view)
             except BaseException:
                 if created and not (run / CHECKPOINT).exists():
                     shutil.rmtree(run, ignore_errors=True)  # our own folder (we hold its lock) and no checkpoint
@@ -136,7 +139,7 @@ def _train_main(config: TrainConfig, run: Path, resume: bool, overwrite: bool, s
 
 
 def _train_locked(config: TrainConfig, run: Path, resume: bool, overwrite: bool, show_progress: bool,
-                  given: set[str], created: bool, sync: TrainSync) -> dict:
+                  given: set[str], created: bool, sync: TrainSync, view: dict | None) -> dict:
     restore_previous(run)
     changed = {}
     if resume:
@@ -155,7 +158,8 @@ def _train_locked(config: TrainConfig, run: Path, resume: bool, overwrite: bool,
         if changed:
             _record_resume(run, config, state.step, changed)
         sync.start((config, {k: saved[k] for k in RESUMED} if sync.group.active else None))
-        return train_loop.run_loop(state, config, dataset, device, run, show_progress, sync)
+        with _viewer(view, config, dataset, state, device) as lock:
+            return train_loop.run_loop(state, config, dataset, device, run, show_progress, sync, lock=lock)
     # the marker (--overwrite may clear the folder) only where nothing but runs lives
     ours = created or owned(run) or not set(user_entries(run)) - set(run_artifacts(run))
     with old_run_kept_until_first_checkpoint(run, replacing=bool(run_artifacts(run))) as commit:
@@ -163,7 +167,30 @@ def _train_locked(config: TrainConfig, run: Path, resume: bool, overwrite: bool,
             write_marker(run, "train")
         _write_config(run, config, dataset, sync)
         sync.start((config, None))
-        return train_loop.run_loop(state, config, dataset, device, run, show_progress, sync, commit)
+        with _viewer(view, config, dataset, state, device) as lock:
+            return train_loop.run_loop(state, config, dataset, device, run, show_progress, sync, commit, lock)
+
+
+@contextlib.contextmanager
+def _viewer(view: dict | None, config: TrainConfig, dataset: Dataset, state, device: torch.device):
+    """With ``view``: the web viewer over the model being trained, for the length of the block; yields the lock
+    the training loop holds around each step (None without a viewer)."""
+    if not view:
+        yield None
+        return
+    import threading
+
+    from pipeline.evaluate import LoadedRun
+    from pipeline.viewer import Viewer
+
+    lock = threading.Lock()
+    viewer = Viewer(LoadedRun(config, dataset, state.model, device, state.step), view.get("host", "127.0.0.1"),
+                    view.get("port", 8080), view.get("allow_remote", False), lock=lock)
+    view.get("announce", lambda url: None)(viewer.url)  # the CLI prints where to point the browser
+    try:
+        yield lock
+    finally:
+        viewer.stop()
 
 
 def _data_and_device(config: TrainConfig, sync: TrainSync) -> tuple[Dataset, torch.device]:

@@ -4,6 +4,7 @@ The run folder around it (locks, ``--overwrite``, ``--resume``) is :mod:`pipelin
 
 from __future__ import annotations
 
+import contextlib
 import json
 import math
 import os
@@ -131,7 +132,7 @@ def train_step(state: TrainState, config: TrainConfig, dataset: Dataset, device:
 
 
 def run_loop(state: TrainState, config: TrainConfig, dataset: Dataset, device: torch.device, run: Path,
-          show_progress: bool, sync: TrainSync, on_checkpoint=lambda: None) -> dict:
+             show_progress: bool, sync: TrainSync, on_checkpoint=lambda: None, lock=None) -> dict:
     """Train from ``state`` to the end of ``config`` (this process's share of each batch); rank 0 alone writes."""
     sync.start_model(state.model)
     limit = math.inf if config.max_minutes is None else config.max_minutes * 60
@@ -156,7 +157,8 @@ def run_loop(state: TrainState, config: TrainConfig, dataset: Dataset, device: t
     try:
         while state.step < config.steps:
             rays_seen += whole_batch(state.batch_rays, sync.world * state.model.ray_patch ** 2)
-            loss, mse = train_step(state, config, dataset, device, sync)
+            with lock or contextlib.nullcontext():  # a viewer (train --view) renders between steps
+                loss, mse = train_step(state, config, dataset, device, sync)
             state.step += 1
             state.seconds = start_seconds + time.perf_counter() - clock
             bar.update(int(min(state.seconds, limit)) - bar.n if by_time else 1)

@@ -5,16 +5,22 @@ from __future__ import annotations
 import math
 
 import pycolmap
+import pytest
 import torch
 from conftest import random_c2w
 
 from geometry import (
+    InputError,
     c2w_to_colmap,
     c2w_to_rigid3d,
+    c2w_to_viser,
     colmap_to_c2w,
     opencv_to_opengl_c2w,
     opengl_to_opencv_c2w,
+    pinhole_from_fov,
     rigid3d_to_c2w,
+    vertical_fov,
+    viser_to_c2w,
 )
 
 
@@ -68,3 +74,30 @@ def test_pycolmap_rigid3d_round_trip_and_agreement():
 
 def test_pycolmap_identity_is_identity():
     torch.testing.assert_close(rigid3d_to_c2w(pycolmap.Rigid3d()), torch.eye(4, dtype=torch.float64))
+
+
+def test_viser_camera_round_trip_and_axes():
+    c2w = random_c2w(16, torch.Generator().manual_seed(3))
+    wxyz, position = c2w_to_viser(c2w)
+    assert (wxyz[:, 0] >= 0).all()
+    torch.testing.assert_close(viser_to_c2w(wxyz, position), c2w, atol=1e-9, rtol=0)
+    torch.testing.assert_close(viser_to_c2w(-3 * wxyz, position), c2w, atol=1e-9, rtol=0)  # sign and scale free
+    # viser's convention is OpenCV's: the camera looks along its +z, and -y is up. A camera at (0, 0, 5)
+    # looking at the origin with +z world up, built by our look_at, has viser's look direction -z_world
+    from geometry import look_at
+
+    pose = look_at(torch.tensor([0.0, 0.0, 5.0]), torch.zeros(3), torch.tensor([0.0, 1.0, 0.0])).double()
+    wxyz, position = c2w_to_viser(pose)
+    rotation = viser_to_c2w(wxyz, position)[:3, :3]
+    torch.testing.assert_close(rotation[:, 2], torch.tensor([0.0, 0.0, -1.0], dtype=torch.float64))
+    torch.testing.assert_close(-rotation[:, 1], torch.tensor([0.0, 1.0, 0.0], dtype=torch.float64))
+
+
+def test_a_browser_camera_is_a_centred_pinhole_of_its_vertical_field_of_view():
+    fx, fy, cx, cy, width, height = pinhole_from_fov(math.pi / 2, 4 / 3, 64)
+    assert (width, height) == (64, 48) and (cx, cy) == (32.0, 24.0)
+    assert fx == fy == pytest.approx(24.0)  # tan(45 deg) = 1: half the height
+    assert vertical_fov(fy, height) == pytest.approx(math.pi / 2)
+    for bad in ((0.0, 1.0, 10), (math.pi / 3, -1.0, 10), (math.pi / 3, 1.0, 0)):
+        with pytest.raises(InputError):
+            pinhole_from_fov(*bad)

@@ -381,7 +381,7 @@ def test_train_nproc_2_relaunches_through_torchrun_and_writes_one_run(scene, tmp
     run = tmp_path / "run"
     command = [sys.executable, "-m", "cli.main", "train", "--data", str(scene), "--out", str(run), "--model", "fast",
                "--preset", "small", "--batch-rays", "64", "--steps", "4", "--quiet", "--nproc", "2"]
-    env = {**os.environ, distributed.TIMEOUT_VARIABLE: str(COLLECTIVE_TIMEOUT_S)}
+    env = {**os.environ, distributed.TIMEOUT_VARIABLE: str(3 * COLLECTIVE_TIMEOUT_S)}  # two fresh interpreters start
     done = subprocess.run(command, env=env, capture_output=True, text=True, timeout=JOIN_TIMEOUT_S,
                           cwd=Path(__file__).resolve().parents[1])
     assert done.returncode == 0, done.stderr[-2000:]

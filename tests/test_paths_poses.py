@@ -20,6 +20,7 @@ from geometry import (
     look_at,
     orbit,
     orbit_from_cameras,
+    orbit_through,
     rotation_error_deg,
     spiral,
     umeyama,
@@ -151,3 +152,15 @@ def test_angular_steps_of_an_orbit_are_its_azimuth_spacing():
     teleporting = orbit(spec, 36)[torch.tensor([0, 18, 1, 19])]  # jumps to the far side and back
     assert torch.allclose(angular_steps_deg(teleporting, spec.center),
                           torch.tensor([180.0, 170.0, 180.0], dtype=torch.float64), atol=1e-4)
+
+
+def test_an_orbit_through_a_camera_starts_at_it():
+    c2w = torch.stack([torch.eye(4, dtype=torch.float64)] * 2)
+    c2w[0, :3, 3], c2w[1, :3, 3] = torch.tensor([0.0, -4.0, 0.0]), torch.tensor([4.0, 0.0, 0.0])
+    spec = orbit_from_cameras(c2w)
+    position = spec.center.double() + torch.tensor([1.0, 2.0, 0.5], dtype=torch.float64)
+    through, azimuth = orbit_through(spec, position)
+    torch.testing.assert_close(orbit(through, 7, azimuth)[0, :3, 3].double(), position, atol=1e-6, rtol=0)
+    assert through.radius == pytest.approx(math.sqrt(1 + 4 + 0.25))
+    with pytest.raises(InputError, match="centre"):
+        orbit_through(spec, spec.center)

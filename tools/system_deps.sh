@@ -1,7 +1,14 @@
 #!/usr/bin/env bash
 # open3d needs libusb-1.0, libGL and libEGL at import time. Install them with apt-get when we are root and
 # they are missing; otherwise say in one line what to install. Exits non-zero only when they stay missing.
+# The viewer's browser test wants Chromium and its driver: installed the same way when we are root, optional
+# (the test skips, saying why, where they are not).
 set -euo pipefail
+if ! command -v chromedriver >/dev/null && [ "$(id -u)" -eq 0 ] && command -v apt-get >/dev/null; then
+  echo "installing Chromium for the viewer's browser test (optional)"
+  (apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq --no-install-recommends \
+     chromium chromium-driver >/dev/null) || echo "could not install chromium; the browser test will skip" >&2
+fi
 missing=()
 for lib in libusb-1.0.so.0:libusb-1.0-0 libGL.so.1:libgl1 libEGL.so.1:libegl1; do
   so=${lib%%:*}; pkg=${lib##*:}

@@ -1,0 +1,153 @@
+"""Benchmark: the web viewer on a 400x400 lego ``fast`` run -> bench/results/viewer.json.
+
+1. Latency: for each of ``--views`` test cameras, the time to render the preview (``preview_width`` pixels
+   wide) and the full 400x400 image of that camera as the viewer does (``pipeline.viewer.render_image``), and,
+   with headless Chromium present, the time from a camera move sent to a connected browser until the viewer has
+   handed the preview, then the full image, to the browser (viser's ``set_background_image``).
+2. Training cost: rays/s of ``--train-seconds`` of training without the viewer and with it (and, with Chromium,
+   one browser connected and resting), each a fresh run from the same seed, one after the other.
+
+    .venv/bin/python bench/viewer.py --run runs/bench_distributed/one_process
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import shutil
+import statistics
+import sys
+import time
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+LEGO = ROOT / ".." / "shared" / "data" / "nerf_synthetic" / "lego"
+
+
+def _browser():
+    """Headless Chromium (selenium), or None where it is not installed."""
+    binary, driver = shutil.which("chromium") or shutil.which("chromium-browser"), shutil.which("chromedriver")
+    if binary is None or driver is None:
+        return None
+    from selenium import webdriver
+    from selenium.webdriver.chrome.service import Service
+
+    options = webdriver.ChromeOptions()
+    options.binary_location = binary
+    for flag in ("--headless=new", "--no-sandbox", "--disable-dev-shm-usage", "--window-size=640,480",
+                 "--use-gl=swiftshader", "--enable-unsafe-swiftshader"):
+        options.add_argument(flag)
+    return webdriver.Chrome(service=Service(driver), options=options)
+
+
+def _wait(condition, timeout: float = 60.0) -> float:
+    start = time.perf_counter()
+    while not condition():
+        if time.perf_counter() - start > timeout:
+            raise TimeoutError("the viewer did not answer in time")
+        time.sleep(0.005)
+    return time.perf_counter() - start
+
+
+def latency(run: Path, views: int) -> dict:
+    from pipeline.evaluate import load_run
+    from pipeline.viewer import BrowserCamera, Viewer, ViewSettings, layer_renderers, render_image
+
+    loaded = load_run(run)
+    renderer, test = layer_renderers(loaded)["full"], loaded.dataset.split("test")
+    settings = ViewSettings(full_width=int(test.cameras.width[0]))
+    indices = list(range(0, len(test), max(1, len(test) // views)))[:views]
+    direct = {"preview": [], "full": []}
+    for i in indices:
+        camera = BrowserCamera.of_training_camera(test.cameras, i)
+        for label, width in (("preview", settings.preview_width), ("full", settings.full_width)):
+            start = time.perf_counter()
+            render_image(loaded, renderer, camera, width, settings)
+            direct[label].append(time.perf_counter() - start)
+    result = {"render_seconds": {k: {"median": round(statistics.median(v), 3), "max": round(max(v), 3)}
+                                 for k, v in direct.items()},
+              "preview_width": settings.preview_width, "full_width": settings.full_width, "views": len(indices)}
+    browser = _browser()
+    if browser is None:
+        result["browser"] = "no Chromium with chromedriver: only the render times were measured"
+        return result
+    viewer = Viewer(loaded, port=0)
+    try:
+        browser.get(viewer.url)
+        _wait(lambda: any(s.shown[1] == "full" for s in viewer.clients.values()))
+        client = next(iter(viewer.server.get_clients().values()))
+        state = viewer.clients[client.client_id]
+        moves = {"preview": [], "full": []}
+        for i in indices:
+            camera = BrowserCamera.of_training_camera(test.cameras, i)
+            sent = time.perf_counter()
+            viewer._jump(client, camera)  # what a click on a frustum does: the browser's camera moves there
+            version = state.version
+            _wait(lambda: state.shown[0] >= version)
+            moves["preview"].append(time.perf_counter() - sent)
+            _wait(lambda: state.shown == (version, "full") or state.version != version)
+            moves["full"].append(time.perf_counter() - sent)
+        result["camera_move_to_image_seconds"] = {k: {"median": round(statistics.median(v), 3),
+                                                      "max": round(max(v), 3)} for k, v in moves.items()}
+        result["rest_seconds"] = viewer.rest_seconds
+    finally:
+        browser.quit()
+        viewer.stop()
+    return result
+
+
+def training_cost(data: Path, seconds: float) -> dict:
+    from pipeline.train import TrainConfig, train
+
+    runs = ROOT / "runs" / "bench_viewer"
+    out = {}
+    for name, view in (("without_viewer", None), ("with_viewer", {"port": 0})):
+        browser, announced = None, []
+        if view is not None:
+            view["announce"] = announced.append
+        config = TrainConfig(data=str(data), model="fast", steps=10**7, max_minutes=seconds / 60, seed=0)
+        if view is not None and shutil.which("chromedriver"):
+            # the browser connects once the viewer announces itself: from a thread, while training runs
+            import threading
+
+            def connect() -> None:
+                nonlocal browser
+                _wait(lambda: bool(announced), 120)
+                browser = _browser()
+                browser.get(announced[0])
+
+            threading.Thread(target=connect, daemon=True).start()
+        summary = train(config, runs / name, overwrite=True, show_progress=False, view=view)
+        if browser is not None:
+            browser.quit()
+        out[name] = {"rays_per_second": summary["rays_per_second"], "steps": summary["step"],
+                     "browser_connected": browser is not None}
+    out["slowdown"] = round(1 - out["with_viewer"]["rays_per_second"] / out["without_viewer"]["rays_per_second"], 4)
+    return out
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser()
+    parser.add_argument("--run", type=Path, default=ROOT / "runs" / "bench_distributed" / "one_process",
+                        help="a 400x400 lego fast run (bench/distributed.py trains one)")
+    parser.add_argument("--data", type=Path, default=LEGO)
+    parser.add_argument("--views", type=int, default=8)
+    parser.add_argument("--train-seconds", type=float, default=120.0)
+    args = parser.parse_args()
+
+    import torch
+
+    from bench.cpu import cpu_record
+    from pipeline.io import atomic_write_json
+
+    record = {"cpu": cpu_record(), "torch": torch.__version__, "threads": torch.get_num_threads(),
+              "run": str(args.run), "latency": latency(args.run, args.views),
+              "training": training_cost(args.data, args.train_seconds), "train_seconds": args.train_seconds}
+    out = ROOT / "bench" / "results" / "viewer.json"
+    atomic_write_json(out, record)
+    print(json.dumps(record, indent=2))
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,405 @@
+"""``vidnerf view RUN``: a live web viewer of a trained (or training) run, on viser.
+
+The browser shows the scene in 3D (the training cameras' frustums with their images, the ingest's sparse points
+where the dataset has them, the scene box) and, behind it, a render of the browser's own camera. Rendering is
+progressive: a preview ``preview_width`` pixels wide as soon as the camera moves, then the full size once it has
+rested ``rest_seconds``; a render still running when the camera moves again is dropped between two chunks of
+rays. Controls: RGB / depth / opacity, the layer of a decomposition (full, static, dynamic, mask), the time of a
+dynamic run (a slider and a play button), the field of view, the full render's width, and "render orbit here"
+(``vidnerf render-orbit`` on a circle through the current camera).
+
+The browser's camera is viser's: camera-to-world in OpenCV axes with a vertical field of view and no principal
+point offset (:func:`geometry.viser_to_c2w`, :func:`geometry.pinhole_from_fov`). Clicking a training frustum
+moves the browser's camera onto that training camera.
+
+Nothing leaves the machine: the server binds 127.0.0.1 unless told otherwise (``--allow-remote``).
+"""
+
+from __future__ import annotations
+
+import contextlib
+import io
+import math
+import socket
+import threading
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field, replace
+from pathlib import Path
+
+import numpy as np
+import torch
+from torch import Tensor
+
+from geometry import Cameras, InputError, c2w_to_viser, image_rays, pinhole_from_fov, vertical_fov, viser_to_c2w
+from models.decomposition import layer_renderer, layers_of
+from pipeline.evaluate import LoadedRun, colorize_depth
+
+OUTPUTS = ("rgb", "depth", "opacity")
+LOCAL_HOSTS = ("127.0.0.1", "localhost", "::1")
+
+
+@dataclass(frozen=True)
+class BrowserCamera:
+    """A browser's viewport camera as viser reports it: ``wxyz``/``position`` (camera-to-world, OpenCV axes),
+    vertical field of view ``fov`` (radians) and ``aspect`` (width / height)."""
+    wxyz: tuple[float, float, float, float]
+    position: tuple[float, float, float]
+    fov: float
+    aspect: float
+
+    def cameras(self, width: int) -> Cameras:
+        """One pinhole camera of ``width`` pixels that sees what the browser shows."""
+        fx, fy, cx, cy, width, height = pinhole_from_fov(self.fov, self.aspect, width)
+        c2w = viser_to_c2w(torch.tensor(self.wxyz, dtype=torch.float64), torch.tensor(self.position, dtype=torch.float64))
+        return Cameras.from_params(fx, fy, cx, cy, width, height, c2w.float()[None])
+
+    @classmethod
+    def of_training_camera(cls, cameras: Cameras, index: int) -> "BrowserCamera":
+        """The browser camera at training camera ``index`` (its pose, its vertical field of view and aspect)."""
+        wxyz, position = c2w_to_viser(cameras.c2w[index].double())
+        height, width = int(cameras.height[index]), int(cameras.width[index])
+        return cls(tuple(wxyz.tolist()), tuple(position.tolist()), vertical_fov(float(cameras.K[index, 1, 1]), height),
+                   width / height)
+
+
+@dataclass
+class ViewSettings:
+    """What the browser asked to see."""
+    output: str = "rgb"  # rgb | depth | opacity
+    layer: str = "full"  # full | static | dynamic | mask (a decomposition), full | static (fastdyn)
+    time: float = 0.0
+    full_width: int = 400
+    preview_width: int = 64
+
+
+class CameraMoved(Exception):
+    """A render was overtaken by a newer camera or setting; dropped between two chunks."""
+
+
+def layer_renderers(loaded: LoadedRun) -> dict[str, torch.nn.Module]:
+    """The renderer of each layer the viewer offers (built once: a space-only layer probes a grid of its own,
+    at the same jittered points every time); the mask is the full render's."""
+    with torch.random.fork_rng(devices=[]):
+        torch.manual_seed(0)
+        renderers = {layer: layer_renderer(loaded.model, layer) for layer in layers_of(loaded.model)}
+    if "mask" in viewer_layers(loaded):
+        renderers["mask"] = renderers["full"]
+    return renderers
+
+
+def render_image(loaded: LoadedRun, model: torch.nn.Module, camera: BrowserCamera, width: int,
+                 settings: ViewSettings, chunk: int = 8192, check: Callable[[], None] = lambda: None,
+                 lock: threading.Lock | None = None) -> np.ndarray:
+    """``[H, W, 3]`` uint8 of what ``camera`` sees at ``width`` pixels through ``model`` (the renderer of
+    ``settings.layer``, see :func:`layer_renderers`): the asked output, or the mask. ``check`` runs before every
+    chunk of rays (it raises :class:`CameraMoved` to drop the render); ``lock``, held around each chunk, keeps a
+    training step from changing the weights under it."""
+    cameras = camera.cameras(width)
+    ds, dynamic = loaded.dataset, loaded.config.model_config.spec.dynamic
+    rays = image_rays(cameras, 0, ds.near, ds.far, float(settings.time) if dynamic else None)
+    height, width = rays.shape
+    flat = rays.reshape(-1).map(lambda t: t.to(loaded.device))
+    background = ds.background.to(loaded.device)
+    parts: dict[str, list[Tensor]] = {"rgb": [], "depth": [], "opacity": [], "mask": []}
+    for start in range(0, flat.shape[0], chunk):
+        check()
+        with lock or contextlib.nullcontext(), torch.no_grad():
+            out = model(flat[start:start + chunk], randomized=False, background=background)
+        parts["rgb"].append(out.rgb.cpu())
+        parts["depth"].append(out.depth.cpu())
+        parts["opacity"].append(out.opacity.cpu())
+        if settings.layer == "mask":
+            parts["mask"].append(out.layers["mask"].cpu())
+    shaped = {k: torch.cat(v).reshape(height, width, -1) for k, v in parts.items() if v}
+    if settings.layer == "mask":
+        image = shaped["mask"].clamp(0, 1).expand(height, width, 3)
+    elif settings.output == "depth":
+        image = colorize_depth(shaped["depth"], ds.near, ds.far)
+    elif settings.output == "opacity":
+        image = shaped["opacity"].expand(height, width, 3)
+    else:
+        image = shaped["rgb"]
+    return (image.clamp(0, 1).numpy() * 255 + 0.5).astype(np.uint8)
+
+
+def viewer_layers(loaded: LoadedRun) -> tuple[str, ...]:
+    """The layers the viewer offers: the model's, and the mask of a decomposition."""
+    layers = layers_of(loaded.model)
+    return layers + ("mask",) if "dynamic" in layers else layers
+
+
+def check_address(host: str, port: int, allow_remote: bool) -> int:
+    """The port to serve on (``port`` 0: a free one the system picks); InputError for a non-local ``host``
+    without ``allow_remote``, or a port already in use."""
+    if host not in LOCAL_HOSTS and not allow_remote:
+        raise InputError(f"--host {host} would serve the viewer beyond this machine; it shows your scene to anyone "
+                         f"who reaches that address: add --allow-remote to mean it, or keep 127.0.0.1 and use "
+                         f"ssh -L {port or 8080}:127.0.0.1:{port or 8080} to reach it from elsewhere")
+    if not 0 <= port < 65536:
+        raise InputError(f"--port must be 0 (any free port) or 1..65535, got {port}")
+    family = socket.AF_INET6 if ":" in host else socket.AF_INET
+    with socket.socket(family, socket.SOCK_STREAM) as probe:
+        try:
+            probe.bind((host, port))
+        except OSError as error:
+            if port:
+                raise InputError(f"--port {port} on {host} is in use ({error.strerror}); choose another --port, or "
+                                 f"--port 0 to let the system pick a free one") from None
+            raise InputError(f"cannot serve on {host} ({error.strerror}); check --host") from None
+        return probe.getsockname()[1]
+
+
+@dataclass
+class _ClientState:
+    """One browser tab: its camera, its settings and the version that a newer request bumps."""
+    camera: BrowserCamera | None = None
+    version: int = 0
+    wake: threading.Event = field(default_factory=threading.Event)
+    last: dict = field(default_factory=dict)  # the last preview's and full render's sizes and seconds
+    shown: tuple[int, str] = (-1, "")  # the version and kind (preview, full) of the image the browser has
+
+
+class Viewer:
+    """A viser server over a loaded run (see the module docstring). ``lock``: held by the trainer around each
+    step when the viewer runs during training (``vidnerf train --view``); ``on_orbit``: renders an orbit through
+    a camera (None: the button is not offered)."""
+
+    def __init__(self, loaded: LoadedRun, host: str = "127.0.0.1", port: int = 8080, allow_remote: bool = False,
+                 lock: threading.Lock | None = None, rest_seconds: float = 0.3, chunk: int = 8192,
+                 on_orbit: Callable[[BrowserCamera, ViewSettings], str] | None = None):
+        import viser
+
+        port = check_address(host, port, allow_remote)
+        self.loaded, self.lock, self.rest_seconds, self.chunk, self.on_orbit = loaded, lock, rest_seconds, chunk, on_orbit
+        train = loaded.dataset.split("train")
+        self.settings = ViewSettings(full_width=int(train.cameras.width[0]))
+        self.renderers = layer_renderers(loaded)
+        self.clients: dict[int, _ClientState] = {}
+        self.stopped = threading.Event()
+        with contextlib.redirect_stdout(io.StringIO()):  # viser's banner: the CLI says where the viewer is
+            self.server = viser.ViserServer(host=host, port=port, verbose=False)
+        if self.server.get_port() != port:
+            self.server.stop()
+            raise InputError(f"--port {port} on {host} was taken as the viewer started; try again, or --port 0")
+        self.port = port
+        self._build_scene()
+        self._build_gui()
+        self.server.on_client_connect(self._connect)
+        self.server.on_client_disconnect(lambda client: self.clients.pop(client.client_id, None))
+
+    @property
+    def url(self) -> str:
+        return f"http://{self.server.get_host()}:{self.port}"
+
+    # -- the scene ------------------------------------------------------------------------------------------
+
+    def _build_scene(self) -> None:
+        ds, scene = self.loaded.dataset, self.server.scene
+        train = ds.split("train")
+        step = max(1, len(train) // 100)  # at most about 100 frustums
+        extent = float((ds.aabb[1] - ds.aabb[0]).norm())
+        self.frustums = []
+        for i in range(0, len(train), step):
+            camera = BrowserCamera.of_training_camera(train.cameras, i)
+            image = train.images[i].numpy()[..., :3]
+            thumb = image[:: max(1, image.shape[0] // 96), :: max(1, image.shape[1] // 96)]
+            frustum = scene.add_camera_frustum(f"/cameras/{train.names[i]}", fov=camera.fov, aspect=camera.aspect,
+                                               scale=0.04 * extent, image=thumb, wxyz=camera.wxyz,
+                                               position=camera.position)
+            frustum.on_click(lambda event, camera=camera: self._jump(event.client, camera))
+            self.frustums.append(frustum)
+        low, high = ds.aabb.numpy()
+        corners = np.array([[x, y, z] for x in (low[0], high[0]) for y in (low[1], high[1]) for z in (low[2], high[2])])
+        edges = [(a, b) for a in range(8) for b in range(a + 1, 8) if bin(a ^ b).count("1") == 1]
+        scene.add_line_segments("/scene_box", corners[np.array(edges)], (250, 160, 30), thickness=1.5,
+                                thickness_units="screen")
+        points = _sparse_points(ds.root)
+        if points is not None:
+            scene.add_point_cloud("/sparse_points", points[0], points[1], point_size=0.004 * extent)
+
+    def _jump(self, client, camera: BrowserCamera) -> None:
+        if client is None:
+            return
+        with client.atomic():
+            client.camera.fov = camera.fov
+            client.camera.wxyz = camera.wxyz
+            client.camera.position = camera.position
+        self._camera_moved(client)
+
+    # -- the controls ---------------------------------------------------------------------------------------
+
+    def _build_gui(self) -> None:
+        gui, spec = self.server.gui, self.loaded.config.model_config.spec
+        self.gui_output = gui.add_dropdown("Output", OUTPUTS, initial_value="rgb")
+        self.gui_output.on_update(lambda _: self._setting(output=self.gui_output.value))
+        layers = viewer_layers(self.loaded)
+        if len(layers) > 1:
+            self.gui_layer = gui.add_dropdown("Layer", layers, initial_value="full")
+            self.gui_layer.on_update(lambda _: self._setting(layer=self.gui_layer.value))
+        if spec.dynamic:
+            self.gui_time = gui.add_slider("Time", min=0.0, max=1.0, step=0.01, initial_value=0.0)
+            self.gui_time.on_update(lambda _: self._setting(time=float(self.gui_time.value)))
+            self.gui_play = gui.add_checkbox("Play", initial_value=False)
+            threading.Thread(target=self._play, daemon=True).start()
+        width = self.settings.full_width
+        self.gui_width = gui.add_slider("Width (px)", min=min(64, width), max=2 * width, step=16, initial_value=width)
+        self.gui_width.on_update(lambda _: self._setting(full_width=int(self.gui_width.value)))
+        first = BrowserCamera.of_training_camera(self.loaded.dataset.split("train").cameras, 0)
+        self.gui_fov = gui.add_slider("Field of view (deg)", min=5.0, max=150.0, step=0.1,
+                                      initial_value=round(math.degrees(first.fov), 1))
+        self.gui_fov.on_update(lambda _: self._set_fov(math.radians(self.gui_fov.value)))
+        if self.on_orbit is not None:
+            orbit = gui.add_button("Render orbit here")
+            orbit.on_click(lambda event: self._orbit(event.client))
+        self.gui_status = gui.add_markdown("waiting for a browser")
+
+    def _setting(self, **changes) -> None:
+        self.settings = replace(self.settings, **changes)
+        for client in self.server.get_clients().values():
+            self._camera_moved(client)
+
+    def _set_fov(self, fov: float) -> None:
+        for client in self.server.get_clients().values():
+            client.camera.fov = fov
+
+    def _play(self) -> None:
+        while not self.stopped.wait(0.25):
+            if self.gui_play.value:
+                self.gui_time.value = round((float(self.gui_time.value) + 0.02) % 1.0, 2)
+
+    def _orbit(self, client) -> None:
+        state = self.clients.get(getattr(client, "client_id", None))
+        if state is None or state.camera is None:
+            return
+        self.gui_status.content = "rendering the orbit..."
+        try:
+            self.gui_status.content = f"orbit written: {self.on_orbit(state.camera, self.settings)}"
+        except InputError as error:
+            self.gui_status.content = f"orbit not written: {error}"
+
+    # -- rendering --------------------------------------------------------------------------------------------
+
+    def _connect(self, client) -> None:
+        state = self.clients[client.client_id] = _ClientState()
+        client.camera.on_update(lambda _: self._camera_moved(client))
+        train = self.loaded.dataset.split("train")
+        self._jump(client, BrowserCamera.of_training_camera(train.cameras, 0))
+        threading.Thread(target=self._render_loop, args=(client, state), daemon=True).start()
+
+    def _camera_moved(self, client) -> None:
+        state = self.clients.get(client.client_id)
+        if state is None:
+            return
+        camera = client.camera
+        if camera.fov <= 0 or camera.aspect <= 0:
+            return  # the browser has not told its viewport yet
+        state.camera = BrowserCamera(tuple(camera.wxyz), tuple(camera.position), float(camera.fov),
+                                     float(camera.aspect))
+        state.version += 1
+        state.wake.set()
+
+    def _render_loop(self, client, state: _ClientState) -> None:
+        while not self.stopped.is_set() and client.client_id in self.clients:
+            if not state.wake.wait(0.5):
+                continue
+            state.wake.clear()
+            version = state.version
+
+            def check() -> None:
+                if state.version != version or self.stopped.is_set():
+                    raise CameraMoved
+
+            try:
+                self._show(client, state, self.settings.preview_width, check, "preview", version)
+                if self.stopped.wait(self.rest_seconds) or state.version != version:
+                    continue
+                self._show(client, state, self.settings.full_width, check, "full", version)
+            except CameraMoved:
+                continue
+
+    def _show(self, client, state: _ClientState, width: int, check, label: str, version: int) -> None:
+        if state.camera is None:
+            return
+        start = time.perf_counter()
+        settings = self.settings
+        image = render_image(self.loaded, self.renderers[settings.layer], state.camera, width, settings, self.chunk,
+                             check, self.lock)
+        check()  # a render overtaken while its last chunk ran is not shown
+        client.scene.set_background_image(image, format="jpeg", jpeg_quality=90)
+        seconds = time.perf_counter() - start
+        state.last[label] = {"width": image.shape[1], "height": image.shape[0], "seconds": round(seconds, 3)}
+        state.shown = (version, label)
+        self.gui_status.content = " · ".join(f"{k} {v['width']}x{v['height']} in {v['seconds']:.2f} s"
+                                             for k, v in state.last.items())
+
+    def stop(self) -> None:
+        self.stopped.set()
+        with contextlib.redirect_stdout(io.StringIO()):
+            self.server.stop()
+
+
+def _sparse_points(root: Path) -> tuple[np.ndarray, np.ndarray] | None:
+    """The ingest's sparse points (``points3D.ply``, in the dataset's world frame) as ``(xyz [N, 3], rgb [N, 3]
+    uint8)``, at most 100k of them; None when the dataset has none."""
+    path = Path(root) / "points3D.ply" if Path(root).is_dir() else None
+    if path is None or not path.is_file():
+        return None
+    import open3d as o3d
+
+    cloud = o3d.io.read_point_cloud(str(path))
+    xyz = np.asarray(cloud.points, dtype=np.float32)
+    if len(xyz) == 0:
+        return None
+    rgb = (np.asarray(cloud.colors) * 255).astype(np.uint8) if cloud.has_colors() else np.full_like(xyz, 200, np.uint8)
+    keep = np.random.default_rng(0).permutation(len(xyz))[:100_000]
+    return xyz[keep], rgb[keep]
+
+
+def orbit_here(run: Path, loaded: LoadedRun, device: str, chunk: int, frames: int = 120
+               ) -> Callable[[BrowserCamera, ViewSettings], str]:
+    """The "render orbit here" action of a viewer of ``run``: ``vidnerf render-orbit`` on the full circle around
+    the training cameras' centre that passes through the browser's camera, starting there, at the shown time and
+    layer; returns the video's path."""
+    from geometry import orbit_from_cameras, orbit_through
+    from pipeline.render import OrbitConfig, render_orbit
+
+    spec = orbit_from_cameras(loaded.dataset.split("train").cameras.c2w)
+
+    def render(camera: BrowserCamera, settings: ViewSettings) -> str:
+        through, azimuth = orbit_through(spec, torch.tensor(camera.position, dtype=torch.float64))
+        layer = "full" if settings.layer == "mask" else settings.layer
+        dynamic = loaded.config.model_config.spec.dynamic
+        config = OrbitConfig(frames=frames, radius=through.radius, elevation_deg=through.elevation_deg,
+                             time=float(settings.time) if dynamic else None, full_circle=True,
+                             start_azimuth_deg=azimuth, layer=layer)
+        return render_orbit(run, config, device, chunk, show_progress=False)["orbit"]
+
+    return render
+
+
+def open_viewer(run: Path, host: str = "127.0.0.1", port: int = 8080, allow_remote: bool = False,
+                device: str = "auto", chunk: int = 8192) -> Viewer:
+    """A viewer of the trained run in ``run`` (InputError for a folder that is not a run or has no checkpoint,
+    a non-local host without ``allow_remote``, a port in use)."""
+    from pipeline.evaluate import load_run, require_run
+    from pipeline.train_config import resolve_device
+
+    if chunk < 1:
+        raise InputError(f"--chunk must be at least 1 ray, got {chunk}")
+    check_address(host, port, allow_remote)  # before the run is loaded: a wrong address says so at once
+    resolve_device(device)
+    require_run(Path(run))
+    loaded = load_run(Path(run), device)
+    return Viewer(loaded, host, port, allow_remote, chunk=chunk, on_orbit=orbit_here(Path(run), loaded, device, chunk))
+
+
+def serve_until_stopped(viewer: Viewer) -> None:
+    """Serve until Ctrl-C or SIGTERM (which the CLI turns into KeyboardInterrupt); stops the server either way."""
+    try:
+        while not viewer.stopped.wait(1.0):
+            pass
+    except KeyboardInterrupt:
+        pass
+    finally:
+        viewer.stop()
