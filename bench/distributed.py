@@ -5,7 +5,8 @@ On the shared lego (400x400, ``fast``): trains ``--minutes`` with 1 process x al
 processes x (cores / nproc) threads, each from scratch on the same seed; records training rays/s, steps and
 the test PSNR of both (every ``--score-every``-th test view). Then evaluates the 200 test views of the one-process
 run with 1 process and with ``--nproc`` processes (wall time of the whole command, start-up included, and
-seconds per image), and checks that both evaluations wrote the same images and PSNR.
+seconds per image; ``--eval-every K``: every K-th view), and checks that both evaluations wrote the same images
+and PSNR.
 
     .venv/bin/python bench/distributed.py --minutes 3
 
@@ -46,7 +47,7 @@ def worker(args: argparse.Namespace) -> None:
             result.update(test_psnr=scored["psnr"], test_psnr_pooled=scored["psnr_pooled"],
                           test_images=scored["num_images"])
     else:
-        metrics = evaluate(args.run, "test", every=1, show_progress=False)
+        metrics = evaluate(args.run, "test", every=args.eval_every, show_progress=False)
         result = {k: metrics[k] for k in ("psnr", "psnr_pooled", "num_images", "seconds_per_image")} if metrics else {}
         if metrics:
             folder = Path(args.run) / "eval" / "test"
@@ -65,7 +66,8 @@ def measure(kind: str, processes: int, run: Path, args: argparse.Namespace) -> d
     result.parent.mkdir(parents=True, exist_ok=True)
     result.unlink(missing_ok=True)
     own = [str(Path(__file__).resolve()), "--worker", kind, "--run-folder", str(run), "--result", str(result),
-           "--minutes", str(args.minutes), "--score-every", str(args.score_every), "--data", str(args.data)]
+           "--minutes", str(args.minutes), "--score-every", str(args.score_every), "--data", str(args.data),
+           "--eval-every", str(args.eval_every)]
     if processes == 1:
         command = [sys.executable, *own]
     else:
@@ -83,9 +85,11 @@ def main() -> None:
     parser.add_argument("--nproc", type=int, default=2)
     parser.add_argument("--score-every", type=int, default=8, help="the trained runs' PSNR: every K-th test view")
     parser.add_argument("--data", type=Path, default=LEGO)
-    parser.add_argument("--skip-eval", action="store_true", help="training only (no 200-view evaluations)")
+    parser.add_argument("--eval-every", type=int, default=1, help="the timed evaluations: every K-th test view (1: 200)")
+    parser.add_argument("--skip-eval", action="store_true", help="training only (no timed evaluations)")
     parser.add_argument("--worker", choices=["train", "eval"], default=None, help=argparse.SUPPRESS)
-    parser.add_argument("--run-folder", dest="run", type=Path, default=None, help=argparse.SUPPRESS)  # not --run: torchrun takes it for --run-path
+    # not --run: torchrun would take it for its own --run-path
+    parser.add_argument("--run-folder", dest="run", type=Path, default=None, help=argparse.SUPPRESS)
     parser.add_argument("--result", type=Path, default=None, help=argparse.SUPPRESS)
     args = parser.parse_args()
     if args.worker:
@@ -102,7 +106,8 @@ def main() -> None:
     one_run, many_run = runs / "one_process", runs / f"{args.nproc}_processes"
     training = [measure("train", 1, one_run, args), measure("train", args.nproc, many_run, args)]
     record = {"cpu": cpu_record(), "torch": torch.__version__, "cores": os.cpu_count(), "data": "nerf_synthetic/lego",
-              "model": "fast", "train_minutes": args.minutes, "score_every": args.score_every, "training": training}
+              "model": "fast", "train_minutes": args.minutes, "score_every": args.score_every,
+              "eval_every": args.eval_every, "training": training}
     if not args.skip_eval:
         evaluation = [measure("eval", 1, one_run, args), measure("eval", args.nproc, one_run, args)]
         record["evaluation"] = evaluation
