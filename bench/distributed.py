@@ -79,6 +79,14 @@ def measure(kind: str, processes: int, run: Path, args: argparse.Namespace) -> d
     return {**json.loads(result.read_text()), "processes": processes, "wall_seconds": round(wall, 1)}
 
 
+def compare_evaluations(one: dict, many: dict) -> dict:
+    """The written images byte for byte, and the PSNRs: each process renders in floats with its own thread count,
+    so the metrics (computed before the 8-bit images are written) may differ in the last digits."""
+    return {"images_identical": one["images_sha256"] == many["images_sha256"],
+            "psnr_difference_db": abs(one["psnr"] - many["psnr"]),
+            "psnr_pooled_difference_db": abs(one["psnr_pooled"] - many["psnr_pooled"])}
+
+
 def main() -> None:
     parser = argparse.ArgumentParser()
     parser.add_argument("--minutes", type=float, default=3.0, help="training time of each run")
@@ -111,8 +119,7 @@ def main() -> None:
     if not args.skip_eval:
         evaluation = [measure("eval", 1, one_run, args), measure("eval", args.nproc, one_run, args)]
         record["evaluation"] = evaluation
-        record["evaluation_identical"] = (evaluation[0]["images_sha256"] == evaluation[1]["images_sha256"]
-                                          and evaluation[0]["psnr"] == evaluation[1]["psnr"])
+        record.update(compare_evaluations(*evaluation))
     out = ROOT / "bench" / "results" / "distributed.json"
     atomic_write_json(out, record)
     print(json.dumps(record, indent=2))

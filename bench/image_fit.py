@@ -11,15 +11,19 @@ short run. L = 7 because the held-out protocol's training grid (2-pixel spacing)
 from __future__ import annotations
 
 import argparse
+import sys
 import time
 from dataclasses import asdict
 from pathlib import Path
 
 import torch
 
-from bench.cpu import cpu_record
-from pipeline.image_fit import ImageFitConfig, fit_image
-from pipeline.io import atomic_write_json
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))  # bench/ is run as a script, not installed
+
+from bench.cpu import cpu_record  # noqa: E402
+from pipeline.image_fit import ImageFitConfig, fit_image  # noqa: E402
+from pipeline.io import atomic_write_json  # noqa: E402
 
 
 def run(config: ImageFitConfig) -> dict:

@@ -14,15 +14,18 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import sys
 import time
 from pathlib import Path
 
-from bench.cpu import cpu_record
-from pipeline.ingest.ingest import IngestConfig, ingest, pose_accuracy
-from pipeline.ingest.sfm import SfmConfig
-from pipeline.io import atomic_write_json
-
 ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))  # bench/ is run as a script, not installed
+
+from bench.cpu import cpu_record  # noqa: E402
+from pipeline.ingest.ingest import IngestConfig, ingest, pose_accuracy  # noqa: E402
+from pipeline.ingest.sfm import SfmConfig  # noqa: E402
+from pipeline.io import atomic_write_json  # noqa: E402
+
 DATA = ROOT / ".." / "shared" / "data"
 CAPTURES = {"apple": DATA / "videos" / "apple.mp4", "fox": DATA / "fox" / "images"}
 

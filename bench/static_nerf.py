@@ -12,19 +12,22 @@ from __future__ import annotations
 import argparse
 import json
 import resource
+import sys
 import time
 from pathlib import Path
 
 import torch
 
-from bench.cpu import cpu_record
-from models import fused
-from pipeline.evaluate import evaluate
-from pipeline.io import atomic_write_json
-from pipeline.render import OrbitConfig, render_orbit
-from pipeline.train import TrainConfig, train
-
 ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+from bench.cpu import cpu_record  # noqa: E402
+from models import fused  # noqa: E402
+from pipeline.evaluate import evaluate  # noqa: E402
+from pipeline.io import atomic_write_json  # noqa: E402
+from pipeline.render import OrbitConfig, render_orbit  # noqa: E402
+from pipeline.train import TrainConfig, train  # noqa: E402
+
 LEGO = ROOT / ".." / "shared" / "data" / "nerf_synthetic" / "lego"
 
 
@@ -73,7 +76,8 @@ def main() -> None:
         "data": _relative(args.data), "run": _relative(run), "resolution": metrics["resolution"],
         "train_minutes": args.minutes, "steps": summary["step"], "train_seconds": summary["seconds"],
         "train_rays_per_second": summary["rays_per_second"],
-        "test_psnr": metrics["psnr"], "test_ssim": metrics["ssim"], "test_images": metrics["num_images"],
+        "test_psnr": metrics["psnr"], "test_psnr_pooled": metrics["psnr_pooled"], "test_ssim": metrics["ssim"],
+        "test_ssim_valid": metrics["ssim_valid"], "test_images": metrics["num_images"],
         "test_every": args.every, "render_seconds_per_image": metrics["seconds_per_image"],
         "peak_memory_gb": round(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1e6, 2),
         "wall_seconds": round(time.perf_counter() - start, 1), "snapshots": snapshots,

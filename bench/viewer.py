@@ -4,10 +4,13 @@
    wide) and the full 400x400 image of that camera as the viewer does (``pipeline.viewer.render_image``), and,
    with headless Chromium present, the time from a camera move sent to a connected browser until the viewer has
    handed the preview, then the full image, to the browser (viser's ``set_background_image``).
-2. Training cost: rays/s of ``--train-seconds`` of training without the viewer and with it (and, with Chromium,
-   one browser connected and resting), each a fresh run from the same seed, one after the other.
+2. Training cost: rays/s of ``--train-seconds`` of training without the viewer, with it and no browser, and
+   (with Chromium) with one browser connected and resting, each a fresh run from the same seed, one after the
+   other; the browser's own CPU seconds are recorded (headless Chromium draws the 3D scene in software, on the
+   cores that train).
 
-    .venv/bin/python bench/viewer.py --run runs/bench_distributed/one_process
+    .venv/bin/python bench/static_nerf.py --model fast --minutes 10   # trains runs/bench_lego_fast_10min
+    .venv/bin/python bench/viewer.py --run runs/bench_lego_fast_10min
 """
 
 from __future__ import annotations
@@ -86,7 +89,9 @@ def latency(run: Path, views: int) -> dict:
             version = state.version
             _wait(lambda: state.shown[0] >= version)
             moves["preview"].append(time.perf_counter() - sent)
-            _wait(lambda: state.shown == (version, "full") or state.version != version)
+            # the browser answers a jump with its own camera update (a newer version): wait for the full image of
+            # whichever camera is the latest
+            _wait(lambda: state.shown == (state.version, "full"))
             moves["full"].append(time.perf_counter() - sent)
         result["camera_move_to_image_seconds"] = {k: {"median": round(statistics.median(v), 3),
                                                       "max": round(max(v), 3)} for k, v in moves.items()}
@@ -97,40 +102,65 @@ def latency(run: Path, views: int) -> dict:
     return result
 
 
+def _cpu_seconds(browser) -> float | None:
+    """CPU seconds used so far by the browser (chromedriver's process tree), None without psutil."""
+    try:
+        import psutil
+    except ImportError:
+        return None
+    root = psutil.Process(browser.service.process.pid)
+    total = 0.0
+    for process in [root, *root.children(recursive=True)]:
+        try:
+            times = process.cpu_times()
+            total += times.user + times.system
+        except psutil.NoSuchProcess:
+            pass
+    return total
+
+
 def training_cost(data: Path, seconds: float) -> dict:
+    """Rays/s without the viewer, with it and no browser, and with it and one headless Chromium connected on
+    this machine (which draws the 3D scene in software, on the same cores as the training)."""
+    import threading
+
     from pipeline.train import TrainConfig, train
 
     runs = ROOT / "runs" / "bench_viewer"
     out = {}
-    for name, view in (("without_viewer", None), ("with_viewer", {"port": 0})):
-        browser, announced = None, []
-        if view is not None:
-            view["announce"] = announced.append
+    cases = [("without_viewer", False, False), ("viewer_no_browser", True, False)]
+    if shutil.which("chromedriver"):
+        cases.append(("viewer_and_browser", True, True))
+    for name, with_viewer, with_browser in cases:
+        browser, announced, used = None, [], {}
+        view = {"port": 0, "announce": announced.append} if with_viewer else None
         config = TrainConfig(data=str(data), model="fast", steps=10**7, max_minutes=seconds / 60, seed=0)
-        if view is not None and shutil.which("chromedriver"):
-            # the browser connects once the viewer announces itself: from a thread, while training runs
-            import threading
+        if with_browser:  # the browser connects once the viewer announces itself: from a thread, while training runs
 
             def connect() -> None:
                 nonlocal browser
                 _wait(lambda: bool(announced), 120)
                 browser = _browser()
+                used["start"] = _cpu_seconds(browser)
                 browser.get(announced[0])
 
             threading.Thread(target=connect, daemon=True).start()
         summary = train(config, runs / name, overwrite=True, show_progress=False, view=view)
+        out[name] = {"rays_per_second": summary["rays_per_second"], "steps": summary["step"]}
         if browser is not None:
+            end = _cpu_seconds(browser)
+            if end is not None and used.get("start") is not None:
+                out[name]["browser_cpu_seconds"] = round(end - used["start"], 1)
             browser.quit()
-        out[name] = {"rays_per_second": summary["rays_per_second"], "steps": summary["step"],
-                     "browser_connected": browser is not None}
-    out["slowdown"] = round(1 - out["with_viewer"]["rays_per_second"] / out["without_viewer"]["rays_per_second"], 4)
+    base = out["without_viewer"]["rays_per_second"]
+    out["slowdown"] = {name: round(1 - out[name]["rays_per_second"] / base, 4) for name in out if name != "without_viewer"}
     return out
 
 
 def main() -> None:
     parser = argparse.ArgumentParser()
-    parser.add_argument("--run", type=Path, default=ROOT / "runs" / "bench_distributed" / "one_process",
-                        help="a 400x400 lego fast run (bench/distributed.py trains one)")
+    parser.add_argument("--run", type=Path, default=ROOT / "runs" / "bench_lego_fast_10min",
+                        help="a 400x400 lego fast run (bench/static_nerf.py trains one)")
     parser.add_argument("--data", type=Path, default=LEGO)
     parser.add_argument("--views", type=int, default=8)
     parser.add_argument("--train-seconds", type=float, default=120.0)

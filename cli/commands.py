@@ -245,7 +245,8 @@ def add_train(sub) -> None:
                    help="replace the run in --out (the old one is kept until the new one's first checkpoint)")
     p.add_argument("--quiet", action="store_true")
     p.add_argument("--view", action="store_true",
-                   help="serve the web viewer (vidnerf view) while training, from the latest weights")
+                   help="serve the web viewer (vidnerf view) while training: a camera at rest is rendered again "
+                        "from the latest weights, rendering kept to 5%% of the time")
     p.add_argument("--view-port", type=int, default=8080, help="the viewer's port with --view (0: any free port)")
     p.add_argument("--nproc", type=int, default=None, metavar="N",
                    help="train with N processes on this machine (torchrun --standalone --nproc-per-node N; "

@@ -158,20 +158,26 @@ class _ClientState:
     wake: threading.Event = field(default_factory=threading.Event)
     last: dict = field(default_factory=dict)  # the last preview's and full render's sizes and seconds
     shown: tuple[int, str] = (-1, "")  # the version and kind (preview, full) of the image the browser has
+    refresh_at: float = math.inf  # during training: when the resting camera's image is rendered again
 
 
 class Viewer:
     """A viser server over a loaded run (see the module docstring). ``lock``: held by the trainer around each
-    step when the viewer runs during training (``vidnerf train --view``); ``on_orbit``: renders an orbit through
-    a camera (None: the button is not offered)."""
+    step when the viewer runs during training (``vidnerf train --view``); then a resting camera's image is
+    rendered again from the latest weights, as often as keeps rendering to ``refresh_share`` of the time (a
+    render of s seconds waits s (1 - share) / share before the next). ``on_orbit``: renders an orbit through a
+    camera (None: the button is not offered)."""
 
     def __init__(self, loaded: LoadedRun, host: str = "127.0.0.1", port: int = 8080, allow_remote: bool = False,
                  lock: threading.Lock | None = None, rest_seconds: float = 0.3, chunk: int = 8192,
-                 on_orbit: Callable[[BrowserCamera, ViewSettings], str] | None = None):
+                 on_orbit: Callable[[BrowserCamera, ViewSettings], str] | None = None, refresh_share: float = 0.05):
         import viser
 
+        if not 0 < refresh_share < 1:
+            raise ValueError(f"refresh_share must be in (0, 1), not {refresh_share}")
         port = check_address(host, port, allow_remote)
         self.loaded, self.lock, self.rest_seconds, self.chunk, self.on_orbit = loaded, lock, rest_seconds, chunk, on_orbit
+        self.refresh_share = refresh_share
         train = loaded.dataset.split("train")
         self.settings = ViewSettings(full_width=int(train.cameras.width[0]))
         self.renderers = layer_renderers(loaded)
@@ -301,9 +307,9 @@ class Viewer:
 
     def _render_loop(self, client, state: _ClientState) -> None:
         while not self.stopped.is_set() and client.client_id in self.clients:
-            if not state.wake.wait(0.5):
-                continue
-            state.wake.clear()
+            moved = state.wake.wait(0.5)
+            if moved:
+                state.wake.clear()
             version = state.version
 
             def check() -> None:
@@ -311,6 +317,10 @@ class Viewer:
                     raise CameraMoved
 
             try:
+                if not moved:  # resting: during training, the same camera again from the latest weights
+                    if self.lock is not None and time.perf_counter() >= state.refresh_at:
+                        self._show(client, state, self.settings.full_width, check, "full", version)
+                    continue
                 self._show(client, state, self.settings.preview_width, check, "preview", version)
                 if self.stopped.wait(self.rest_seconds) or state.version != version:
                     continue
@@ -330,6 +340,8 @@ class Viewer:
         seconds = time.perf_counter() - start
         state.last[label] = {"width": image.shape[1], "height": image.shape[0], "seconds": round(seconds, 3)}
         state.shown = (version, label)
+        if label == "full":
+            state.refresh_at = time.perf_counter() + seconds * (1 - self.refresh_share) / self.refresh_share
         self.gui_status.content = " · ".join(f"{k} {v['width']}x{v['height']} in {v['seconds']:.2f} s"
                                              for k, v in state.last.items())
 

@@ -26,6 +26,7 @@ from pipeline.viewer import (  # noqa: E402
     BrowserCamera,
     Viewer,
     ViewSettings,
+    _ClientState,
     check_address,
     layer_renderers,
     open_viewer,
@@ -100,6 +101,54 @@ def test_the_viewer_serves_and_stops(trained):
         assert viewer_layers(loaded) == ("full",)
     finally:
         viewer.stop()
+
+
+class _FakeClient:
+    """What the render loop uses of a viser client: an id and a scene that takes background images."""
+
+    def __init__(self):
+        self.client_id, self.images = 1, []
+        self.scene = self
+
+    def set_background_image(self, image, **_) -> None:
+        self.images.append(image)
+
+
+def _count_full_renders(loaded, lock, wait: float) -> int:
+    """Full renders of a resting camera in ``wait`` seconds after the first, through the real render loop."""
+    import threading
+
+    viewer = Viewer(loaded, port=0, lock=lock, refresh_share=0.5)
+    client = _FakeClient()
+    state = viewer.clients[client.client_id] = _ClientState()
+    state.camera = BrowserCamera.of_training_camera(loaded.dataset.split("train").cameras, 0)
+    state.version = 1
+    state.wake.set()
+    loop = threading.Thread(target=viewer._render_loop, args=(client, state), daemon=True)
+    loop.start()
+    try:
+        deadline = time.monotonic() + 30
+        while state.shown != (1, "full"):
+            assert time.monotonic() < deadline, "no full render within 30 s"
+            time.sleep(0.01)
+        time.sleep(wait)
+        return len(client.images) - 2  # less the preview and the first full render
+    finally:
+        viewer.stop()
+        loop.join(timeout=5)
+
+
+def test_during_training_a_resting_camera_is_rendered_again_within_its_share(trained):
+    """With the trainer's lock (train --view) the image of a camera that does not move is rendered again from the
+    latest weights, at most as often as keeps rendering to refresh_share of the time; a finished run's viewer
+    renders it once."""
+    import threading
+
+    loaded = load_run(trained)
+    again = _count_full_renders(loaded, threading.Lock(), wait=3.0)
+    # a render of s seconds waits s (1 - share) / share = s before the next; the loop looks every 0.5 s at most
+    assert 1 <= again <= 3.0 / 0.5 + 1
+    assert _count_full_renders(loaded, None, wait=1.5) == 0
 
 
 def test_training_with_the_viewer_runs_and_stops_it(synthetic_scene, tmp_path):
