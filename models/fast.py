@@ -113,11 +113,19 @@ class FastField(RadianceField):
              ) -> tuple[Tensor, Tensor]:
         """Density ``[...]`` and the colour MLP's whole raw output ``[..., 3 + aux_outputs]``."""
         density, geometry = self._geometry(positions, times, space_only)
-        with self._autocast(positions):
+        return density, self._color_raw(geometry, viewdirs)
+
+    def _color_raw(self, geometry: Tensor, viewdirs: Tensor) -> Tensor:
+        """The colour MLP's raw output ``[..., 3 + aux_outputs]`` from the geometry features ``[..., F]``."""
+        with self._autocast(geometry):
             inputs = geometry if self.direction_encoding is None else \
                 torch.cat([geometry, self.direction_encoding(viewdirs)], dim=-1)
-            raw = self.color_mlp(inputs)
-        return density, raw.float()
+            return self.color_mlp(inputs).float()
+
+    def _output(self, density: Tensor, raw: Tensor) -> FieldOutput:
+        rgb = color_activation(raw[..., :3], self.config.color_padding, self.config.color_leak)
+        extras = {"aux": torch.sigmoid(raw[..., 3:])} if self.config.aux_outputs else {}
+        return FieldOutput(density=density, rgb=rgb, extras=extras)
 
     def logits(self, positions: Tensor, viewdirs: Tensor, times: Tensor | None = None) -> tuple[Tensor, Tensor]:
         """Density ``[...]`` and the colour logits ``[..., 3]``, before :func:`color_activation`."""
@@ -128,13 +136,19 @@ class FastField(RadianceField):
                 space_only: bool = False) -> FieldOutput:
         """``space_only``: a dynamic field's K-Planes "space-only" render, its space-time planes read as 1 (no
         time needed), what is the same in every frame."""
-        density, raw = self._raw(positions, viewdirs, times, space_only)
-        rgb = color_activation(raw[..., :3], self.config.color_padding, self.config.color_leak)
-        extras = {"aux": torch.sigmoid(raw[..., 3:])} if self.config.aux_outputs else {}
-        return FieldOutput(density=density, rgb=rgb, extras=extras)
+        return self._output(*self._raw(positions, viewdirs, times, space_only))
 
     def density(self, positions: Tensor, times: Tensor | None = None, space_only: bool = False) -> Tensor:
         return self._geometry(positions, times, space_only)[0]
+
+    def density_and_geometry(self, positions: Tensor, times: Tensor | None = None) -> tuple[Tensor, Tensor]:
+        """Density ``[...]`` and the geometry features ``[..., F]`` that the colour reads: a renderer that has
+        them from its density pass shades with :meth:`from_geometry` without a second plane lookup."""
+        return self._geometry(positions, times)
+
+    def from_geometry(self, density: Tensor, geometry: Tensor, viewdirs: Tensor) -> FieldOutput:
+        """What :meth:`forward` gives, from :meth:`density_and_geometry`'s outputs at the same points."""
+        return self._output(density, self._color_raw(geometry, viewdirs))
 
     def regularizers(self, names: set[str]) -> dict[str, Tensor]:
         """``tv`` of the space planes; ``time_smoothness`` and ``time_staticness`` of the space-time planes (a

@@ -15,11 +15,13 @@ callers keep the ``grid_sample`` path, which gives the same numbers on every dev
 
 from __future__ import annotations
 
+import contextlib
 import hashlib
 import os
 import subprocess
 import sys
 import tempfile
+import threading
 from functools import lru_cache
 from pathlib import Path
 
@@ -105,11 +107,44 @@ def kernel_name() -> str:
     return "fused" if available() else "grid_sample"
 
 
+_SCOPE = threading.local()  # .copies: {id(level): its channel-last copy} inside same_planes(), else unset
+
+
+@contextlib.contextmanager
+def same_planes():
+    """A block in which the planes do not change (one renderer forward: its marching segments and its colour
+    pass, before any optimizer step): the kernel reads each level through one channel-last copy made at its first
+    use, instead of the copy it makes at every call (34 MB for the five levels of ``fast``; a 400x400 render
+    called it about 600 times, a third of its time). Per thread, so a viewer rendering beside a training loop
+    keeps its own; nested blocks share the outer one's copies."""
+    if getattr(_SCOPE, "copies", None) is not None:
+        yield
+        return
+    _SCOPE.copies = {}
+    try:
+        yield
+    finally:
+        _SCOPE.copies = None
+
+
+def channel_last(level: Tensor) -> Tensor:
+    """``level [P, C, H, W]`` as the kernel reads it (channel-last): inside :func:`same_planes` one copy per level
+    for the block; outside it the level itself (the kernel then copies it)."""
+    copies = getattr(_SCOPE, "copies", None)
+    if copies is None:
+        return level
+    key = id(level)
+    if key not in copies:  # the level outlives the block (it is a parameter), so its id is not reused inside it
+        copies[key] = (level, level.detach().contiguous(memory_format=torch.channels_last))
+    return copies[key][1]
+
+
 class _PlaneProduct(torch.autograd.Function):
     @staticmethod
     def forward(ctx, coords: Tensor, *levels: Tensor) -> Tensor:
-        ctx.save_for_backward(coords, *levels)
-        return torch.ops.vidnerf.plane_product(list(levels), coords)
+        stored = [channel_last(level) for level in levels]
+        ctx.save_for_backward(coords, *stored)
+        return torch.ops.vidnerf.plane_product(stored, coords)
 
     @staticmethod
     def backward(ctx, grad: Tensor):

@@ -36,6 +36,7 @@ from geometry import (
     stratified_t,
     weights_from_density,
 )
+from models import fused
 from models.field import FieldOutput, RadianceField
 
 
@@ -223,9 +224,12 @@ class OccupancyRenderer(Renderer):
         return OccupancyRenderer(field, grid, float(grid.cell_size.min()) / self.step_size, update_every=0,
                                  early_stop=self.early_stop, segment=self.segment, skip_factor=self.skip_factor)
 
-    def march(self, rays: RayBundle, randomized: bool) -> tuple[Tensor, Tensor, Tensor | None]:
+    def march(self, rays: RayBundle, randomized: bool, keep_geometry: bool = False
+              ) -> tuple[Tensor, Tensor, Tensor | None, Tensor | None]:
         """Packed samples in occupied cells, ``ray_ids [M]`` (sorted by ray, then along it) and ``t [M]``, and
-        with ``early_stop > 0`` their densities ``[M]`` from a pass without gradients.
+        with ``early_stop > 0`` their densities ``[M]`` from a pass without gradients; with ``keep_geometry``
+        (and early stopping) also the field's geometry features ``[M, F]`` from that pass
+        (``field.density_and_geometry``), else None.
 
         Rays march ``segment`` steps at a time; with ``early_stop`` a ray stops marching once its
         transmittance falls below it, so the inside of a solid object is never sampled."""
@@ -241,7 +245,7 @@ class OccupancyRenderer(Renderer):
         alive = (span > 0).nonzero()[:, 0]
         optical_depth = torch.zeros_like(t_enter, dtype=torch.float64)
         stop_depth = -math.log(self.early_stop) if self.early_stop > 0 else math.inf
-        ids, ts, sigmas = [], [], []
+        ids, ts, sigmas, geometries = [], [], [], []
         # steps go in blocks of `block`; a block whose middle has no occupied cell near it (coarse grid) is skipped
         # whole, without looking at its steps one by one
         block, factor = self.skip_block, self.skip_factor
@@ -269,7 +273,12 @@ class OccupancyRenderer(Renderer):
             if self.early_stop > 0:
                 with torch.no_grad():
                     sample_times = None if rays.times is None else rays.times[rows]
-                    sigma = self.field.density(points[active], sample_times).float()
+                    if keep_geometry:
+                        sigma, geometry = self.field.density_and_geometry(points[active], sample_times)
+                        geometries.append(geometry)
+                    else:
+                        sigma = self.field.density(points[active], sample_times)
+                    sigma = sigma.float()
                 sigmas.append(sigma)
                 optical_depth.index_add_(0, rows, (sigma * self.step_size).double())
             more = t_enter[alive] + end * dt[alive] < t_exit[alive]
@@ -281,7 +290,8 @@ class OccupancyRenderer(Renderer):
         order = torch.sort(ray_ids, stable=True).indices  # segments were appended in order along each ray
         ray_ids, t = ray_ids[order], t[order]
         sigma = (torch.cat(sigmas)[order] if sigmas else t) if self.early_stop > 0 else None
-        return ray_ids, t, sigma
+        geometry = torch.cat(geometries)[order] if geometries else None
+        return ray_ids, t, sigma, geometry
 
     def _inputs(self, rays: RayBundle, ray_ids: Tensor, t: Tensor) -> tuple[Tensor, Tensor, Tensor | None]:
         positions = rays.origins[ray_ids] + t[:, None] * rays.directions[ray_ids]
@@ -290,8 +300,15 @@ class OccupancyRenderer(Renderer):
 
     def forward(self, rays: RayBundle, randomized: bool, background: Tensor | None = None,
                 generator: torch.Generator | None = None) -> RenderOutput:
+        with fused.same_planes():  # no optimizer step within a forward: the kernel copies each plane once
+            return self._forward(rays, randomized, background)
+
+    def _forward(self, rays: RayBundle, randomized: bool, background: Tensor | None) -> RenderOutput:
         num_rays = rays.shape[0]
-        ray_ids, t, sigma = self.march(rays, randomized)
+        # rendering with early stopping: the density pass's features shade the samples that count, when the
+        # field can hand them over (one plane lookup a sample instead of two)
+        reuse = self.early_stop > 0 and not torch.is_grad_enabled() and hasattr(self.field, "from_geometry")
+        ray_ids, t, sigma, geometry = self.march(rays, randomized, keep_geometry=reuse)
         marched = ray_ids.shape[0]
         if sigma is not None:
             weights, transmittance, _ = packed_weights(sigma, torch.full_like(t, self.step_size), ray_ids)
@@ -305,7 +322,10 @@ class OccupancyRenderer(Renderer):
             seen = Seen(ray_ids, weights, transmittance)
         else:  # rendering: colour only where a sample contributes; the weights are the first pass's
             keep = weights > self.early_stop
-            out = self.field(*self._inputs(rays, ray_ids[keep], t[keep]))
+            if geometry is not None:
+                out = self.field.from_geometry(sigma[keep], geometry[keep], rays.viewdirs[ray_ids[keep]])
+            else:
+                out = self.field(*self._inputs(rays, ray_ids[keep], t[keep]))
             seen = Seen(ray_ids[keep], weights[keep], transmittance[keep])
         rgb, layers, terms = self.shade(out, seen, num_rays)
         counts = torch.bincount(seen.ray_ids, minlength=num_rays)

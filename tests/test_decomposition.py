@@ -73,7 +73,7 @@ def test_compositing_matches_a_slow_reference_of_the_additive_formula():
     rays, background = _rays(), torch.tensor([1.0, 1.0, 0.0])
     with torch.no_grad():
         out = renderer(rays, randomized=False, background=background)
-        ray_ids, t, _ = renderer.march(rays, randomized=False)
+        ray_ids, t, _, _ = renderer.march(rays, randomized=False)
     delta = renderer.step_size
     for r in range(rays.shape[0]):
         ts = t[ray_ids == r].double()

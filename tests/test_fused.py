@@ -120,3 +120,29 @@ def test_the_kernel_cache_key_changes_with_the_cpu(monkeypatch):
     here = fused.library_path()
     monkeypatch.setattr(fused, "cpu_signature", lambda: "x86_64 flags: avx2 fma | model name: another CPU")
     assert fused.library_path() != here and fused.library_path().parent == here.parent
+
+
+@needs_kernel
+def test_inside_same_planes_each_level_is_copied_once_and_outside_never_kept():
+    """Inside ``same_planes`` (one renderer forward) the kernel reads each level through one channel-last copy;
+    the block's end drops it, so a plane changed in place afterwards (a fused optimizer step, which does not bump
+    a tensor's version) is read afresh; gradients still reach the parameter."""
+    generator = torch.Generator().manual_seed(7)
+    level = torch.nn.Parameter(torch.rand(3, 8, 6, 6, generator=generator) + 0.5)
+    coords = torch.rand(3, 400, 2, generator=generator) * 2 - 1
+    assert fused.channel_last(level) is level  # no block: nothing kept
+    with fused.same_planes():
+        first = fused.channel_last(level)
+        assert fused.channel_last(level) is first and first.is_contiguous(memory_format=torch.channels_last)
+        with fused.same_planes():  # nested: the same copies
+            assert fused.channel_last(level) is first
+        inside = fused.plane_product([level], coords)
+        inside.sum().backward()
+    assert level.grad is not None and float(level.grad.abs().sum()) > 0
+    torch.testing.assert_close(inside.detach(), grid_sample_product(level.detach(), coords), atol=1e-5, rtol=1e-5)
+    optimizer = torch.optim.Adam([level], lr=0.1, fused=True)
+    optimizer.step()
+    with fused.same_planes(), torch.no_grad():
+        after = fused.plane_product([level], coords)
+    torch.testing.assert_close(after, grid_sample_product(level.detach(), coords), atol=1e-5, rtol=1e-5)
+    assert not torch.allclose(after, inside.detach())  # the step changed the planes, and the copy followed

@@ -167,7 +167,7 @@ def test_empty_space_skipping_marches_exactly_the_samples_of_a_step_by_step_marc
             assert marched[0].numel() > 500, marched[0].numel()
             continue
         assert renderer.skip_block > 1
-        for got, want in zip(marched, reference):
+        for got, want in zip(marched[:3], reference[:3]):  # samples and densities (no features were asked for)
             assert torch.equal(got, want), factor
 
 
@@ -202,3 +202,42 @@ def test_a_renderers_losses_are_its_named_terms_times_their_weights():
     renderer.loss = LossConfig(rgb=2.0, coarse_rgb=0.0)  # no regulariser, no coarse term
     assert set(renderer.losses(output, target)) == {"rgb"}
     torch.testing.assert_close(renderer.losses(output, target)["rgb"], torch.tensor(0.5))
+
+
+class _Plain(RadianceField):
+    """A field that forwards to another and offers no shortcut (no ``from_geometry``)."""
+
+    def __init__(self, inner: RadianceField):
+        super().__init__()
+        self.inner = inner
+
+    def forward(self, positions, viewdirs, times=None) -> FieldOutput:
+        return self.inner(positions, viewdirs, times)
+
+    def density(self, positions, times=None):
+        return self.inner.density(positions, times)
+
+
+@pytest.mark.parametrize("dynamic", [False, True])
+def test_rendering_shades_from_the_density_pass_features_as_a_second_lookup_would(dynamic):
+    """Rendering reuses the density pass's plane features for the colour (FastField.from_geometry): the image is
+    the one a second full field query gives (only the matmuls' batch differs: float rounding)."""
+    from models.fast import FastField, FastFieldConfig
+
+    torch.manual_seed(0)
+    field = FastField(FastFieldConfig(resolutions=(16, 32), time_resolution=6 if dynamic else None,
+                                      density_bias=0.5), AABB)
+    with torch.no_grad():  # planes away from their start (1 for the time planes), so time and space both matter
+        for p in field.parameters():
+            p.add_(torch.randn_like(p) * 0.3)
+    grid = OccupancyGrid(AABB, resolution=16)
+    grid.update(field.density, 0.05)
+    rays = _random_rays(600, seed=4, times=dynamic)
+    shortcut = OccupancyRenderer(field, grid)
+    plain = OccupancyRenderer(_Plain(field), grid)
+    with torch.no_grad():
+        fast, slow = shortcut(rays, randomized=False), plain(rays, randomized=False)
+        assert shortcut.march(rays, False, keep_geometry=True)[3] is not None  # the shortcut was taken
+    assert float(fast.opacity.max()) > 0.5  # something was rendered
+    for name in ("rgb", "depth", "opacity"):
+        torch.testing.assert_close(getattr(fast, name), getattr(slow, name), atol=1e-5, rtol=1e-5)
