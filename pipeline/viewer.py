@@ -32,6 +32,7 @@ import torch
 from torch import Tensor
 
 from geometry import Cameras, InputError, c2w_to_viser, image_rays, pinhole_from_fov, vertical_fov, viser_to_c2w
+from models import fused
 from models.decomposition import layer_renderer, layers_of
 from pipeline.evaluate import LoadedRun, colorize_depth
 
@@ -306,6 +307,8 @@ class Viewer:
         state.wake.set()
 
     def _render_loop(self, client, state: _ClientState) -> None:
+        if self.loaded.device.type == "cpu":
+            fused.flush_denormals()  # per thread: this one and its pool are new, and denormals cost ~100x
         while not self.stopped.is_set() and client.client_id in self.clients:
             moved = state.wake.wait(0.5)
             if moved:
