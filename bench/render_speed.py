@@ -1,6 +1,6 @@
 """Benchmark: seconds to render a test view of a run, with the colour shaded from the density pass's features
-(``FastField.from_geometry``, the default) against a second full field query (the previous path), the same views
-alternately -> bench/results/render_speed.json.
+(``FastField.from_geometry``, the default) against a second full field query (the previous path,
+``shade_from_density_pass = False``), the same views alternately -> bench/results/render_speed.json.
 
     .venv/bin/python bench/render_speed.py --run runs/bench_lego_fast_10min --views 6
 """
@@ -12,7 +12,6 @@ import json
 import statistics
 import sys
 import time
-from dataclasses import replace
 from pathlib import Path
 
 import torch
@@ -21,23 +20,8 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 from bench.cpu import cpu_record  # noqa: E402
-from models.field import FieldOutput, RadianceField  # noqa: E402
 from pipeline.evaluate import load_run, render_view  # noqa: E402
 from pipeline.io import atomic_write_json  # noqa: E402
-
-
-class SecondLookup(RadianceField):
-    """The same field without the shortcut: the renderer queries it again for the colour."""
-
-    def __init__(self, inner: RadianceField):
-        super().__init__()
-        self.inner = inner
-
-    def forward(self, positions, viewdirs, times=None) -> FieldOutput:
-        return self.inner(positions, viewdirs, times)
-
-    def density(self, positions, times=None):
-        return self.inner.density(positions, times)
 
 
 def main() -> None:
@@ -49,8 +33,6 @@ def main() -> None:
     renderer = loaded.model
     if not hasattr(renderer, "field") or not hasattr(renderer.field, "from_geometry"):
         raise SystemExit(f"{args.run}: its renderer's field has no from_geometry shortcut to compare")
-    plain = type(renderer).__new__(type(renderer))
-    plain.__dict__ = {**renderer.__dict__, "_modules": {**renderer._modules, "field": SecondLookup(renderer.field)}}
     test = loaded.dataset.split("test")
     indices = list(range(0, len(test), max(1, len(test) // args.views)))[:args.views]
     seconds = {"shortcut": [], "second_lookup": []}
@@ -58,9 +40,10 @@ def main() -> None:
     render_view(loaded, test.cameras, indices[0], None)  # warm up
     for i in indices:
         outs = {}
-        for name, model in (("shortcut", renderer), ("second_lookup", plain)):
+        for name, shortcut in (("shortcut", True), ("second_lookup", False)):
+            renderer.shade_from_density_pass = shortcut
             start = time.perf_counter()
-            outs[name] = render_view(replace(loaded, model=model), test.cameras, i, None)
+            outs[name] = render_view(loaded, test.cameras, i, None)
             seconds[name].append(time.perf_counter() - start)
         largest = max(largest, float((outs["shortcut"].rgb - outs["second_lookup"].rgb).abs().max()))
     median = {k: round(statistics.median(v), 3) for k, v in seconds.items()}

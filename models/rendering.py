@@ -200,6 +200,8 @@ class OccupancyRenderer(Renderer):
         # A block of steps is skipped when the coarse grid is empty at its middle: safe while half a block
         # (block / 2 steps) is at most skip_factor cells, so `block` is kept to half that, and it divides `segment`
         # so that the samples (and the early stopping) are exactly those of a step-by-step march.
+        # rendering: shade from the density pass's features when the field offers them (False: a second lookup)
+        self.shade_from_density_pass = True
         self.skip_factor, self.skip_block = skip_factor, 1
         while skip_factor and self.skip_block * 2 <= skip_factor * steps_per_cell and segment % (self.skip_block * 2) == 0:
             self.skip_block *= 2
@@ -307,7 +309,8 @@ class OccupancyRenderer(Renderer):
         num_rays = rays.shape[0]
         # rendering with early stopping: the density pass's features shade the samples that count, when the
         # field can hand them over (one plane lookup a sample instead of two)
-        reuse = self.early_stop > 0 and not torch.is_grad_enabled() and hasattr(self.field, "from_geometry")
+        reuse = (self.shade_from_density_pass and self.early_stop > 0 and not torch.is_grad_enabled()
+                 and hasattr(self.field, "from_geometry"))
         ray_ids, t, sigma, geometry = self.march(rays, randomized, keep_geometry=reuse)
         marched = ray_ids.shape[0]
         if sigma is not None:

@@ -204,20 +204,6 @@ def test_a_renderers_losses_are_its_named_terms_times_their_weights():
     torch.testing.assert_close(renderer.losses(output, target)["rgb"], torch.tensor(0.5))
 
 
-class _Plain(RadianceField):
-    """A field that forwards to another and offers no shortcut (no ``from_geometry``)."""
-
-    def __init__(self, inner: RadianceField):
-        super().__init__()
-        self.inner = inner
-
-    def forward(self, positions, viewdirs, times=None) -> FieldOutput:
-        return self.inner(positions, viewdirs, times)
-
-    def density(self, positions, times=None):
-        return self.inner.density(positions, times)
-
-
 @pytest.mark.parametrize("dynamic", [False, True])
 def test_rendering_shades_from_the_density_pass_features_as_a_second_lookup_would(dynamic):
     """Rendering reuses the density pass's plane features for the colour (FastField.from_geometry): the image is
@@ -233,8 +219,8 @@ def test_rendering_shades_from_the_density_pass_features_as_a_second_lookup_woul
     grid = OccupancyGrid(AABB, resolution=16)
     grid.update(field.density, 0.05)
     rays = _random_rays(600, seed=4, times=dynamic)
-    shortcut = OccupancyRenderer(field, grid)
-    plain = OccupancyRenderer(_Plain(field), grid)
+    shortcut, plain = OccupancyRenderer(field, grid), OccupancyRenderer(field, grid)
+    plain.shade_from_density_pass = False
     with torch.no_grad():
         fast, slow = shortcut(rays, randomized=False), plain(rays, randomized=False)
         assert shortcut.march(rays, False, keep_geometry=True)[3] is not None  # the shortcut was taken
