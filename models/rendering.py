@@ -196,12 +196,12 @@ class OccupancyRenderer(Renderer):
         self.max_samples = int(diagonal / self.step_size) + 1
         self.update_every, self.probe_fraction = update_every, probe_fraction
         self.early_stop, self.segment = early_stop, segment
+        # rendering: shade from the density pass's features when the field offers them (False: a second lookup)
+        self.shade_from_density_pass = True
         # empty-space skipping on a coarse grid of skip_factor^3-cell blocks (0: off, every step is looked up).
         # A block of steps is skipped when the coarse grid is empty at its middle: safe while half a block
         # (block / 2 steps) is at most skip_factor cells, so `block` is kept to half that, and it divides `segment`
         # so that the samples (and the early stopping) are exactly those of a step-by-step march.
-        # rendering: shade from the density pass's features when the field offers them (False: a second lookup)
-        self.shade_from_density_pass = True
         self.skip_factor, self.skip_block = skip_factor, 1
         while skip_factor and self.skip_block * 2 <= skip_factor * steps_per_cell and segment % (self.skip_block * 2) == 0:
             self.skip_block *= 2
