@@ -4,10 +4,12 @@
    wide) and the full 400x400 image of that camera as the viewer does (``pipeline.viewer.render_image``), and,
    with headless Chromium present, the time from a camera move sent to a connected browser until the viewer has
    handed the preview, then the full image, to the browser (viser's ``set_background_image``).
-2. Training cost: rays/s of ``--train-seconds`` of training without the viewer, with it and no browser, and
-   (with Chromium) with one browser connected and resting, each a fresh run from the same seed, one after the
-   other; the browser's own CPU seconds are recorded (headless Chromium draws the 3D scene in software, on the
-   cores that train).
+2. Training cost: the seconds of ``--train-steps`` steps without the viewer, with it and no browser, and
+   (with Chromium) with one browser connected and resting, each a fresh run from the same seed, the cases
+   taking turns for ``--repeats`` rounds; the browser's own CPU seconds are recorded (headless Chromium draws
+   the 3D scene in software, on the cores that train), and how many images it was shown, with the sizes and
+   seconds of the last preview and full image (during training the full image is sized to render in about
+   ``Viewer.live_seconds``).
 
     .venv/bin/python bench/static_nerf.py --model fast --minutes 10   # trains runs/bench_lego_fast_10min
     .venv/bin/python bench/viewer.py --run runs/bench_lego_fast_10min
@@ -119,41 +121,53 @@ def _cpu_seconds(browser) -> float | None:
     return total
 
 
-def training_cost(data: Path, seconds: float) -> dict:
-    """Rays/s without the viewer, with it and no browser, and with it and one headless Chromium connected on
-    this machine (which draws the 3D scene in software, on the same cores as the training)."""
+def training_cost(data: Path, steps: int, repeats: int) -> dict:
+    """Seconds for ``steps`` training steps from scratch without the viewer, with it and no browser, and with
+    it and one headless Chromium connected on this machine (which draws the 3D scene in software, on the same
+    cores as the training). The same steps train on the same rays in every case, so the ratio of the times is
+    that of the rays/s; the cases take turns (``repeats`` rounds) so that a drift of the machine's speed is
+    shared, and the median round is reported."""
     import threading
 
     from pipeline.train import TrainConfig, train
 
     runs = ROOT / "runs" / "bench_viewer"
-    out = {}
     cases = [("without_viewer", False, False), ("viewer_no_browser", True, False)]
     if shutil.which("chromedriver"):
         cases.append(("viewer_and_browser", True, True))
-    for name, with_viewer, with_browser in cases:
-        browser, announced, used = None, [], {}
-        view = {"port": 0, "announce": announced.append} if with_viewer else None
-        config = TrainConfig(data=str(data), model="fast", steps=10**7, max_minutes=seconds / 60, seed=0)
-        if with_browser:  # the browser connects once the viewer announces itself: from a thread, while training runs
+    rounds: dict[str, list[dict]] = {name: [] for name, _, _ in cases}
+    for _ in range(repeats):
+        for name, with_viewer, with_browser in cases:
+            browser, announced, used, viewers = None, [], {}, []
+            view = {"port": 0, "announce": announced.append, "on_start": viewers.append} if with_viewer else None
+            config = TrainConfig(data=str(data), model="fast", steps=steps, seed=0)
+            if with_browser:  # the browser connects once the viewer announces itself: from a thread, as it trains
 
-            def connect() -> None:
-                nonlocal browser
-                _wait(lambda: bool(announced), 120)
-                browser = _browser()
-                used["start"] = _cpu_seconds(browser)
-                browser.get(announced[0])
+                def connect() -> None:
+                    nonlocal browser
+                    _wait(lambda: bool(announced), 120)
+                    browser = _browser()
+                    used["start"] = _cpu_seconds(browser)
+                    browser.get(announced[0])
+                    _wait(lambda: bool(viewers and viewers[0].clients), 120)
+                    used["state"] = next(iter(viewers[0].clients.values()))  # kept: the client leaves at the end
 
-            threading.Thread(target=connect, daemon=True).start()
-        summary = train(config, runs / name, overwrite=True, show_progress=False, view=view)
-        out[name] = {"rays_per_second": summary["rays_per_second"], "steps": summary["step"]}
-        if browser is not None:
-            end = _cpu_seconds(browser)
-            if end is not None and used.get("start") is not None:
-                out[name]["browser_cpu_seconds"] = round(end - used["start"], 1)
-            browser.quit()
-    base = out["without_viewer"]["rays_per_second"]
-    out["slowdown"] = {name: round(1 - out[name]["rays_per_second"] / base, 4) for name in out if name != "without_viewer"}
+                threading.Thread(target=connect, daemon=True).start()
+            summary = train(config, runs / name, overwrite=True, show_progress=False, view=view)
+            record = {"seconds": summary["seconds"], "rays_per_second": summary["rays_per_second"]}
+            if "state" in used:  # what the browser was shown
+                record["browser_images"] = used["state"].images
+                record["last_images"] = used["state"].last
+            if browser is not None:
+                end = _cpu_seconds(browser)
+                if end is not None and used.get("start") is not None:
+                    record["browser_cpu_seconds"] = round(end - used["start"], 1)
+                browser.quit()
+            rounds[name].append(record)
+    out = {"steps": steps, "rounds": rounds}
+    base = statistics.median(r["seconds"] for r in rounds["without_viewer"])
+    out["slowdown"] = {name: round(1 - base / statistics.median(r["seconds"] for r in rounds[name]), 4)
+                       for name in rounds if name != "without_viewer"}
     return out
 
 
@@ -163,7 +177,8 @@ def main() -> None:
                         help="a 400x400 lego fast run (bench/static_nerf.py trains one)")
     parser.add_argument("--data", type=Path, default=LEGO)
     parser.add_argument("--views", type=int, default=8)
-    parser.add_argument("--train-seconds", type=float, default=120.0)
+    parser.add_argument("--train-steps", type=int, default=300, help="training steps from scratch in each case")
+    parser.add_argument("--repeats", type=int, default=2, help="rounds of the training cases, taking turns")
     args = parser.parse_args()
 
     import torch
@@ -173,7 +188,7 @@ def main() -> None:
 
     record = {"cpu": cpu_record(), "torch": torch.__version__, "threads": torch.get_num_threads(),
               "run": str(args.run), "latency": latency(args.run, args.views),
-              "training": training_cost(args.data, args.train_seconds), "train_seconds": args.train_seconds}
+              "training": training_cost(args.data, args.train_steps, args.repeats)}
     out = ROOT / "bench" / "results" / "viewer.json"
     atomic_write_json(out, record)
     print(json.dumps(record, indent=2))

@@ -246,7 +246,8 @@ def add_train(sub) -> None:
     p.add_argument("--quiet", action="store_true")
     p.add_argument("--view", action="store_true",
                    help="serve the web viewer (vidnerf view) while training: a camera at rest is rendered again "
-                        "from the latest weights, rendering kept to 5%% of the time")
+                        "from the latest weights, at the width that renders in about 1.5 s, rendering kept to 5%% "
+                        "of the time (a camera move's 64-pixel preview comes at once)")
     p.add_argument("--view-port", type=int, default=8080, help="the viewer's port with --view (0: any free port)")
     p.add_argument("--nproc", type=int, default=None, metavar="N",
                    help="train with N processes on this machine (torchrun --standalone --nproc-per-node N; "

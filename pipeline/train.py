@@ -89,8 +89,9 @@ def train(config: TrainConfig, run: Path, resume: bool = False, overwrite: bool 
 
     ``given``: the settings the user named (the CLI's flags); with ``resume`` the others come from the run's
     config.json. ``None`` (a library call): ``steps`` and ``max_minutes`` are taken from ``config``.
-    ``view``: serve the web viewer (:mod:`pipeline.viewer`, e.g. ``{"port": 8080}``) during training, rendering
-    from the latest weights between steps.
+    ``view``: serve the web viewer (:mod:`pipeline.viewer`) during training, rendering from the latest weights
+    between steps: ``host``, ``port``, ``allow_remote``, and the callbacks ``announce(url)`` and
+    ``on_start(viewer)``.
 
     Under torchrun (``WORLD_SIZE`` > 1, see docs/DISTRIBUTED.md) every process calls this: rank 0 does all of
     the above and alone writes into ``run``; the others wait for it, then train beside it (:func:`_follow`)."""
@@ -178,15 +179,14 @@ def _viewer(view: dict | None, config: TrainConfig, dataset: Dataset, state, dev
     if not view:
         yield None
         return
-    import threading
-
     from pipeline.evaluate import LoadedRun
-    from pipeline.viewer import Viewer
+    from pipeline.viewer import FairLock, Viewer
 
-    lock = threading.Lock()
+    lock = FairLock()
     viewer = Viewer(LoadedRun(config, dataset, state.model, device, state.step), view.get("host", "127.0.0.1"),
                     view.get("port", 8080), view.get("allow_remote", False), lock=lock)
     view.get("announce", lambda url: None)(viewer.url)  # the CLI prints where to point the browser
+    view.get("on_start", lambda viewer: None)(viewer)  # (bench/viewer.py: what the browser was shown)
     try:
         yield lock
     finally:

@@ -78,6 +78,62 @@ class CameraMoved(Exception):
     """A render was overtaken by a newer camera or setting; dropped between two chunks."""
 
 
+class FairLock:
+    """A lock granted in the order it was asked for. ``threading.Lock`` is not: the training loop, which releases
+    it after a step and asks again at once, mostly wins it back from a render waiting since (one preview waited
+    5.4 s). Here a render's chunk waits one step at most, and a step one chunk."""
+
+    def __init__(self):
+        self._turn = threading.Condition()
+        self._tickets = self._serving = 0
+
+    def __enter__(self) -> "FairLock":
+        with self._turn:
+            ticket, self._tickets = self._tickets, self._tickets + 1
+            self._turn.wait_for(lambda: self._serving == ticket)
+        return self
+
+    def __exit__(self, *_) -> None:
+        with self._turn:
+            self._serving += 1
+            self._turn.notify_all()
+
+
+class RenderBudget:
+    """Keeps rendering to ``share`` of the time (a token bucket): rendering spends seconds, the clock earns
+    ``share`` of a second a second, up to ``burst`` seconds saved; a paced chunk starts only out of debt. Over
+    any span of T seconds rendering takes at most share T + burst + one chunk."""
+
+    def __init__(self, share: float, burst: float = 2.0, clock: Callable[[], float] = time.perf_counter):
+        if not 0 < share < 1:
+            raise ValueError(f"the viewer's share of the time must be in (0, 1), not {share}")
+        self.share, self.burst, self.clock = share, burst, clock
+        self._saved, self._at = burst, clock()
+
+    def _earn(self) -> None:
+        now = self.clock()
+        self._saved, self._at = min(self.burst, self._saved + self.share * (now - self._at)), now
+
+    def wait_seconds(self) -> float:
+        """Seconds until a paced chunk may start (0: now)."""
+        self._earn()
+        return 0.0 if self._saved > -1e-9 else -self._saved / self.share  # (rounding: a paid debt is 0)
+
+    def spend(self, seconds: float) -> None:
+        self._earn()
+        self._saved -= seconds
+
+
+def live_width(full_width: int, aspect: float, seconds_per_ray: float, seconds: float, minimum: int) -> int:
+    """The width, a multiple of 16 in [``minimum``, ``full_width``], of the image that takes about ``seconds``
+    to render at ``seconds_per_ray`` (the last render's): during training a resting camera's image is sized to
+    be refreshed often within the viewer's share of the time, as the model gets faster to render."""
+    if seconds_per_ray <= 0:
+        return full_width
+    width = math.sqrt(seconds / seconds_per_ray * aspect)
+    return int(max(minimum, min(full_width, width // 16 * 16)))
+
+
 def layer_renderers(loaded: LoadedRun) -> dict[str, torch.nn.Module]:
     """The renderer of each layer the viewer offers (built once: a space-only layer probes a grid of its own,
     at the same jittered points every time); the mask is the full render's."""
@@ -90,12 +146,12 @@ def layer_renderers(loaded: LoadedRun) -> dict[str, torch.nn.Module]:
 
 
 def render_image(loaded: LoadedRun, model: torch.nn.Module, camera: BrowserCamera, width: int,
-                 settings: ViewSettings, chunk: int = 8192, check: Callable[[], None] = lambda: None,
-                 lock: threading.Lock | None = None) -> np.ndarray:
+                 settings: ViewSettings, chunk: int = 8192,
+                 gate: Callable[[], contextlib.AbstractContextManager] = contextlib.nullcontext) -> np.ndarray:
     """``[H, W, 3]`` uint8 of what ``camera`` sees at ``width`` pixels through ``model`` (the renderer of
-    ``settings.layer``, see :func:`layer_renderers`): the asked output, or the mask. ``check`` runs before every
-    chunk of rays (it raises :class:`CameraMoved` to drop the render); ``lock``, held around each chunk, keeps a
-    training step from changing the weights under it."""
+    ``settings.layer``, see :func:`layer_renderers`): the asked output, or the mask. Each chunk of rays is rendered
+    inside ``gate()``: the viewer's (:meth:`Viewer._chunk`) drops an overtaken render (:class:`CameraMoved`),
+    keeps to its share of the time and holds the trainer's lock, so that no step changes the weights under it."""
     cameras = camera.cameras(width)
     ds, dynamic = loaded.dataset, loaded.config.model_config.spec.dynamic
     rays = image_rays(cameras, 0, ds.near, ds.far, float(settings.time) if dynamic else None)
@@ -104,8 +160,7 @@ def render_image(loaded: LoadedRun, model: torch.nn.Module, camera: BrowserCamer
     background = ds.background.to(loaded.device)
     parts: dict[str, list[Tensor]] = {"rgb": [], "depth": [], "opacity": [], "mask": []}
     for start in range(0, flat.shape[0], chunk):
-        check()
-        with lock or contextlib.nullcontext(), torch.no_grad():
+        with gate(), torch.no_grad():
             out = model(flat[start:start + chunk], randomized=False, background=background)
         parts["rgb"].append(out.rgb.cpu())
         parts["depth"].append(out.depth.cpu())
@@ -159,26 +214,31 @@ class _ClientState:
     wake: threading.Event = field(default_factory=threading.Event)
     last: dict = field(default_factory=dict)  # the last preview's and full render's sizes and seconds
     shown: tuple[int, str] = (-1, "")  # the version and kind (preview, full) of the image the browser has
-    refresh_at: float = math.inf  # during training: when the resting camera's image is rendered again
+    seconds_per_ray: float = 0.0  # of the last render: during training, the full image is sized by it
+    images: int = 0  # handed to the browser so far
 
 
 class Viewer:
-    """A viser server over a loaded run (see the module docstring). ``lock``: held by the trainer around each
-    step when the viewer runs during training (``vidnerf train --view``); then a resting camera's image is
-    rendered again from the latest weights, as often as keeps rendering to ``refresh_share`` of the time (a
-    render of s seconds waits s (1 - share) / share before the next). ``on_orbit``: renders an orbit through a
-    camera (None: the button is not offered)."""
+    """A viser server over a loaded run (see the module docstring). ``on_orbit``: renders an orbit through a
+    camera (None: the button is not offered).
+
+    ``lock``: given when the viewer runs during training (``vidnerf train --view``), held by the trainer around
+    each step and by the viewer around each chunk of rays (a :class:`FairLock`, so neither waits long). Then the
+    viewer keeps its renders to ``share`` of the time (:class:`RenderBudget`): a camera move's preview goes
+    first, at once, and is counted; the full image's chunks wait their turn. A resting camera's image is rendered
+    again from the latest weights as the budget allows, at the width that renders in about ``live_seconds``
+    (:func:`live_width`: coarse while the young model is slow to render, the full width as it gets faster)."""
 
     def __init__(self, loaded: LoadedRun, host: str = "127.0.0.1", port: int = 8080, allow_remote: bool = False,
-                 lock: threading.Lock | None = None, rest_seconds: float = 0.3, chunk: int = 8192,
-                 on_orbit: Callable[[BrowserCamera, ViewSettings], str] | None = None, refresh_share: float = 0.05):
+                 lock: FairLock | None = None, rest_seconds: float = 0.3, chunk: int = 8192,
+                 on_orbit: Callable[[BrowserCamera, ViewSettings], str] | None = None, share: float = 0.05,
+                 live_seconds: float = 1.5):
         import viser
 
-        if not 0 < refresh_share < 1:
-            raise ValueError(f"refresh_share must be in (0, 1), not {refresh_share}")
+        self.budget = RenderBudget(share) if lock is not None else None
         port = check_address(host, port, allow_remote)
         self.loaded, self.lock, self.rest_seconds, self.chunk, self.on_orbit = loaded, lock, rest_seconds, chunk, on_orbit
-        self.refresh_share = refresh_share
+        self.live_seconds = live_seconds
         train = loaded.dataset.split("train")
         self.settings = ViewSettings(full_width=int(train.cameras.width[0]))
         self.renderers = layer_renderers(loaded)
@@ -321,32 +381,59 @@ class Viewer:
 
             try:
                 if not moved:  # resting: during training, the same camera again from the latest weights
-                    if self.lock is not None and time.perf_counter() >= state.refresh_at:
-                        self._show(client, state, self.settings.full_width, check, "full", version)
+                    if self.budget is not None and self.budget.wait_seconds() == 0:
+                        self._show(client, state, check, "full", version)
                     continue
-                self._show(client, state, self.settings.preview_width, check, "preview", version)
+                self._show(client, state, check, "preview", version)
                 if self.stopped.wait(self.rest_seconds) or state.version != version:
                     continue
-                self._show(client, state, self.settings.full_width, check, "full", version)
+                self._show(client, state, check, "full", version)
             except CameraMoved:
                 continue
 
-    def _show(self, client, state: _ClientState, width: int, check, label: str, version: int) -> None:
+    def _width(self, state: _ClientState, label: str) -> int:
+        settings = self.settings
+        if label == "preview":
+            return settings.preview_width
+        if self.budget is None or state.camera is None:
+            return settings.full_width
+        return live_width(settings.full_width, state.camera.aspect, state.seconds_per_ray, self.live_seconds,
+                          settings.preview_width)
+
+    @contextlib.contextmanager
+    def _chunk(self, check: Callable[[], None], paced: bool, spent: list[float]):
+        """Around one chunk of rays: drop an overtaken render, wait for the budget (``paced``: not a preview),
+        hold the trainer's lock; the chunk's seconds are added to ``spent`` and to the budget."""
+        check()
+        while paced and self.budget is not None and (wait := self.budget.wait_seconds()) > 0:
+            self.stopped.wait(min(wait, 0.05))
+            check()
+        with self.lock or contextlib.nullcontext():
+            check()  # the camera may have moved while a training step held the lock
+            start = time.perf_counter()
+            yield
+            seconds = time.perf_counter() - start
+        spent.append(seconds)
+        if self.budget is not None:
+            self.budget.spend(seconds)
+
+    def _show(self, client, state: _ClientState, check, label: str, version: int) -> None:
         if state.camera is None:
             return
-        start = time.perf_counter()
-        settings = self.settings
+        start, spent = time.perf_counter(), []
+        settings, width = self.settings, self._width(state, label)
         image = render_image(self.loaded, self.renderers[settings.layer], state.camera, width, settings, self.chunk,
-                             check, self.lock)
+                             lambda: self._chunk(check, label == "full", spent))
         check()  # a render overtaken while its last chunk ran is not shown
         client.scene.set_background_image(image, format="jpeg", jpeg_quality=90)
         seconds = time.perf_counter() - start
+        state.seconds_per_ray = sum(spent) / (image.shape[0] * image.shape[1])
         state.last[label] = {"width": image.shape[1], "height": image.shape[0], "seconds": round(seconds, 3)}
-        state.shown = (version, label)
-        if label == "full":
-            state.refresh_at = time.perf_counter() + seconds * (1 - self.refresh_share) / self.refresh_share
-        self.gui_status.content = " · ".join(f"{k} {v['width']}x{v['height']} in {v['seconds']:.2f} s"
-                                             for k, v in state.last.items())
+        state.shown, state.images = (version, label), state.images + 1
+        status = " · ".join(f"{k} {v['width']}x{v['height']} in {v['seconds']:.2f} s" for k, v in state.last.items())
+        if self.budget is not None:
+            status += f" (training: renders take {self.budget.share:.0%} of the time)"
+        self.gui_status.content = status
 
     def stop(self) -> None:
         self.stopped.set()

@@ -8,6 +8,7 @@ import os
 import shutil
 import socket
 import time
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -24,11 +25,14 @@ viser = pytest.importorskip("viser", reason="the viewer needs viser (pip install
 
 from pipeline.viewer import (  # noqa: E402
     BrowserCamera,
+    FairLock,
+    RenderBudget,
     Viewer,
     ViewSettings,
     _ClientState,
     check_address,
     layer_renderers,
+    live_width,
     open_viewer,
     render_image,
     viewer_layers,
@@ -114,11 +118,10 @@ class _FakeClient:
         self.images.append(image)
 
 
-def _count_full_renders(loaded, lock, wait: float) -> int:
-    """Full renders of a resting camera in ``wait`` seconds after the first, through the real render loop."""
+def _resting_camera(viewer, loaded):
+    """A client whose camera rests at the first training camera, and the real render loop started for it."""
     import threading
 
-    viewer = Viewer(loaded, port=0, lock=lock, refresh_share=0.5)
     client = _FakeClient()
     state = viewer.clients[client.client_id] = _ClientState()
     state.camera = BrowserCamera.of_training_camera(loaded.dataset.split("train").cameras, 0)
@@ -126,29 +129,134 @@ def _count_full_renders(loaded, lock, wait: float) -> int:
     state.wake.set()
     loop = threading.Thread(target=viewer._render_loop, args=(client, state), daemon=True)
     loop.start()
+    return client, state, loop
+
+
+def _train_beside_the_viewer(loaded, budget: RenderBudget, seconds: float, step_seconds: float = 0.02) -> dict:
+    """The real render loop of a resting camera beside a stand-in trainer that holds the lock for
+    ``step_seconds`` at a time, as ``train --view`` does, for ``seconds``; what each side got."""
+
+    lock = FairLock()
+    viewer = Viewer(loaded, port=0, lock=lock, share=budget.share)
+    viewer.budget, viewer.chunk = budget, 256  # several chunks an image: the budget is kept between them
+    viewer.settings = replace(viewer.settings, preview_width=16)
+    rendered = []
+    real_gate = viewer._chunk
+
+    def timed_gate(check, paced, spent):  # the lock-held seconds of every chunk, as the trainer sees them
+        rendered.append(spent)
+        return real_gate(check, paced, spent)
+
+    viewer._chunk = timed_gate
+    steps, start = 0, time.perf_counter()
+    client, state, loop = _resting_camera(viewer, loaded)
+    try:
+        while time.perf_counter() - start < seconds:
+            with lock:
+                time.sleep(step_seconds)
+            steps += 1
+        elapsed = time.perf_counter() - start
+    finally:
+        viewer.stop()
+        loop.join(timeout=5)
+    spent = sum(sum(chunks) for chunks in {id(c): c for c in rendered}.values())
+    return {"elapsed": elapsed, "steps": steps, "render_seconds": spent, "images": len(client.images),
+            "widths": [image.shape[1] for image in client.images]}
+
+
+def test_during_training_the_viewer_keeps_to_its_share_and_renders_the_resting_camera_again(trained):
+    """Beside a trainer that holds the lock almost all the time, the viewer's renders (the preview, the full
+    image, then the resting camera again from the latest weights) take at most share T + burst + one chunk of
+    the trainer's T seconds, and still come: the fair lock lets a chunk in between two steps."""
+    budget = RenderBudget(0.25, burst=0.3)
+    got = _train_beside_the_viewer(load_run(trained), budget, seconds=5.0)
+    assert got["render_seconds"] <= budget.share * got["elapsed"] + budget.burst + 0.2, got
+    assert got["images"] >= 3, got  # preview, full, and at least one refresh
+    assert got["steps"] >= 0.5 * got["elapsed"] / 0.02, got
+
+
+def test_a_finished_runs_viewer_renders_a_resting_camera_once(trained):
+    loaded = load_run(trained)
+    viewer = Viewer(loaded, port=0)
+    client, state, loop = _resting_camera(viewer, loaded)
     try:
         deadline = time.monotonic() + 30
         while state.shown != (1, "full"):
             assert time.monotonic() < deadline, "no full render within 30 s"
             time.sleep(0.01)
-        time.sleep(wait)
-        return len(client.images) - 2  # less the preview and the first full render
+        time.sleep(1.5)
+        assert len(client.images) == 2  # the preview and the full image, then nothing while the camera rests
+        assert client.images[1].shape[1] == viewer.settings.full_width
     finally:
         viewer.stop()
         loop.join(timeout=5)
 
 
-def test_during_training_a_resting_camera_is_rendered_again_within_its_share(trained):
-    """With the trainer's lock (train --view) the image of a camera that does not move is rendered again from the
-    latest weights, at most as often as keeps rendering to refresh_share of the time; a finished run's viewer
-    renders it once."""
+def test_the_render_budget_earns_share_of_the_clock_up_to_its_burst():
+    now = [0.0]
+    budget = RenderBudget(0.1, burst=2.0, clock=lambda: now[0])
+    assert budget.wait_seconds() == 0  # starts with the burst saved
+    budget.spend(3.0)  # one second in debt
+    assert budget.wait_seconds() == pytest.approx(10.0)
+    now[0] = 4.0
+    assert budget.wait_seconds() == pytest.approx(6.0)
+    now[0] = 1000.0  # a long rest saves no more than the burst
+    assert budget.wait_seconds() == 0
+    budget.spend(2.0)
+    assert budget.wait_seconds() == 0
+    budget.spend(0.5)
+    assert budget.wait_seconds() == pytest.approx(5.0)
+    # paced chunks of 0.3 s over 100 s of clock: at most share * 100 + burst + one chunk
+    now[0] = spent = 0.0
+    budget = RenderBudget(0.1, burst=2.0, clock=lambda: now[0])
+    while now[0] < 100:
+        wait = budget.wait_seconds()
+        if wait > 0:
+            now[0] += wait
+            continue
+        budget.spend(0.3)
+        spent += 0.3
+        now[0] += 0.3
+    assert 0.1 * 100 <= spent <= 0.1 * 100 + 2.0 + 0.3
+    with pytest.raises(ValueError, match="share"):
+        RenderBudget(0.0)
+
+
+def test_the_fair_lock_hands_a_waiter_the_lock_before_a_holder_that_asks_again():
+    """A thread that releases and at once asks again (the training loop) does not keep a waiter out: the waiter
+    gets the lock at the next release. threading.Lock gives it back to the holder most of the time."""
     import threading
 
-    loaded = load_run(trained)
-    again = _count_full_renders(loaded, threading.Lock(), wait=3.0)
-    # a render of s seconds waits s (1 - share) / share = s before the next; the loop looks every 0.5 s at most
-    assert 1 <= again <= 3.0 / 0.5 + 1
-    assert _count_full_renders(loaded, None, wait=1.5) == 0
+    def waited_steps(lock) -> int:
+        holding, stop, steps, got = threading.Event(), threading.Event(), [0], []
+
+        def trainer():
+            while not stop.is_set():
+                with lock:
+                    holding.set()
+                    time.sleep(0.01)
+                steps[0] += 1
+
+        thread = threading.Thread(target=trainer, daemon=True)
+        thread.start()
+        holding.wait()
+        asked = steps[0]
+        with lock:
+            got.append(steps[0] - asked)
+        stop.set()
+        thread.join()
+        return got[0]
+
+    assert max(waited_steps(FairLock()) for _ in range(5)) <= 1
+
+
+def test_the_live_width_renders_in_about_the_asked_seconds():
+    # 1e-5 s a ray and 1.5 s: 150k rays; at aspect 1 that is 387 px, rounded down to 384
+    assert live_width(800, 1.0, 1e-5, 1.5, 64) == 384
+    assert live_width(800, 2.0, 1e-5, 1.5, 64) == 544  # sqrt(150k * 2) = 547 -> 544, 272 px high
+    assert live_width(400, 1.0, 1e-7, 1.5, 64) == 400  # fast enough: the full width
+    assert live_width(400, 1.0, 1e-2, 1.5, 64) == 64  # never below the preview's
+    assert live_width(400, 1.0, 0.0, 1.5, 64) == 400  # not measured yet
 
 
 def test_training_with_the_viewer_runs_and_stops_it(synthetic_scene, tmp_path):
