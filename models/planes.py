@@ -54,6 +54,14 @@ def space_time_features(space: "TriPlaneEncoding", time: "TimePlanes", x: Tensor
     return sample_plane_product([[s, p] for s, p in zip(space.planes, time.planes)], coords)
 
 
+def plane_parameter(values: Tensor) -> nn.Parameter:
+    """A plane level ``[P, C, H, W]`` as a parameter stored channel-last (its shape and values unchanged): the
+    layout the fused kernel reads and writes its gradient in, so neither a render's chunks nor a training step
+    copy the levels (34 MB for ``fast``'s: a tenth of a 400x400 render, at 20 chunks an image). Adam's moments
+    follow the parameter's layout; checkpoints load into it by copy."""
+    return nn.Parameter(values.contiguous(memory_format=torch.channels_last))
+
+
 class TriPlaneEncoding(Encoding):
     def __init__(self, resolutions: tuple[int, ...] = (128, 256, 512), channels: int = 12,
                  init_range: tuple[float, float] = (0.1, 0.5), axes: tuple[tuple[int, int], ...] = PLANE_AXES,
@@ -61,7 +69,7 @@ class TriPlaneEncoding(Encoding):
         super().__init__()
         self.axes, self.resolutions, self.channels = axes, tuple(resolutions), channels
         self.planes = nn.ParameterList(
-            nn.Parameter(torch.empty(len(axes), channels, r, r).uniform_(*init_range)) for r in resolutions)
+            plane_parameter(torch.empty(len(axes), channels, r, r).uniform_(*init_range)) for r in resolutions)
         self.in_dim, self.out_dim = in_dim, len(resolutions) * channels
 
     def coords(self, x: Tensor) -> Tensor:
@@ -105,7 +113,7 @@ class TimePlanes(Encoding):
         # cells, by the border clamp)
         self.time_scale = time_resolution / (time_resolution - 1) if centred and time_resolution > 1 else 1.0
         self.planes = nn.ParameterList(
-            nn.Parameter(torch.ones(3, channels, time_resolution, r)) for r in resolutions)
+            plane_parameter(torch.ones(3, channels, time_resolution, r)) for r in resolutions)
         self.in_dim, self.out_dim = 4, len(resolutions) * channels
 
     def coords(self, x: Tensor, t: Tensor) -> Tensor:

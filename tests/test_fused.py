@@ -8,7 +8,7 @@ import torch
 
 from models import fused
 from models.fast import FastField, FastFieldConfig
-from models.planes import grid_sample_product, sample_plane_product
+from models.planes import TriPlaneEncoding, grid_sample_product, sample_plane_product
 
 needs_kernel = pytest.mark.skipif(not fused.available(), reason="the fused kernel cannot be built here (no C++ "
                                   "compiler or VIDNERF_FUSED=0); the grid_sample path is used instead")
@@ -146,3 +146,30 @@ def test_inside_same_planes_each_level_is_copied_once_and_outside_never_kept():
         after = fused.plane_product([level], coords)
     torch.testing.assert_close(after, grid_sample_product(level.detach(), coords), atol=1e-5, rtol=1e-5)
     assert not torch.allclose(after, inside.detach())  # the step changed the planes, and the copy followed
+
+
+@needs_kernel
+def test_planes_are_stored_channel_last_and_stay_so_through_a_training_step():
+    """The fast field's plane levels are parameters in the layout the kernel reads (models.planes.plane_parameter):
+    no copy is made for them inside a renderer forward, the kernel's gradient comes in that layout, and a fused
+    Adam step keeps it; the values are those of the plain layout (same init, same features)."""
+    torch.manual_seed(0)
+    field = FastField(FastFieldConfig(resolutions=(8, 16), channels=8, hidden=16, time_resolution=4),
+                      torch.tensor([[-1.0] * 3, [1.0] * 3]))
+    levels = [p for p in field.parameters() if p.dim() == 4]
+    assert levels and all(p.is_contiguous(memory_format=torch.channels_last) for p in levels)
+    torch.manual_seed(1)
+    encoding = TriPlaneEncoding(resolutions=(4, 8), channels=8, init_range=(0.1, 0.5))
+    torch.manual_seed(1)
+    plain = [torch.empty(3, 8, r, r).uniform_(0.1, 0.5) for r in (4, 8)]
+    assert all(torch.equal(a, b.detach()) for a, b in zip(plain, encoding.planes))  # the layout leaves the values
+    with fused.same_planes():
+        assert all(fused.channel_last(p).data_ptr() == p.data_ptr() for p in levels)  # read in place
+    x, d, t = torch.rand(300, 3) * 2 - 1, torch.nn.functional.normalize(torch.randn(300, 3), dim=-1), torch.rand(300)
+    out = field(x, d, t)
+    (out.rgb.sum() + out.density.sum()).backward()
+    assert all(p.grad is not None and p.grad.stride() == p.stride() for p in levels)
+    optimizer = torch.optim.Adam(field.parameters(), lr=0.01, fused=True)
+    optimizer.step()
+    assert all(p.is_contiguous(memory_format=torch.channels_last) for p in levels)
+    assert all(optimizer.state[p]["exp_avg_sq"].stride() == p.stride() for p in levels)

@@ -210,7 +210,8 @@ std::vector<at::Tensor> plane_product_backward(const at::Tensor& grad_in, at::Te
   else if (channels == 16) backward_points<16>(planes, plane_grads, uv, g, count, channels);
   else backward_points<0>(planes, plane_grads, uv, g, count, channels);
   std::vector<at::Tensor> grads;
-  for (const auto& buffer : buffers) grads.push_back(buffer.sum(0).permute({0, 3, 1, 2}).contiguous());
+  // [P, H, W, C] memory seen as [P, C, H, W]: channel-last, the planes' own layout (models.planes.plane_parameter)
+  for (const auto& buffer : buffers) grads.push_back(buffer.sum(0).permute({0, 3, 1, 2}));
   return grads;
 }
 
