@@ -8,6 +8,10 @@ rays. Controls: RGB / depth / opacity, the layer of a decomposition (full, stati
 dynamic run (a slider and a play button), the field of view, the full render's width, and "render orbit here"
 (``vidnerf render-orbit`` on a circle through the current camera).
 
+During training (``vidnerf train --view``) the viewer renders between steps, under a lock granted in turn
+(:class:`FairLock`), keeps its renders to a share of the time (:class:`RenderBudget`, 5 %), and renders a
+resting camera again from the latest weights at the width that renders in about 1.5 s (:func:`live_width`).
+
 The browser's camera is viser's: camera-to-world in OpenCV axes with a vertical field of view and no principal
 point offset (:func:`geometry.viser_to_c2w`, :func:`geometry.pinhole_from_fov`). Clicking a training frustum
 moves the browser's camera onto that training camera.
