@@ -1,0 +1,65 @@
+"""Screening of decomposition settings on a validation split (docs/TUNING.md's rule: presets are chosen on
+validation, never on the test frames) -> bench/results/decomposition/screen_<name>.json.
+
+Each setting trains ``decomp`` for ``--steps`` steps (a step count, not a time budget, so that runs sharing the
+CPU with other work still compare) on the demo's synthetic video (bench/decomposition.py's, 160x120) with every
+7th training frame held out (``--holdout-times 7``), and is scored on those held-out frames: mask IoU against
+``masks/``, the static layer against ``static/``, the full render.
+
+    .venv/bin/python bench/decomposition_screen.py --settings base release_0.5 release_0.25
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+from bench.cpu import cpu_record  # noqa: E402
+from bench.decomposition import DOWNSCALE, RESULTS, WORK, synthetic_video  # noqa: E402
+from pipeline.evaluate import evaluate  # noqa: E402
+from pipeline.io import atomic_write_json  # noqa: E402
+from pipeline.train import TrainConfig, train  # noqa: E402
+
+HOLDOUT = 7
+# name -> decomp model overrides
+SETTINGS = {
+    "base": {},
+    "release_0.5": {"robust_release": 0.5},  # the trim for the first half, then the mask-weighted static loss
+    "release_0.25": {"robust_release": 0.25},
+}
+KEPT = ("mask_iou", "mask_f1", "static_psnr", "static_psnr_pooled", "psnr", "psnr_pooled")
+
+
+def screen(name: str, steps: int, seed: int) -> dict:
+    data, run = synthetic_video(), WORK / f"screen_{name}"
+    start = time.perf_counter()
+    summary = train(TrainConfig(data=str(data), model="decomp", model_overrides=SETTINGS[name], downscale=DOWNSCALE,
+                                holdout_times=HOLDOUT, steps=steps, seed=seed), run, overwrite=True,
+                    show_progress=False)
+    seconds = time.perf_counter() - start
+    metrics = evaluate(run, "heldout_times", 1, show_progress=False)
+    return {"setting": name, "overrides": SETTINGS[name], "steps": steps, "seed": seed, "split": "heldout_times",
+            "holdout_times": HOLDOUT, "train_wall_seconds": round(seconds, 1), "train": summary,
+            "metrics": {k: metrics[k] for k in KEPT if k in metrics}}
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser()
+    parser.add_argument("--settings", nargs="+", choices=sorted(SETTINGS), default=sorted(SETTINGS))
+    parser.add_argument("--steps", type=int, default=700)
+    parser.add_argument("--seed", type=int, default=0)
+    args = parser.parse_args()
+    for name in args.settings:
+        record = {"cpu": cpu_record(), **screen(name, args.steps, args.seed)}
+        atomic_write_json(RESULTS / f"screen_{name}.json", record)
+        print(json.dumps({"setting": name, **record["metrics"]}), flush=True)
+
+
+if __name__ == "__main__":
+    main()
