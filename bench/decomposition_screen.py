@@ -32,6 +32,8 @@ SETTINGS = {
     "base": {},
     "release_0.5": {"robust_release": 0.5},  # the trim for the first half, then the mask-weighted static loss
     "release_0.25": {"robust_release": 0.25},
+    "area_3e-3": {"dynamic_area_weight": 3e-3},  # the penalty on the dynamic field's opacity (default 1e-2)
+    "area_3e-2": {"dynamic_area_weight": 3e-2},
 }
 KEPT = ("mask_iou", "mask_f1", "static_psnr", "static_psnr_pooled", "psnr", "psnr_pooled")
 
