@@ -180,7 +180,8 @@ def _viewer(view: dict | None, config: TrainConfig, dataset: Dataset, state, dev
         yield None
         return
     from pipeline.evaluate import LoadedRun
-    from pipeline.viewer import FairLock, Viewer
+    from pipeline.pacing import FairLock
+    from pipeline.viewer import Viewer
 
     lock = FairLock()
     viewer = Viewer(LoadedRun(config, dataset, state.model, device, state.step), view.get("host", "127.0.0.1"),

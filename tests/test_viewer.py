@@ -23,16 +23,14 @@ from pipeline.train import TrainConfig, train
 
 viser = pytest.importorskip("viser", reason="the viewer needs viser (pip install viser; make venv installs it)")
 
+from pipeline.pacing import FairLock, RenderBudget, live_width  # noqa: E402
 from pipeline.viewer import (  # noqa: E402
     BrowserCamera,
-    FairLock,
-    RenderBudget,
     Viewer,
     ViewSettings,
     _ClientState,
     check_address,
     layer_renderers,
-    live_width,
     open_viewer,
     render_image,
     viewer_layers,
@@ -132,22 +130,25 @@ def _resting_camera(viewer, loaded):
     return client, state, loop
 
 
-def _train_beside_the_viewer(loaded, budget: RenderBudget, seconds: float, step_seconds: float = 0.02) -> dict:
+class _CountingBudget(RenderBudget):
+    """A render budget that also adds up the lock-held seconds of every chunk, as the trainer sees them."""
+
+    def __init__(self, share: float, burst: float):
+        super().__init__(share, burst)
+        self.spent = 0.0
+
+    def spend(self, seconds: float) -> None:
+        self.spent += seconds
+        super().spend(seconds)
+
+
+def _train_beside_the_viewer(loaded, budget: _CountingBudget, seconds: float, step_seconds: float = 0.02) -> dict:
     """The real render loop of a resting camera beside a stand-in trainer that holds the lock for
     ``step_seconds`` at a time, as ``train --view`` does, for ``seconds``; what each side got."""
-
     lock = FairLock()
     viewer = Viewer(loaded, port=0, lock=lock, share=budget.share)
     viewer.budget, viewer.chunk = budget, 256  # several chunks an image: the budget is kept between them
     viewer.settings = replace(viewer.settings, preview_width=16)
-    rendered = []
-    real_gate = viewer._chunk
-
-    def timed_gate(check, paced, spent):  # the lock-held seconds of every chunk, as the trainer sees them
-        rendered.append(spent)
-        return real_gate(check, paced, spent)
-
-    viewer._chunk = timed_gate
     steps, start = 0, time.perf_counter()
     client, state, loop = _resting_camera(viewer, loaded)
     try:
@@ -159,8 +160,7 @@ def _train_beside_the_viewer(loaded, budget: RenderBudget, seconds: float, step_
     finally:
         viewer.stop()
         loop.join(timeout=5)
-    spent = sum(sum(chunks) for chunks in {id(c): c for c in rendered}.values())
-    return {"elapsed": elapsed, "steps": steps, "render_seconds": spent, "images": len(client.images),
+    return {"elapsed": elapsed, "steps": steps, "render_seconds": budget.spent, "images": len(client.images),
             "widths": [image.shape[1] for image in client.images]}
 
 
@@ -168,7 +168,7 @@ def test_during_training_the_viewer_keeps_to_its_share_and_renders_the_resting_c
     """Beside a trainer that holds the lock almost all the time, the viewer's renders (the preview, the full
     image, then the resting camera again from the latest weights) take at most share T + burst + one chunk of
     the trainer's T seconds, and still come: the fair lock lets a chunk in between two steps."""
-    budget = RenderBudget(0.25, burst=0.3)
+    budget = _CountingBudget(0.25, burst=0.3)
     got = _train_beside_the_viewer(load_run(trained), budget, seconds=5.0)
     assert got["render_seconds"] <= budget.share * got["elapsed"] + budget.burst + 0.2, got
     assert got["images"] >= 3, got  # preview, full, and at least one refresh
