@@ -5,6 +5,7 @@ alternately -> bench/results/render_speed_<choice>.json.
   default) against a second full field query (``shade_from_density_pass = False``).
 - ``--choice layout``: the plane levels stored channel-last (``models.planes.plane_parameter``, the default: the
   kernel reads them in place) against the plain layout (the kernel copies every level at every renderer forward).
+- ``--choice march``: the compiled march (``models.fused.march``, the default on a CPU) against the tensor march.
 
 Both settings must render the same image; the largest difference is recorded.
 
@@ -39,6 +40,11 @@ def settings(loaded, choice: str) -> dict:
             raise SystemExit("the run's renderer's field has no from_geometry shortcut to compare")
         return {"shortcut": lambda: setattr(renderer, "shade_from_density_pass", True),
                 "second_lookup": lambda: setattr(renderer, "shade_from_density_pass", False)}
+    if choice == "march":
+        if not hasattr(renderer, "use_kernel"):
+            raise SystemExit("the run's renderer does not march an occupancy grid")
+        return {"kernel": lambda: setattr(renderer, "use_kernel", True),
+                "tensor": lambda: setattr(renderer, "use_kernel", False)}
     planes = [p for p in renderer.parameters() if p.dim() == 4]
     if not planes:
         raise SystemExit("the run's model has no plane levels to lay out")
@@ -55,7 +61,7 @@ def main() -> None:
     parser = argparse.ArgumentParser()
     parser.add_argument("--run", type=Path, default=ROOT / "runs" / "bench_lego_fast_10min")
     parser.add_argument("--views", type=int, default=6)
-    parser.add_argument("--choice", choices=("shortcut", "layout"), default="layout")
+    parser.add_argument("--choice", choices=("shortcut", "layout", "march"), default="layout")
     args = parser.parse_args()
     fused.flush_denormals()  # as eval does
     loaded = load_run(args.run)

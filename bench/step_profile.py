@@ -14,6 +14,7 @@ in these, not in the phases). Nothing else should run meanwhile.
     .venv/bin/python bench/step_profile.py --resume runs/bench_dynamic/fastdyn_standup --warmup 4 --steps 32 --tag late
     .venv/bin/python bench/step_profile.py --resume runs/bench_dynamic/fastdyn_standup --warmup 4 --steps 32 --ops 15
     .venv/bin/python bench/step_profile.py --resume runs/bench_dynamic/fastdyn_standup --overrides '{"precision": "bf16"}'
+    .venv/bin/python bench/step_profile.py --resume runs/bench_dynamic/fastdyn_standup --march tensor --tag tensor
 """
 
 from __future__ import annotations
@@ -129,6 +130,8 @@ def main() -> None:
     parser.add_argument("--tag", default="", help="suffix of the result file")
     parser.add_argument("--resume", type=Path, default=None, metavar="RUN",
                         help="start from a training run's checkpoint (its config; the run is only read)")
+    parser.add_argument("--march", choices=("kernel", "tensor"), default="kernel",
+                        help="the compiled march where it runs (default) or the tensor one")
     parser.add_argument("--ops", type=int, default=0, metavar="N",
                         help="also profile as many steps again and record the N operators with most self time")
     args = parser.parse_args()
@@ -147,6 +150,7 @@ def main() -> None:
     dataset = load_dataset(config.data)
     saved = None if args.resume is None else load_checkpoint(args.resume, device)
     state = init_state(config, dataset, device, saved, args.resume)
+    state.model.use_kernel = args.march == "kernel"
     start_step = state.step
     start = time.perf_counter()
     for _ in range(args.warmup):
@@ -168,6 +172,7 @@ def main() -> None:
         **({"operators_self_ms_per_step": operators} if operators else {}),
         "torch": torch.__version__, "threads": torch.get_num_threads(),
         "plane_kernel": fused.kernel_name(),
+        "march": "kernel" if state.model.use_kernel and fused.march_usable(model.grid.occupied) else "tensor",
     }
     out = ROOT / "bench" / "results" / f"step_profile_{args.model}_{args.scene}{'_' + args.tag if args.tag else ''}.json"
     atomic_write_json(out, result)

@@ -1,5 +1,8 @@
-"""The fused CPU kernel for the plane features (``csrc/plane_product.cpp``): K planes sampled bilinearly at N
-points and multiplied, forward and backward in one pass each, as a PyTorch op (``torch.ops.vidnerf``).
+"""The project's compiled CPU kernels, PyTorch ops in ``torch.ops.vidnerf``:
+
+- ``csrc/plane_product.cpp``, the fused plane features: K planes sampled bilinearly at N points and multiplied,
+  forward and backward in one pass each (below);
+- ``csrc/march.cpp``, the occupancy grid march of :class:`models.rendering.OccupancyRenderer` (:func:`march`).
 
 Why: a late ``fastdyn`` step spent more than half its field time in ``grid_sample``'s backward pass, the products
 between planes and their autograd bookkeeping (one zero-filled full-size gradient per selected plane). The
@@ -30,7 +33,7 @@ from torch import Tensor
 
 from models.hardware import cpu_fields
 
-SOURCE = Path(__file__).parent / "csrc" / "plane_product.cpp"
+SOURCES = tuple(Path(__file__).parent / "csrc" / name for name in ("plane_product.cpp", "march.cpp"))
 
 
 def cache_dir() -> Path:
@@ -50,36 +53,58 @@ def cpu_signature() -> str:
 
 
 def library_path() -> Path:
-    """Where the compiled kernel for this source, compiler command (torch's paths and ABI), Python and CPU lives."""
-    recipe = (SOURCE.read_bytes() + " ".join(compile_command(Path("out"))).encode() + sys.version.encode()
+    """Where the compiled kernels for these sources, compiler command (torch's paths and ABI), Python and CPU
+    live."""
+    compiles, link = compile_commands(Path("out"), Path("work"))
+    commands = " ".join(" ".join(command) for command in (*compiles, link))
+    recipe = (b"".join(source.read_bytes() for source in SOURCES) + commands.encode() + sys.version.encode()
               + cpu_signature().encode())
     key = hashlib.sha256(recipe).hexdigest()[:16]
-    return cache_dir() / f"plane_product_{key}.so"
+    return cache_dir() / f"kernels_{key}.so"
 
 
-def compile_command(output: Path) -> list[str]:
+def compile_commands(output: Path, work: Path) -> tuple[list[list[str]], list[str]]:
+    """The commands that build the library ``output``: one per source, each compiling it to an object file in
+    ``work`` (run side by side), then the one that links them."""
     from torch.utils import cpp_extension
 
+    compiler = os.environ.get("CXX", "g++")
     abi = int(torch._C._GLIBCXX_USE_CXX11_ABI)
     includes = [f"-I{path}" for path in cpp_extension.include_paths()]
     libraries = [f"-L{path}" for path in cpp_extension.library_paths()]
     rpaths = [f"-Wl,-rpath,{path}" for path in cpp_extension.library_paths()]
-    # -march=native: built for the CPU it runs on (the cache key holds that CPU's flags, see cpu_signature)
-    return [os.environ.get("CXX", "g++"), "-O3", "-march=native", "-std=c++17", "-shared", "-fPIC", "-fopenmp",
-            f"-D_GLIBCXX_USE_CXX11_ABI={abi}", *includes, str(SOURCE), "-o", str(output), *libraries, *rpaths,
+    # -march=native: built for the CPU it runs on (the cache key holds that CPU's flags, see cpu_signature);
+    # -ffp-contract=off: no multiply-add fused into one rounding, so the march's float32 arithmetic is the tensor
+    # code's to the bit
+    flags = ["-O3", "-march=native", "-ffp-contract=off", "-std=c++17", "-fPIC", "-fopenmp",
+             f"-D_GLIBCXX_USE_CXX11_ABI={abi}"]
+    objects = [work / f"{source.stem}.o" for source in SOURCES]
+    compiles = [[compiler, *flags, *includes, "-c", str(source), "-o", str(obj)] for source, obj in zip(SOURCES, objects)]
+    link = [compiler, "-shared", "-fopenmp", *map(str, objects), "-o", str(output), *libraries, *rpaths,
             "-lc10", "-ltorch_cpu", "-ltorch"]
+    return compiles, link
 
 
 def build(path: Path) -> None:
-    """Compile the kernel to ``path`` (through a temporary file in the same folder, then renamed: a concurrent or
-    interrupted build never leaves a half-written library). Raises ``RuntimeError`` with the compiler's message."""
+    """Compile the kernels to ``path``, the sources side by side (through a temporary folder and file in the
+    same folder, then renamed: a concurrent or interrupted build never leaves a half-written library). Raises
+    ``RuntimeError`` with the compiler's message."""
     path.parent.mkdir(parents=True, exist_ok=True)
     handle, temporary = tempfile.mkstemp(suffix=".so", dir=path.parent)
     os.close(handle)
     try:
-        done = subprocess.run(compile_command(Path(temporary)), capture_output=True, text=True)
-        if done.returncode != 0:
-            raise RuntimeError(f"compiling {SOURCE.name} failed: {done.stderr.strip()[-2000:]}")
+        with tempfile.TemporaryDirectory(dir=path.parent) as work:
+            compiles, link = compile_commands(Path(temporary), Path(work))
+            running = [subprocess.Popen(command, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+                       for command in compiles]
+            errors = [process.communicate()[1] for process in running]
+            failed = [error for process, error in zip(running, errors) if process.returncode != 0]
+            if not failed:
+                done = subprocess.run(link, capture_output=True, text=True)
+                failed = [done.stderr] if done.returncode != 0 else []
+            if failed:
+                names = ", ".join(source.name for source in SOURCES)
+                raise RuntimeError(f"compiling {names} failed: {failed[0].strip()[-2000:]}")
         os.replace(temporary, path)
     finally:
         if os.path.exists(temporary):
@@ -182,3 +207,21 @@ def flush_denormals() -> int:
     show."""
     torch.set_flush_denormal(True)
     return int(torch.ops.vidnerf.flush_denormals(True)) if available() else 0
+
+
+def march_usable(like: Tensor) -> bool:
+    """Whether :func:`march` can march rays stored like ``like`` (float32 on the CPU, the kernels built)."""
+    return like.device.type == "cpu" and like.dtype == torch.float32 and available()
+
+
+def march(origins: Tensor, directions: Tensor, t_enter: Tensor, t_exit: Tensor, dt: Tensor, offset: Tensor,
+          rays: Tensor, first_step: Tensor, bins: Tensor, occupied: Tensor, aabb: Tensor, total_steps: int,
+          budget: int) -> tuple[Tensor, Tensor, Tensor, Tensor, Tensor]:
+    """March rays ``rays [A]`` (indices into the per-ray ``origins [R, 3]``, ``directions [R, 3]``, ``t_enter``,
+    ``t_exit``, ``dt``, ``offset [R]``) from their steps ``first_step [A]``: step ``s`` is at ``t = t_enter + (s +
+    offset) * dt``, while ``s < total_steps`` and ``t < t_exit``. Each ray keeps at most ``budget`` samples whose
+    point lies in an occupied cell of ``occupied [T, G, G, G]`` (bool, time bin ``bins [A]``) over the box ``aabb
+    [2, 3]``. Returns the packed samples, ray by ray and in order along each: their rays ``[M]``, ``t [M]`` and
+    points ``[M, 3]``, then per marching ray the step to go on from ``[A]`` and whether it is done ``[A]``."""
+    return torch.ops.vidnerf.march_occupied(origins, directions, t_enter, t_exit, dt, offset, rays, first_step, bins,
+                                            occupied, aabb, int(total_steps), int(budget))

@@ -205,6 +205,9 @@ class OccupancyRenderer(Renderer):
         self.skip_factor, self.skip_block = skip_factor, 1
         while skip_factor and self.skip_block * 2 <= skip_factor * steps_per_cell and segment % (self.skip_block * 2) == 0:
             self.skip_block *= 2
+        # the compiled march (models.fused.march) where it can run, else the tensor one; a ray keeps at most
+        # round_samples samples a round before its density is looked at
+        self.use_kernel, self.round_samples = True, 16
 
     def before_step(self, step: int, progress: float = 0.0) -> None:
         """Refresh the occupancy grid every ``update_every`` steps (never if 0), probing a share of its cells."""
@@ -227,14 +230,16 @@ class OccupancyRenderer(Renderer):
                                  early_stop=self.early_stop, segment=self.segment, skip_factor=self.skip_factor)
 
     def march(self, rays: RayBundle, randomized: bool, keep_geometry: bool = False
-              ) -> tuple[Tensor, Tensor, Tensor | None, Tensor | None]:
+              ) -> tuple[Tensor, Tensor, Tensor | None, "Reordered | None"]:
         """Packed samples in occupied cells, ``ray_ids [M]`` (sorted by ray, then along it) and ``t [M]``, and
         with ``early_stop > 0`` their densities ``[M]`` from a pass without gradients; with ``keep_geometry``
         (and early stopping) also the field's geometry features ``[M, F]`` from that pass
-        (``field.density_and_geometry``), else None.
+        (``field.density_and_geometry``; gathered in the samples' order only for the rows selected from it),
+        else None.
 
-        Rays march ``segment`` steps at a time; with ``early_stop`` a ray stops marching once its
-        transmittance falls below it, so the inside of a solid object is never sampled."""
+        Rays march in rounds (:class:`KernelSteps` on the CPU, else :class:`TensorSteps`); with ``early_stop`` a
+        ray stops marching once its transmittance falls below it, so the inside of a solid object is never
+        sampled. Either stepper gives every sample a later pass keeps (transmittance above ``early_stop``)."""
         t_enter, t_exit = ray_box_interval(rays, self.grid.occupied_aabb)  # nothing to sample outside it
         dt = (self.step_size / rays.directions.norm(dim=-1, keepdim=True))[:, 0]  # world step -> ray parameter
         t_enter, t_exit = t_enter[:, 0], t_exit[:, 0]
@@ -244,55 +249,33 @@ class OccupancyRenderer(Renderer):
             offset = torch.rand_like(t_enter) if rays.jitter is None else rays.jitter[:, 0].to(t_enter)
         span = ((t_exit - t_enter) / dt).clamp(min=0)
         total = min(int(span.max().ceil()) if span.numel() else 0, self.max_samples)
-        alive = (span > 0).nonzero()[:, 0]
+        path = RayPath(rays, t_enter, t_exit, dt, offset, total)
+        steps = KernelSteps(path, self) if self.use_kernel and fused.march_usable(t_enter) else TensorSteps(path, self)
         optical_depth = torch.zeros_like(t_enter, dtype=torch.float64)
         stop_depth = -math.log(self.early_stop) if self.early_stop > 0 else math.inf
         ids, ts, sigmas, geometries = [], [], [], []
-        # steps go in blocks of `block`; a block whose middle has no occupied cell near it (coarse grid) is skipped
-        # whole, without looking at its steps one by one
-        block, factor = self.skip_block, self.skip_factor
-        within = torch.arange(block, device=dt.device, dtype=dt.dtype)
-        for start in range(0, total, self.segment):
-            end = min(start + self.segment, total)
-            firsts = torch.arange(start, end, block, device=dt.device, dtype=dt.dtype)  # [B] first step of each
-            times = None if rays.times is None else rays.times[alive, None]  # [A, 1, 1]
-            if factor:
-                middle = t_enter[alive, None] + (firsts + block / 2) * dt[alive, None]  # [A, B]
-                centres = rays.origins[alive, None] + middle[..., None] * rays.directions[alive, None]
-                near = self.grid.query_coarse(centres, times, factor)
-            else:  # no skipping: every (ray, step) pair
-                near = torch.ones(alive.shape[0], firsts.shape[0], dtype=torch.bool, device=dt.device)
-            pair_rows, pair_blocks = near.nonzero(as_tuple=True)
-            marching = alive[pair_rows]  # [P] the ray of each (ray, block) pair, in ray then block order
-            steps = firsts[pair_blocks, None] + within  # [P, block]
-            t = t_enter[marching, None] + (steps + offset[marching, None]) * dt[marching, None]
-            points = rays.origins[marching, None] + t[..., None] * rays.directions[marching, None]
-            pair_times = None if rays.times is None else rays.times[marching, None]  # [P, 1, 1]
-            active = (steps < end) & (t < t_exit[marching, None]) & self.grid.query(points, pair_times)
-            rows = marching[active.nonzero()[:, 0]]
+        while (found := steps.next()) is not None:
+            rows, t, points = found
             ids.append(rows)
-            ts.append(t[active])
+            ts.append(t)
             if self.early_stop > 0:
                 with torch.no_grad():
                     sample_times = None if rays.times is None else rays.times[rows]
                     if keep_geometry:
-                        sigma, geometry = self.field.density_and_geometry(points[active], sample_times)
+                        sigma, geometry = self.field.density_and_geometry(points, sample_times)
                         geometries.append(geometry)
                     else:
-                        sigma = self.field.density(points[active], sample_times)
+                        sigma = self.field.density(points, sample_times)
                     sigma = sigma.float()
                 sigmas.append(sigma)
                 optical_depth.index_add_(0, rows, (sigma * self.step_size).double())
-            more = t_enter[alive] + end * dt[alive] < t_exit[alive]
-            alive = alive[more & (optical_depth[alive] < stop_depth)]
-            if alive.numel() == 0:
-                break
+                steps.stop(optical_depth >= stop_depth)
         ray_ids, t = torch.cat(ids) if ids else t_enter.new_zeros(0, dtype=torch.long), \
             torch.cat(ts) if ts else t_enter.new_zeros(0)
-        order = torch.sort(ray_ids, stable=True).indices  # segments were appended in order along each ray
+        order = torch.sort(ray_ids, stable=True).indices  # rounds were appended in order along each ray
         ray_ids, t = ray_ids[order], t[order]
         sigma = (torch.cat(sigmas)[order] if sigmas else t) if self.early_stop > 0 else None
-        geometry = torch.cat(geometries)[order] if geometries else None
+        geometry = Reordered(torch.cat(geometries), order) if geometries else None
         return ray_ids, t, sigma, geometry
 
     def _inputs(self, rays: RayBundle, ray_ids: Tensor, t: Tensor) -> tuple[Tensor, Tensor, Tensor | None]:
@@ -358,3 +341,94 @@ class Seen:
     ray_ids: Tensor
     weights: Tensor
     transmittance: Tensor
+
+
+@dataclass
+class Reordered:
+    """The rows of ``source [M, F]`` taken in the order ``order [M]``, gathered when selected: ``rows[keep]``
+    is ``source[order][keep]`` in one copy (a render keeps about half of its density pass's features)."""
+    source: Tensor
+    order: Tensor
+
+    def __getitem__(self, keep: Tensor) -> Tensor:
+        return self.source[self.order[keep]]
+
+
+@dataclass
+class RayPath:
+    """Where the rays of a march go: step ``s`` of ray ``r`` is at ``t_enter[r] + (s + offset[r]) * dt[r]``
+    (all ``[R]``), while ``s < total`` and ``t < t_exit[r]``."""
+    rays: RayBundle
+    t_enter: Tensor
+    t_exit: Tensor
+    dt: Tensor
+    offset: Tensor
+    total: int
+
+
+class TensorSteps:
+    """The march in tensor operations (any device): ``segment`` steps of every marching ray a round, the
+    occupancy looked up for all of them at once, except blocks of steps that the coarse grid shows far from any
+    occupied cell."""
+
+    def __init__(self, path: RayPath, renderer: OccupancyRenderer):
+        self.path, self.grid = path, renderer.grid
+        self.segment, self.block, self.factor = renderer.segment, renderer.skip_block, renderer.skip_factor
+        self.alive = ((path.t_exit - path.t_enter) / path.dt > 0).nonzero()[:, 0]
+        self.start = 0
+
+    def next(self) -> tuple[Tensor, Tensor, Tensor] | None:
+        """The next round's samples in occupied cells: their rays ``[M]`` (ray by ray), ``t [M]``, points
+        ``[M, 3]``; None when no ray marches."""
+        path, alive, rays = self.path, self.alive, self.path.rays
+        if alive.numel() == 0 or self.start >= path.total:
+            return None
+        t_enter, t_exit, dt, offset = path.t_enter, path.t_exit, path.dt, path.offset
+        start, end, block = self.start, min(self.start + self.segment, path.total), self.block
+        firsts = torch.arange(start, end, block, device=dt.device, dtype=dt.dtype)  # [B] first step of each
+        if self.factor:
+            times = None if rays.times is None else rays.times[alive, None]  # [A, 1, 1]
+            middle = t_enter[alive, None] + (firsts + block / 2) * dt[alive, None]  # [A, B]
+            centres = rays.origins[alive, None] + middle[..., None] * rays.directions[alive, None]
+            near = self.grid.query_coarse(centres, times, self.factor)
+        else:  # no skipping: every (ray, step) pair
+            near = torch.ones(alive.shape[0], firsts.shape[0], dtype=torch.bool, device=dt.device)
+        pair_rows, pair_blocks = near.nonzero(as_tuple=True)
+        marching = alive[pair_rows]  # [P] the ray of each (ray, block) pair, in ray then block order
+        steps = firsts[pair_blocks, None] + torch.arange(block, device=dt.device, dtype=dt.dtype)  # [P, block]
+        t = t_enter[marching, None] + (steps + offset[marching, None]) * dt[marching, None]
+        points = rays.origins[marching, None] + t[..., None] * rays.directions[marching, None]
+        pair_times = None if rays.times is None else rays.times[marching, None]  # [P, 1, 1]
+        active = (steps < end) & (t < t_exit[marching, None]) & self.grid.query(points, pair_times)
+        self.alive = alive[t_enter[alive] + end * dt[alive] < t_exit[alive]]
+        self.start = end
+        return marching[active.nonzero()[:, 0]], t[active], points[active]
+
+    def stop(self, stopped: Tensor) -> None:
+        """No more steps for the rays where ``stopped [R]`` is true."""
+        self.alive = self.alive[~stopped[self.alive]]
+
+
+class KernelSteps:
+    """The march in the compiled kernel (:func:`models.fused.march`, CPU): each marching ray steps on until it
+    has ``round_samples`` samples in occupied cells (or leaves), one loop per ray."""
+
+    def __init__(self, path: RayPath, renderer: OccupancyRenderer):
+        self.path, self.grid, self.budget = path, renderer.grid, renderer.round_samples
+        self.alive = ((path.t_exit - path.t_enter) / path.dt > 0).nonzero()[:, 0]
+        self.bins = self.grid.time_bin(path.rays.times, path.t_enter.shape)  # [R]
+        self.first = torch.zeros_like(self.alive)
+
+    def next(self) -> tuple[Tensor, Tensor, Tensor] | None:
+        path, alive = self.path, self.alive
+        if alive.numel() == 0 or path.total == 0:
+            return None
+        rows, t, points, first, done = fused.march(
+            path.rays.origins, path.rays.directions, path.t_enter, path.t_exit, path.dt, path.offset, alive,
+            self.first, self.bins[alive], self.grid.occupied, self.grid.aabb, path.total, self.budget)
+        self.alive, self.first = alive[~done], first[~done]
+        return rows, t, points
+
+    def stop(self, stopped: Tensor) -> None:
+        going = ~stopped[self.alive]
+        self.alive, self.first = self.alive[going], self.first[going]

@@ -7,6 +7,8 @@ import torch
 
 from geometry import Cameras, RayBundle, image_rays, look_at
 from geometry.boxes import ray_box_interval
+from geometry.compositing import packed_weights
+from models import fused
 from models.field import FieldOutput, RadianceField
 from models.occupancy import OccupancyGrid
 from models.rendering import HierarchicalRenderer, OccupancyRenderer, render_chunked
@@ -160,6 +162,7 @@ def test_empty_space_skipping_marches_exactly_the_samples_of_a_step_by_step_marc
     reference = None
     for factor in (0, 2, 4, 5):
         renderer = OccupancyRenderer(field, grid, steps_per_cell=steps_per_cell, skip_factor=factor)
+        renderer.use_kernel = False  # the tensor march, whose skipping this is (the kernel's: the next test)
         torch.manual_seed(0)  # the same jitter
         marched = renderer.march(rays, randomized=True)
         if reference is None:
@@ -169,6 +172,50 @@ def test_empty_space_skipping_marches_exactly_the_samples_of_a_step_by_step_marc
         assert renderer.skip_block > 1
         for got, want in zip(marched[:3], reference[:3]):  # samples and densities (no features were asked for)
             assert torch.equal(got, want), factor
+
+
+def _kept(renderer: OccupancyRenderer, marched) -> tuple[torch.Tensor, ...]:
+    """The samples of a march that a later pass keeps (transmittance above early_stop), with their densities."""
+    ray_ids, t, sigma, _ = marched
+    _, transmittance, _ = packed_weights(sigma, torch.full_like(t, renderer.step_size), ray_ids)
+    keep = transmittance > renderer.early_stop
+    return ray_ids[keep], t[keep], sigma[keep]
+
+
+@pytest.mark.skipif(not fused.available(), reason="the compiled kernels are not built here (no C++ compiler)")
+@pytest.mark.parametrize("time_bins", [1, 3])
+@pytest.mark.parametrize("steps_per_cell", [1.0, 3.0])
+def test_the_compiled_march_gives_the_tensor_marchs_samples_and_image(time_bins, steps_per_cell):
+    """To the bit: without early stopping every sample; with it, every sample a later pass keeps (the kernel's
+    rounds may look a few samples further along a stopped ray, which that pass drops), and the same image in
+    training and rendering."""
+    field = Blobs()
+    grid = OccupancyGrid(AABB, resolution=40, time_bins=time_bins)
+    renderer = OccupancyRenderer(field, grid, steps_per_cell=steps_per_cell)
+    for _ in range(3):
+        grid.update(field.density, renderer.step_size, fraction=1.0)
+    rays = _random_rays(1000, seed=int(steps_per_cell * 10 + time_bins) + 1, times=time_bins > 1)
+    results = {}
+    for kernel in (True, False):
+        renderer.use_kernel = kernel
+        for early_stop in (0.0, 1e-4):
+            renderer.early_stop = early_stop
+            torch.manual_seed(0)  # the same jitter
+            results[kernel, early_stop, "march"] = renderer.march(rays, randomized=True)
+            for name, grad in (("train", True), ("render", False)):
+                with torch.set_grad_enabled(grad):
+                    results[kernel, early_stop, name] = renderer(rays, randomized=False, background=torch.ones(3))
+    every, reference = results[True, 0.0, "march"], results[False, 0.0, "march"]
+    assert every[0].numel() > 500 and every[2] is None
+    assert torch.equal(every[0], reference[0]) and torch.equal(every[1], reference[1])
+    renderer.early_stop = 1e-4
+    got, want = _kept(renderer, results[True, 1e-4, "march"]), _kept(renderer, results[False, 1e-4, "march"])
+    assert want[0].numel() > 300 and all(torch.equal(a, b) for a, b in zip(got, want))
+    for early_stop in (0.0, 1e-4):
+        for name in ("train", "render"):
+            a, b = results[True, early_stop, name], results[False, early_stop, name]
+            for value in ("rgb", "depth", "opacity"):
+                assert torch.equal(getattr(a, value), getattr(b, value)), (early_stop, name, value)
 
 
 def test_coarse_blocks_are_empty_only_with_nothing_occupied_within_the_factor():

@@ -1,0 +1,156 @@
+// The CPU march behind models/rendering.py's OccupancyRenderer: rays step through an occupancy grid in equal
+// steps and the occupied samples come back packed, a bounded number per ray at a time.
+//
+// Same samples as the renderer's tensor march, to the bit: the step's ray parameter, the point and its cell are
+// computed with the same float32 operations in the same order (t = t_enter + (step + offset) * dt, point =
+// origin + t * direction, cell = floor((point - lo) / (hi - lo) * resolution)). The library is compiled with
+// -ffp-contract=off, so no multiply-add is fused into one rounding. What it saves is the bookkeeping: the tensor
+// march spends most of its time building, indexing and compacting [rays, steps] tensors, about half of a
+// 400x400 render; here each ray is one loop.
+#include <ATen/ATen.h>
+#include <ATen/Parallel.h>
+#include <torch/library.h>
+
+#include <tuple>
+
+namespace {
+
+// For each ray rays[a], march from step first_step[a] while step < total_steps and t < t_exit, and keep at most
+// budget samples whose point is inside the box and in an occupied cell of the ray's time bin. Returns the
+// packed samples (rows: the ray of each [M], t [M], points [M, 3]; ray by ray, in order along each) and for
+// every marching ray the step to go on from and whether it is done (out of steps, or past t_exit).
+std::tuple<at::Tensor, at::Tensor, at::Tensor, at::Tensor, at::Tensor> march_occupied(
+    const at::Tensor& origins_in, const at::Tensor& directions_in, const at::Tensor& t_enter_in,
+    const at::Tensor& t_exit_in, const at::Tensor& dt_in, const at::Tensor& offset_in, const at::Tensor& rays_in,
+    const at::Tensor& first_step_in, const at::Tensor& bins_in, const at::Tensor& occupied_in,
+    const at::Tensor& aabb_in, int64_t total_steps, int64_t budget) {
+  TORCH_CHECK(origins_in.scalar_type() == at::kFloat && directions_in.scalar_type() == at::kFloat,
+              "march_occupied: rays must be float32");
+  TORCH_CHECK(occupied_in.dim() == 4 && occupied_in.scalar_type() == at::kBool,
+              "march_occupied: occupied must be a bool [time_bins, R, R, R] grid");
+  TORCH_CHECK(budget > 0, "march_occupied: budget must be positive");
+  const at::Tensor origins = origins_in.contiguous(), directions = directions_in.contiguous();
+  const at::Tensor t_enter = t_enter_in.contiguous(), t_exit = t_exit_in.contiguous();
+  const at::Tensor dt = dt_in.contiguous(), offset = offset_in.contiguous();
+  const at::Tensor rays = rays_in.to(at::kLong).contiguous(), first_step = first_step_in.to(at::kLong).contiguous();
+  const at::Tensor bins = bins_in.to(at::kLong).contiguous(), occupied = occupied_in.contiguous();
+  const at::Tensor aabb = aabb_in.to(at::kFloat).contiguous();
+  const int64_t marching = rays.size(0), resolution = occupied.size(1);
+  TORCH_CHECK(occupied.size(2) == resolution && occupied.size(3) == resolution,
+              "march_occupied: the grid must be cubic");
+  TORCH_CHECK(first_step.size(0) == marching && bins.size(0) == marching,
+              "march_occupied: rays, first_step and bins must have one entry per marching ray");
+
+  const float* o = origins.data_ptr<float>();
+  const float* d = directions.data_ptr<float>();
+  const float* enter = t_enter.data_ptr<float>();
+  const float* exit = t_exit.data_ptr<float>();
+  const float* step_dt = dt.data_ptr<float>();
+  const float* off = offset.data_ptr<float>();
+  const int64_t* ray = rays.data_ptr<int64_t>();
+  const int64_t* first = first_step.data_ptr<int64_t>();
+  const int64_t* bin = bins.data_ptr<int64_t>();
+  const bool* grid = occupied.data_ptr<bool>();
+  const float* box = aabb.data_ptr<float>();
+  float lo[3], extent[3];
+  for (int k = 0; k < 3; ++k) {
+    lo[k] = box[k];
+    extent[k] = box[3 + k] - box[k];  // as the tensor code's (aabb[1] - aabb[0]), in float32
+  }
+  const float cells = static_cast<float>(resolution);
+  const int64_t per_bin = resolution * resolution * resolution;
+
+  // one pass into [marching, budget] slots, then packed
+  at::Tensor slot_t = at::empty({marching, budget}, origins.options());
+  at::Tensor slot_p = at::empty({marching, budget, 3}, origins.options());
+  at::Tensor counts = at::empty({marching}, rays.options());
+  at::Tensor next = at::empty({marching}, rays.options());
+  at::Tensor done = at::empty({marching}, occupied.options());
+  float* st = slot_t.data_ptr<float>();
+  float* sp = slot_p.data_ptr<float>();
+  int64_t* count = counts.data_ptr<int64_t>();
+  int64_t* next_step = next.data_ptr<int64_t>();
+  bool* finished = done.data_ptr<bool>();
+
+  at::parallel_for(0, marching, 256, [&](int64_t begin, int64_t end) {
+    for (int64_t a = begin; a < end; ++a) {
+      const int64_t r = ray[a];
+      const float* ro = o + r * 3;
+      const float* rd = d + r * 3;
+      const float te = enter[r], tx = exit[r], h = step_dt[r], u = off[r];
+      const bool* cells_of_bin = grid + bin[a] * per_bin;
+      int64_t step = first[a], kept = 0;
+      bool out = false;
+      for (; kept < budget; ++step) {
+        if (step >= total_steps) {
+          out = true;
+          break;
+        }
+        const float shift = static_cast<float>(step) + u;
+        const float scaled = shift * h;
+        const float t = te + scaled;
+        if (!(t < tx)) {
+          out = true;
+          break;
+        }
+        float p[3];
+        bool inside = true;
+        int64_t index[3];
+        for (int k = 0; k < 3; ++k) {
+          const float along = t * rd[k];
+          p[k] = ro[k] + along;
+          const float normalized = (p[k] - lo[k]) / extent[k];
+          inside = inside && normalized >= 0.0f && normalized < 1.0f;
+          const float at_cells = normalized * cells;
+          int64_t i = static_cast<int64_t>(at_cells);  // truncation, as the tensor code's .long()
+          index[k] = i < 0 ? 0 : (i > resolution - 1 ? resolution - 1 : i);
+        }
+        if (inside && cells_of_bin[(index[0] * resolution + index[1]) * resolution + index[2]]) {
+          st[a * budget + kept] = t;
+          float* slot = sp + (a * budget + kept) * 3;
+          slot[0] = p[0], slot[1] = p[1], slot[2] = p[2];
+          ++kept;
+        }
+      }
+      count[a] = kept;
+      next_step[a] = step;
+      finished[a] = out || step >= total_steps;
+    }
+  });
+
+  int64_t total = 0;
+  std::vector<int64_t> start(marching);
+  for (int64_t a = 0; a < marching; ++a) {
+    start[a] = total;
+    total += count[a];
+  }
+  at::Tensor rows = at::empty({total}, rays.options());
+  at::Tensor t_out = at::empty({total}, origins.options());
+  at::Tensor points = at::empty({total, 3}, origins.options());
+  int64_t* row = rows.data_ptr<int64_t>();
+  float* tp = t_out.data_ptr<float>();
+  float* pp = points.data_ptr<float>();
+  at::parallel_for(0, marching, 1024, [&](int64_t begin, int64_t end) {
+    for (int64_t a = begin; a < end; ++a) {
+      for (int64_t k = 0; k < count[a]; ++k) {
+        const int64_t m = start[a] + k;
+        row[m] = ray[a];
+        tp[m] = st[a * budget + k];
+        for (int c = 0; c < 3; ++c) pp[m * 3 + c] = sp[(a * budget + k) * 3 + c];
+      }
+    }
+  });
+  return {rows, t_out, points, next, done};
+}
+
+}  // namespace
+
+TORCH_LIBRARY_FRAGMENT(vidnerf, m) {
+  m.def("march_occupied(Tensor origins, Tensor directions, Tensor t_enter, Tensor t_exit, Tensor dt, "
+        "Tensor offset, Tensor rays, Tensor first_step, Tensor bins, Tensor occupied, Tensor aabb, "
+        "int total_steps, int budget) -> (Tensor, Tensor, Tensor, Tensor, Tensor)");
+}
+
+TORCH_LIBRARY_IMPL(vidnerf, CPU, m) {
+  m.impl("march_occupied", &march_occupied);
+}
