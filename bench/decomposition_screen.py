@@ -34,6 +34,10 @@ SETTINGS = {
     "release_0.25": {"robust_release": 0.25},
     "area_3e-3": {"dynamic_area_weight": 3e-3},  # the penalty on the dynamic field's opacity (default 1e-2)
     "area_3e-2": {"dynamic_area_weight": 3e-2},
+    "final_0.97": {"robust_final": 0.97},  # the trim's quantile rising from 0.9 to 0.97 over training
+    "final_0.99": {"robust_final": 0.99},
+    "final_1": {"robust_final": 1.0},  # nothing trimmed by the end
+    "final_0.99_persistence_0": {"robust_final": 0.99, "persistence_weight": 0.0},  # no second dynamic lookup
 }
 KEPT = ("mask_iou", "mask_f1", "static_psnr", "static_psnr_pooled", "psnr", "psnr_pooled")
 

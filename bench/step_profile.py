@@ -112,7 +112,7 @@ def timed_steps(state, config: TrainConfig, dataset, steps: int) -> tuple[float,
         counts["rays"] += rays.shape[0]
         counts["kept_samples"] += int(out.samples_per_ray.sum())
         counts["marched_samples"] += int(out.marched_per_ray[0, 0] * rays.shape[0])
-        per_ray = max(float(out.extras["samples_per_ray"].mean()), 1.0)
+        per_ray = max(float(out.samples_per_ray.mean()), 1.0)
         state.batch_rays = int(min(max(config.target_samples / per_ray, 256), 8 * config.batch_rays))
         state.step += 1
     total = time.perf_counter() - start

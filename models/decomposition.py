@@ -93,6 +93,14 @@ def masked_mse(prediction: Tensor, target: Tensor, mask: Tensor) -> Tensor:
     return (weight * ((prediction - target) ** 2).mean(-1)).sum() / weight.sum().clamp(min=1e-6)
 
 
+def trim_quantile(loss: "DecompositionLoss", progress: float) -> float:
+    """The robust static field's trim quantile at ``progress`` in [0, 1]: ``robust_static``, or with
+    ``robust_final`` > 0 the straight line from it to ``robust_final``."""
+    if loss.robust_final <= 0:
+        return loss.robust_static
+    return loss.robust_static + (loss.robust_final - loss.robust_static) * min(max(progress, 0.0), 1.0)
+
+
 def ramped(weight: float, start_fraction: float, progress: float) -> float:
     """``weight * start_fraction^(1 - progress)``: ``start_fraction * weight`` at the start of training, rising
     exponentially to ``weight`` at its end (``start_fraction`` 1: constant)."""
@@ -159,6 +167,9 @@ class DecompositionLoss:
     # in (0, 1): the static field learns from its own render only, on the rays whose error is below this quantile
     # of the batch's (RobustNeRF's trimmed loss); the full render trains the dynamic field alone. 0: off
     robust_static: float = 0.0
+    # > 0: the trim's quantile rises linearly over training from robust_static to this (a tenth of the rays trimmed
+    # finds what moves; late in training a fixed tenth is also the fine detail the static field has yet to learn)
+    robust_final: float = 0.0
     robust_until: float = 1.0  # the robust static field lasts this first fraction of training; then both fields
     # learn from the full render, as without it (the dynamic field holds what moves by then)
     robust_patch: int = 1  # > 1: training rays in squares of this side; an outlier is trimmed only in a crowd of them
@@ -237,8 +248,8 @@ class DecompositionRenderer(OccupancyRenderer):
         if "static_alone_rgb" in output.layers:
             static_rgb = output.layers["static_alone_rgb"]
             if self.progress < d.robust_release:
-                losses["static_robust"] = trimmed_mse(static_rgb, target, d.robust_static, self.ray_patch,
-                                                      d.robust_share)
+                losses["static_robust"] = trimmed_mse(static_rgb, target, trim_quantile(d, self.progress),
+                                                      self.ray_patch, d.robust_share)
             else:  # released: every ray teaches the static field, as much as the dynamic field does not cover it
                 losses["static_robust"] = masked_mse(static_rgb, target, output.layers["mask"].detach())
         weights = {"entropy": ramped(d.entropy, d.entropy_ramp, self.progress), "dynamic_area": d.dynamic_area,

@@ -103,7 +103,8 @@ def _decomposition(values: dict, aabb: Tensor) -> nn.Module:
                              persistence=values["persistence_weight"], mask_entropy=values["mask_entropy_weight"],
                              static_delay=values["static_delay"], robust_static=values["robust_static"],
                              robust_until=values["robust_until"], robust_patch=values["robust_patch"],
-                             robust_share=values["robust_share"], robust_release=values["robust_release"])
+                             robust_share=values["robust_share"], robust_release=values["robust_release"],
+                             robust_final=values["robust_final"])
     field = DecomposedField(static, dynamic, shadow, persistence=values["persistence_weight"] > 0)
     return DecompositionRenderer(field, _grid(values, aabb), loss,
                                  **_occupancy_settings(values))

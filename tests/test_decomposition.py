@@ -22,6 +22,7 @@ from models.decomposition import (
     masked_mse,
     ramped,
     skewed_binary_entropy,
+    trim_quantile,
     trimmed_mse,
 )
 from models.field import FieldOutput, RadianceField
@@ -149,6 +150,12 @@ def test_entropy_weight_ramps_exponentially():
     assert ramped(1e-3, 1e-2, 0.5) == pytest.approx(1e-4)
     assert ramped(1e-3, 1e-2, 1.0) == pytest.approx(1e-3)
     assert ramped(1e-3, 1.0, 0.3) == pytest.approx(1e-3)
+
+
+def test_trim_quantile_rises_linearly_to_its_final_value_or_stays():
+    rising = DecompositionLoss(robust_static=0.9, robust_final=0.98)
+    assert [trim_quantile(rising, p) for p in (0.0, 0.5, 1.0, 2.0)] == pytest.approx([0.9, 0.94, 0.98, 0.98])
+    assert trim_quantile(DecompositionLoss(robust_static=0.9), 0.7) == 0.9  # robust_final 0: constant
 
 
 def test_training_terms_and_their_weights():
