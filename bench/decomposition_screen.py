@@ -27,13 +27,16 @@ from pipeline.io import atomic_write_json  # noqa: E402
 from pipeline.train import TrainConfig, train  # noqa: E402
 
 HOLDOUT = 7
-# name -> decomp model overrides
+# name -> decomp model overrides of the preset as it is when run (each record holds the settings it resolved to:
+# the results before robust_final 1 became the default ran with a constant trim)
 SETTINGS = {
     "base": {},
+    "trim_constant": {"robust_final": 0.0},  # the trim at 0.9 throughout (the preset before robust_final 1)
     "release_0.5": {"robust_release": 0.5},  # the trim for the first half, then the mask-weighted static loss
     "release_0.25": {"robust_release": 0.25},
     "area_3e-3": {"dynamic_area_weight": 3e-3},  # the penalty on the dynamic field's opacity (default 1e-2)
     "area_3e-2": {"dynamic_area_weight": 3e-2},
+    "skew_1": {"entropy_skew": 1.0},  # the entropy's peak at a share of 1/2 rather than 0.71
     "final_0.97": {"robust_final": 0.97},  # the trim's quantile rising from 0.9 to 0.97 over training
     "final_0.99": {"robust_final": 0.99},
     "final_1": {"robust_final": 1.0},  # nothing trimmed by the end
@@ -50,7 +53,8 @@ def screen(name: str, steps: int, seed: int) -> dict:
                     show_progress=False)
     seconds = time.perf_counter() - start
     metrics = evaluate(run, "heldout_times", 1, show_progress=False)
-    return {"setting": name, "overrides": SETTINGS[name], "steps": steps, "seed": seed, "split": "heldout_times",
+    resolved = json.loads((run / "config.json").read_text())["model"]["resolved"]
+    return {"setting": name, "overrides": SETTINGS[name], "resolved": resolved, "steps": steps, "seed": seed, "split": "heldout_times",
             "holdout_times": HOLDOUT, "train_wall_seconds": round(seconds, 1), "train": summary,
             "metrics": {k: metrics[k] for k in KEPT if k in metrics}}
 

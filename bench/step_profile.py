@@ -123,6 +123,8 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--model", default="fastdyn")
     parser.add_argument("--scene", default="standup")
+    parser.add_argument("--data", type=Path, default=None, help="a dataset folder instead of a D-NeRF --scene")
+    parser.add_argument("--downscale", type=int, default=1)
     parser.add_argument("--warmup", type=int, default=300)
     parser.add_argument("--steps", type=int, default=48)
     parser.add_argument("--overrides", default="",
@@ -145,9 +147,11 @@ def main() -> None:
             config = replace(config, model_overrides=overrides,
                              model_saved={**saved, "field": {**saved.get("field", {}), **overrides}})
     else:
-        config = TrainConfig(data=str(DNERF / args.scene), model=args.model, steps=10**6,
+        data = args.data if args.data is not None else DNERF / args.scene
+        args.scene = Path(data).name
+        config = TrainConfig(data=str(data), model=args.model, steps=10**6, downscale=args.downscale,
                              model_overrides=overrides).with_preset_defaults()
-    dataset = load_dataset(config.data)
+    dataset = load_dataset(Path(config.data), config.downscale, config.background, config.holdout_times)
     saved = None if args.resume is None else load_checkpoint(args.resume, device)
     state = init_state(config, dataset, device, saved, args.resume)
     state.model.use_kernel = args.march == "kernel"

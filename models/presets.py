@@ -90,7 +90,7 @@ PRESETS["decomp"] = {
                      dynamic=DECOMP_DYNAMIC, shadow=False, entropy_weight=1e-2, entropy_skew=2.0, entropy_ramp=1e-2,
                      mask_entropy_weight=1e-2, dynamic_area_weight=1e-2, shadow_weight=1e-1, persistence_weight=3e-3,
                      static_delay=0.0, robust_static=0.9, robust_until=1.0, robust_patch=1, robust_share=0.5,
-                     robust_release=1.0, robust_final=0.0, time_smoothness_weight=1e-2, time_staticness_weight=0.0,
+                     robust_release=1.0, robust_final=1.0, time_smoothness_weight=1e-2, time_staticness_weight=0.0,
                      target_samples=2**15, steps_per_cell=2.0),
 }
 PRESETS["decomp"]["shadow"] = _with(PRESETS["decomp"]["default"], shadow=True)
