@@ -36,6 +36,7 @@ SETTINGS = {
     "release_0.25": {"robust_release": 0.25},
     "area_3e-3": {"dynamic_area_weight": 3e-3},  # the penalty on the dynamic field's opacity (default 1e-2)
     "area_3e-2": {"dynamic_area_weight": 3e-2},
+    "persistence_0": {"persistence_weight": 0.0},  # no dynamic lookup at a second time (a cheaper step)
     "skew_1": {"entropy_skew": 1.0},  # the entropy's peak at a share of 1/2 rather than 0.71
     "final_0.97": {"robust_final": 0.97},  # the trim's quantile rising from 0.9 to 0.97 over training
     "final_0.99": {"robust_final": 0.99},
@@ -46,7 +47,7 @@ KEPT = ("mask_iou", "mask_f1", "static_psnr", "static_psnr_pooled", "psnr", "psn
 
 
 def screen(name: str, steps: int, seed: int) -> dict:
-    data, run = synthetic_video(), WORK / f"screen_{name}"
+    data, run = synthetic_video(), WORK / f"screen_{name}{f'_seed{seed}' if seed else ''}"
     start = time.perf_counter()
     summary = train(TrainConfig(data=str(data), model="decomp", model_overrides=SETTINGS[name], downscale=DOWNSCALE,
                                 holdout_times=HOLDOUT, steps=steps, seed=seed), run, overwrite=True,
@@ -54,8 +55,8 @@ def screen(name: str, steps: int, seed: int) -> dict:
     seconds = time.perf_counter() - start
     metrics = evaluate(run, "heldout_times", 1, show_progress=False)
     resolved = json.loads((run / "config.json").read_text())["model"]["resolved"]
-    return {"setting": name, "overrides": SETTINGS[name], "resolved": resolved, "steps": steps, "seed": seed, "split": "heldout_times",
-            "holdout_times": HOLDOUT, "train_wall_seconds": round(seconds, 1), "train": summary,
+    return {"setting": name, "overrides": SETTINGS[name], "resolved": resolved, "steps": steps, "seed": seed,
+            "split": "heldout_times", "holdout_times": HOLDOUT, "train_wall_seconds": round(seconds, 1), "train": summary,
             "metrics": {k: metrics[k] for k in KEPT if k in metrics}}
 
 
@@ -67,7 +68,8 @@ def main() -> None:
     args = parser.parse_args()
     for name in args.settings:
         record = {"cpu": cpu_record(), **screen(name, args.steps, args.seed)}
-        atomic_write_json(RESULTS / f"screen_{name}.json", record)
+        suffix = f"_seed{args.seed}" if args.seed else ""
+        atomic_write_json(RESULTS / f"screen_{name}{suffix}.json", record)
         print(json.dumps({"setting": name, **record["metrics"]}), flush=True)
 
 

@@ -176,7 +176,7 @@ def main() -> None:
         **({"operators_self_ms_per_step": operators} if operators else {}),
         "torch": torch.__version__, "threads": torch.get_num_threads(),
         "plane_kernel": fused.kernel_name(),
-        "march": "kernel" if state.model.use_kernel and fused.march_usable(model.grid.occupied) else "tensor",
+        "march": "kernel" if state.model.use_kernel and fused.march_usable(model.grid.aabb) else "tensor",
     }
     out = ROOT / "bench" / "results" / f"step_profile_{args.model}_{args.scene}{'_' + args.tag if args.tag else ''}.json"
     atomic_write_json(out, result)

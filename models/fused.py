@@ -216,12 +216,18 @@ def march_usable(like: Tensor) -> bool:
 
 def march(origins: Tensor, directions: Tensor, t_enter: Tensor, t_exit: Tensor, dt: Tensor, offset: Tensor,
           rays: Tensor, first_step: Tensor, bins: Tensor, occupied: Tensor, aabb: Tensor, total_steps: int,
-          budget: int) -> tuple[Tensor, Tensor, Tensor, Tensor, Tensor]:
+          budget: int, coarse: Tensor | None = None, skip_factor: int = 0, skip_block: int = 1
+          ) -> tuple[Tensor, Tensor, Tensor, Tensor, Tensor]:
     """March rays ``rays [A]`` (indices into the per-ray ``origins [R, 3]``, ``directions [R, 3]``, ``t_enter``,
     ``t_exit``, ``dt``, ``offset [R]``) from their steps ``first_step [A]``: step ``s`` is at ``t = t_enter + (s +
     offset) * dt``, while ``s < total_steps`` and ``t < t_exit``. Each ray keeps at most ``budget`` samples whose
     point lies in an occupied cell of ``occupied [T, G, G, G]`` (bool, time bin ``bins [A]``) over the box ``aabb
-    [2, 3]``. Returns the packed samples, ray by ray and in order along each: their rays ``[M]``, ``t [M]`` and
-    points ``[M, 3]``, then per marching ray the step to go on from ``[A]`` and whether it is done ``[A]``."""
+    [2, 3]``. With ``skip_factor`` > 0, a block of ``skip_block`` steps whose middle is in an empty block of
+    ``coarse [T, B, B, B]`` (``OccupancyGrid.coarse_occupied(skip_factor)``) is passed over whole. Returns the
+    packed samples, ray by ray and in order along each: their rays ``[M]``, ``t [M]`` and points ``[M, 3]``, then
+    per marching ray the step to go on from ``[A]`` and whether it is done ``[A]``."""
+    if coarse is None or skip_factor == 0:
+        coarse, skip_factor = occupied, 0
     return torch.ops.vidnerf.march_occupied(origins, directions, t_enter, t_exit, dt, offset, rays, first_step, bins,
-                                            occupied, aabb, int(total_steps), int(budget))
+                                            occupied, aabb, int(total_steps), int(budget), coarse, int(skip_factor),
+                                            int(skip_block))

@@ -411,10 +411,13 @@ class TensorSteps:
 
 class KernelSteps:
     """The march in the compiled kernel (:func:`models.fused.march`, CPU): each marching ray steps on until it
-    has ``round_samples`` samples in occupied cells (or leaves), one loop per ray."""
+    has ``round_samples`` samples in occupied cells (or leaves), one loop per ray, passing over the blocks of
+    steps the coarse grid shows far from any occupied cell as :class:`TensorSteps` does."""
 
     def __init__(self, path: RayPath, renderer: OccupancyRenderer):
         self.path, self.grid, self.budget = path, renderer.grid, renderer.round_samples
+        self.factor, self.block = renderer.skip_factor, renderer.skip_block
+        self.coarse = self.grid.coarse_occupied(self.factor) if self.factor else None
         self.alive = ((path.t_exit - path.t_enter) / path.dt > 0).nonzero()[:, 0]
         self.bins = self.grid.time_bin(path.rays.times, path.t_enter.shape)  # [R]
         self.first = torch.zeros_like(self.alive)
@@ -425,7 +428,8 @@ class KernelSteps:
             return None
         rows, t, points, first, done = fused.march(
             path.rays.origins, path.rays.directions, path.t_enter, path.t_exit, path.dt, path.offset, alive,
-            self.first, self.bins[alive], self.grid.occupied, self.grid.aabb, path.total, self.budget)
+            self.first, self.bins[alive], self.grid.occupied, self.grid.aabb, path.total, self.budget, self.coarse,
+            self.factor, self.block)
         self.alive, self.first = alive[~done], first[~done]
         return rows, t, points
 

@@ -185,13 +185,14 @@ def _kept(renderer: OccupancyRenderer, marched) -> tuple[torch.Tensor, ...]:
 @pytest.mark.skipif(not fused.available(), reason="the compiled kernels are not built here (no C++ compiler)")
 @pytest.mark.parametrize("time_bins", [1, 3])
 @pytest.mark.parametrize("steps_per_cell", [1.0, 3.0])
-def test_the_compiled_march_gives_the_tensor_marchs_samples_and_image(time_bins, steps_per_cell):
+@pytest.mark.parametrize("skip_factor", [0, 4])
+def test_the_compiled_march_gives_the_tensor_marchs_samples_and_image(time_bins, steps_per_cell, skip_factor):
     """To the bit: without early stopping every sample; with it, every sample a later pass keeps (the kernel's
     rounds may look a few samples further along a stopped ray, which that pass drops), and the same image in
     training and rendering."""
     field = Blobs()
     grid = OccupancyGrid(AABB, resolution=40, time_bins=time_bins)
-    renderer = OccupancyRenderer(field, grid, steps_per_cell=steps_per_cell)
+    renderer = OccupancyRenderer(field, grid, steps_per_cell=steps_per_cell, skip_factor=skip_factor)
     for _ in range(3):
         grid.update(field.density, renderer.step_size, fraction=1.0)
     rays = _random_rays(1000, seed=int(steps_per_cell * 10 + time_bins) + 1, times=time_bins > 1)

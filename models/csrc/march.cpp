@@ -16,19 +16,25 @@
 namespace {
 
 // For each ray rays[a], march from step first_step[a] while step < total_steps and t < t_exit, and keep at most
-// budget samples whose point is inside the box and in an occupied cell of the ray's time bin. Returns the
+// budget samples whose point is inside the box and in an occupied cell of the ray's time bin. With skip_factor
+// > 0, a block of skip_block steps (starting at a multiple of it) whose middle lies in an empty block of the
+// coarse grid (skip_factor^3 cells and their neighbours, OccupancyGrid.coarse_occupied) is passed over whole, as
+// the tensor march does: none of its steps can be in an occupied cell. Returns the
 // packed samples (rows: the ray of each [M], t [M], points [M, 3]; ray by ray, in order along each) and for
 // every marching ray the step to go on from and whether it is done (out of steps, or past t_exit).
 std::tuple<at::Tensor, at::Tensor, at::Tensor, at::Tensor, at::Tensor> march_occupied(
     const at::Tensor& origins_in, const at::Tensor& directions_in, const at::Tensor& t_enter_in,
     const at::Tensor& t_exit_in, const at::Tensor& dt_in, const at::Tensor& offset_in, const at::Tensor& rays_in,
     const at::Tensor& first_step_in, const at::Tensor& bins_in, const at::Tensor& occupied_in,
-    const at::Tensor& aabb_in, int64_t total_steps, int64_t budget) {
+    const at::Tensor& aabb_in, int64_t total_steps, int64_t budget, const at::Tensor& coarse_in, int64_t skip_factor,
+    int64_t skip_block) {
   TORCH_CHECK(origins_in.scalar_type() == at::kFloat && directions_in.scalar_type() == at::kFloat,
               "march_occupied: rays must be float32");
   TORCH_CHECK(occupied_in.dim() == 4 && occupied_in.scalar_type() == at::kBool,
               "march_occupied: occupied must be a bool [time_bins, R, R, R] grid");
   TORCH_CHECK(budget > 0, "march_occupied: budget must be positive");
+  TORCH_CHECK(skip_factor == 0 || (skip_block > 0 && coarse_in.dim() == 4 && coarse_in.scalar_type() == at::kBool),
+              "march_occupied: skipping needs a bool [time_bins, B, B, B] coarse grid and a positive block");
   const at::Tensor origins = origins_in.contiguous(), directions = directions_in.contiguous();
   const at::Tensor t_enter = t_enter_in.contiguous(), t_exit = t_exit_in.contiguous();
   const at::Tensor dt = dt_in.contiguous(), offset = offset_in.contiguous();
@@ -58,6 +64,11 @@ std::tuple<at::Tensor, at::Tensor, at::Tensor, at::Tensor, at::Tensor> march_occ
     extent[k] = box[3 + k] - box[k];  // as the tensor code's (aabb[1] - aabb[0]), in float32
   }
   const float cells = static_cast<float>(resolution);
+  const at::Tensor coarse_grid = skip_factor > 0 ? coarse_in.contiguous() : coarse_in;
+  const bool* coarse = skip_factor > 0 ? coarse_grid.data_ptr<bool>() : nullptr;
+  const int64_t coarse_size = skip_factor > 0 ? coarse_grid.size(1) : 0;
+  const int64_t coarse_per_bin = coarse_size * coarse_size * coarse_size;
+  const float half_block = static_cast<float>(skip_block) / 2.0f;
   const int64_t per_bin = resolution * resolution * resolution;
 
   // one pass into [marching, budget] slots, then packed
@@ -79,12 +90,27 @@ std::tuple<at::Tensor, at::Tensor, at::Tensor, at::Tensor, at::Tensor> march_occ
       const float* rd = d + r * 3;
       const float te = enter[r], tx = exit[r], h = step_dt[r], u = off[r];
       const bool* cells_of_bin = grid + bin[a] * per_bin;
+      const bool* blocks_of_bin = skip_factor > 0 ? coarse + bin[a] * coarse_per_bin : nullptr;
       int64_t step = first[a], kept = 0;
       bool out = false;
-      for (; kept < budget; ++step) {
+      while (kept < budget) {
         if (step >= total_steps) {
           out = true;
           break;
+        }
+        if (blocks_of_bin != nullptr && step % skip_block == 0) {  // a block's first step: is anything near?
+          const float middle = te + (static_cast<float>(step) + half_block) * h;
+          int64_t block_index[3];
+          for (int k = 0; k < 3; ++k) {
+            const float normalized = (ro[k] + middle * rd[k] - lo[k]) / extent[k];
+            int64_t i = static_cast<int64_t>(normalized * cells);
+            i = i < 0 ? 0 : (i > resolution - 1 ? resolution - 1 : i);
+            block_index[k] = i / skip_factor;
+          }
+          if (!blocks_of_bin[(block_index[0] * coarse_size + block_index[1]) * coarse_size + block_index[2]]) {
+            step += skip_block;  // nothing occupied within skip_factor cells of any of its steps
+            continue;
+          }
         }
         const float shift = static_cast<float>(step) + u;
         const float scaled = shift * h;
@@ -111,6 +137,7 @@ std::tuple<at::Tensor, at::Tensor, at::Tensor, at::Tensor, at::Tensor> march_occ
           slot[0] = p[0], slot[1] = p[1], slot[2] = p[2];
           ++kept;
         }
+        ++step;
       }
       count[a] = kept;
       next_step[a] = step;
@@ -148,7 +175,8 @@ std::tuple<at::Tensor, at::Tensor, at::Tensor, at::Tensor, at::Tensor> march_occ
 TORCH_LIBRARY_FRAGMENT(vidnerf, m) {
   m.def("march_occupied(Tensor origins, Tensor directions, Tensor t_enter, Tensor t_exit, Tensor dt, "
         "Tensor offset, Tensor rays, Tensor first_step, Tensor bins, Tensor occupied, Tensor aabb, "
-        "int total_steps, int budget) -> (Tensor, Tensor, Tensor, Tensor, Tensor)");
+        "int total_steps, int budget, Tensor coarse, int skip_factor, int skip_block) "
+        "-> (Tensor, Tensor, Tensor, Tensor, Tensor)");
 }
 
 TORCH_LIBRARY_IMPL(vidnerf, CPU, m) {

@@ -21,7 +21,7 @@ MAX_STRIP_WIDTH = 900
 RESULTS = Path("bench") / "results" / "decomposition"
 RUNS = Path("runs") / "bench_decomposition"
 VARIANT_NOTES = {
-    "decomp": "the default preset (robust static field, trimmed at the 0.9 quantile)",
+    "decomp": "the default preset (robust static field, its trim relaxed from a tenth of the rays to none)",
     "entropy0": "no entropy (sample and mask)",
     "skew1": "entropy skew k = 1 (plain binary entropy)",
     "robust0": "no robust static field (it learns from the full render; area 1e-3, no persistence: the previous preset)",
@@ -50,6 +50,28 @@ def synthetic_rows(records: dict[str, dict]) -> list[str]:
         rows.append(f"| `{variant}` | {note} | {record['train']['step']} | {_fmt(m['psnr'])} / {_fmt(m['psnr_pooled'])} | "
                     f"{_fmt(m['ssim'], 3)} | {_fmt(m.get('mask_iou'), 3)} | {_fmt(m.get('mask_f1'), 3)} | "
                     f"{_fmt(m.get('static_psnr'))} | {_fmt(m.get('static_ssim'), 3)} |")
+    return rows
+
+
+SCREENED = ("robust_final", "persistence_weight", "dynamic_area_weight", "entropy_skew", "robust_release")
+# the preset's values of SCREENED when the screen did not yet record the settings it resolved (until 2026-12-17)
+EARLIER_PRESET = {"robust_final": 0.0, "persistence_weight": 3e-3, "dynamic_area_weight": 1e-2, "entropy_skew": 2.0,
+                  "robust_release": 1.0}
+
+
+def screen_rows(records: dict[str, dict]) -> list[str]:
+    """The validation screens (``bench/decomposition_screen.py``) with the settings they varied as each run
+    resolved them: the earlier preset's first, then the current one's."""
+    screens = sorted((r for k, r in records.items() if k.startswith("screen_")),
+                     key=lambda r: ("resolved" in r, r["setting"], r["seed"]))
+    rows = [f"| setting | seed | steps | {' | '.join(f'`{key}`' for key in SCREENED)} | mask IoU | static PSNR | "
+            "full PSNR |", "|---|---:|---:|" + "---:|" * len(SCREENED) + "---:|---:|---:|"]
+    for record in screens:
+        resolved = record.get("resolved", {**EARLIER_PRESET, **record.get("overrides", {})})
+        values = " | ".join(f"{resolved[key]:g}" for key in SCREENED)
+        m = record["metrics"]
+        rows.append(f"| `{record['setting']}` | {record['seed']} | {record['steps']} | {values} | "
+                    f"{_fmt(m.get('mask_iou'), 3)} | {_fmt(m.get('static_psnr'))} | {_fmt(m.get('psnr'))} |")
     return rows
 
 
@@ -224,6 +246,11 @@ def write_report(out: Path, root: Path | None = None) -> Path:
         *figure("synthetic_fastdyn.jpg", "`fastdyn`: input | full | naive static layer (space-only render)"),
         *chamfer_lines(records),
         *figure("synthetic_mesh.png", "exported static mesh (TSDF of the static layer) and dynamic point clouds"),
+        "## Screening on validation frames", "",
+        "`bench/decomposition_screen.py`: 700 steps of `decomp` on the same video with every 7th training frame "
+        "held out (`--holdout-times 7`) and scored; the test frames above are never used to choose a setting "
+        "(docs/TUNING.md). The same seed gives the same run to every digit.", "",
+        *screen_rows(records), "",
         "## cat.mp4 (a real monocular video)", "",
         "`vidnerf ingest` then 10 minutes of training each; held-out frames (every 8th). No ground truth of the "
         "layers exists, so only the full render is scored.", "",
