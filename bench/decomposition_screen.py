@@ -2,7 +2,8 @@
 validation, never on the test frames) -> bench/results/decomposition/screen_<name>.json.
 
 Each setting trains ``decomp`` for ``--steps`` steps (a step count, not a time budget, so that runs sharing the
-CPU with other work still compare) on the demo's synthetic video (bench/decomposition.py's, 160x120) with every
+CPU with other work still compare; ``--minutes`` trains for a time budget instead, for settings that change a
+step's cost) on the demo's synthetic video (bench/decomposition.py's, 160x120) with every
 7th training frame held out (``--holdout-times 7``), and is scored on those held-out frames: mask IoU against
 ``masks/``, the static layer against ``static/``, the full render.
 
@@ -46,16 +47,19 @@ SETTINGS = {
 KEPT = ("mask_iou", "mask_f1", "static_psnr", "static_psnr_pooled", "psnr", "psnr_pooled")
 
 
-def screen(name: str, steps: int, seed: int) -> dict:
-    data, run = synthetic_video(), WORK / f"screen_{name}{f'_seed{seed}' if seed else ''}"
+def screen(name: str, steps: int, seed: int, minutes: float | None = None, tag: str = "") -> dict:
+    """One setting; ``minutes``: a time budget instead of ``steps`` (then nothing else may run meanwhile)."""
+    data, run = synthetic_video(), WORK / f"screen_{name}{tag}"
     start = time.perf_counter()
+    budget = dict(steps=steps) if minutes is None else dict(steps=10**6, max_minutes=minutes)
     summary = train(TrainConfig(data=str(data), model="decomp", model_overrides=SETTINGS[name], downscale=DOWNSCALE,
-                                holdout_times=HOLDOUT, steps=steps, seed=seed), run, overwrite=True,
+                                holdout_times=HOLDOUT, seed=seed, **budget), run, overwrite=True,
                     show_progress=False)
     seconds = time.perf_counter() - start
     metrics = evaluate(run, "heldout_times", 1, show_progress=False)
     resolved = json.loads((run / "config.json").read_text())["model"]["resolved"]
-    return {"setting": name, "overrides": SETTINGS[name], "resolved": resolved, "steps": steps, "seed": seed,
+    return {"setting": name, "overrides": SETTINGS[name], "resolved": resolved, "steps": summary["step"],
+            "minutes": minutes, "seed": seed,
             "split": "heldout_times", "holdout_times": HOLDOUT, "train_wall_seconds": round(seconds, 1), "train": summary,
             "metrics": {k: metrics[k] for k in KEPT if k in metrics}}
 
@@ -65,11 +69,13 @@ def main() -> None:
     parser.add_argument("--settings", nargs="+", choices=sorted(SETTINGS), default=sorted(SETTINGS))
     parser.add_argument("--steps", type=int, default=700)
     parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--minutes", type=float, default=None,
+                        help="train each setting this long instead of --steps (run nothing else meanwhile)")
     args = parser.parse_args()
     for name in args.settings:
-        record = {"cpu": cpu_record(), **screen(name, args.steps, args.seed)}
-        suffix = f"_seed{args.seed}" if args.seed else ""
-        atomic_write_json(RESULTS / f"screen_{name}{suffix}.json", record)
+        tag = (f"_seed{args.seed}" if args.seed else "") + (f"_{args.minutes:g}min" if args.minutes else "")
+        record = {"cpu": cpu_record(), **screen(name, args.steps, args.seed, args.minutes, tag)}
+        atomic_write_json(RESULTS / f"screen_{name}{tag}.json", record)
         print(json.dumps({"setting": name, **record["metrics"]}), flush=True)
 
 

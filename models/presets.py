@@ -82,13 +82,14 @@ PRESETS = {
 # colour leak in either field: in an additive blend a colour below 0 subtracts the other field's light. The
 # screening runs behind each value are in docs/experiments.md.
 # robust_static 0.9: the static field learns from its own render, the worst tenth of each batch's rays trimmed
-# (validation mask IoU 0.36-0.53 against 0.21 without; 0.8 and 0.99 lower); dynamic_area 1e-2 and persistence
-# 3e-3 with it (runs R-W)
+# (validation mask IoU 0.36-0.53 against 0.21 without; 0.8 and 0.99 lower), dynamic_area 1e-2 with it (runs R-W);
+# robust_final 1: the trim relaxed to nothing by the end (Z8-Z10: the static layer +1.9 dB at the same IoU);
+# persistence 0: level at equal steps, better at equal time, its steps cheaper (Z13-Z15, Z17-Z20)
 DECOMP_DYNAMIC = dict(resolutions=(32, 64, 128), channels=8, hidden=32, time_resolution=32, density_bias=-1.0)
 PRESETS["decomp"] = {
     "default": _with(FAST["default"], {"resolutions": (32, 64, 128, 256), "color_padding": 1e-3},
                      dynamic=DECOMP_DYNAMIC, shadow=False, entropy_weight=1e-2, entropy_skew=2.0, entropy_ramp=1e-2,
-                     mask_entropy_weight=1e-2, dynamic_area_weight=1e-2, shadow_weight=1e-1, persistence_weight=3e-3,
+                     mask_entropy_weight=1e-2, dynamic_area_weight=1e-2, shadow_weight=1e-1, persistence_weight=0.0,
                      static_delay=0.0, robust_static=0.9, robust_until=1.0, robust_patch=1, robust_share=0.5,
                      robust_release=1.0, robust_final=1.0, time_smoothness_weight=1e-2, time_staticness_weight=0.0,
                      target_samples=2**15, steps_per_cell=2.0),

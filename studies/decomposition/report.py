@@ -61,16 +61,17 @@ EARLIER_PRESET = {"robust_final": 0.0, "persistence_weight": 3e-3, "dynamic_area
 
 def screen_rows(records: dict[str, dict]) -> list[str]:
     """The validation screens (``bench/decomposition_screen.py``) with the settings they varied as each run
-    resolved them: the earlier preset's first, then the current one's."""
+    resolved them: the earlier preset's first, then the current one's (step budgets, then time budgets)."""
     screens = sorted((r for k, r in records.items() if k.startswith("screen_")),
-                     key=lambda r: ("resolved" in r, r["setting"], r["seed"]))
-    rows = [f"| setting | seed | steps | {' | '.join(f'`{key}`' for key in SCREENED)} | mask IoU | static PSNR | "
-            "full PSNR |", "|---|---:|---:|" + "---:|" * len(SCREENED) + "---:|---:|---:|"]
+                     key=lambda r: ("resolved" in r, r.get("minutes") or 0, r["setting"], r["seed"]))
+    rows = [f"| setting | seed | minutes | steps | {' | '.join(f'`{key}`' for key in SCREENED)} | mask IoU | "
+            "static PSNR | full PSNR |", "|---|---:|---:|---:|" + "---:|" * len(SCREENED) + "---:|---:|---:|"]
     for record in screens:
         resolved = record.get("resolved", {**EARLIER_PRESET, **record.get("overrides", {})})
         values = " | ".join(f"{resolved[key]:g}" for key in SCREENED)
         m = record["metrics"]
-        rows.append(f"| `{record['setting']}` | {record['seed']} | {record['steps']} | {values} | "
+        minutes = f"{record['minutes']:g}" if record.get("minutes") else "-"
+        rows.append(f"| `{record['setting']}` | {record['seed']} | {minutes} | {record['steps']} | {values} | "
                     f"{_fmt(m.get('mask_iou'), 3)} | {_fmt(m.get('static_psnr'))} | {_fmt(m.get('psnr'))} |")
     return rows
 
@@ -248,8 +249,9 @@ def write_report(out: Path, root: Path | None = None) -> Path:
         *figure("synthetic_mesh.png", "exported static mesh (TSDF of the static layer) and dynamic point clouds"),
         "## Screening on validation frames", "",
         "`bench/decomposition_screen.py`: 700 steps of `decomp` on the same video with every 7th training frame "
-        "held out (`--holdout-times 7`) and scored; the test frames above are never used to choose a setting "
-        "(docs/TUNING.md). The same seed gives the same run to every digit.", "",
+        "held out (`--holdout-times 7`) and scored (`--minutes`: a time budget instead, for settings that change "
+        "a step's cost); the test frames above are never used to choose a setting (docs/TUNING.md). With a step "
+        "budget the same seed gives the same run to every digit.", "",
         *screen_rows(records), "",
         "## cat.mp4 (a real monocular video)", "",
         "`vidnerf ingest` then 10 minutes of training each; held-out frames (every 8th). No ground truth of the "
