@@ -26,6 +26,7 @@ from bench.decomposition import DOWNSCALE, RESULTS, WORK, synthetic_video  # noq
 from pipeline.evaluate import evaluate  # noqa: E402
 from pipeline.io import atomic_write_json  # noqa: E402
 from pipeline.train import TrainConfig, train  # noqa: E402
+from pipeline.train_config import read_run_config  # noqa: E402
 
 HOLDOUT = 7
 # name -> decomp model overrides of the preset as it is when run (each record holds the settings it resolved to:
@@ -57,7 +58,7 @@ def screen(name: str, steps: int, seed: int, minutes: float | None = None, tag: 
                     show_progress=False)
     seconds = time.perf_counter() - start
     metrics = evaluate(run, "heldout_times", 1, show_progress=False)
-    resolved = json.loads((run / "config.json").read_text())["model"]["resolved"]
+    resolved = read_run_config(run).model_config.resolved()
     return {"setting": name, "overrides": SETTINGS[name], "resolved": resolved, "steps": summary["step"],
             "minutes": minutes, "seed": seed,
             "split": "heldout_times", "holdout_times": HOLDOUT, "train_wall_seconds": round(seconds, 1), "train": summary,

@@ -38,6 +38,7 @@ from geometry import (
 )
 from models import fused
 from models.field import FieldOutput, RadianceField
+from models.march import KernelSteps, RayPath, Reordered, TensorSteps
 
 
 @dataclass
@@ -230,16 +231,17 @@ class OccupancyRenderer(Renderer):
                                  early_stop=self.early_stop, segment=self.segment, skip_factor=self.skip_factor)
 
     def march(self, rays: RayBundle, randomized: bool, keep_geometry: bool = False
-              ) -> tuple[Tensor, Tensor, Tensor | None, "Reordered | None"]:
+              ) -> tuple[Tensor, Tensor, Tensor | None, Reordered | None]:
         """Packed samples in occupied cells, ``ray_ids [M]`` (sorted by ray, then along it) and ``t [M]``, and
         with ``early_stop > 0`` their densities ``[M]`` from a pass without gradients; with ``keep_geometry``
         (and early stopping) also the field's geometry features ``[M, F]`` from that pass
         (``field.density_and_geometry``; gathered in the samples' order only for the rows selected from it),
         else None.
 
-        Rays march in rounds (:class:`KernelSteps` on the CPU, else :class:`TensorSteps`); with ``early_stop`` a
-        ray stops marching once its transmittance falls below it, so the inside of a solid object is never
-        sampled. Either stepper gives every sample a later pass keeps (transmittance above ``early_stop``)."""
+        Rays march in rounds (``models.march``: :class:`KernelSteps` on the CPU, else :class:`TensorSteps`);
+        with ``early_stop`` a ray stops marching once its transmittance falls below it, so the inside of a solid
+        object is never sampled. Either stepper gives every sample a later pass keeps (transmittance above
+        ``early_stop``)."""
         t_enter, t_exit = ray_box_interval(rays, self.grid.occupied_aabb)  # nothing to sample outside it
         dt = (self.step_size / rays.directions.norm(dim=-1, keepdim=True))[:, 0]  # world step -> ray parameter
         t_enter, t_exit = t_enter[:, 0], t_exit[:, 0]
@@ -250,7 +252,8 @@ class OccupancyRenderer(Renderer):
         span = ((t_exit - t_enter) / dt).clamp(min=0)
         total = min(int(span.max().ceil()) if span.numel() else 0, self.max_samples)
         path = RayPath(rays, t_enter, t_exit, dt, offset, total)
-        steps = KernelSteps(path, self) if self.use_kernel and fused.march_usable(t_enter) else TensorSteps(path, self)
+        stepper = KernelSteps if self.use_kernel and fused.march_usable(t_enter) else TensorSteps
+        steps = stepper(path, self.grid, self)
         optical_depth = torch.zeros_like(t_enter, dtype=torch.float64)
         stop_depth = -math.log(self.early_stop) if self.early_stop > 0 else math.inf
         ids, ts, sigmas, geometries = [], [], [], []
@@ -341,98 +344,3 @@ class Seen:
     ray_ids: Tensor
     weights: Tensor
     transmittance: Tensor
-
-
-@dataclass
-class Reordered:
-    """The rows of ``source [M, F]`` taken in the order ``order [M]``, gathered when selected: ``rows[keep]``
-    is ``source[order][keep]`` in one copy (a render keeps about half of its density pass's features)."""
-    source: Tensor
-    order: Tensor
-
-    def __getitem__(self, keep: Tensor) -> Tensor:
-        return self.source[self.order[keep]]
-
-
-@dataclass
-class RayPath:
-    """Where the rays of a march go: step ``s`` of ray ``r`` is at ``t_enter[r] + (s + offset[r]) * dt[r]``
-    (all ``[R]``), while ``s < total`` and ``t < t_exit[r]``."""
-    rays: RayBundle
-    t_enter: Tensor
-    t_exit: Tensor
-    dt: Tensor
-    offset: Tensor
-    total: int
-
-
-class TensorSteps:
-    """The march in tensor operations (any device): ``segment`` steps of every marching ray a round, the
-    occupancy looked up for all of them at once, except blocks of steps that the coarse grid shows far from any
-    occupied cell."""
-
-    def __init__(self, path: RayPath, renderer: OccupancyRenderer):
-        self.path, self.grid = path, renderer.grid
-        self.segment, self.block, self.factor = renderer.segment, renderer.skip_block, renderer.skip_factor
-        self.alive = ((path.t_exit - path.t_enter) / path.dt > 0).nonzero()[:, 0]
-        self.start = 0
-
-    def next(self) -> tuple[Tensor, Tensor, Tensor] | None:
-        """The next round's samples in occupied cells: their rays ``[M]`` (ray by ray), ``t [M]``, points
-        ``[M, 3]``; None when no ray marches."""
-        path, alive, rays = self.path, self.alive, self.path.rays
-        if alive.numel() == 0 or self.start >= path.total:
-            return None
-        t_enter, t_exit, dt, offset = path.t_enter, path.t_exit, path.dt, path.offset
-        start, end, block = self.start, min(self.start + self.segment, path.total), self.block
-        firsts = torch.arange(start, end, block, device=dt.device, dtype=dt.dtype)  # [B] first step of each
-        if self.factor:
-            times = None if rays.times is None else rays.times[alive, None]  # [A, 1, 1]
-            middle = t_enter[alive, None] + (firsts + block / 2) * dt[alive, None]  # [A, B]
-            centres = rays.origins[alive, None] + middle[..., None] * rays.directions[alive, None]
-            near = self.grid.query_coarse(centres, times, self.factor)
-        else:  # no skipping: every (ray, step) pair
-            near = torch.ones(alive.shape[0], firsts.shape[0], dtype=torch.bool, device=dt.device)
-        pair_rows, pair_blocks = near.nonzero(as_tuple=True)
-        marching = alive[pair_rows]  # [P] the ray of each (ray, block) pair, in ray then block order
-        steps = firsts[pair_blocks, None] + torch.arange(block, device=dt.device, dtype=dt.dtype)  # [P, block]
-        t = t_enter[marching, None] + (steps + offset[marching, None]) * dt[marching, None]
-        points = rays.origins[marching, None] + t[..., None] * rays.directions[marching, None]
-        pair_times = None if rays.times is None else rays.times[marching, None]  # [P, 1, 1]
-        active = (steps < end) & (t < t_exit[marching, None]) & self.grid.query(points, pair_times)
-        self.alive = alive[t_enter[alive] + end * dt[alive] < t_exit[alive]]
-        self.start = end
-        return marching[active.nonzero()[:, 0]], t[active], points[active]
-
-    def stop(self, stopped: Tensor) -> None:
-        """No more steps for the rays where ``stopped [R]`` is true."""
-        self.alive = self.alive[~stopped[self.alive]]
-
-
-class KernelSteps:
-    """The march in the compiled kernel (:func:`models.fused.march`, CPU): each marching ray steps on until it
-    has ``round_samples`` samples in occupied cells (or leaves), one loop per ray, passing over the blocks of
-    steps the coarse grid shows far from any occupied cell as :class:`TensorSteps` does."""
-
-    def __init__(self, path: RayPath, renderer: OccupancyRenderer):
-        self.path, self.grid, self.budget = path, renderer.grid, renderer.round_samples
-        self.factor, self.block = renderer.skip_factor, renderer.skip_block
-        self.coarse = self.grid.coarse_occupied(self.factor) if self.factor else None
-        self.alive = ((path.t_exit - path.t_enter) / path.dt > 0).nonzero()[:, 0]
-        self.bins = self.grid.time_bin(path.rays.times, path.t_enter.shape)  # [R]
-        self.first = torch.zeros_like(self.alive)
-
-    def next(self) -> tuple[Tensor, Tensor, Tensor] | None:
-        path, alive = self.path, self.alive
-        if alive.numel() == 0 or path.total == 0:
-            return None
-        rows, t, points, first, done = fused.march(
-            path.rays.origins, path.rays.directions, path.t_enter, path.t_exit, path.dt, path.offset, alive,
-            self.first, self.bins[alive], self.grid.occupied, self.grid.aabb, path.total, self.budget, self.coarse,
-            self.factor, self.block)
-        self.alive, self.first = alive[~done], first[~done]
-        return rows, t, points
-
-    def stop(self, stopped: Tensor) -> None:
-        going = ~stopped[self.alive]
-        self.alive, self.first = self.alive[going], self.first[going]

@@ -15,6 +15,14 @@
 
 namespace {
 
+// The cell along one axis of a point whose coordinate there is `normalized` = (x - lo) / (hi - lo): as the tensor
+// code's (normalized * resolution).long() (a truncation), clamped into [0, resolution - 1].
+inline int64_t cell_along(float normalized, float cells, int64_t resolution) {
+  const float at_cells = normalized * cells;
+  const int64_t i = static_cast<int64_t>(at_cells);
+  return i < 0 ? 0 : (i > resolution - 1 ? resolution - 1 : i);
+}
+
 // For each ray rays[a], march from step first_step[a] while step < total_steps and t < t_exit, and keep at most
 // budget samples whose point is inside the box and in an occupied cell of the ray's time bin. With skip_factor
 // > 0, a block of skip_block steps (starting at a multiple of it) whose middle lies in an empty block of the
@@ -103,9 +111,7 @@ std::tuple<at::Tensor, at::Tensor, at::Tensor, at::Tensor, at::Tensor> march_occ
           int64_t block_index[3];
           for (int k = 0; k < 3; ++k) {
             const float normalized = (ro[k] + middle * rd[k] - lo[k]) / extent[k];
-            int64_t i = static_cast<int64_t>(normalized * cells);
-            i = i < 0 ? 0 : (i > resolution - 1 ? resolution - 1 : i);
-            block_index[k] = i / skip_factor;
+            block_index[k] = cell_along(normalized, cells, resolution) / skip_factor;
           }
           if (!blocks_of_bin[(block_index[0] * coarse_size + block_index[1]) * coarse_size + block_index[2]]) {
             step += skip_block;  // nothing occupied within skip_factor cells of any of its steps
@@ -127,9 +133,7 @@ std::tuple<at::Tensor, at::Tensor, at::Tensor, at::Tensor, at::Tensor> march_occ
           p[k] = ro[k] + along;
           const float normalized = (p[k] - lo[k]) / extent[k];
           inside = inside && normalized >= 0.0f && normalized < 1.0f;
-          const float at_cells = normalized * cells;
-          int64_t i = static_cast<int64_t>(at_cells);  // truncation, as the tensor code's .long()
-          index[k] = i < 0 ? 0 : (i > resolution - 1 ? resolution - 1 : i);
+          index[k] = cell_along(normalized, cells, resolution);
         }
         if (inside && cells_of_bin[(index[0] * resolution + index[1]) * resolution + index[2]]) {
           st[a * budget + kept] = t;
