@@ -91,18 +91,23 @@ def synthetic_case(variant: str, minutes: float) -> dict:
                                                                                   VIDEO.height // DOWNSCALE]},
               **train_and_eval(data, run, model, preset, overrides, minutes, DOWNSCALE)}
     if variant == "decomp":  # the static layer as a mesh, scored against the generator's surfaces
-        out = WORK / "synthetic_decomp_export"
-        summary = export(run, out, ExportConfig(what=("mesh", "points", "dynamic", "cameras")), overwrite=True,
-                         show_progress=False)
-        import open3d as o3d
-
-        video = render_synthetic_video(SyntheticConfig(**{**VIDEO.__dict__}), show_progress=False)
-        mesh = o3d.io.read_triangle_mesh(str(out / "mesh.ply"))
-        extent = max(hi - lo for lo, hi in zip(*SCENE_AABB))
-        score = surface_chamfer(mesh, visible_static_points(video, every=4), static_surface_distance)
-        record["export"] = {"summary": summary, "chamfer": score, "extent": extent,
-                            "chamfer_fraction_of_extent": score["chamfer"] / extent}
+        record["export"] = static_mesh_chamfer(run, WORK / "synthetic_decomp_export",
+                                               ("mesh", "points", "dynamic", "cameras"))
     return record
+
+
+def static_mesh_chamfer(run: Path, out: Path, what: tuple[str, ...] = ("mesh",)) -> dict:
+    """Export ``what`` of a run on the synthetic video (its training cameras only) and score the static mesh by
+    its Chamfer distance to the generator's visible static surfaces, also as a share of the scene's extent."""
+    import open3d as o3d
+
+    summary = export(run, out, ExportConfig(what=what), overwrite=True, show_progress=False)
+    video = render_synthetic_video(SyntheticConfig(**{**VIDEO.__dict__}), show_progress=False)
+    mesh = o3d.io.read_triangle_mesh(str(out / "mesh.ply"))
+    extent = max(hi - lo for lo, hi in zip(*SCENE_AABB))
+    score = surface_chamfer(mesh, visible_static_points(video, every=4), static_surface_distance)
+    return {"summary": summary, "chamfer": score, "extent": extent,
+            "chamfer_fraction_of_extent": score["chamfer"] / extent}
 
 
 def cat_case(model: str, minutes: float, export_layers: bool = True) -> dict:

@@ -22,7 +22,8 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 from bench.cpu import cpu_record  # noqa: E402
-from bench.decomposition import DOWNSCALE, RESULTS, WORK, synthetic_video  # noqa: E402
+from bench.decomposition import DOWNSCALE, RESULTS, WORK, static_mesh_chamfer, synthetic_video  # noqa: E402
+from models.presets import PRESETS  # noqa: E402
 from pipeline.evaluate import evaluate  # noqa: E402
 from pipeline.io import atomic_write_json  # noqa: E402
 from pipeline.train import TrainConfig, train  # noqa: E402
@@ -44,12 +45,23 @@ SETTINGS = {
     "final_0.99": {"robust_final": 0.99},
     "final_1": {"robust_final": 1.0},  # nothing trimmed by the end
     "final_0.99_persistence_0": {"robust_final": 0.99, "persistence_weight": 0.0},  # no second dynamic lookup
+    # a share of each batch drawn by the static layer's error (pipeline.data.error_map)
+    "errors_0.1": {"error_sampling": 0.1},
+    "errors_0.25": {"error_sampling": 0.25},
+    "errors_0.5": {"error_sampling": 0.5},
+    # the dynamic field as fastdef's: a canonical object through a grid deformation (one shape for every time)
+    "deformed": {"dynamic_deformation": PRESETS["decomp"]["deformed"]["dynamic_deformation"]},
+    # mip-NeRF 360's distortion loss on each field's weights (models.rendering.LossConfig.distortion)
+    "distortion_1e-3": {"distortion_weight": 1e-3},
+    "distortion_1e-2": {"distortion_weight": 1e-2},
 }
 KEPT = ("mask_iou", "mask_f1", "static_psnr", "static_psnr_pooled", "psnr", "psnr_pooled")
 
 
-def screen(name: str, steps: int, seed: int, minutes: float | None = None, tag: str = "") -> dict:
-    """One setting; ``minutes``: a time budget instead of ``steps`` (then nothing else may run meanwhile)."""
+def screen(name: str, steps: int, seed: int, minutes: float | None = None, tag: str = "", chamfer: bool = False
+           ) -> dict:
+    """One setting; ``minutes``: a time budget instead of ``steps`` (then nothing else may run meanwhile);
+    ``chamfer``: also the static mesh's Chamfer distance (exported from the training cameras)."""
     data, run = synthetic_video(), WORK / f"screen_{name}{tag}"
     start = time.perf_counter()
     budget = dict(steps=steps) if minutes is None else dict(steps=10**6, max_minutes=minutes)
@@ -59,10 +71,14 @@ def screen(name: str, steps: int, seed: int, minutes: float | None = None, tag: 
     seconds = time.perf_counter() - start
     metrics = evaluate(run, "heldout_times", 1, show_progress=False)
     resolved = read_run_config(run).model_config.resolved()
+    extra = {}
+    if chamfer:
+        score = static_mesh_chamfer(run, WORK / f"screen_{name}{tag}_export")
+        extra = {"chamfer_fraction_of_extent": score["chamfer_fraction_of_extent"], "chamfer": score["chamfer"]}
     return {"setting": name, "overrides": SETTINGS[name], "resolved": resolved, "steps": summary["step"],
             "minutes": minutes, "seed": seed,
             "split": "heldout_times", "holdout_times": HOLDOUT, "train_wall_seconds": round(seconds, 1), "train": summary,
-            "metrics": {k: metrics[k] for k in KEPT if k in metrics}}
+            "metrics": {**{k: metrics[k] for k in KEPT if k in metrics}, **extra}}
 
 
 def main() -> None:
@@ -72,10 +88,12 @@ def main() -> None:
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--minutes", type=float, default=None,
                         help="train each setting this long instead of --steps (run nothing else meanwhile)")
+    parser.add_argument("--chamfer", action="store_true", help="also export and score the static mesh")
     args = parser.parse_args()
     for name in args.settings:
-        tag = (f"_seed{args.seed}" if args.seed else "") + (f"_{args.minutes:g}min" if args.minutes else "")
-        record = {"cpu": cpu_record(), **screen(name, args.steps, args.seed, args.minutes, tag)}
+        tag = (f"_seed{args.seed}" if args.seed else "") + (f"_{args.minutes:g}min" if args.minutes else "") + \
+            ("_chamfer" if args.chamfer else "")
+        record = {"cpu": cpu_record(), **screen(name, args.steps, args.seed, args.minutes, tag, args.chamfer)}
         atomic_write_json(RESULTS / f"screen_{name}{tag}.json", record)
         print(json.dumps({"setting": name, **record["metrics"]}), flush=True)
 

@@ -97,7 +97,7 @@ def timed_steps(state, config: TrainConfig, dataset, steps: int) -> tuple[float,
     start = time.perf_counter()
     for _ in range(steps):
         with timer("batch"):
-            rays, target, background = training_batch(state, config, dataset, TrainSync())
+            rays, target, background, _ = training_batch(state, config, dataset, TrainSync())
         with timer("grid_refresh"):
             model.before_step(state.step)
         with timer("forward"):  # the field with gradients and the compositing (the march is timed apart)

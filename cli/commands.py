@@ -212,7 +212,8 @@ REGISTRY.append(add_report_decomposition)
 
 # train flags whose default is None here: whether the user named them matters (--resume refuses contradictions)
 TRAIN_FLAGS = ("data", "model", "preset", "steps", "max_minutes", "batch_rays", "lr", "lr_final", "seed", "device",
-               "downscale", "background", "holdout_times", "checkpoint_every", "checkpoint_minutes", "log_every")
+               "downscale", "background", "holdout_times", "error_sampling", "checkpoint_every", "checkpoint_minutes",
+               "log_every")
 
 
 def add_train(sub) -> None:
@@ -236,6 +237,9 @@ def add_train(sub) -> None:
     p.add_argument("--holdout-times", type=int, default=None, metavar="K",
                    help="dynamic data: hold every K-th training frame (in time order) out of training, as the "
                         "split 'heldout_times' (time interpolation: vidnerf eval RUN --split heldout_times)")
+    p.add_argument("--error-sampling", type=float, default=None, metavar="SHARE",
+                   help="draw this share of each batch where the model is still most wrong (a per-tile error map "
+                        "of the training images, as instant-ngp), the rest uniformly; default: the preset's")
     p.add_argument("--checkpoint-every", type=int, default=None, help="steps between checkpoints (default 500)")
     p.add_argument("--checkpoint-minutes", type=float, default=None,
                    help="minutes of training between checkpoints, whichever comes first (default 2)")

@@ -14,6 +14,7 @@ from geometry.compositing import (
     composite_rgb,
     deltas_from_t,
     packed_accumulate,
+    packed_distortion,
     packed_transmittance,
     packed_weights,
     segment_starts,

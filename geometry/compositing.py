@@ -96,3 +96,23 @@ def packed_accumulate(weights: Tensor, ray_ids: Tensor, num_rays: int, values: T
     """Per-ray ``sum_i w_i v_i`` -> ``[num_rays, C]`` (``values [M, C]``); without values the opacity ``[R, 1]``."""
     src = weights[:, None] if values is None else weights[:, None] * values
     return torch.zeros(num_rays, src.shape[1], dtype=src.dtype, device=src.device).index_add(0, ray_ids, src)
+
+
+def packed_distortion(weights: Tensor, distances: Tensor, interval: float, ray_ids: Tensor, num_rays: int) -> Tensor:
+    """Mip-NeRF 360's distortion loss of each ray ``[num_rays]`` for packed samples at world ``distances [M]``
+    along their rays (ascending within a ray), each the middle of an ``interval``-long step:
+    ``sum_{i,j} w_i w_j |s_i - s_j| + 1/3 sum_i w_i^2 interval``. Small when a ray's weight is one short
+    stretch (a surface), large when it is spread along the ray (fog, a soft layer). The double sum in
+    linear time: ``2 sum_i w_i (s_i W_i - S_i)`` with ``W_i, S_i`` the ray's sums of ``w_j`` and ``w_j s_j`` over
+    ``j < i`` (running sums in float64, as :func:`packed_transmittance`)."""
+    w, s = weights.double(), distances.double()
+    starts = segment_starts(ray_ids)
+
+    def before(values: Tensor) -> Tensor:  # sum over the same ray's earlier samples
+        running = values.cumsum(dim=0) - values
+        return running - running[starts]
+
+    pairs = 2.0 * w * (s * before(w) - before(w * s))
+    per_sample = (pairs + w * w * (interval / 3.0)).to(weights.dtype)
+    return torch.zeros(num_rays, dtype=weights.dtype, device=weights.device).index_add(0, ray_ids, per_sample)
+

@@ -212,20 +212,21 @@ class DecompositionRenderer(OccupancyRenderer):
         sigma_s, sigma_d = extras["static_density"].float(), extras["dynamic_density"].float()
         static_rgb = extras["static_rgb"].float()
         delta = torch.full_like(sigma_s, self.step_size)
-        transmittance, layers = seen.transmittance, {}
+        transmittance, layers, terms = seen.transmittance, {}, {}
         if torch.is_grad_enabled() and self.field.static_apart:
             # the static field learns from its own render alone (losses), the full render trains the dynamic one:
             # the field's total density already held the static part detached, so ``transmittance`` does too
             weights_alone, _, _ = packed_weights(sigma_s, delta, seen.ray_ids)
             layers["static_alone_rgb"] = packed_accumulate(weights_alone, seen.ray_ids, num_rays, static_rgb)
             layers["static_alone_opacity"] = packed_accumulate(weights_alone, seen.ray_ids, num_rays)
+            if self.loss.distortion:  # the total density's distortion trains the dynamic field only here
+                terms["static_distortion"] = self.distortion(weights_alone, seen, num_rays)
             sigma_s, static_rgb = sigma_s.detach(), static_rgb.detach()
         weights_s = transmittance * alpha_from_density(sigma_s, delta)
         weights_d = transmittance * alpha_from_density(sigma_d, delta)
         rgb = packed_accumulate(weights_s, seen.ray_ids, num_rays, static_rgb) + \
             packed_accumulate(weights_d, seen.ray_ids, num_rays, extras["dynamic_rgb"].float())
         mask = packed_accumulate(weights_d, seen.ray_ids, num_rays)
-        terms = {}
         if torch.is_grad_enabled():
             share = sigma_d / (sigma_s + sigma_d).clamp(min=1e-10)
             entropy = skewed_binary_entropy(share, self.decomposition.entropy_skew)
@@ -242,21 +243,34 @@ class DecompositionRenderer(OccupancyRenderer):
                                                     extras["shadow"].float()[:, None] ** 2).mean()
         return rgb, {"mask": mask, **layers}, terms
 
-    def losses(self, output: RenderOutput, target: Tensor) -> dict[str, Tensor]:
+    def losses(self, output: RenderOutput, target: Tensor, uniform: Tensor | None = None) -> dict[str, Tensor]:
+        """The full render's losses and the decomposition's; the static field's own loss sees the ``uniform``
+        rays only: the rays drawn by error are the moving object's first (its error is the static layer's), and
+        with them the static field, shown the object in more rays than its trim drops, takes it as a ghost."""
         losses = super().losses(output, target)
         d = self.decomposition
         if "static_alone_rgb" in output.layers:
-            static_rgb = output.layers["static_alone_rgb"]
+            kept = slice(None) if uniform is None else uniform
+            static_rgb, static_target = output.layers["static_alone_rgb"][kept], target[kept]
             if self.progress < d.robust_release:
-                losses["static_robust"] = trimmed_mse(static_rgb, target, trim_quantile(d, self.progress),
+                losses["static_robust"] = trimmed_mse(static_rgb, static_target, trim_quantile(d, self.progress),
                                                       self.ray_patch, d.robust_share)
             else:  # released: every ray teaches the static field, as much as the dynamic field does not cover it
-                losses["static_robust"] = masked_mse(static_rgb, target, output.layers["mask"].detach())
+                losses["static_robust"] = masked_mse(static_rgb, static_target,
+                                                     output.layers["mask"][kept].detach())
         weights = {"entropy": ramped(d.entropy, d.entropy_ramp, self.progress), "dynamic_area": d.dynamic_area,
                    "shadow": d.shadow, "persistence": d.persistence,
-                   "mask_entropy": ramped(d.mask_entropy, d.entropy_ramp, self.progress)}
-        losses.update({name: weights[name] * value for name, value in output.terms.items() if weights[name] > 0})
+                   "mask_entropy": ramped(d.mask_entropy, d.entropy_ramp, self.progress),
+                   "static_distortion": self.loss.distortion}
+        losses.update({name: weights[name] * value for name, value in output.terms.items()
+                       if weights.get(name, 0) > 0})
         return losses
+
+    def ray_errors(self, output: RenderOutput, target: Tensor) -> Tensor:
+        """The static field's own render's error while it learns from it (robust_static): what it cannot explain,
+        the moving object first, is where the batches lean, and so what the dynamic field sees most."""
+        rgb = output.layers.get("static_alone_rgb", output.rgb)
+        return ((rgb.detach() - target) ** 2).mean(-1)
 
 
 class SpaceOnlyField(RadianceField):

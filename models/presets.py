@@ -31,12 +31,12 @@ FAST = {
                     steps_per_cell=4.0, update_every=16, probe_fraction=1.0, tv_weight=0.0, occupancy=True,
                     early_stop=1e-4, time_bins=1, skip_factor=4,
                     lr=2e-2, lr_final=2e-3, batch_rays=4096, target_samples=2**17, adam_betas=(0.9, 0.999),
-                    adam_eps=1e-8, random_background=True),
+                    adam_eps=1e-8, random_background=True, error_sampling=0.0, distortion_weight=0.0),
     "small": dict(field=dict(resolutions=(64, 128), channels=8, hidden=32), grid_resolution=32,
                   steps_per_cell=4.0, update_every=16, probe_fraction=1.0, tv_weight=1e-4, occupancy=True,
                   early_stop=1e-4, time_bins=1, skip_factor=4,
                   lr=1e-2, lr_final=1e-3, batch_rays=2048, target_samples=2**15, adam_betas=(0.9, 0.999),
-                  adam_eps=1e-8, random_background=True),
+                  adam_eps=1e-8, random_background=True, error_sampling=0.0, distortion_weight=0.0),
 }
 # D-NeRF's deformation network: 8x256, skip at 4, L = 10 for x and for t (as its canonical network).
 DEFORMATION = {"paper": dict(width=256, depth=8, skip=4), "small": dict(width=128, depth=6, skip=3),
@@ -92,6 +92,11 @@ PRESETS["decomp"] = {
                      mask_entropy_weight=1e-2, dynamic_area_weight=1e-2, shadow_weight=1e-1, persistence_weight=0.0,
                      static_delay=0.0, robust_static=0.9, robust_until=1.0, robust_patch=1, robust_share=0.5,
                      robust_release=1.0, robust_final=1.0, time_smoothness_weight=1e-2, time_staticness_weight=0.0,
-                     target_samples=2**15, steps_per_cell=2.0),
+                     target_samples=2**15, steps_per_cell=2.0, dynamic_deformation=None),
 }
 PRESETS["decomp"]["shadow"] = _with(PRESETS["decomp"]["default"], shadow=True)
+# deformed: the dynamic field as fastdef's, one canonical object seen through a grid deformation (no time planes
+# of its own), for what moves by deforming; on the synthetic video's validation frames it scored below the
+# default (mask IoU 0.46 against 0.59, screen "deformed" in docs/experiments.md)
+PRESETS["decomp"]["deformed"] = _with(PRESETS["decomp"]["default"], dynamic_deformation=dict(
+    resolutions=(32, 64, 128), channels=8, time_resolution=32, hidden=64))

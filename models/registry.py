@@ -84,19 +84,30 @@ def _occupancy_settings(values: dict) -> dict:
                 probe_fraction=values["probe_fraction"],
                 loss=LossConfig(regularizers={"tv": values["tv_weight"],
                                               "time_smoothness": values.get("time_smoothness_weight", 0.0),
-                                              "time_staticness": values.get("time_staticness_weight", 0.0)}),
+                                              "time_staticness": values.get("time_staticness_weight", 0.0)},
+                                distortion=values.get("distortion_weight", 0.0)),
                 early_stop=values["early_stop"], skip_factor=values["skip_factor"])
 
 
 def _decomposition(values: dict, aabb: Tensor) -> nn.Module:
-    """D²NeRF's two fields (static fast planes + a space-time plane field) through one occupancy grid."""
+    """D²NeRF's two fields (static fast planes + a space-time plane field, or with ``dynamic_deformation`` a
+    canonical plane field seen through a grid deformation, fastdef's) through one occupancy grid."""
     for part in ("field", "dynamic"):
         if values[part].get("color_leak", 0.0) > 0:
             raise InputError(f"decomp's {part} needs colours in [0, 1] (color_leak 0): in an additive blend a colour "
                              f"below 0 subtracts the other field's light")
     static = FastField(_fast_config(values["field"]), aabb)
     shadow = bool(values["shadow"])
-    dynamic = FastField(_fast_config({**values["dynamic"], "aux_outputs": int(shadow)}), aabb)
+    deformation = values.get("dynamic_deformation")
+    if deformation and shadow:
+        raise InputError("decomp's shadow needs the space-time dynamic field; with dynamic_deformation set, turn "
+                         "the shadow off")
+    if deformation:  # fastdef as the dynamic field: one canonical object, its motion in a grid deformation
+        canonical = FastField(_fast_config({**values["dynamic"], "time_resolution": None}), aabb)
+        dynamic = DeformedField(canonical, GridDeformation(GridDeformationConfig(
+            **{**deformation, "resolutions": tuple(deformation["resolutions"])}), aabb))
+    else:
+        dynamic = FastField(_fast_config({**values["dynamic"], "aux_outputs": int(shadow)}), aabb)
     loss = DecompositionLoss(entropy=values["entropy_weight"], entropy_skew=values["entropy_skew"],
                              entropy_ramp=values["entropy_ramp"], dynamic_area=values["dynamic_area_weight"],
                              shadow=values["shadow_weight"] if shadow else 0.0,

@@ -30,6 +30,7 @@ from geometry import (
     merge_samples,
     midpoints_to_bins,
     packed_accumulate,
+    packed_distortion,
     packed_weights,
     ray_box_interval,
     sample_pdf,
@@ -77,6 +78,9 @@ class LossConfig:
     coarse_rgb: float = 1.0  # hierarchical sampling: the coarse pass's MSE (NeRF Eq. 6)
     # the field's regularisers by name (FastField: "tv", "time_smoothness", "time_staticness"); zero: not computed
     regularizers: dict[str, float] = field(default_factory=dict)
+    # occupancy renderer: mip-NeRF 360's distortion loss (geometry.packed_distortion), per ray in world units,
+    # averaged over the batch; zero: not computed
+    distortion: float = 0.0
 
 
 class Renderer(nn.Module):
@@ -91,9 +95,13 @@ class Renderer(nn.Module):
         """Called before training step ``step``, ``progress`` in [0, 1] of the way through training (an occupancy
         grid refreshes here, a loss weight ramps); nothing by default."""
 
-    def losses(self, output: RenderOutput, target: Tensor) -> dict[str, Tensor]:
-        """Weighted losses by name: the photometric MSE (``rgb``), the coarse pass's, the regularisers'."""
+    def losses(self, output: RenderOutput, target: Tensor, uniform: Tensor | None = None) -> dict[str, Tensor]:
+        """Weighted losses by name: the photometric MSE (``rgb``), the coarse pass's, the regularisers'.
+        ``uniform``: ``[R]`` bool, the rays drawn uniformly when the others were drawn by error (None: all), for a
+        loss that must see the images as they are (a decomposition's static field)."""
         losses = {"rgb": self.loss.rgb * mse(output.rgb, target)}
+        if "distortion" in output.terms and self.loss.distortion:
+            losses["distortion"] = self.loss.distortion * output.terms["distortion"]
         if output.coarse_rgb is not None and self.loss.coarse_rgb:
             losses["coarse_rgb"] = self.loss.coarse_rgb * mse(output.coarse_rgb, target)
         weights = {name: w for name, w in self.loss.regularizers.items() if w > 0}
@@ -107,6 +115,11 @@ class Renderer(nn.Module):
     def regularized_field(self) -> RadianceField | None:
         """The field whose regularisers the losses weight (None: this renderer has none to offer)."""
         return None
+
+    def ray_errors(self, output: RenderOutput, target: Tensor) -> Tensor:
+        """``[R]`` squared error of each training ray, no gradient: what an error map draws the next batches by
+        (pipeline.data.error_map); the full render's by default."""
+        return ((output.rgb.detach() - target) ** 2).mean(-1)
 
 
 def composite_samples(density: Tensor, rgb: Tensor, t: Tensor, rays: RayBundle, background: Tensor | None,
@@ -308,15 +321,17 @@ class OccupancyRenderer(Renderer):
                 ray_ids, t = ray_ids[keep], t[keep]
             out = self.field(*self._inputs(rays, ray_ids, t))
             weights, transmittance, _ = packed_weights(out.density.float(), torch.full_like(t, self.step_size), ray_ids)
-            seen = Seen(ray_ids, weights, transmittance)
+            seen = Seen(ray_ids, weights, transmittance, t * rays.directions.norm(dim=-1)[ray_ids])
         else:  # rendering: colour only where a sample contributes; the weights are the first pass's
             keep = weights > self.early_stop
             if geometry is not None:
                 out = self.field.from_geometry(sigma[keep], geometry[keep], rays.viewdirs[ray_ids[keep]])
             else:
                 out = self.field(*self._inputs(rays, ray_ids[keep], t[keep]))
-            seen = Seen(ray_ids[keep], weights[keep], transmittance[keep])
+            seen = Seen(ray_ids[keep], weights[keep], transmittance[keep], None)
         rgb, layers, terms = self.shade(out, seen, num_rays)
+        if torch.is_grad_enabled() and self.loss.distortion:
+            terms["distortion"] = self.distortion(seen.weights, seen, num_rays)
         counts = torch.bincount(seen.ray_ids, minlength=num_rays)
         opacity = packed_accumulate(weights, ray_ids, num_rays)
         if background is not None:
@@ -330,6 +345,10 @@ class OccupancyRenderer(Renderer):
                             marched_per_ray=torch.full((num_rays, 1), marched / max(num_rays, 1), device=t.device),
                             deformation_magnitude=magnitude, layers=layers, terms=terms)
 
+    def distortion(self, weights: Tensor, seen: "Seen", num_rays: int) -> Tensor:
+        """The batch's mean distortion loss of ``weights [M]`` at the ``seen`` samples (training only)."""
+        return packed_distortion(weights, seen.distances, self.step_size, seen.ray_ids, num_rays).mean()
+
     def shade(self, out: FieldOutput, seen: "Seen", num_rays: int
               ) -> tuple[Tensor, dict[str, Tensor], dict[str, Tensor]]:
         """The colour ``[R, 3]`` (before the background) from the field's output at the ``seen`` samples, with
@@ -340,7 +359,9 @@ class OccupancyRenderer(Renderer):
 @dataclass
 class Seen:
     """The packed samples the field was evaluated at: ``ray_ids [M]``, their ``weights [M]`` and
-    ``transmittance [M]`` (of the total density)."""
+    ``transmittance [M]`` (of the total density), and in training their world ``distances [M]`` along the
+    ray (the distortion loss's)."""
     ray_ids: Tensor
     weights: Tensor
     transmittance: Tensor
+    distances: Tensor | None = None

@@ -22,6 +22,7 @@ from datetime import timedelta
 
 import torch
 import torch.distributed as dist
+from torch import Tensor
 
 from geometry.errors import InputError, RunError
 
@@ -339,6 +340,17 @@ class TrainSync(Rendezvous):
         with _collective(self.group, "the batch size"):
             dist.all_reduce(total)
         return float(total) / self.world
+
+    def whole_batch(self, values: Tensor, num_rays: int) -> Tensor:
+        """Per-ray ``values`` of this rank's share, on every rank as the whole batch's ``[num_rays]`` (the sum of
+        the ranks' shares, each padded with zeros: exact)."""
+        if not self.group.active:
+            return values
+        whole = torch.zeros(num_rays, dtype=values.dtype, device=values.device)
+        whole[self.share(num_rays)] = values
+        with _collective(self.group, "the error map's update"):
+            dist.all_reduce(whole)
+        return whole
 
     def checkpoint(self, payload: dict) -> dict:
         """The checkpoint to write: ``payload`` (rank 0's state: every rank's is the same) and the world size."""

@@ -38,6 +38,9 @@ class TrainConfig:
     random_background: bool | None = None
     holdout_times: int = 0  # > 0: every such training frame (in time order) is held out, see hold_out_times
     target_samples: int | None = None  # occupancy models: rays per batch adapt to this many samples; preset's
+    # this share of each batch is drawn where the model is still wrong (pipeline.data.error_map), the rest
+    # uniformly; None: the preset's (0 where a preset does not name it)
+    error_sampling: float | None = None
     log_every: int = 25
     checkpoint_every: int = 500
     checkpoint_minutes: float = 2.0  # also a checkpoint after this much training time since the last one
@@ -50,6 +53,8 @@ class TrainConfig:
         values = self.model_config.resolved()
         keys = ("batch_rays", "lr", "lr_final", "target_samples", "random_background")
         filled = {k: values.get(k) for k in keys if getattr(self, k) is None}
+        if self.error_sampling is None:
+            filled["error_sampling"] = float(values.get("error_sampling", 0.0))
         return TrainConfig(**{**asdict(self), **filled, "preset": self.model_config.preset_name})
 
     def validate(self, world: int = 1) -> None:
@@ -64,6 +69,9 @@ class TrainConfig:
             if getattr(self, name) is not None and not getattr(self, name) > 0:
                 raise InputError(f"--{name.replace('_', '-')} must be positive, got {getattr(self, name)}")
         resolve_device(self.device)  # --downscale: load_dataset checks it before reading an image
+        if not 0 <= (self.error_sampling or 0.0) < 1:
+            raise InputError(f"--error-sampling is the share of a batch drawn by error, in [0, 1); got "
+                             f"{self.error_sampling}")
         if self.holdout_times < 0:
             raise InputError(f"--holdout-times must be 0 (off) or at least 2, got {self.holdout_times}")
         self.model_config.resolved()

@@ -16,10 +16,11 @@ import torch
 from torch import Tensor
 
 from geometry import RayBundle
-from geometry.errors import Interrupted, RunError
+from geometry.errors import InputError, Interrupted, RunError
 from models import fused
 from models.registry import build_model
 from pipeline.data.datasets import Dataset, sample_batch, whole_batch
+from pipeline.data.error_map import ErrorMap, mixed_draw
 from pipeline.distributed import TrainSync, batch_seed
 from pipeline.metrics import mse_to_psnr
 from pipeline.progress import progress
@@ -46,11 +47,13 @@ class TrainState:
     step: int = 0
     seconds: float = 0.0
     batch_rays: int = 0  # rays in the next batch over all processes (adapts when the config has target_samples)
+    error_map: ErrorMap | None = None  # with error_sampling: where the batches lean (the same on every process)
 
     def checkpoint(self) -> dict:
         # no random state: every draw of a step comes from generators seeded by (seed, step), see batch_seed
         return {"step": self.step, "seconds": self.seconds, "model": self.model.state_dict(),
-                "optimizer": self.optimizer.state_dict(), "batch_rays": self.batch_rays}
+                "optimizer": self.optimizer.state_dict(), "batch_rays": self.batch_rays,
+                **({"error_map": self.error_map.state_dict()} if self.error_map is not None else {})}
 
 
 def init_state(config: TrainConfig, dataset: Dataset, device: torch.device, saved: dict | None = None,
@@ -65,11 +68,18 @@ def init_state(config: TrainConfig, dataset: Dataset, device: torch.device, save
     optimizer = make_adam(model.parameters(), config.lr, **{
         name: preset[key] for key, name in (("adam_betas", "betas"), ("adam_eps", "eps")) if key in preset})
     state = TrainState(model, optimizer, batch_rays=config.batch_rays)
+    if config.error_sampling:
+        if model.ray_patch > 1:
+            raise InputError("--error-sampling draws single rays; it cannot be used with ray patches "
+                             f"(robust_patch {model.ray_patch}): set one of them off")
+        state.error_map = ErrorMap.for_cameras(dataset.split("train").cameras)
     if saved is not None:
         load_weights(model, saved["model"], run)
         load_weights(optimizer, saved["optimizer"], run, "optimizer")
         state.step, state.seconds = int(saved["step"]), float(saved["seconds"])
         state.batch_rays = int(saved["batch_rays"])  # the global batch (checkpoints of any world size)
+        if state.error_map is not None and "error_map" in saved:  # else it starts afresh (a run resumed with it)
+            state.error_map.load_state_dict(saved["error_map"])
     return state
 
 
@@ -81,29 +91,35 @@ def training_background(config: TrainConfig, dataset: Dataset, num_rays: int, ge
 
 
 def training_batch(state: TrainState, config: TrainConfig, dataset: Dataset, sync: TrainSync
-                   ) -> tuple[RayBundle, Tensor, Tensor]:
+                   ) -> tuple[RayBundle, Tensor, Tensor, tuple[Tensor, Tensor, Tensor] | None]:
     """This process's share of step ``state.step``'s batch: rays (each with its march jitter), target colours
-    ``[R, 3]`` and background (``[R, 3]`` or ``[3]``).
+    ``[R, 3]``, background (``[R, 3]`` or ``[3]``) and, with an error map, the whole batch's pixels ``(camera
+    indices [B], (x, y) [B, 2], by_error [B])`` (what the map's update and the losses need).
 
-    The whole batch is a function of (seed, step) alone, drawn alike by every process, which keeps its slice:
-    so a run's rays do not depend on how many processes share it, a resumed run draws what it would have drawn,
-    and with ``target_samples`` off N processes train on exactly one process's batches. It holds
-    ``state.batch_rays`` rounded down to whole shares of whole patches (at least one each)."""
+    The whole batch is a function of (seed, step) alone (and the error map, the same on every process), drawn
+    alike by every process, which keeps its slice: so a run's rays do not depend on how many processes share it,
+    a resumed run draws what it would have drawn, and with ``target_samples`` off N processes train on exactly
+    one process's batches. It holds ``state.batch_rays`` rounded down to whole shares of whole patches (at
+    least one each)."""
     patch = state.model.ray_patch
     num_rays = whole_batch(state.batch_rays, sync.world * patch * patch)
     generator = torch.Generator().manual_seed(batch_seed(config.seed, state.step))
     background = training_background(config, dataset, num_rays, generator)
-    rays, target = sample_batch(dataset.split("train"), dataset, num_rays, generator, background, patch)
+    split, drawn = dataset.split("train"), None
+    if state.error_map is not None:
+        drawn = mixed_draw(state.error_map, num_rays, config.error_sampling, generator)
+    rays, target = sample_batch(split, dataset, num_rays, generator, background, patch,
+                                None if drawn is None else drawn[:2])
     share = sync.share(num_rays)
     if background.ndim == 2:
         background = background[share]
-    return rays[share], target[share], background
+    return rays[share], target[share], background, drawn
 
 
 def train_step(state: TrainState, config: TrainConfig, dataset: Dataset, device: torch.device,
                sync: TrainSync | None = None) -> tuple[float, float]:
     sync = sync or TrainSync()  # one process (bench/step_profile.py calls this directly)
-    rays, target, background = training_batch(state, config, dataset, sync)
+    rays, target, background, drawn = training_batch(state, config, dataset, sync)
     rays, target, background = rays.map(lambda t: t.to(device)), target.to(device), background.to(device)
     # what else draws at random in a step (an occupancy grid's probes, a loss's random times): (seed, step) too
     torch.manual_seed(batch_seed(config.seed, state.step, stream=1))
@@ -113,7 +129,8 @@ def train_step(state: TrainState, config: TrainConfig, dataset: Dataset, device:
     model = state.model
     sync.before_step(model, state.step, progress)  # e.g. occupancy-grid refresh, a loss weight's ramp
     out = model(rays, randomized=True, background=background, generator=None)
-    losses = model.losses(out, target)
+    uniform = None if drawn is None else ~drawn[2][sync.share(drawn[2].shape[0])].to(device)
+    losses = model.losses(out, target, uniform)
     mse, loss = losses["rgb"], sum(losses.values())
     finite = bool(torch.isfinite(loss))
     if not sync.all_finite(finite):
@@ -124,6 +141,9 @@ def train_step(state: TrainState, config: TrainConfig, dataset: Dataset, device:
     loss.backward()
     sync.average_gradients(model.parameters())
     state.optimizer.step()
+    if drawn is not None:
+        errors = sync.whole_batch(model.ray_errors(out, target).float(), drawn[0].shape[0])
+        state.error_map.update(drawn[0], drawn[1], errors.cpu())
     if config.target_samples and out.samples_per_ray is not None:
         # Constant work per step (instant-ngp's trick): many rays once empty space is skipped, few before.
         per_ray = max(sync.mean(float(out.samples_per_ray.mean())), 1.0)

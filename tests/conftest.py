@@ -27,6 +27,34 @@ def synthetic_scene(tmp_path_factory) -> Path:
     return out
 
 
+@pytest.fixture(scope="module")
+def synthetic_video(tmp_path_factory) -> Path:
+    """A tiny dynamic synthetic video (8 frames, 32x24, the moving sphere), written once per test module."""
+    out = tmp_path_factory.mktemp("video") / "video"
+    write_synthetic_video(render_synthetic_video(SyntheticConfig(num_frames=8, width=32, height=24), False), out)
+    return out
+
+
+def train_interrupted_at(config, run: Path, step: int, monkeypatch) -> None:
+    """Train ``config`` into ``run`` as if Ctrl-C came while step ``step``'s batch was drawn (the checkpoint
+    then holds what ``train`` saves on an interrupt)."""
+    import pipeline.train_loop as trainer
+    from pipeline.train import train
+
+    original, calls = trainer.sample_batch, []
+
+    def interrupted(*args, **kwargs):
+        calls.append(1)
+        if len(calls) == step:
+            raise KeyboardInterrupt
+        return original(*args, **kwargs)
+
+    monkeypatch.setattr(trainer, "sample_batch", interrupted)
+    with pytest.raises(KeyboardInterrupt):
+        train(config, run, show_progress=False)
+    monkeypatch.setattr(trainer, "sample_batch", original)
+
+
 def random_c2w(n: int, generator: torch.Generator, dtype=torch.float64) -> torch.Tensor:
     """``n`` random rigid OpenCV c2w [n, 4, 4]: cameras at random points looking at random targets."""
     eyes = torch.randn(n, 3, generator=generator, dtype=dtype) * 3

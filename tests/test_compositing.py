@@ -14,6 +14,7 @@ from geometry import (
     composite_rgb,
     deltas_from_t,
     packed_accumulate,
+    packed_distortion,
     packed_weights,
     segment_starts,
     weights_from_density,
@@ -122,3 +123,31 @@ def test_packed_compositing_matches_the_dense_layout_ray_by_ray():
             dense_color.sum().backward()
             torch.testing.assert_close(flat_sigma.grad[offset:offset + n], s.grad, atol=1e-6, rtol=1e-4)
         offset += n
+
+
+def test_packed_distortion_is_the_double_sum_ray_by_ray_and_its_analytic_values():
+    """Against the O(n^2) definition on rays of different lengths (one empty), with gradients; and by hand: one
+    sample is w^2 interval / 3, two samples a distance d apart add 2 w1 w2 d."""
+    generator = torch.Generator().manual_seed(3)
+    lengths, interval = [4, 0, 1, 6], 0.05
+    weights = [torch.rand(n, generator=generator) / max(n, 1) for n in lengths]
+    distances = [torch.sort(torch.rand(n, generator=generator) * 3).values for n in lengths]
+    ray_ids = torch.cat([torch.full((n,), i) for i, n in enumerate(lengths)])
+    flat = torch.cat(weights).requires_grad_()
+    losses = packed_distortion(flat, torch.cat(distances), interval, ray_ids, len(lengths))
+    losses.sum().backward()
+    offset = 0
+    for i, n in enumerate(lengths):
+        w = weights[i].clone().requires_grad_()
+        s = distances[i]
+        reference = (w[:, None] * w[None, :] * (s[:, None] - s[None, :]).abs()).sum() + (w * w).sum() * interval / 3
+        torch.testing.assert_close(losses[i], reference.detach(), atol=1e-6, rtol=1e-5)
+        if n:
+            reference.backward()
+            torch.testing.assert_close(flat.grad[offset:offset + n], w.grad, atol=1e-6, rtol=1e-5)
+        offset += n
+    one = packed_distortion(torch.tensor([0.6]), torch.tensor([2.0]), 0.3, torch.tensor([0]), 1)
+    two = packed_distortion(torch.tensor([0.5, 0.4]), torch.tensor([1.0, 1.5]), 0.3, torch.tensor([0, 0]), 1)
+    torch.testing.assert_close(one, torch.tensor([0.36 * 0.1]))
+    torch.testing.assert_close(two, torch.tensor([2 * 0.5 * 0.4 * 0.5 + (0.25 + 0.16) * 0.1]))
+

@@ -12,6 +12,7 @@ import imageio.v3 as iio
 import numpy as np
 import pytest
 import torch
+from conftest import train_interrupted_at
 
 import models.presets as presets
 import models.registry as registry
@@ -84,20 +85,7 @@ def _config(scene: Path, **kw) -> TrainConfig:
 def test_ctrl_c_saves_and_resume_continues_the_step_count_and_loss_curve_exactly(synthetic_scene, tmp_path,
                                                                                  monkeypatch):
     train(_config(synthetic_scene), tmp_path / "straight", show_progress=False)
-    import pipeline.train_loop as trainer
-
-    original, calls = trainer.sample_batch, []
-
-    def interrupted_at_step_7(*args, **kwargs):
-        calls.append(1)
-        if len(calls) == 7:
-            raise KeyboardInterrupt
-        return original(*args, **kwargs)
-
-    monkeypatch.setattr(trainer, "sample_batch", interrupted_at_step_7)
-    with pytest.raises(KeyboardInterrupt):
-        train(_config(synthetic_scene), tmp_path / "split", show_progress=False)
-    monkeypatch.setattr(trainer, "sample_batch", original)
+    train_interrupted_at(_config(synthetic_scene), tmp_path / "split", 7, monkeypatch)
     train(_config(synthetic_scene), tmp_path / "split", resume=True, show_progress=False)
     read = lambda p: [json.loads(line) for line in (p / "train_log.jsonl").read_text().splitlines()]  # noqa: E731
     straight, split = read(tmp_path / "straight"), read(tmp_path / "split")

@@ -4,7 +4,6 @@ single-field formula, each loss at known values, the mask metrics, the layers, a
 from __future__ import annotations
 
 import math
-from pathlib import Path
 
 import numpy as np
 import pytest
@@ -47,6 +46,13 @@ class BlobField(RadianceField):
     def density(self, positions, times=None):
         d = self.scale * torch.exp(-((positions - self.centre) ** 2).sum(-1) / 0.2)
         return d * (1 + times[..., 0]) if self.moving and times is not None else d
+
+
+def _grads(model, loss: torch.Tensor, part) -> float:
+    """The summed |gradient| ``loss`` gives the parameters of ``part`` (a sub-module of ``model``)."""
+    model.zero_grad()
+    loss.backward(retain_graph=True)
+    return sum(float(p.grad.abs().sum()) for p in part.parameters() if p.grad is not None)
 
 
 def _rays(n: int = 64, time: float = 0.3) -> RayBundle:
@@ -226,16 +232,6 @@ def test_masked_mse_weights_each_ray_by_what_the_dynamic_layer_leaves_uncovered(
     assert float(covered.detach()) == pytest.approx(1.0) and (prediction.grad[1] == 0).all()
 
 
-@pytest.fixture(scope="module")
-def synthetic_video(tmp_path_factory) -> Path:
-    """A tiny dynamic synthetic video (8 frames, 32x24, the moving sphere), written once for the module."""
-    from pipeline.data.synthetic import SyntheticConfig, render_synthetic_video, write_synthetic_video
-
-    out = tmp_path_factory.mktemp("video") / "video"
-    write_synthetic_video(render_synthetic_video(SyntheticConfig(num_frames=8, width=32, height=24), False), out)
-    return out
-
-
 def test_trimmed_mse_over_patches_trims_a_crowd_of_outliers_and_keeps_scattered_ones():
     """Two 2x2 patches, all errors 0 but three big ones: in the first patch one outlier (a quarter of it, under
     the share of one half: kept), in the second two (a half: trimmed). Per ray, all three would be trimmed."""
@@ -299,22 +295,77 @@ def test_robust_static_trains_each_field_from_its_own_render():
     assert torch.allclose(out.layers["static_alone_rgb"], static_layer.rgb, atol=1e-5)
     losses = renderer.losses(out, torch.rand(rays.shape[0], 3, generator=torch.Generator().manual_seed(1)))
 
-    def grads(loss, part):
-        model.zero_grad()
-        loss.backward(retain_graph=True)
-        return sum(float(p.grad.abs().sum()) for p in part.parameters() if p.grad is not None)
-
-    assert grads(losses["rgb"], model.field.static) == 0 and grads(losses["rgb"], model.field.dynamic) > 0
-    assert grads(losses["static_robust"], model.field.dynamic) == 0
-    assert grads(losses["static_robust"], model.field.static) > 0
+    assert _grads(model, losses["rgb"], model.field.static) == 0
+    assert _grads(model, losses["rgb"], model.field.dynamic) > 0
+    assert _grads(model, losses["static_robust"], model.field.dynamic) == 0
+    assert _grads(model, losses["static_robust"], model.field.static) > 0
     for name in ("entropy", "mask_entropy", "dynamic_area"):
-        assert grads(losses[name], model.field.static) == 0, name
+        assert _grads(model, losses[name], model.field.static) == 0, name
     # past robust_until both fields learn from the full render again, and the static field's own loss is gone
     late = DecompositionRenderer(model.field, renderer.grid, DecompositionLoss(robust_static=0.9, robust_until=0.5),
                                  4.0, update_every=0, early_stop=0.0)
     late.before_step(100, progress=0.6)
     late_losses = late.losses(late(rays, False, background), torch.rand(rays.shape[0], 3))
-    assert "static_robust" not in late_losses and grads(late_losses["rgb"], model.field.static) > 0
+    assert "static_robust" not in late_losses and _grads(model, late_losses["rgb"], model.field.static) > 0
+
+
+def test_the_static_fields_own_loss_sees_only_the_uniform_rays():
+    """With rays drawn by error (``uniform`` marks the others) the static field's trimmed loss is the loss of the
+    uniform rays alone, while the full render's loss keeps every ray."""
+    torch.manual_seed(0)
+    model = build_model(ModelConfig("decomp", overrides={"robust_static": 0.9, "robust_final": 0.0}), BOX)
+    renderer = DecompositionRenderer(model.field, OccupancyGrid(BOX, 16), model.decomposition, 4.0,
+                                     update_every=0, early_stop=0.0)
+    rays, background = _rays(), torch.tensor([0.2, 0.5, 0.9])
+    target = torch.rand(rays.shape[0], 3, generator=torch.Generator().manual_seed(1))
+    uniform = torch.arange(rays.shape[0]) % 3 > 0
+    out = renderer(rays, randomized=False, background=background)
+    leaning, plain = renderer.losses(out, target, uniform), renderer.losses(out, target)
+    expected = trimmed_mse(out.layers["static_alone_rgb"][uniform], target[uniform], 0.9)
+    torch.testing.assert_close(leaning["static_robust"], expected)
+    assert not torch.allclose(plain["static_robust"], expected)
+    torch.testing.assert_close(leaning["rgb"], plain["rgb"])
+
+
+def test_a_deformed_dynamic_field_composes_one_canonical_object_and_its_motion():
+    """``dynamic_deformation``: the dynamic field is fastdef's (a canonical plane field, no time planes, through a
+    grid deformation); its regularisers reach the deformation's time planes; a shadow is refused with it."""
+    from models.dynamic import DeformedField
+
+    torch.manual_seed(0)
+    deformation = dict(resolutions=(8, 16), channels=4, time_resolution=4, hidden=8)
+    model = build_model(ModelConfig("decomp", overrides={"dynamic_deformation": deformation}), BOX)
+    dynamic = model.field.dynamic
+    assert isinstance(dynamic, DeformedField) and dynamic.canonical.time_planes is None
+    points, times = torch.rand(30, 3) * 2 - 1, torch.full((30, 1), 0.4)
+    with torch.no_grad():  # the deformation's output layer starts at zero: the canonical object, unmoved
+        torch.testing.assert_close(dynamic.density(points, times), dynamic.canonical.density(points))
+        dynamic.deformation.mlp.output.bias.copy_(torch.tensor([0.1, 0.0, 0.0]))
+        shift = torch.tensor([0.1, 0.0, 0.0]) * (BOX[1] - BOX[0]) / 2
+        torch.testing.assert_close(dynamic.density(points, times), dynamic.canonical.density(points + shift))
+    assert "time_smoothness" in model.field.regularizers({"time_smoothness"})
+    out = model(_rays(), randomized=False, background=torch.ones(3))
+    assert out.layers["mask"].shape == (_rays().shape[0], 1)
+    with pytest.raises(InputError, match="shadow"):
+        build_model(ModelConfig("decomp", "shadow", overrides={"dynamic_deformation": deformation}), BOX)
+    assert isinstance(build_model(ModelConfig("decomp", "deformed"), BOX).field.dynamic, DeformedField)
+
+
+def test_distortion_terms_train_each_field_from_its_own_weights():
+    """``distortion_weight``: while the static field is robust, the distortion of the total density trains the
+    dynamic field (the static part is detached there) and the static field's own render has one of its own."""
+    torch.manual_seed(0)
+    model = build_model(ModelConfig("decomp", overrides={"robust_static": 0.9, "distortion_weight": 1e-2}), BOX)
+    out = model(_rays(), randomized=False, background=torch.ones(3))
+    losses = model.losses(out, torch.rand(_rays().shape[0], 3, generator=torch.Generator().manual_seed(1)))
+    assert losses["distortion"] > 0 and losses["static_distortion"] > 0
+
+    assert _grads(model, losses["distortion"], model.field.static) == 0
+    assert _grads(model, losses["distortion"], model.field.dynamic) > 0
+    assert _grads(model, losses["static_distortion"], model.field.dynamic) == 0
+    assert _grads(model, losses["static_distortion"], model.field.static) > 0
+    with torch.no_grad():  # nothing of it when rendering
+        assert not model(_rays(), randomized=False).terms
 
 
 def test_mask_scores():

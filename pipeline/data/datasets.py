@@ -89,11 +89,15 @@ def whole_batch(num_rays: int, unit: int) -> int:
 
 
 def sample_batch(split: Split, dataset: Dataset, num_rays: int, generator: torch.Generator,
-                 background: Tensor | None = None, patch: int = 1) -> tuple[RayBundle, Tensor]:
+                 background: Tensor | None = None, patch: int = 1, pixels: tuple[Tensor, Tensor] | None = None
+                 ) -> tuple[RayBundle, Tensor]:
     """Random rays ``[R]`` across all images of the split, each with its march jitter, and their target colours
     ``[R, 3]``; with ``patch`` > 1 in ``patch x patch`` squares of pixels (``R = whole_batch(num_rays, patch^2)``,
-    each square's rays consecutive, see :func:`geometry.sample_patches`)."""
-    if patch > 1:
+    each square's rays consecutive, see :func:`geometry.sample_patches`). ``pixels``: the rays' ``(camera
+    indices [R], (x, y) [R, 2])`` already drawn (an error map's batch), instead of uniform ones."""
+    if pixels is not None:
+        camera_idx, pixels = pixels
+    elif patch > 1:
         camera_idx, pixels = sample_patches(split.cameras, whole_batch(num_rays, patch * patch) // patch ** 2, patch,
                                             generator)
     else:

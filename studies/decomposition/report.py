@@ -53,10 +53,11 @@ def synthetic_rows(records: dict[str, dict]) -> list[str]:
     return rows
 
 
-SCREENED = ("robust_final", "persistence_weight", "dynamic_area_weight", "entropy_skew", "robust_release")
+SCREENED = ("robust_final", "persistence_weight", "dynamic_area_weight", "entropy_skew", "robust_release",
+            "error_sampling")
 # the preset's values of SCREENED when the screen did not yet record the settings it resolved (until 2026-12-17)
 EARLIER_PRESET = {"robust_final": 0.0, "persistence_weight": 3e-3, "dynamic_area_weight": 1e-2, "entropy_skew": 2.0,
-                  "robust_release": 1.0}
+                  "robust_release": 1.0, "error_sampling": 0.0}
 
 
 def screen_rows(records: dict[str, dict]) -> list[str]:
@@ -64,15 +65,17 @@ def screen_rows(records: dict[str, dict]) -> list[str]:
     resolved them: the earlier preset's first, then the current one's (step budgets, then time budgets)."""
     screens = sorted((r for k, r in records.items() if k.startswith("screen_")),
                      key=lambda r: ("resolved" in r, r.get("minutes") or 0, r["setting"], r["seed"]))
-    rows = [f"| setting | seed | minutes | steps | {' | '.join(f'`{key}`' for key in SCREENED)} | mask IoU | "
-            "static PSNR | full PSNR |", "|---|---:|---:|---:|" + "---:|" * len(SCREENED) + "---:|---:|---:|"]
+    rows = [f"| setting | seed | minutes | steps | {' | '.join(f'`{key}`' for key in SCREENED)} | dynamic field | "
+            "mask IoU | static PSNR | full PSNR |",
+            "|---|---:|---:|---:|" + "---:|" * len(SCREENED) + "---|---:|---:|---:|"]
     for record in screens:
         resolved = record.get("resolved", {**EARLIER_PRESET, **record.get("overrides", {})})
-        values = " | ".join(f"{resolved[key]:g}" for key in SCREENED)
+        values = " | ".join(f"{resolved.get(key, EARLIER_PRESET[key]):g}" for key in SCREENED)
         m = record["metrics"]
         minutes = f"{record['minutes']:g}" if record.get("minutes") else "-"
+        dynamic = "deformed" if resolved.get("dynamic_deformation") else "space-time"
         rows.append(f"| `{record['setting']}` | {record['seed']} | {minutes} | {record['steps']} | {values} | "
-                    f"{_fmt(m.get('mask_iou'), 3)} | {_fmt(m.get('static_psnr'))} | {_fmt(m.get('psnr'))} |")
+                    f"{dynamic} | {_fmt(m.get('mask_iou'), 3)} | {_fmt(m.get('static_psnr'))} | {_fmt(m.get('psnr'))} |")
     return rows
 
 

@@ -1,0 +1,97 @@
+"""Diagnostic: where a decomposition puts the moving sphere along the rays that see it -> bench/results/
+decomposition/depth_<run name>.json.
+
+For each frame of a split of a ``decomp`` run on the synthetic video (``bench/decomposition.py``'s, which has
+the exact depth of every frame), the pixels of the sphere's true mask are marched densely from the near plane
+to just before the true surface, through the run's occupancy grid, and per frame it records (10/50/90 %
+quantiles over those pixels):
+- ``dynamic_ahead``: the dynamic field's opacity before the true surface (1: it holds the sphere, or something
+  in front of it);
+- ``dynamic_surface_offset``: where the dynamic opacity crosses 1/2, minus the true depth (negative: nearer the
+  camera than the sphere is);
+- ``static_ahead``: the static field's opacity before the true surface, and ``static_before_dynamic``, the part
+  of it in front of the dynamic field's surface (what dims the mask).
+
+    .venv/bin/python bench/decomposition_depth.py --run runs/bench_decomposition/synthetic_decomp --split test
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+
+import numpy as np
+import torch
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+from bench.cpu import cpu_record  # noqa: E402
+from bench.decomposition import RESULTS  # noqa: E402
+from geometry.rays import image_rays  # noqa: E402
+from pipeline.data.references import LayerReferences  # noqa: E402
+from pipeline.evaluate import load_run  # noqa: E402
+from pipeline.io import atomic_write_json  # noqa: E402
+
+SAMPLES = 128  # along each ray, from the near plane to just before the true surface
+GAP = 0.03  # world units before the true surface where the march stops
+
+
+def quantiles(values: torch.Tensor) -> list[float] | None:
+    return [round(float(q), 3) for q in np.quantile(values.numpy(), [0.1, 0.5, 0.9])] if values.numel() else None
+
+
+def true_depth(data: Path, name: str, size: tuple[int, int]) -> torch.Tensor:
+    """The frame's exact z-depth at ``size`` (H, W): the nearest depth of each block of full-resolution pixels."""
+    depth = torch.from_numpy(np.load(data / "depth.npy")[int(name.split("_")[-1])])[None, None]
+    factor = depth.shape[-1] // size[1]
+    return -torch.nn.functional.max_pool2d(-depth, factor)[0, 0] if factor > 1 else depth[0, 0]
+
+
+@torch.no_grad()
+def frame_record(loaded, split, index: int, data: Path, references: LayerReferences) -> dict:
+    dataset, field, grid = loaded.dataset, loaded.model.field, loaded.model.grid
+    time = float(split.times[index])
+    rays = image_rays(split.cameras, index, dataset.near, dataset.far, time)
+    size = tuple(rays.shape[:2])
+    mask = references.load("mask", split.names[index], size[1], size[0])
+    rays, depth = rays[mask], true_depth(data, split.names[index], size)[mask]
+    t = dataset.near + (depth[:, None] - GAP - dataset.near) * torch.linspace(0, 1, SAMPLES)[None]
+    points = rays.origins[:, None] + t[..., None] * rays.directions[:, None]
+    times = torch.full((points.numel() // 3, 1), time)
+    occupied = grid.query(points.reshape(-1, 3), times).reshape(t.shape).float()
+    step = (t[:, 1:2] - t[:, :1]) * rays.directions.norm(dim=-1, keepdim=True)
+    static = field.static.density(points.reshape(-1, 3)).reshape(t.shape) * occupied * step
+    dynamic = field.dynamic.density(points.reshape(-1, 3), times).reshape(t.shape) * occupied * step
+    dynamic_cum, static_cum = 1 - torch.exp(-dynamic.cumsum(1)), 1 - torch.exp(-static.cumsum(1))
+    crossing = (dynamic_cum > 0.5).float().argmax(1, keepdim=True)
+    held = dynamic_cum[:, -1] > 0.5
+    return {"name": split.names[index], "time": round(time, 4), "true_pixels": int(mask.sum()),
+            "dynamic_ahead": quantiles(dynamic_cum[:, -1]), "static_ahead": quantiles(static_cum[:, -1]),
+            "dynamic_surface_offset": quantiles((t.gather(1, crossing)[:, 0] - depth)[held]),
+            "static_before_dynamic": quantiles(static_cum.gather(1, crossing)[:, 0][held]),
+            "pixels_held": int(held.sum())}
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--run", type=Path, required=True)
+    parser.add_argument("--split", default="heldout_times")
+    args = parser.parse_args()
+    loaded = load_run(args.run, "cpu")
+    split = loaded.dataset.split(args.split)
+    data = Path(loaded.config.data)
+    references = LayerReferences.find(data)
+    if "mask" not in references.files:
+        raise SystemExit(f"{data}: {references.missing['mask']}; this diagnostic needs the synthetic video's masks")
+    frames = [frame_record(loaded, split, i, data, references) for i in range(len(split))]
+    record = {"cpu": cpu_record(), "run": str(args.run), "split": args.split, "step": loaded.step, "frames": frames}
+    atomic_write_json(RESULTS / f"depth_{args.run.name}.json", record)
+    for frame in frames:
+        print(json.dumps(frame))
+
+
+if __name__ == "__main__":
+    main()
