@@ -190,15 +190,17 @@ def _weights_rank(rank: int, config: TrainConfig, run: Path) -> dict:
 
 
 @pytest.mark.slow
-def test_two_ranks_train_what_one_process_trains_on_the_same_global_batches(scene, tmp_path):
+@pytest.mark.parametrize("error_sampling", [0.0, 0.5])
+def test_two_ranks_train_what_one_process_trains_on_the_same_global_batches(scene, tmp_path, error_sampling):
     """A step's batch is drawn from (seed, step) alone and each rank keeps its half, so with a fixed batch
     (target_samples off) two ranks see one process's rays. The gradient average then equals the one-process
     gradient up to float32 summation order (two means of 32 against one of 64: ~1e-7 relative), and after 20
     Adam steps the parameters agree to 1e-4; a rank's half alone, or a sum instead of a mean, moves them by the
-    learning rate (1e-2) a step. The occupancy grid (a threshold) must not flip a cell either."""
+    learning rate (1e-2) a step. The occupancy grid (a threshold) must not flip a cell either. With half of each
+    batch drawn by error, the ranks' summed errors keep one map, the one process's: the same tiles seen."""
     from pipeline.evaluate import evaluate
 
-    config = _config(scene, steps=20, target_samples=0, checkpoint_every=20)
+    config = _config(scene, steps=20, target_samples=0, checkpoint_every=20, error_sampling=error_sampling)
     train(config, tmp_path / "one", show_progress=False)
     ok(run_ranks(tmp_path, _weights_rank, (config, tmp_path / "two")))
     one, two = (torch.load(tmp_path / name / "checkpoint.pt", weights_only=True) for name in ("one", "two"))
@@ -208,6 +210,9 @@ def test_two_ranks_train_what_one_process_trains_on_the_same_global_batches(scen
             torch.testing.assert_close(two["model"][key], tensor, rtol=0, atol=1e-4, msg=key)
         else:
             assert torch.equal(two["model"][key], tensor), key
+    if error_sampling:
+        assert torch.equal(two["error_map"]["seen"], one["error_map"]["seen"])
+        torch.testing.assert_close(two["error_map"]["error"], one["error_map"]["error"], rtol=1e-3, atol=1e-5)
     scores = [evaluate(tmp_path / name, "test", show_progress=False)["psnr"] for name in ("one", "two")]
     assert abs(scores[0] - scores[1]) < 0.05, scores
 
