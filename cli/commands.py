@@ -220,6 +220,25 @@ def add_train(sub) -> None:
     p = sub.add_parser("train", help="train a radiance field on a posed dataset (Blender, nerfstudio, npz)")
     p.add_argument("--data", default=None, help="dataset folder or .npz (with --resume: the run's own)")
     p.add_argument("--out", type=Path, default=None, help="run folder (default: runs/<dataset name>)")
+    _add_training_settings(p)
+    p.add_argument("--resume", action="store_true", help="continue the run in --out from its checkpoint")
+    p.add_argument("--overwrite", action="store_true",
+                   help="replace the run in --out (the old one is kept until the new one's first checkpoint)")
+    p.add_argument("--quiet", action="store_true")
+    p.add_argument("--view", action="store_true",
+                   help="serve the web viewer (vidnerf view) while training: a camera at rest is rendered again "
+                        "from the latest weights, at the width that renders in about 1.5 s, rendering kept to 5%% "
+                        "of the time (a camera move's 64-pixel preview comes at once)")
+    p.add_argument("--view-port", type=int, default=8080, help="the viewer's port with --view (0: any free port)")
+    p.add_argument("--nproc", type=int, default=None, metavar="N",
+                   help="train with N processes on this machine (torchrun --standalone --nproc-per-node N; "
+                        "--batch-rays is the total over them, see docs/DISTRIBUTED.md)")
+    p.set_defaults(run=_run_train)
+
+
+def _add_training_settings(p) -> None:
+    """The flags of what is trained (TRAIN_FLAGS beyond --data): the model, the budget, the schedule, the data's
+    handling and the checkpoints."""
     from models.registry import help_text
 
     p.add_argument("--model", default=None, help=f"default fast. {help_text()}")
@@ -244,48 +263,36 @@ def add_train(sub) -> None:
     p.add_argument("--checkpoint-minutes", type=float, default=None,
                    help="minutes of training between checkpoints, whichever comes first (default 2)")
     p.add_argument("--log-every", type=int, default=None, help="steps between train_log.jsonl lines (default 25)")
-    p.add_argument("--resume", action="store_true", help="continue the run in --out from its checkpoint")
-    p.add_argument("--overwrite", action="store_true",
-                   help="replace the run in --out (the old one is kept until the new one's first checkpoint)")
-    p.add_argument("--quiet", action="store_true")
-    p.add_argument("--view", action="store_true",
-                   help="serve the web viewer (vidnerf view) while training: a camera at rest is rendered again "
-                        "from the latest weights, at the width that renders in about 1.5 s, rendering kept to 5%% "
-                        "of the time (a camera move's 64-pixel preview comes at once)")
-    p.add_argument("--view-port", type=int, default=8080, help="the viewer's port with --view (0: any free port)")
-    p.add_argument("--nproc", type=int, default=None, metavar="N",
-                   help="train with N processes on this machine (torchrun --standalone --nproc-per-node N; "
-                        "--batch-rays is the total over them, see docs/DISTRIBUTED.md)")
 
-    def run(args: argparse.Namespace) -> str | None:
-        import os
 
-        from geometry.errors import InputError
-        from pipeline.train import TrainConfig, train
+def _run_train(args: argparse.Namespace) -> str | None:
+    """``vidnerf train``: the config from the flags the user named, then one process or torchrun."""
+    import os
 
-        given = {name: getattr(args, name) for name in TRAIN_FLAGS if getattr(args, name) is not None}
-        if "data" not in given and not (args.resume and args.out):
-            raise InputError("train needs --data DATASET (with --resume, --out RUN is enough)")
-        out = args.out or Path("runs") / Path(given["data"]).resolve().stem
-        # the CLI's default model is fast; with --resume and no --data, train() takes the run's own data
-        config = TrainConfig(**{"model": "fast", "data": "", **given})
-        if args.nproc is not None and args.nproc != 1:
-            from cli.launch import train_through_torchrun
+    from geometry.errors import InputError
+    from pipeline.train import TrainConfig, train
 
-            return train_through_torchrun(args, config, TRAIN_FLAGS)
-        view = None
-        if args.view:
-            view = {"port": args.view_port,
-                    "announce": lambda url: print(f"vidnerf train: viewer at {url} (ssh -L to reach it from elsewhere)",
-                                                  flush=True)}
-        s = train(config, out, resume=args.resume, overwrite=args.overwrite, show_progress=not args.quiet,
-                  given=set(given), view=view)
-        if int(os.environ.get("RANK", "0")) > 0:
-            return None  # under torchrun, rank 0 says how training went
-        return (f"{s['run']}: step {s['step']}, {s['seconds']} s, last batch PSNR {s['last_psnr']:.2f} dB, "
-                f"{s['rays_per_second']} rays/s")
+    given = {name: getattr(args, name) for name in TRAIN_FLAGS if getattr(args, name) is not None}
+    if "data" not in given and not (args.resume and args.out):
+        raise InputError("train needs --data DATASET (with --resume, --out RUN is enough)")
+    out = args.out or Path("runs") / Path(given["data"]).resolve().stem
+    # the CLI's default model is fast; with --resume and no --data, train() takes the run's own data
+    config = TrainConfig(**{"model": "fast", "data": "", **given})
+    if args.nproc is not None and args.nproc != 1:
+        from cli.launch import train_through_torchrun
 
-    p.set_defaults(run=run)
+        return train_through_torchrun(args, config, TRAIN_FLAGS)
+    view = None
+    if args.view:
+        view = {"port": args.view_port,
+                "announce": lambda url: print(f"vidnerf train: viewer at {url} (ssh -L to reach it from elsewhere)",
+                                              flush=True)}
+    s = train(config, out, resume=args.resume, overwrite=args.overwrite, show_progress=not args.quiet,
+              given=set(given), view=view)
+    if int(os.environ.get("RANK", "0")) > 0:
+        return None  # under torchrun, rank 0 says how training went
+    return (f"{s['run']}: step {s['step']}, {s['seconds']} s, last batch PSNR {s['last_psnr']:.2f} dB, "
+            f"{s['rays_per_second']} rays/s")
 
 
 def add_eval(sub) -> None:

@@ -53,7 +53,7 @@ from geometry.errors import InputError
 from models.fast import FastField
 from models.field import FieldOutput, RadianceField, require_times, summed_regularizers
 from models.occupancy import OccupancyGrid
-from models.rendering import LossConfig, OccupancyRenderer, RenderOutput, Seen
+from models.rendering import LossConfig, OccupancyRenderer, RenderOutput, Seen, ray_squared_errors
 
 LAYERS = ("full", "static", "dynamic")
 ENTROPY_CLAMP = 1e-6  # H(x) is evaluated on x clamped into [eps, 1 - eps]: finite log and gradient at 0 and 1
@@ -75,7 +75,7 @@ def trimmed_mse(prediction: Tensor, target: Tensor, quantile: float, patch: int 
     an outlier counts only where at least ``share`` of its square are outliers too: a moving object is a blob of
     outliers, while fine detail the field has not learnt yet (an edge, fur) is a few scattered ones and keeps
     teaching it (RobustNeRF's neighbourhood rule)."""
-    error = ((prediction - target) ** 2).mean(-1)
+    error = ray_squared_errors(prediction, target)
     outlier = error > torch.quantile(error.detach(), quantile)
     if patch > 1:
         if error.numel() % (patch * patch):
@@ -90,7 +90,7 @@ def masked_mse(prediction: Tensor, target: Tensor, mask: Tensor) -> Tensor:
     """The MSE ``[R, 3]`` with each ray weighted by ``1 - mask [R, 1]`` (the share of the pixel the dynamic layer
     does not cover), over the rays' total weight: the static field's loss once the dynamic field holds what moves."""
     weight = (1.0 - mask.clamp(0, 1))[:, 0]
-    return (weight * ((prediction - target) ** 2).mean(-1)).sum() / weight.sum().clamp(min=1e-6)
+    return (weight * ray_squared_errors(prediction, target)).sum() / weight.sum().clamp(min=1e-6)
 
 
 def trim_quantile(loss: "DecompositionLoss", progress: float) -> float:
@@ -269,8 +269,7 @@ class DecompositionRenderer(OccupancyRenderer):
     def ray_errors(self, output: RenderOutput, target: Tensor) -> Tensor:
         """The static field's own render's error while it learns from it (robust_static): what it cannot explain,
         the moving object first, is where the batches lean, and so what the dynamic field sees most."""
-        rgb = output.layers.get("static_alone_rgb", output.rgb)
-        return ((rgb.detach() - target) ** 2).mean(-1)
+        return ray_squared_errors(output.layers.get("static_alone_rgb", output.rgb).detach(), target)
 
 
 class SpaceOnlyField(RadianceField):

@@ -71,6 +71,11 @@ def mse(prediction: Tensor, target: Tensor) -> Tensor:
     return torch.mean((prediction - target) ** 2)
 
 
+def ray_squared_errors(prediction: Tensor, target: Tensor) -> Tensor:
+    """``[R]`` mean squared error over the colour channels of each ray of ``prediction, target [R, 3]``."""
+    return ((prediction - target) ** 2).mean(-1)
+
+
 @dataclass(frozen=True)
 class LossConfig:
     """The weights of a renderer's named training losses (from the model's preset, see models.registry)."""
@@ -119,7 +124,7 @@ class Renderer(nn.Module):
     def ray_errors(self, output: RenderOutput, target: Tensor) -> Tensor:
         """``[R]`` squared error of each training ray, no gradient: what an error map draws the next batches by
         (pipeline.data.error_map); the full render's by default."""
-        return ((output.rgb.detach() - target) ** 2).mean(-1)
+        return ray_squared_errors(output.rgb.detach(), target)
 
 
 def composite_samples(density: Tensor, rgb: Tensor, t: Tensor, rays: RayBundle, background: Tensor | None,
@@ -321,14 +326,15 @@ class OccupancyRenderer(Renderer):
                 ray_ids, t = ray_ids[keep], t[keep]
             out = self.field(*self._inputs(rays, ray_ids, t))
             weights, transmittance, _ = packed_weights(out.density.float(), torch.full_like(t, self.step_size), ray_ids)
-            seen = Seen(ray_ids, weights, transmittance, t * rays.directions.norm(dim=-1)[ray_ids])
+            distances = t * rays.directions.norm(dim=-1)[ray_ids] if self.loss.distortion else None
+            seen = Seen(ray_ids, weights, transmittance, distances)
         else:  # rendering: colour only where a sample contributes; the weights are the first pass's
             keep = weights > self.early_stop
             if geometry is not None:
                 out = self.field.from_geometry(sigma[keep], geometry[keep], rays.viewdirs[ray_ids[keep]])
             else:
                 out = self.field(*self._inputs(rays, ray_ids[keep], t[keep]))
-            seen = Seen(ray_ids[keep], weights[keep], transmittance[keep], None)
+            seen = Seen(ray_ids[keep], weights[keep], transmittance[keep])
         rgb, layers, terms = self.shade(out, seen, num_rays)
         if torch.is_grad_enabled() and self.loss.distortion:
             terms["distortion"] = self.distortion(seen.weights, seen, num_rays)
@@ -359,8 +365,8 @@ class OccupancyRenderer(Renderer):
 @dataclass
 class Seen:
     """The packed samples the field was evaluated at: ``ray_ids [M]``, their ``weights [M]`` and
-    ``transmittance [M]`` (of the total density), and in training their world ``distances [M]`` along the
-    ray (the distortion loss's)."""
+    ``transmittance [M]`` (of the total density), and in training with the distortion loss their world
+    ``distances [M]`` along the ray."""
     ray_ids: Tensor
     weights: Tensor
     transmittance: Tensor

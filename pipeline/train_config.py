@@ -39,7 +39,7 @@ class TrainConfig:
     holdout_times: int = 0  # > 0: every such training frame (in time order) is held out, see hold_out_times
     target_samples: int | None = None  # occupancy models: rays per batch adapt to this many samples; preset's
     # this share of each batch is drawn where the model is still wrong (pipeline.data.error_map), the rest
-    # uniformly; None: the preset's (0 where a preset does not name it)
+    # uniformly; None: the preset's (off where a preset does not name it)
     error_sampling: float | None = None
     log_every: int = 25
     checkpoint_every: int = 500
@@ -51,10 +51,8 @@ class TrainConfig:
     def with_preset_defaults(self) -> "TrainConfig":
         """The same config with every ``None`` filled from the model preset (what config.json records)."""
         values = self.model_config.resolved()
-        keys = ("batch_rays", "lr", "lr_final", "target_samples", "random_background")
+        keys = ("batch_rays", "lr", "lr_final", "target_samples", "random_background", "error_sampling")
         filled = {k: values.get(k) for k in keys if getattr(self, k) is None}
-        if self.error_sampling is None:
-            filled["error_sampling"] = float(values.get("error_sampling", 0.0))
         return TrainConfig(**{**asdict(self), **filled, "preset": self.model_config.preset_name})
 
     def validate(self, world: int = 1) -> None:

@@ -20,7 +20,7 @@ from geometry.errors import InputError, Interrupted, RunError
 from models import fused
 from models.registry import build_model
 from pipeline.data.datasets import Dataset, sample_batch, whole_batch
-from pipeline.data.error_map import ErrorMap, mixed_draw
+from pipeline.data.error_map import DrawnBatch, ErrorMap, mixed_draw
 from pipeline.distributed import TrainSync, batch_seed
 from pipeline.metrics import mse_to_psnr
 from pipeline.progress import progress
@@ -91,10 +91,10 @@ def training_background(config: TrainConfig, dataset: Dataset, num_rays: int, ge
 
 
 def training_batch(state: TrainState, config: TrainConfig, dataset: Dataset, sync: TrainSync
-                   ) -> tuple[RayBundle, Tensor, Tensor, tuple[Tensor, Tensor, Tensor] | None]:
+                   ) -> tuple[RayBundle, Tensor, Tensor, DrawnBatch | None]:
     """This process's share of step ``state.step``'s batch: rays (each with its march jitter), target colours
-    ``[R, 3]``, background (``[R, 3]`` or ``[3]``) and, with an error map, the whole batch's pixels ``(camera
-    indices [B], (x, y) [B, 2], by_error [B])`` (what the map's update and the losses need).
+    ``[R, 3]``, background (``[R, 3]`` or ``[3]``) and, with an error map, the whole batch's pixels (what the
+    map's update and the losses need).
 
     The whole batch is a function of (seed, step) alone (and the error map, the same on every process), drawn
     alike by every process, which keeps its slice: so a run's rays do not depend on how many processes share it,
@@ -109,7 +109,7 @@ def training_batch(state: TrainState, config: TrainConfig, dataset: Dataset, syn
     if state.error_map is not None:
         drawn = mixed_draw(state.error_map, num_rays, config.error_sampling, generator)
     rays, target = sample_batch(split, dataset, num_rays, generator, background, patch,
-                                None if drawn is None else drawn[:2])
+                                None if drawn is None else (drawn.camera_indices, drawn.pixels))
     share = sync.share(num_rays)
     if background.ndim == 2:
         background = background[share]
@@ -129,7 +129,7 @@ def train_step(state: TrainState, config: TrainConfig, dataset: Dataset, device:
     model = state.model
     sync.before_step(model, state.step, progress)  # e.g. occupancy-grid refresh, a loss weight's ramp
     out = model(rays, randomized=True, background=background, generator=None)
-    uniform = None if drawn is None else ~drawn[2][sync.share(drawn[2].shape[0])].to(device)
+    uniform = None if drawn is None else ~drawn.by_error[sync.share(len(drawn.by_error))].to(device)
     losses = model.losses(out, target, uniform)
     mse, loss = losses["rgb"], sum(losses.values())
     finite = bool(torch.isfinite(loss))
@@ -142,8 +142,8 @@ def train_step(state: TrainState, config: TrainConfig, dataset: Dataset, device:
     sync.average_gradients(model.parameters())
     state.optimizer.step()
     if drawn is not None:
-        errors = sync.whole_batch(model.ray_errors(out, target).float(), drawn[0].shape[0])
-        state.error_map.update(drawn[0], drawn[1], errors.cpu())
+        errors = sync.whole_batch(model.ray_errors(out, target).float(), len(drawn.by_error))
+        state.error_map.update(drawn.camera_indices, drawn.pixels, errors.cpu())
     if config.target_samples and out.samples_per_ray is not None:
         # Constant work per step (instant-ngp's trick): many rays once empty space is skipped, few before.
         per_ray = max(sync.mean(float(out.samples_per_ray.mean())), 1.0)

@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from typing import NamedTuple
 
 import torch
 from torch import Tensor
@@ -66,8 +67,8 @@ class ErrorMap:
         """Fold a batch's squared errors ``[R]`` at its pixels into the map: each tile a ray fell in moves
         ``rate`` of the way towards the mean error of those rays (a tile seen for the first time takes it)."""
         cells = self._cells(camera_indices, pixels)
-        total = torch.zeros(self.error.numel(), dtype=torch.float64).index_add_(0, cells, errors.double())
-        count = torch.zeros(self.error.numel(), dtype=torch.float64).index_add_(0, cells, torch.ones_like(total[cells]))
+        total = torch.bincount(cells, weights=errors.double(), minlength=self.error.numel())
+        count = torch.bincount(cells, minlength=self.error.numel())
         hit = count > 0
         mean = (total[hit] / count[hit]).float()
         error, seen = self.error.view(-1), self.seen.view(-1)
@@ -85,17 +86,22 @@ class ErrorMap:
         self.seen.copy_(state["seen"])
 
 
-def mixed_draw(error_map: ErrorMap, count: int, share: float, generator: torch.Generator | None = None
-               ) -> tuple[Tensor, Tensor, Tensor]:
-    """A batch of ``count`` pixels, ``round(share * count)`` of them drawn by error and the rest uniformly, in a
-    random order (so each process's slice of the batch holds both kinds alike): ``(camera indices [count] long,
-    (x, y) [count, 2] long, by_error [count] bool)``."""
-    by_error = min(round(count * share), count - 1)  # at least one uniform ray
-    uniform = sample_pixels(error_map.cameras, count - by_error, generator) if by_error < count else None
-    drawn = error_map.draw(by_error, generator) if by_error else None
-    parts = [part for part in (uniform, drawn) if part is not None]
-    order = torch.randperm(count, generator=generator)
-    flags = torch.arange(count) >= count - by_error
-    camera_indices, pixels = (torch.cat(column)[order] for column in zip(*parts))
-    return camera_indices, pixels, flags[order]
+class DrawnBatch(NamedTuple):
+    """A batch's pixels: ``camera_indices [B]`` long, ``pixels [B, 2]`` long (x, y), ``by_error [B]`` bool."""
+    camera_indices: Tensor
+    pixels: Tensor
+    by_error: Tensor
 
+
+def mixed_draw(error_map: ErrorMap, count: int, share: float, generator: torch.Generator | None = None
+               ) -> DrawnBatch:
+    """A batch of ``count`` pixels, ``round(share * count)`` of them drawn by error (at most ``count - 1``: at
+    least one uniform ray) and the rest uniformly, in a random order (so each process's slice of the batch holds
+    both kinds alike)."""
+    by_error = min(round(count * share), count - 1)
+    parts = [sample_pixels(error_map.cameras, count - by_error, generator)]
+    if by_error:
+        parts.append(error_map.draw(by_error, generator))
+    order = torch.randperm(count, generator=generator)
+    camera_indices, pixels = (torch.cat(column)[order] for column in zip(*parts))
+    return DrawnBatch(camera_indices, pixels, (torch.arange(count) >= count - by_error)[order])
