@@ -23,7 +23,7 @@ sys.path.insert(0, str(ROOT))
 
 from bench.cpu import cpu_record  # noqa: E402
 from bench.decomposition import DOWNSCALE, RESULTS, WORK, static_mesh_chamfer, synthetic_video  # noqa: E402
-from models.presets import PRESETS  # noqa: E402
+from models.presets import DECOMP_DYNAMIC, PRESETS  # noqa: E402
 from pipeline.evaluate import evaluate  # noqa: E402
 from pipeline.io import atomic_write_json  # noqa: E402
 from pipeline.train import TrainConfig, train  # noqa: E402
@@ -54,6 +54,10 @@ SETTINGS = {
     # mip-NeRF 360's distortion loss on each field's weights (models.rendering.LossConfig.distortion)
     "distortion_1e-3": {"distortion_weight": 1e-3},
     "distortion_1e-2": {"distortion_weight": 1e-2},
+    # a rigid motion prior (models.dynamic.TrackDeformation): the dynamic field moved along a path of 8 knots,
+    # alone (one shape for every time) or with its time planes for what the path does not explain
+    "track_8": {"dynamic_track": 8, "dynamic": {**DECOMP_DYNAMIC, "time_resolution": None}},
+    "track_8_residual": {"dynamic_track": 8},
 }
 KEPT = ("mask_iou", "mask_f1", "static_psnr", "static_psnr_pooled", "psnr", "psnr_pooled")
 

@@ -119,7 +119,7 @@ def timed_steps(state, config: TrainConfig, dataset, steps: int) -> tuple[float,
     return total, dict(timer.seconds), counts
 
 
-def main() -> None:
+def parse_args() -> argparse.Namespace:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--model", default="fastdyn")
     parser.add_argument("--scene", default="standup")
@@ -136,21 +136,31 @@ def main() -> None:
                         help="the compiled march where it runs (default) or the tensor one")
     parser.add_argument("--ops", type=int, default=0, metavar="N",
                         help="also profile as many steps again and record the N operators with most self time")
-    args = parser.parse_args()
+    return parser.parse_args()
+
+
+def profiled_config(args: argparse.Namespace) -> tuple[TrainConfig, str, str]:
+    """The training config to profile, its model and its scene: a run's own (``--resume``: a late training
+    state, the grid pruned and rays with few samples each; ``--overrides`` then change field settings that leave
+    the weights' shapes alone) or a fresh one of ``--model`` on ``--data`` or the D-NeRF ``--scene``."""
     overrides = json.loads(args.overrides) if args.overrides else {}
-    device = torch.device("cpu")
-    if args.resume is not None:  # a late training state: the grid has pruned, rays keep few samples each
+    if args.resume is not None:
         config = read_run_config(args.resume)
-        args.model, args.scene = config.model, Path(config.data).name
-        if overrides:  # settings that leave the weights' shapes alone (precision, ...) on the saved ones
+        if overrides:
             saved = config.model_saved or {}
             config = replace(config, model_overrides=overrides,
                              model_saved={**saved, "field": {**saved.get("field", {}), **overrides}})
-    else:
-        data = args.data if args.data is not None else DNERF / args.scene
-        args.scene = Path(data).name
-        config = TrainConfig(data=str(data), model=args.model, steps=10**6, downscale=args.downscale,
-                             model_overrides=overrides).with_preset_defaults()
+        return config, config.model, Path(config.data).name
+    data = args.data if args.data is not None else DNERF / args.scene
+    config = TrainConfig(data=str(data), model=args.model, steps=10**6, downscale=args.downscale,
+                         model_overrides=overrides).with_preset_defaults()
+    return config, args.model, Path(data).name
+
+
+def main() -> None:
+    args = parse_args()
+    config, model_name, scene = profiled_config(args)
+    device = torch.device("cpu")
     dataset = load_dataset(Path(config.data), config.downscale, config.background, config.holdout_times)
     saved = None if args.resume is None else load_checkpoint(args.resume, device)
     state = init_state(config, dataset, device, saved, args.resume)
@@ -165,7 +175,7 @@ def main() -> None:
     model = state.model
     operators = top_operators(state, config, dataset, device, args.steps, args.ops) if args.ops else None
     result = {
-        "cpu": cpu_record(), "model": args.model, "scene": args.scene, "overrides": config.model_overrides,
+        "cpu": cpu_record(), "model": model_name, "scene": scene, "overrides": config.model_overrides,
         "resumed_from": None if args.resume is None else str(args.resume), "start_step": start_step,
         "warmup_steps": args.warmup, "warmup_seconds": round(warmup_seconds, 1), "steps": args.steps,
         "ms_per_step": round(1000 * total / args.steps, 1),
@@ -178,7 +188,7 @@ def main() -> None:
         "plane_kernel": fused.kernel_name(),
         "march": "kernel" if state.model.use_kernel and fused.march_usable(model.grid.aabb) else "tensor",
     }
-    out = ROOT / "bench" / "results" / f"step_profile_{args.model}_{args.scene}{'_' + args.tag if args.tag else ''}.json"
+    out = ROOT / "bench" / "results" / f"step_profile_{model_name}_{scene}{'_' + args.tag if args.tag else ''}.json"
     atomic_write_json(out, result)
     print(json.dumps(result, indent=2))
 

@@ -1,7 +1,7 @@
 """Benchmark: the web viewer on a 400x400 lego ``fast`` run -> bench/results/viewer.json.
 
 1. Latency: for each of ``--views`` test cameras, the time to render the preview (``preview_width`` pixels
-   wide) and the full 400x400 image of that camera as the viewer does (``pipeline.viewer.render_image``), and,
+   wide) and the full 400x400 image of that camera as the viewer does (``pipeline.view_render.render_image``), and,
    with headless Chromium present, the time from a camera move sent to a connected browser until the viewer has
    handed the preview, then the full image, to the browser (viser's ``set_background_image``).
 2. Training cost: the seconds of ``--train-steps`` steps without the viewer, with it and no browser, and
@@ -57,7 +57,8 @@ def _wait(condition, timeout: float = 60.0) -> float:
 
 def latency(run: Path, views: int) -> dict:
     from pipeline.evaluate import load_run
-    from pipeline.viewer import BrowserCamera, Viewer, ViewSettings, layer_renderers, render_image
+    from pipeline.view_render import BrowserCamera, ViewSettings, layer_renderers, render_image
+    from pipeline.viewer import Viewer
 
     loaded = load_run(run)
     renderer, test = layer_renderers(loaded)["full"], loaded.dataset.split("test")

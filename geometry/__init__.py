@@ -58,3 +58,4 @@ from geometry.poses import (
 )
 from geometry.rays import RayBundle, image_rays, pixel_grid, rays_from_pixels, sample_patches, sample_pixels
 from geometry.sampling import merge_samples, midpoints_to_bins, sample_pdf, stratified_t
+from geometry.triangulation import hat_weights, triangulate_path

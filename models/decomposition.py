@@ -34,9 +34,10 @@ Three options of ours aim at a split within a CPU budget of minutes rather than 
   it explains what the static field cannot: what moves (the entropy and area terms move the dynamic field
   only). Without it the static field, which learns faster,
   explained the moving sphere as a ghost smeared over the views that saw it, and the dynamic field never took it;
-- ``persistence`` (on, 3e-3): the dynamic opacity that is there at the sample's time *and* at another, random
-  time, ``sum_i T_i (1 - exp(-min(sigma_d(x, t), sigma_d(x, t')) delta))``: what the dynamic field holds at two
-  times does not move, so it is pushed out of the dynamic field (the static one holds it);
+- ``persistence`` (off in the default preset: level at equal steps, its steps dearer): the dynamic opacity that
+  is there at the sample's time *and* at another, random time,
+  ``sum_i T_i (1 - exp(-min(sigma_d(x, t), sigma_d(x, t')) delta))``: what the dynamic field holds at two times
+  does not move, so it is pushed out of the dynamic field (the static one holds it);
 - ``static_delay`` (off): over the first part of training the static field does not learn, so the space-time
   field fits the video first, moving parts included.
 """

@@ -22,6 +22,7 @@ from torch import Tensor, nn
 
 from geometry.boxes import normalize_to_box
 from geometry.errors import InputError
+from geometry.triangulation import hat_weights
 from models.encodings import PositionalEncoding
 from models.field import FieldOutput, RadianceField, encode_time, require_times, summed_regularizers
 from models.mlp import MLP
@@ -104,12 +105,40 @@ class GridDeformation(nn.Module):
         return {name: terms[name]() for name in names if name in terms}
 
 
+class TrackDeformation(nn.Module):
+    """One translation per time, shared by every point: ``dx(x, t) = -p(t)``, the path ``p`` piecewise linear
+    through ``knots`` positions (world units, starting at 0) spaced evenly over the clip. A rigid motion prior for
+    a moving object seen by one camera a time: where it is at one time is tied to where it is at the frames
+    around it, so their cameras triangulate it, while a field with a density per time can put each frame's copy
+    anywhere along that frame's rays."""
+
+    def __init__(self, knots: int):
+        super().__init__()
+        if knots < 2:
+            raise InputError(f"a track needs at least 2 knots, got {knots}")
+        self.knots = nn.Parameter(torch.zeros(knots, 3))
+
+    def position(self, times: Tensor) -> Tensor:
+        """``times [N]`` in [0, 1] -> the path's positions ``[N, 3]``."""
+        return hat_weights(times, len(self.knots)) @ self.knots
+
+    def forward(self, positions: Tensor, times: Tensor) -> Tensor:
+        path = self.position(times.reshape(-1).to(self.knots)).to(positions)
+        return -path.expand(positions.reshape(-1, 3).shape).reshape(positions.shape)
+
+    def regularizers(self, names: set[str]) -> dict[str, Tensor]:
+        """``time_smoothness``: the mean squared second difference of the knots (a path without jerks)."""
+        if "time_smoothness" not in names or len(self.knots) < 3:
+            return {}
+        return {"time_smoothness": (self.knots[2:] - 2 * self.knots[1:-1] + self.knots[:-2]).pow(2).mean()}
+
+
 class DeformedField(RadianceField):
     """A canonical field seen through a deformation: ``field(x, d, t) = canonical(x + dx(x, t), d, t)``. The
     canonical field is static (it ignores t) for dnerf and fastdef; a dynamic one (fastdef with the field's
     ``time_resolution`` set) adds what a motion cannot explain, such as a change of colour."""
 
-    def __init__(self, canonical: RadianceField, deformation: DeformationField | GridDeformation):
+    def __init__(self, canonical: RadianceField, deformation: DeformationField | GridDeformation | TrackDeformation):
         super().__init__()
         self.canonical, self.deformation = canonical, deformation
 

@@ -52,7 +52,8 @@ PRESETS = {
     # fastdyn: fast + K-Planes' space-time planes and temporal smoothness; the measurements behind each value
     # are in docs/experiments.md.
     # time_resolution 32: time cells ~ a quarter of a D-NeRF scene's frames (16 and 64 scored lower or the same)
-    # resolutions (32..256) and channels 16: four levels at twice fast's channels (the 512 level cost more steps)
+    # resolutions (32..256) and channels 16: four levels at twice fast's channels (the 512 level cost more steps;
+    # three levels, to 128, led at 5 minutes on validation and wait for a check at 15: docs/experiments.md)
     # color_padding, color_leak: a widened sigmoid with a slope beyond it, so dark colours cannot die
     # time_smoothness_weight 1e-2 (default): a tie between neighbouring times (1e-1 lower, 1e-3 within the spread)
     # time_staticness_weight 0: K-Planes' pull towards static planes did not help
@@ -85,6 +86,7 @@ PRESETS = {
 # (validation mask IoU 0.36-0.53 against 0.21 without; 0.8 and 0.99 lower), dynamic_area 1e-2 with it (runs R-W);
 # robust_final 1: the trim relaxed to nothing by the end (Z8-Z10: the static layer +1.9 dB at the same IoU);
 # persistence 0: level at equal steps, better at equal time, its steps cheaper (Z13-Z15, Z17-Z20)
+# dynamic_track None: a rigid path for the dynamic field did not find the motion from rest (screen track_8)
 DECOMP_DYNAMIC = dict(resolutions=(32, 64, 128), channels=8, hidden=32, time_resolution=32, density_bias=-1.0)
 PRESETS["decomp"] = {
     "default": _with(FAST["default"], {"resolutions": (32, 64, 128, 256), "color_padding": 1e-3},
@@ -92,7 +94,7 @@ PRESETS["decomp"] = {
                      mask_entropy_weight=1e-2, dynamic_area_weight=1e-2, shadow_weight=1e-1, persistence_weight=0.0,
                      static_delay=0.0, robust_static=0.9, robust_until=1.0, robust_patch=1, robust_share=0.5,
                      robust_release=1.0, robust_final=1.0, time_smoothness_weight=1e-2, time_staticness_weight=0.0,
-                     target_samples=2**15, steps_per_cell=2.0, dynamic_deformation=None),
+                     target_samples=2**15, steps_per_cell=2.0, dynamic_deformation=None, dynamic_track=None),
 }
 PRESETS["decomp"]["shadow"] = _with(PRESETS["decomp"]["default"], shadow=True)
 # deformed: the dynamic field as fastdef's, one canonical object seen through a grid deformation (no time planes

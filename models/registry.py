@@ -16,7 +16,14 @@ from torch import Tensor, nn
 from geometry.boxes import enclosing_cube
 from geometry.errors import InputError
 from models.decomposition import DecomposedField, DecompositionLoss, DecompositionRenderer
-from models.dynamic import DeformationConfig, DeformationField, DeformedField, GridDeformation, GridDeformationConfig
+from models.dynamic import (
+    DeformationConfig,
+    DeformationField,
+    DeformedField,
+    GridDeformation,
+    GridDeformationConfig,
+    TrackDeformation,
+)
 from models.fast import FastField, FastFieldConfig
 from models.nerf import NeRFField, NeRFFieldConfig
 from models.occupancy import OccupancyGrid
@@ -98,14 +105,18 @@ def _decomposition(values: dict, aabb: Tensor) -> nn.Module:
                              f"below 0 subtracts the other field's light")
     static = FastField(_fast_config(values["field"]), aabb)
     shadow = bool(values["shadow"])
-    deformation = values.get("dynamic_deformation")
-    if deformation and shadow:
-        raise InputError("decomp's shadow needs the space-time dynamic field; with dynamic_deformation set, turn "
-                         "the shadow off")
+    deformation, track = values.get("dynamic_deformation"), values.get("dynamic_track")
+    if (deformation or track) and shadow:
+        raise InputError("decomp's shadow needs the space-time dynamic field; with dynamic_deformation or "
+                         "dynamic_track set, turn the shadow off")
+    if deformation and track:
+        raise InputError("decomp's dynamic field takes one of dynamic_deformation and dynamic_track, not both")
     if deformation:  # fastdef as the dynamic field: one canonical object, its motion in a grid deformation
         canonical = FastField(_fast_config({**values["dynamic"], "time_resolution": None}), aabb)
         dynamic = DeformedField(canonical, GridDeformation(GridDeformationConfig(
             **{**deformation, "resolutions": tuple(deformation["resolutions"])}), aabb))
+    elif track:  # the dynamic field (its time planes, if any, for what the path does not explain) moved rigidly
+        dynamic = DeformedField(FastField(_fast_config(values["dynamic"]), aabb), TrackDeformation(int(track)))
     else:
         dynamic = FastField(_fast_config({**values["dynamic"], "aux_outputs": int(shadow)}), aabb)
     loss = DecompositionLoss(entropy=values["entropy_weight"], entropy_skew=values["entropy_skew"],

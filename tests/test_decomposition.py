@@ -351,6 +351,64 @@ def test_a_deformed_dynamic_field_composes_one_canonical_object_and_its_motion()
     assert isinstance(build_model(ModelConfig("decomp", "deformed"), BOX).field.dynamic, DeformedField)
 
 
+def test_a_track_is_piecewise_linear_through_its_knots_and_smooth_where_straight():
+    """TrackDeformation: the path passes through each knot at its time, is linear between (and held beyond the
+    clip's ends), every point moves by the same -p(t), and the smoothness is the knots' mean squared second
+    difference (zero on a straight path at a constant speed)."""
+    from models.dynamic import TrackDeformation
+
+    track = TrackDeformation(3)
+    with torch.no_grad():
+        track.knots.copy_(torch.tensor([[0.0, 0.0, 0.0], [1.0, 0.0, 0.0], [1.0, 2.0, 0.0]]))
+    times = torch.tensor([0.0, 0.25, 0.5, 0.75, 1.0, 1.5])
+    expected = torch.tensor([[0, 0, 0], [0.5, 0, 0], [1, 0, 0], [1, 1, 0], [1, 2, 0], [1, 2, 0]], dtype=torch.float32)
+    torch.testing.assert_close(track.position(times), expected)
+    points = torch.rand(6, 3)
+    torch.testing.assert_close(track(points, times[:, None]), -expected)
+    torch.testing.assert_close(track(points[:1], torch.tensor([[0.25]])), -expected[1:2])
+    # second difference (1, 2, 0) - 2 (1, 0, 0) + 0 = (-1, 2, 0): mean of its squares over the 3 coordinates
+    torch.testing.assert_close(track.regularizers({"time_smoothness"})["time_smoothness"], torch.tensor(5 / 3))
+    with torch.no_grad():
+        track.knots.copy_(torch.tensor([[0.0, 0.0, 0.0], [1.0, 1.0, 0.0], [2.0, 2.0, 0.0]]))
+    assert track.regularizers({"time_smoothness"})["time_smoothness"] == 0
+    assert track.regularizers({"tv"}) == {}
+    with pytest.raises(InputError, match="at least 2 knots"):
+        TrackDeformation(1)
+
+
+def test_a_tracked_dynamic_field_is_one_object_moved_along_its_path():
+    """``dynamic_track``: the dynamic field seen through a track: its density at time t is the unmoved field's at
+    x - p(t) (so the object sits at its canonical place plus p(t)); the path's smoothness joins the regularisers
+    and the path trains from the photometric loss; a shadow or a grid deformation beside it is refused."""
+    from models.dynamic import DeformedField, TrackDeformation
+    from models.presets import DECOMP_DYNAMIC
+
+    torch.manual_seed(0)
+    rigid = {"dynamic_track": 4, "dynamic": {**DECOMP_DYNAMIC, "resolutions": (8, 16), "time_resolution": None}}
+    model = build_model(ModelConfig("decomp", overrides=rigid), BOX)
+    dynamic = model.field.dynamic
+    assert isinstance(dynamic, DeformedField) and isinstance(dynamic.deformation, TrackDeformation)
+    assert dynamic.canonical.time_planes is None
+    points = torch.rand(30, 3) - 0.5
+    with torch.no_grad():
+        torch.testing.assert_close(dynamic.density(points, torch.full((30, 1), 0.7)), dynamic.canonical.density(points))
+        dynamic.deformation.knots[2:] = torch.tensor([0.2, -0.1, 0.05])  # t = 2/3 and later: moved by that
+        torch.testing.assert_close(dynamic.density(points, torch.full((30, 1), 0.8)),
+                                   dynamic.canonical.density(points - torch.tensor([0.2, -0.1, 0.05])))
+    assert "time_smoothness" in model.field.regularizers({"time_smoothness"})
+    out = model(_rays(), randomized=True, background=torch.ones(3))
+    losses = model.losses(out, torch.rand(_rays().shape[0], 3, generator=torch.Generator().manual_seed(1)))
+    sum(losses.values()).backward()
+    assert dynamic.deformation.knots.grad.abs().sum() > 0
+    with_planes = build_model(ModelConfig("decomp", overrides={"dynamic_track": 4}), BOX).field.dynamic
+    assert with_planes.canonical.time_planes is not None  # the residual: what the path does not explain
+    with pytest.raises(InputError, match="shadow"):
+        build_model(ModelConfig("decomp", "shadow", overrides={"dynamic_track": 4}), BOX)
+    with pytest.raises(InputError, match="not both"):
+        build_model(ModelConfig("decomp", overrides={"dynamic_track": 4, "dynamic_deformation": {
+            "resolutions": (8,), "channels": 2, "time_resolution": 2, "hidden": 4}}), BOX)
+
+
 def test_distortion_terms_train_each_field_from_its_own_weights():
     """``distortion_weight``: while the static field is robust, the distortion of the total density trains the
     dynamic field (the static part is detached there) and the static field's own render has one of its own."""

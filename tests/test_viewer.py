@@ -24,17 +24,8 @@ from pipeline.train import TrainConfig, train
 viser = pytest.importorskip("viser", reason="the viewer needs viser (pip install viser; make venv installs it)")
 
 from pipeline.pacing import FairLock, RenderBudget, live_width  # noqa: E402
-from pipeline.viewer import (  # noqa: E402
-    BrowserCamera,
-    Viewer,
-    ViewSettings,
-    _ClientState,
-    check_address,
-    layer_renderers,
-    open_viewer,
-    render_image,
-    viewer_layers,
-)
+from pipeline.view_render import BrowserCamera, ViewSettings, layer_renderers, render_image, viewer_layers  # noqa: E402
+from pipeline.viewer import Viewer, _ClientState, check_address, open_viewer  # noqa: E402
 
 
 @pytest.fixture(scope="module")

@@ -152,3 +152,11 @@ def save_montage(path: Path, rows: list[list[Tensor]], tile: int) -> None:
 
     grid = np.concatenate([np.concatenate([fit_tile(i) for i in row], axis=1) for row in rows], axis=0)
     save_rgb(path, torch.from_numpy(grid))
+
+
+def composite_over(rgba: Tensor, background: Tensor) -> Tensor:
+    """``[..., 3 or 4]`` in [0, 1] -> ``[..., 3]``: ``rgb * a + background * (1 - a)``."""
+    if rgba.shape[-1] == 3:
+        return rgba
+    alpha = rgba[..., 3:]
+    return rgba[..., :3] * alpha + background.to(rgba) * (1 - alpha)

@@ -60,6 +60,17 @@ EARLIER_PRESET = {"robust_final": 0.0, "persistence_weight": 3e-3, "dynamic_area
                   "robust_release": 1.0, "error_sampling": 0.0}
 
 
+def dynamic_field_label(resolved: dict) -> str:
+    """The dynamic field a screen trained: space-time planes, fastdef's deformation, or a track (with or without
+    the field's own time planes)."""
+    if resolved.get("dynamic_deformation"):
+        return "deformed"
+    if resolved.get("dynamic_track"):
+        planes = (resolved.get("dynamic") or {}).get("time_resolution")
+        return f"track of {resolved['dynamic_track']} knots" + (" + space-time" if planes else ", rigid")
+    return "space-time"
+
+
 def screen_rows(records: dict[str, dict]) -> list[str]:
     """The validation screens (``bench/decomposition_screen.py``) with the settings they varied as each run
     resolved them: the earlier preset's first, then the current one's (step budgets, then time budgets)."""
@@ -73,7 +84,7 @@ def screen_rows(records: dict[str, dict]) -> list[str]:
         values = " | ".join(f"{resolved.get(key, EARLIER_PRESET[key]):g}" for key in SCREENED)
         m = record["metrics"]
         minutes = f"{record['minutes']:g}" if record.get("minutes") else "-"
-        dynamic = "deformed" if resolved.get("dynamic_deformation") else "space-time"
+        dynamic = dynamic_field_label(resolved)
         rows.append(f"| `{record['setting']}` | {record['seed']} | {minutes} | {record['steps']} | {values} | "
                     f"{dynamic} | {_fmt(m.get('mask_iou'), 3)} | {_fmt(m.get('static_psnr'))} | {_fmt(m.get('psnr'))} |")
     return rows

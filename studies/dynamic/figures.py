@@ -8,8 +8,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from pipeline.data.datasets import composite_over
-from pipeline.data.images import read_float_rgb, save_montage
+from pipeline.data.images import composite_over, read_float_rgb, save_montage
 from pipeline.io import atomic_write_json
 from pipeline.plots import plot_curves
 from studies.dynamic.records import NEW_MODEL, SCENES, pick

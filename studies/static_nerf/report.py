@@ -14,8 +14,7 @@ import numpy as np
 import torch
 
 from geometry.errors import InputError
-from pipeline.data.datasets import composite_over
-from pipeline.data.images import read_float_rgb, save_montage
+from pipeline.data.images import composite_over, read_float_rgb, save_montage
 from pipeline.io import atomic_write_bytes
 from pipeline.plots import plot_curves
 from studies.static_nerf.ablations import ABLATIONS, FAST_BASE, NERF_BASE
