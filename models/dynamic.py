@@ -108,9 +108,10 @@ class GridDeformation(nn.Module):
 class TrackDeformation(nn.Module):
     """One translation per time, shared by every point: ``dx(x, t) = -p(t)``, the path ``p`` piecewise linear
     through ``knots`` positions (world units, starting at 0) spaced evenly over the clip. A rigid motion prior for
-    a moving object seen by one camera a time: where it is at one time is tied to where it is at the frames
-    around it, so their cameras triangulate it, while a field with a density per time can put each frame's copy
-    anywhere along that frame's rays."""
+    a moving object seen by one camera a time: one shape for every time, whose size in each frame ties its depth,
+    where a field with a density per time can put each frame's copy anywhere along that frame's rays (a smooth
+    path alone cannot: bench/path_triangulation.py). Learnt from rest, the path does not find a motion larger
+    than the object (the decomposition's screen ``track_8``, docs/experiments.md)."""
 
     def __init__(self, knots: int):
         super().__init__()
