@@ -10,7 +10,7 @@ import contextlib
 import signal
 import sys
 
-from cli import commands
+from cli import runs, studies
 from geometry.errors import InputError, Interrupted, RunError
 
 EXIT_RUN_FAILED = 1
@@ -24,7 +24,7 @@ def build_parser() -> argparse.ArgumentParser:
         description="Neural radiance fields from monocular video and posed images, fast on a CPU.",
     )
     sub = parser.add_subparsers(dest="command", metavar="COMMAND", required=True)
-    for register in commands.REGISTRY:
+    for register in studies.REGISTRY + runs.REGISTRY:
         register(sub)
     return parser
 

@@ -26,7 +26,7 @@ from geometry.triangulation import hat_weights
 from models.encodings import PositionalEncoding
 from models.field import FieldOutput, RadianceField, encode_time, require_times, summed_regularizers
 from models.mlp import MLP
-from models.planes import TimePlanes, TriPlaneEncoding, space_time_features
+from models.planes import TimePlanes, TriPlaneEncoding, mean_squared_second_difference, space_time_features
 from models.rendering import HierarchicalRenderer, OccupancyRenderer
 
 
@@ -131,7 +131,7 @@ class TrackDeformation(nn.Module):
         """``time_smoothness``: the mean squared second difference of the knots (a path without jerks)."""
         if "time_smoothness" not in names or len(self.knots) < 3:
             return {}
-        return {"time_smoothness": (self.knots[2:] - 2 * self.knots[1:-1] + self.knots[:-2]).pow(2).mean()}
+        return {"time_smoothness": mean_squared_second_difference(self.knots, dim=0)}
 
 
 class DeformedField(RadianceField):

@@ -54,6 +54,13 @@ def space_time_features(space: "TriPlaneEncoding", time: "TimePlanes", x: Tensor
     return sample_plane_product([[s, p] for s, p in zip(space.planes, time.planes)], coords)
 
 
+def mean_squared_second_difference(values: Tensor, dim: int) -> Tensor:
+    """Mean of ``(v[i+1] - 2 v[i] + v[i-1])^2`` along ``dim`` (of at least 3 entries): a path or a time
+    series' jerk, the temporal smoothness of time planes and of a track."""
+    n = values.shape[dim]
+    return (values.narrow(dim, 2, n - 2) - 2 * values.narrow(dim, 1, n - 2) + values.narrow(dim, 0, n - 2)).pow(2).mean()
+
+
 def plane_parameter(values: Tensor) -> nn.Parameter:
     """A plane level ``[P, C, H, W]`` as a parameter stored channel-last (its shape and values unchanged): the
     layout the fused kernel reads and writes its gradient in, so neither a render's chunks nor a training step
@@ -132,7 +139,7 @@ class TimePlanes(Encoding):
             if self.smooth_ends:  # time is dim 2 of [3, C, T, R]
                 planes = F.pad(planes, (0, 0, 1, 1), mode="reflect")
             if planes.shape[2] >= 3:
-                total = total + (planes[:, :, 2:] - 2 * planes[:, :, 1:-1] + planes[:, :, :-2]).pow(2).mean()
+                total = total + mean_squared_second_difference(planes, dim=2)
         return total / len(self.planes)
 
     def staticness(self) -> Tensor:

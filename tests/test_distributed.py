@@ -368,8 +368,8 @@ def test_train_nproc_0_is_refused_in_one_line(capsys, tmp_path):
 
 
 def test_the_torchrun_command_line_parses_back_to_the_same_arguments():
-    from cli.commands import TRAIN_FLAGS
     from cli.launch import train_argv
+    from cli.runs import TRAIN_FLAGS
 
     parser = build_parser()
     args = parser.parse_args(["train", "--data", "d", "--out", "r", "--steps", "7", "--lr", "0.0123456789",
