@@ -58,6 +58,14 @@ SETTINGS = {
     # alone (one shape for every time) or with its time planes for what the path does not explain
     "track_8": {"dynamic_track": 8, "dynamic": {**DECOMP_DYNAMIC, "time_resolution": None}},
     "track_8_residual": {"dynamic_track": 8},
+    # the dynamic field looked up only in its own occupancy grid's cells (DecomposedField.dynamic_grid): from the
+    # start, or after a quarter of training (until then everywhere); cheaper steps, so screened at equal time
+    "dynamic_grid": {"dynamic_occupancy": True},
+    "dynamic_grid_from_0.25": {"dynamic_occupancy": True, "dynamic_sparse_from": 0.25},
+    # its cells empty below an opacity of 1e-2 a step, never lowered to the mean (the grid may empty)
+    "dynamic_grid_absolute": {"dynamic_occupancy": True, "dynamic_threshold": 1e-2},
+    "dynamic_grid_absolute_from_0.25": {"dynamic_occupancy": True, "dynamic_threshold": 1e-2,
+                                        "dynamic_sparse_from": 0.25},
 }
 KEPT = ("mask_iou", "mask_f1", "static_psnr", "static_psnr_pooled", "psnr", "psnr_pooled")
 
@@ -93,10 +101,11 @@ def main() -> None:
     parser.add_argument("--minutes", type=float, default=None,
                         help="train each setting this long instead of --steps (run nothing else meanwhile)")
     parser.add_argument("--chamfer", action="store_true", help="also export and score the static mesh")
+    parser.add_argument("--tag", default="", help="a suffix of the record's name (a rerun beside earlier ones)")
     args = parser.parse_args()
     for name in args.settings:
         tag = (f"_seed{args.seed}" if args.seed else "") + (f"_{args.minutes:g}min" if args.minutes else "") + \
-            ("_chamfer" if args.chamfer else "")
+            ("_chamfer" if args.chamfer else "") + (f"_{args.tag}" if args.tag else "")
         record = {"cpu": cpu_record(), **screen(name, args.steps, args.seed, args.minutes, tag, args.chamfer)}
         atomic_write_json(RESULTS / f"screen_{name}{tag}.json", record)
         print(json.dumps({"setting": name, **record["metrics"]}), flush=True)

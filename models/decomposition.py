@@ -25,7 +25,7 @@ Nothing in the photometric loss says which field should explain a pixel; D²NeRF
 - with the shadow field, a penalty on the shadow it renders, ``sum_i T_i alpha_s,i rho_i^2``: a shadow only where
   the static colour needs darkening.
 
-Three options of ours aim at a split within a CPU budget of minutes rather than D²NeRF's 100k steps
+Four options of ours aim at a split within a CPU budget of minutes rather than D²NeRF's 100k steps
 (docs/experiments.md, reports/decomposition):
 - ``robust_static`` (on in the default preset, 0.9): the static field learns from its own render only, with
   RobustNeRF's trimmed loss: the rays whose error is above the batch's 0.9 quantile do not pull on it. A moving
@@ -39,7 +39,12 @@ Three options of ours aim at a split within a CPU budget of minutes rather than 
   ``sum_i T_i (1 - exp(-min(sigma_d(x, t), sigma_d(x, t')) delta))``: what the dynamic field holds at two times
   does not move, so it is pushed out of the dynamic field (the static one holds it);
 - ``static_delay`` (off): over the first part of training the static field does not learn, so the space-time
-  field fits the video first, moving parts included.
+  field fits the video first, moving parts included;
+- a dynamic occupancy grid (on in the default preset, from a quarter of training): the dynamic field is looked
+  up only in the cells of its own grid where its opacity a step is above a threshold and counts as empty
+  elsewhere. What moves fills a few per cent of a scene, so most samples need the static field alone (the
+  synthetic benchmark made 1.6x the steps), and the dynamic field's haze no longer lies over the static
+  field's space.
 """
 
 from __future__ import annotations
@@ -108,6 +113,13 @@ def ramped(weight: float, start_fraction: float, progress: float) -> float:
     return weight * start_fraction ** (1.0 - min(max(progress, 0.0), 1.0))
 
 
+def scattered(values: Tensor, where: Tensor) -> Tensor:
+    """``values [M, ...]`` at the true entries of ``where [N]`` (M of them), zeros elsewhere: ``[N, ...]``
+    (differentiable in ``values``)."""
+    out = values.new_zeros(where.shape + values.shape[1:])
+    return out.index_put((where,), values)
+
+
 class DecomposedField(RadianceField):
     """A static and a dynamic field summed (see the module docstring). As a plain field (``forward``) the colour
     is the density-weighted mix ``(sigma_s c_s' + sigma_d c_d) / (sigma_s + sigma_d)``, what any renderer
@@ -115,11 +127,21 @@ class DecomposedField(RadianceField):
     exactly from ``extras``."""
 
     def __init__(self, static: RadianceField, dynamic: RadianceField, shadow: bool = False,
-                 persistence: bool = False):
+                 persistence: bool = False, dynamic_grid: OccupancyGrid | None = None):
+        """``dynamic_grid``: an occupancy grid of the dynamic field alone (the union over time); where its cells
+        are empty the dynamic field is not evaluated and counts as empty (``dynamic_sparse``). What moves fills
+        a few per cent of a scene, so most samples need the static field only."""
         super().__init__()
         if shadow and not getattr(getattr(dynamic, "config", None), "aux_outputs", 0):
             raise ValueError("a shadow needs a dynamic field with an auxiliary output (FastFieldConfig.aux_outputs)")
+        if shadow and dynamic_grid is not None:
+            raise ValueError("a shadow darkens the static field anywhere, so the dynamic field cannot be skipped "
+                             "where it is empty: use the shadow or the dynamic occupancy grid, not both")
         self.static, self.dynamic, self.shadow, self.persistence = static, dynamic, shadow, persistence
+        self.dynamic_grid = dynamic_grid
+        # the dynamic field is looked up only in dynamic_grid's occupied cells (the renderer turns this off early
+        # in training, DecompositionLoss.dynamic_sparse_from, while the dynamic field is still finding its place)
+        self.dynamic_sparse = dynamic_grid is not None
         self.static_frozen = False  # set by the renderer early in training (DecompositionLoss.static_delay)
         # set by the renderer for each training render while the static field is robust (DecompositionLoss.
         # robust_static): the total density (the renderer's transmittance and opacity) then carries the dynamic
@@ -130,7 +152,7 @@ class DecomposedField(RadianceField):
         times = require_times(times, "the decomposition model")
         with torch.set_grad_enabled(torch.is_grad_enabled() and not self.static_frozen):
             static = self.static(positions, viewdirs)
-        dynamic = self.dynamic(positions, viewdirs, times)
+        dynamic = self._dynamic(positions, viewdirs, times)
         static_rgb = static.rgb
         extras = {"static_density": static.density, "dynamic_density": dynamic.density, "dynamic_rgb": dynamic.rgb}
         if self.shadow:
@@ -148,7 +170,21 @@ class DecomposedField(RadianceField):
         return FieldOutput(density=density, rgb=mix, extras=extras)
 
     def density(self, positions: Tensor, times: Tensor | None = None) -> Tensor:
-        return self.static.density(positions) + self.dynamic.density(positions, times)
+        if not self.dynamic_sparse:
+            return self.static.density(positions) + self.dynamic.density(positions, times)
+        where = self.dynamic_grid.query(positions)
+        dynamic = self.dynamic.density(positions[where], None if times is None else times[where])
+        return self.static.density(positions).index_put((where,), dynamic, accumulate=True)
+
+    def _dynamic(self, positions: Tensor, viewdirs: Tensor, times: Tensor) -> FieldOutput:
+        """The dynamic field at ``positions [N, 3]``; with ``dynamic_sparse`` looked up only inside its grid's
+        occupied cells, empty (density and colour 0) elsewhere."""
+        if not self.dynamic_sparse:
+            return self.dynamic(positions, viewdirs, times)
+        where = self.dynamic_grid.query(positions)
+        inside = self.dynamic(positions[where], viewdirs[where], times[where])
+        return FieldOutput(density=scattered(inside.density, where), rgb=scattered(inside.rgb, where),
+                           extras={name: scattered(value, where) for name, value in inside.extras.items()})
 
     def regularizers(self, names: set[str]) -> dict[str, Tensor]:
         return summed_regularizers((self.static, self.dynamic), names)
@@ -165,6 +201,9 @@ class DecompositionLoss:
     persistence: float = 0.0  # > 0: the dynamic opacity that is there at two times (see DecompositionRenderer)
     mask_entropy: float = 0.0  # skewed binary entropy of each pixel's mask (D²NeRF's pixel blend loss), ramped too
     static_delay: float = 0.0  # the static field learns nothing over this first fraction of training
+    # with a dynamic occupancy grid (DecomposedField.dynamic_grid): from this fraction of training on, the dynamic
+    # field is looked up only in the grid's occupied cells; before it, everywhere, so it can take what moves
+    dynamic_sparse_from: float = 0.0
     # in (0, 1): the static field learns from its own render only, on the rays whose error is below this quantile
     # of the batch's (RobustNeRF's trimmed loss); the full render trains the dynamic field alone. 0: off
     robust_static: float = 0.0
@@ -196,6 +235,11 @@ class DecompositionRenderer(OccupancyRenderer):
         super().before_step(step, progress)
         self.progress = progress
         self.field.static_frozen = progress < self.decomposition.static_delay
+        grid = self.field.dynamic_grid
+        if grid is not None:
+            if self.update_every and step % self.update_every == 0:  # probed with the dynamic density alone
+                grid.update(self.field.dynamic.density, self.step_size, self.probe_fraction)
+            self.field.dynamic_sparse = progress >= self.decomposition.dynamic_sparse_from
 
     def forward(self, rays: RayBundle, randomized: bool, background: Tensor | None = None,
                 generator: torch.Generator | None = None) -> RenderOutput:

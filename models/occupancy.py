@@ -22,11 +22,14 @@ from torch import Tensor, nn
 
 class OccupancyGrid(nn.Module):
     def __init__(self, aabb: Tensor, resolution: int = 64, decay: float = 0.95, threshold: float = 0.01,
-                 dilate: bool = False, time_bins: int = 1):
+                 dilate: bool = False, time_bins: int = 1, absolute: bool = False):
         """``dilate``: also mark the 26 neighbours of occupied cells, so rays that graze a cell's thin sliver of
-        content (which random probes may miss) are still sampled; exact rims for about twice the samples."""
+        content (which random probes may miss) are still sampled; exact rims for about twice the samples.
+        ``absolute``: the threshold alone decides, never lowered to the mean: a grid that may empty, for a field
+        that should be empty nearly everywhere (a decomposition's dynamic field)."""
         super().__init__()
         self.resolution, self.decay, self.threshold, self.dilate = resolution, decay, threshold, dilate
+        self.absolute = absolute
         self.time_bins = time_bins
         self.register_buffer("aabb", aabb.clone().float())
         # EMA of probed densities per time bin; -1 marks a cell never probed, which counts as occupied
@@ -114,7 +117,9 @@ class OccupancyGrid(nn.Module):
         threshold (or the mean, if lower), or where it was never probed; dilated by a cell with ``dilate``."""
         known = self.density >= 0
         alpha = 1 - torch.exp(-self.density.clamp(min=0) * step_size)
-        occupied = ~known | (alpha > min(self.threshold, float(alpha[known].mean())))
+        threshold = self.threshold if self.absolute or not bool(known.any()) else \
+            min(self.threshold, float(alpha[known].mean()))
+        occupied = ~known | (alpha > threshold)
         if self.dilate:
             occupied = torch.nn.functional.max_pool3d(occupied[:, None].float(), 3, stride=1, padding=1)[:, 0] > 0
         self.occupied = occupied

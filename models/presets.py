@@ -53,7 +53,8 @@ PRESETS = {
     # are in docs/experiments.md.
     # time_resolution 32: time cells ~ a quarter of a D-NeRF scene's frames (16 and 64 scored lower or the same)
     # resolutions (32..256) and channels 16: four levels at twice fast's channels (the 512 level cost more steps;
-    # three levels, to 128, led at 5 minutes on validation and wait for a check at 15: docs/experiments.md)
+    # three levels, to 128, led on validation at 5 and 15 minutes and replace them with the next six-scene
+    # rerun: docs/experiments.md)
     # color_padding, color_leak: a widened sigmoid with a slope beyond it, so dark colours cannot die
     # time_smoothness_weight 1e-2 (default): a tie between neighbouring times (1e-1 lower, 1e-3 within the spread)
     # time_staticness_weight 0: K-Planes' pull towards static planes did not help
@@ -87,6 +88,9 @@ PRESETS = {
 # robust_final 1: the trim relaxed to nothing by the end (Z8-Z10: the static layer +1.9 dB at the same IoU);
 # persistence 0: level at equal steps, better at equal time, its steps cheaper (Z13-Z15, Z17-Z20)
 # dynamic_track None: a rigid path for the dynamic field did not find the motion from rest (screen track_8)
+# dynamic_occupancy, dynamic_sparse_from 0.25, dynamic_threshold 1e-2: from a quarter of training on, the dynamic
+# field is looked up only in its own grid's cells, empty below an opacity of 1e-2 a step (two seeds at 2.5
+# minutes: validation IoU 0.603/0.638, static 26.60/24.77 dB against 0.582/0.551, 24.90/22.55 without)
 DECOMP_DYNAMIC = dict(resolutions=(32, 64, 128), channels=8, hidden=32, time_resolution=32, density_bias=-1.0)
 PRESETS["decomp"] = {
     "default": _with(FAST["default"], {"resolutions": (32, 64, 128, 256), "color_padding": 1e-3},
@@ -94,9 +98,11 @@ PRESETS["decomp"] = {
                      mask_entropy_weight=1e-2, dynamic_area_weight=1e-2, shadow_weight=1e-1, persistence_weight=0.0,
                      static_delay=0.0, robust_static=0.9, robust_until=1.0, robust_patch=1, robust_share=0.5,
                      robust_release=1.0, robust_final=1.0, time_smoothness_weight=1e-2, time_staticness_weight=0.0,
-                     target_samples=2**15, steps_per_cell=2.0, dynamic_deformation=None, dynamic_track=None),
+                     target_samples=2**15, steps_per_cell=2.0, dynamic_deformation=None, dynamic_track=None,
+                     dynamic_occupancy=True, dynamic_sparse_from=0.25, dynamic_threshold=1e-2),
 }
-PRESETS["decomp"]["shadow"] = _with(PRESETS["decomp"]["default"], shadow=True)
+# shadow: a shadow darkens the static colour anywhere, so the dynamic field is looked up everywhere beside it
+PRESETS["decomp"]["shadow"] = _with(PRESETS["decomp"]["default"], shadow=True, dynamic_occupancy=False)
 # deformed: the dynamic field as fastdef's, one canonical object seen through a grid deformation (no time planes
 # of its own), for what moves by deforming; on the synthetic video's validation frames it scored below the
 # default (mask IoU 0.46 against 0.59, screen "deformed" in docs/experiments.md)

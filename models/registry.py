@@ -126,8 +126,20 @@ def _decomposition(values: dict, aabb: Tensor) -> nn.Module:
                              static_delay=values["static_delay"], robust_static=values["robust_static"],
                              robust_until=values["robust_until"], robust_patch=values["robust_patch"],
                              robust_share=values["robust_share"], robust_release=values["robust_release"],
-                             robust_final=values["robust_final"])
-    field = DecomposedField(static, dynamic, shadow, persistence=values["persistence_weight"] > 0)
+                             robust_final=values["robust_final"],
+                             dynamic_sparse_from=values.get("dynamic_sparse_from", 0.0))
+    # the dynamic field's own grid, half the renderer's resolution (a probe of every cell costs an eighth), its
+    # cells dilated by one: what moves is looked up with a margin around where it was seen; with
+    # dynamic_threshold, a cell is empty below that opacity a step (else the renderer's grid's rule)
+    threshold = values.get("dynamic_threshold")
+    dynamic_grid = OccupancyGrid(enclosing_cube(aabb), max(8, values["grid_resolution"] // 2), dilate=True,
+                                 **({} if threshold is None else dict(threshold=threshold, absolute=True))) \
+        if values.get("dynamic_occupancy") else None
+    if dynamic_grid is not None and shadow:
+        raise InputError("decomp's shadow darkens the static field anywhere, so the dynamic field cannot be skipped "
+                         "where it is empty: set dynamic_occupancy false with the shadow")
+    field = DecomposedField(static, dynamic, shadow, persistence=values["persistence_weight"] > 0,
+                            dynamic_grid=dynamic_grid)
     return DecompositionRenderer(field, _grid(values, aabb), loss,
                                  **_occupancy_settings(values))
 
@@ -172,6 +184,11 @@ def help_text() -> str:
     return "; ".join(f"{spec.name} ({spec.summary}; presets {presets(spec)})" for spec in MODELS.values())
 
 
+# Sampler settings added after runs were saved without them whose preset value changes the model's parts (its
+# state dict): a saved run that lacks one was trained without the part, so it gets this value, not the preset's.
+BEFORE_THEY_EXISTED = {"dynamic_occupancy": False}
+
+
 @dataclass(frozen=True)
 class ModelConfig:
     name: str = "nerf"
@@ -195,14 +212,16 @@ class ModelConfig:
 
     def _saved_values(self) -> dict:
         """The saved settings. A field setting the run does not record takes the field's default (a setting added
-        later defaults to the behaviour before it); a sampler or training setting it lacks, the preset's."""
+        later defaults to the behaviour before it); a sampler or training setting it lacks, the preset's, or for
+        one that adds a part to the model (BEFORE_THEY_EXISTED), the value it had before it existed."""
         preset = self._preset_values(without_overrides=True)  # raises for an unknown model or preset
         saved_field = dict(self.saved.get("field", {}))
         unknown = sorted(set(saved_field) - {f.name for f in fields(self.spec.field_config)})
         if unknown:
             raise InputError(f"the run's config.json names {self.name} field settings this version does not know "
                              f"({', '.join(unknown)}); train it again with this version")
-        return {**preset, **deepcopy(self.saved), "field": deepcopy(saved_field)}
+        earlier = {key: value for key, value in BEFORE_THEY_EXISTED.items() if key in preset}
+        return {**preset, **earlier, **deepcopy(self.saved), "field": deepcopy(saved_field)}
 
     def _preset_values(self, without_overrides: bool = False) -> dict:
         spec = self.spec

@@ -25,6 +25,7 @@ import torch.distributed as dist
 from torch import Tensor
 
 from geometry.errors import InputError, RunError
+from models.occupancy import OccupancyGrid
 
 TIMEOUT_VARIABLE = "VIDNERF_DIST_TIMEOUT"
 DEFAULT_TIMEOUT_S = 300.0
@@ -360,12 +361,13 @@ class TrainSync(Rendezvous):
         broadcast_parameters(model, self.group)
 
     def before_step(self, model, step: int, progress: float) -> None:
-        """``model.before_step``; when that refreshed its occupancy grid, the ranks' grids are combined."""
-        grid = getattr(model, "grid", None)
-        occupied = getattr(grid, "occupied", None)
+        """``model.before_step``; each occupancy grid it refreshed (the renderer's, a decomposition's dynamic
+        one) is combined over the ranks."""
+        grids = [(grid, grid.occupied) for grid in model.modules() if isinstance(grid, OccupancyGrid)]
         model.before_step(step, progress)
-        if self.group.active and grid is not None and grid.occupied is not occupied:  # update() sets a new tensor
-            combine_grid_max(grid, model.step_size, self.group)
+        for grid, occupied in grids:
+            if self.group.active and grid.occupied is not occupied:  # update() sets a new tensor
+                combine_grid_max(grid, model.step_size, self.group)
 
     def all_finite(self, finite: bool) -> bool:
         return all_true(finite, self.group)

@@ -123,6 +123,20 @@ def test_a_saved_run_lacking_a_field_setting_gets_the_fields_default_and_an_unkn
         registry.ModelConfig("fast", "small", saved=saved).resolved()
 
 
+def test_a_saved_decomposition_from_before_the_dynamic_grid_loads_without_one():
+    """``dynamic_occupancy`` adds a grid to the model: a run saved before the setting existed gets no grid (the
+    state dict it saved has none), whatever the preset says today; one that recorded it keeps its value."""
+    box = torch.tensor([[-1.0] * 3, [1.0] * 3])
+    saved = registry.ModelConfig("decomp").resolved()
+    assert saved["dynamic_occupancy"] is True
+    state = registry.build_model(registry.ModelConfig("decomp", saved=saved), box).state_dict()
+    assert any(key.startswith("field.dynamic_grid.") for key in state)
+    del saved["dynamic_occupancy"]
+    old = registry.build_model(registry.ModelConfig("decomp", saved=saved), box)
+    assert old.field.dynamic_grid is None
+    old.load_state_dict({k: v for k, v in state.items() if not k.startswith("field.dynamic_grid.")})
+
+
 def test_corrupted_checkpoint_is_refused_with_a_clear_error(synthetic_scene, tmp_path, capsys):
     run = tmp_path / "run"
     train(_config(synthetic_scene, steps=2), run, show_progress=False)

@@ -409,6 +409,74 @@ def test_a_tracked_dynamic_field_is_one_object_moved_along_its_path():
             "resolutions": (8,), "channels": 2, "time_resolution": 2, "hidden": 4}}), BOX)
 
 
+class CountingBlob(BlobField):
+    """A :class:`BlobField` that counts the points it is looked up at."""
+
+    def __init__(self, *args, **kwargs):
+        super().__init__(*args, **kwargs)
+        self.looked_up = 0
+
+    def density(self, positions, times=None):
+        self.looked_up += positions.reshape(-1, 3).shape[0]
+        return super().density(positions, times)
+
+
+def test_a_dynamic_occupancy_grid_looks_the_dynamic_field_up_only_where_it_holds_something():
+    """With its own grid (probed with its density alone) the dynamic field is looked up only in that grid's
+    occupied cells, around its blob, and counts as empty elsewhere: there the field is the static one; inside
+    it is both fields' sum as without the grid; ``density`` agrees with ``forward``."""
+    static, dynamic = BlobField((0.0, 0.0, 0.5), 2.0, (0.2, 0.4, 0.6)), CountingBlob((0.5, 0.5, -0.5), 8.0, (1., 0., 0.))
+    grid = OccupancyGrid(BOX, 8, dilate=True)
+    field = DecomposedField(static, dynamic, dynamic_grid=grid)
+    grid.update(dynamic.density, step_size=0.05)
+    points = torch.rand(4000, 3, generator=torch.Generator().manual_seed(0)) * 2 - 1
+    dirs, times = torch.nn.functional.normalize(torch.ones(4000, 3), dim=-1), torch.full((4000, 1), 0.4)
+    inside = grid.query(points)
+    assert 0.02 < inside.float().mean() < 0.6  # the blob's cells and their neighbours, not the whole box
+    dynamic.looked_up = 0
+    out = field(points, dirs, times)
+    assert dynamic.looked_up == int(inside.sum())
+    expected = static.density(points) + torch.where(inside, dynamic.density(points, times), 0.0)
+    torch.testing.assert_close(out.density, expected)
+    torch.testing.assert_close(field.density(points, times), expected)
+    torch.testing.assert_close(out.rgb[~inside], static.colour.expand(int((~inside).sum()), 3))
+    assert torch.all(out.extras["dynamic_density"][~inside] == 0)
+    # what the grid leaves out is little: the blob's density there is below a step's opacity threshold
+    outside_alpha = 1 - torch.exp(-dynamic.density(points[~inside], times[~inside]) * 0.05)
+    assert float(outside_alpha.max()) < 0.01
+    field.dynamic_sparse = False  # looked up everywhere again
+    full = static.density(points) + dynamic.density(points, times)
+    torch.testing.assert_close(field(points, dirs, times).density, full)
+
+
+def test_the_dynamic_grid_is_probed_with_the_dynamic_field_and_used_from_its_start_fraction():
+    """``dynamic_occupancy``: a grid at half the renderer's resolution; each refresh probes it with the dynamic
+    density; the dynamic field is looked up sparsely only from ``dynamic_sparse_from`` on; the shadow, which
+    darkens the static field anywhere, is refused beside it (its preset has no dynamic grid)."""
+    torch.manual_seed(0)
+    model = build_model(ModelConfig("decomp", overrides={"dynamic_occupancy": True, "dynamic_sparse_from": 0.5,
+                                                          "grid_resolution": 16}), BOX)
+    grid = model.field.dynamic_grid
+    assert grid.resolution == 8 and model.grid.resolution == 16 and bool((grid.density < 0).all())
+    model.before_step(0, progress=0.2)
+    assert bool((grid.density >= 0).all()) and not model.field.dynamic_sparse
+    points = torch.rand(64, 3) * 2 - 1
+    model.before_step(1, progress=0.5)
+    assert model.field.dynamic_sparse
+    with torch.no_grad():
+        where = grid.query(points)
+        expected = model.field.static.density(points) + \
+            torch.where(where, model.field.dynamic.density(points, torch.full((64, 1), 0.3)), 0.0)
+        torch.testing.assert_close(model.field.density(points, torch.full((64, 1), 0.3)), expected)
+    default = build_model(ModelConfig("decomp"), BOX)  # the preset's: empty below 1e-2 a step, from a quarter on
+    assert default.field.dynamic_grid.absolute and default.field.dynamic_grid.threshold == 1e-2
+    assert default.decomposition.dynamic_sparse_from == 0.25
+    assert build_model(ModelConfig("decomp", overrides={"dynamic_occupancy": False}), BOX).field.dynamic_grid is None
+    assert build_model(ModelConfig("decomp", "shadow"), BOX).field.dynamic_grid is None
+    with pytest.raises(InputError, match="shadow"):
+        build_model(ModelConfig("decomp", "shadow", overrides={"dynamic_occupancy": True}), BOX)
+
+
 def test_distortion_terms_train_each_field_from_its_own_weights():
     """``distortion_weight``: while the static field is robust, the distortion of the total density trains the
     dynamic field (the static part is detached there) and the static field's own render has one of its own."""

@@ -67,6 +67,26 @@ def test_occupancy_grid_marks_exactly_the_cells_the_ball_touches():
     assert not grid.query(torch.tensor([[2.0, 0.0, 0.0]])).any()  # outside the box
 
 
+def test_an_absolute_grid_empties_where_a_relative_one_keeps_the_cells_above_the_mean():
+    """A faint haze (opacity up to 2e-3 a step, rising along x) alone: the default grid lowers its threshold to
+    the mean opacity and keeps the denser half; with ``absolute`` the threshold of 0.01 stands and the grid
+    empties. With a dense ball in the haze (mean opacity above 0.01) both keep the ball's cells alone."""
+    ball = Ball(radius=0.7)
+    haze = lambda p, t: 0.02 * (1 + p[..., 0] / 1.5)  # noqa: E731  below 1 - exp(-0.04 * 0.05) = 2e-3 a step
+    with_ball = lambda p, t: torch.maximum(ball.density(p), haze(p, t))  # noqa: E731
+    relative, absolute = OccupancyGrid(AABB, resolution=8), OccupancyGrid(AABB, resolution=8, absolute=True)
+    for grid in (relative, absolute):
+        grid.update(haze, step_size=0.05)
+    assert 0.4 < relative.occupied_fraction() < 0.6 and not bool(absolute.occupied.any())
+    assert bool(relative.query(AABB[1:] * 0.95).all()) and not relative.query(AABB[:1] * 0.95).any()
+    for grid in (relative, absolute):
+        torch.manual_seed(0)  # the same probe points in both
+        grid.update(with_ball, step_size=0.05)
+    assert bool(absolute.query(torch.zeros(1, 3)).all()) and 0 < absolute.occupied_fraction() < 0.5
+    assert torch.equal(absolute.occupied, relative.occupied)
+    assert not absolute.query(AABB[1:] * 0.95).any()  # a corner cell: haze only
+
+
 def test_occupancy_renderer_matches_a_dense_reference_on_an_analytic_field():
     cameras = _camera(size=12)
     rays = image_rays(cameras, 0, near=2.0, far=6.0)

@@ -62,13 +62,19 @@ EARLIER_PRESET = {"robust_final": 0.0, "persistence_weight": 3e-3, "dynamic_area
 
 def dynamic_field_label(resolved: dict) -> str:
     """The dynamic field a screen trained: space-time planes, fastdef's deformation, or a track (with or without
-    the field's own time planes)."""
+    the field's own time planes); looked up only in its own occupancy grid, and from when, if it was."""
     if resolved.get("dynamic_deformation"):
-        return "deformed"
-    if resolved.get("dynamic_track"):
+        label = "deformed"
+    elif resolved.get("dynamic_track"):
         planes = (resolved.get("dynamic") or {}).get("time_resolution")
-        return f"track of {resolved['dynamic_track']} knots" + (" + space-time" if planes else ", rigid")
-    return "space-time"
+        label = f"track of {resolved['dynamic_track']} knots" + (" + space-time" if planes else ", rigid")
+    else:
+        label = "space-time"
+    if resolved.get("dynamic_occupancy"):
+        label += f", own grid from {resolved.get('dynamic_sparse_from', 0.0):g}"
+        if resolved.get("dynamic_threshold") is not None:
+            label += f" (empty below {resolved['dynamic_threshold']:g})"
+    return label
 
 
 def screen_rows(records: dict[str, dict]) -> list[str]:

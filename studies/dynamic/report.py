@@ -139,6 +139,13 @@ def run_sections(results: list[dict], root: Path) -> list[str]:
                  "or the kept copy of the headline they were made against (`ch8`: the fused kernel's runs with 8 "
                  "channels a plane; `grid-sample`: the runs before the fused kernel). This machine's speed drifts (the "
                  "same late step took 176 and 248 ms hours apart): compare the steps too.", "", *comparisons, ""]
+    validation = variant_rows(results, "tune15-heldout-")
+    if validation:
+        text += ["## Validation at the headline budget", "",
+                 "Changes scored on held-out training times (every 10th, `bench/dynamic.py --minutes 15 --holdout-times "
+                 "10 --every 2 --tag tune15-heldout-...`) against the preset run beside them (`base`): the column "
+                 "that decides the preset is the held-out times' PSNR (docs/TUNING.md); these runs trained on 90 % "
+                 "of the frames.", "", *validation, ""]
     text += colour_section(results, load_colour_health(root))
     if tuning:
         text += ["## Tuning runs of `fastdyn`", "",

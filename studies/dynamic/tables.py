@@ -98,8 +98,9 @@ def variant_rows(results: list[dict], prefix: str = "abl-") -> list[str]:
 
 def comparison_rows(results: list[dict],
                     prefixes: tuple[str, ...] = ("ab-", "tune15-", *HEADLINE_COPIES)) -> list[str]:
-    """The 15-minute single-change runs with their recorded time cells and the clip ends' gap (:func:`end_gap`)."""
-    runs = [r for r in results if r.get("tag", "").startswith(prefixes) and "field" in r]
+    """The 15-minute single-change runs with their recorded time cells and the clip ends' gap (:func:`end_gap`);
+    runs trained with held-out times (validation, fewer training frames) are left to their own table."""
+    runs = [r for r in results if r.get("tag", "").startswith(prefixes) and "field" in r and not r.get("holdout_times")]
     if not runs:
         return []
     rows = ["| run | scene | overrides | time cells | plane kernel | steps | rays/s | test PSNR | SSIM | "
