@@ -135,8 +135,8 @@ class DecomposedField(RadianceField):
         if shadow and not getattr(getattr(dynamic, "config", None), "aux_outputs", 0):
             raise ValueError("a shadow needs a dynamic field with an auxiliary output (FastFieldConfig.aux_outputs)")
         if shadow and dynamic_grid is not None:
-            raise ValueError("a shadow darkens the static field anywhere, so the dynamic field cannot be skipped "
-                             "where it is empty: use the shadow or the dynamic occupancy grid, not both")
+            raise InputError("decomp's shadow darkens the static field anywhere, so the dynamic field cannot be "
+                             "skipped where it is empty: set dynamic_occupancy false with the shadow")
         self.static, self.dynamic, self.shadow, self.persistence = static, dynamic, shadow, persistence
         self.dynamic_grid = dynamic_grid
         # the dynamic field is looked up only in dynamic_grid's occupied cells (the renderer turns this off early

@@ -135,9 +135,6 @@ def _decomposition(values: dict, aabb: Tensor) -> nn.Module:
     dynamic_grid = OccupancyGrid(enclosing_cube(aabb), max(8, values["grid_resolution"] // 2), dilate=True,
                                  **({} if threshold is None else dict(threshold=threshold, absolute=True))) \
         if values.get("dynamic_occupancy") else None
-    if dynamic_grid is not None and shadow:
-        raise InputError("decomp's shadow darkens the static field anywhere, so the dynamic field cannot be skipped "
-                         "where it is empty: set dynamic_occupancy false with the shadow")
     field = DecomposedField(static, dynamic, shadow, persistence=values["persistence_weight"] > 0,
                             dynamic_grid=dynamic_grid)
     return DecompositionRenderer(field, _grid(values, aabb), loss,

@@ -363,10 +363,13 @@ class TrainSync(Rendezvous):
     def before_step(self, model, step: int, progress: float) -> None:
         """``model.before_step``; each occupancy grid it refreshed (the renderer's, a decomposition's dynamic
         one) is combined over the ranks."""
+        if not self.group.active:  # one process: nothing to combine, no walk over the modules each step
+            model.before_step(step, progress)
+            return
         grids = [(grid, grid.occupied) for grid in model.modules() if isinstance(grid, OccupancyGrid)]
         model.before_step(step, progress)
         for grid, occupied in grids:
-            if self.group.active and grid.occupied is not occupied:  # update() sets a new tensor
+            if grid.occupied is not occupied:  # update() sets a new tensor
                 combine_grid_max(grid, model.step_size, self.group)
 
     def all_finite(self, finite: bool) -> bool:
