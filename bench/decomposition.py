@@ -110,12 +110,18 @@ def static_mesh_chamfer(run: Path, out: Path, what: tuple[str, ...] = ("mesh",))
             "chamfer_fraction_of_extent": score["chamfer"] / extent}
 
 
-def cat_case(model: str, minutes: float, export_layers: bool = True) -> dict:
+def cat_video() -> Path:
+    """``../shared/data/videos/cat.mp4`` ingested (once) into the benchmark's work folder."""
     from pipeline.ingest.ingest import IngestConfig, ingest
 
     data = WORK / "cat_data"
     if not (data / "transforms.json").is_file():
         ingest(SHARED / "videos" / "cat.mp4", data, IngestConfig(), overwrite=True, show_progress=False)
+    return data
+
+
+def cat_case(model: str, minutes: float, export_layers: bool = True) -> dict:
+    data = cat_video()
     run = WORK / f"cat_{model}"
     record = {"case": f"cat_{model}", "model": model, "minutes": minutes,
               **train_and_eval(data, run, model, None, {}, minutes, 1)}

@@ -5,9 +5,12 @@ Each setting trains ``decomp`` for ``--steps`` steps (a step count, not a time b
 CPU with other work still compare; ``--minutes`` trains for a time budget instead, for settings that change a
 step's cost) on the demo's synthetic video (bench/decomposition.py's, 160x120) with every
 7th training frame held out (``--holdout-times 7``), and is scored on those held-out frames: mask IoU against
-``masks/``, the static layer against ``static/``, the full render.
+``masks/``, the static layer against ``static/``, the full render. ``--video cat``: the same on cat.mp4 (as
+ingested for bench/decomposition.py, full size; no masks or static frames, so the full render only), where the
+setting ``fastdyn`` (the fastdyn model) is the bar's reference.
 
     .venv/bin/python bench/decomposition_screen.py --settings base release_0.5 release_0.25
+    .venv/bin/python bench/decomposition_screen.py --video cat --minutes 5 --eval-every 3 --settings base fastdyn
 """
 
 from __future__ import annotations
@@ -22,7 +25,7 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 from bench.cpu import cpu_record  # noqa: E402
-from bench.decomposition import DOWNSCALE, RESULTS, WORK, static_mesh_chamfer, synthetic_video  # noqa: E402
+from bench.decomposition import DOWNSCALE, RESULTS, WORK, cat_video, static_mesh_chamfer, synthetic_video  # noqa: E402
 from models.presets import DECOMP_DYNAMIC, PRESETS  # noqa: E402
 from pipeline.evaluate import evaluate  # noqa: E402
 from pipeline.io import atomic_write_json  # noqa: E402
@@ -66,36 +69,52 @@ SETTINGS = {
     "dynamic_grid_absolute": {"dynamic_occupancy": True, "dynamic_threshold": 1e-2},
     "dynamic_grid_absolute_from_0.25": {"dynamic_occupancy": True, "dynamic_threshold": 1e-2,
                                         "dynamic_sparse_from": 0.25},
+    # the dynamic field's area penalty a tenth of the preset's (cat.mp4: the dynamic layer stayed nearly empty)
+    "area_1e-3": {"dynamic_area_weight": 1e-3},
+    # the static field as wide as fastdyn's (16 channels a plane, not 8)
+    "static_channels_16": {"channels": 16},
+    # both fields learn from the full render over the last half (the static field's own trimmed loss before)
+    "robust_until_0.5": {"robust_until": 0.5},
 }
-KEPT = ("mask_iou", "mask_f1", "static_psnr", "static_psnr_pooled", "psnr", "psnr_pooled")
+# settings that train another model than decomp, as a reference on the same split (fast: a static field alone)
+OTHER_MODELS = {"fastdyn": "fastdyn", "fast": "fast"}
+# video -> (its folder, made on first use; the downscale it is trained and scored at)
+VIDEOS = {"synthetic": (synthetic_video, DOWNSCALE), "cat": (cat_video, 1)}
+KEPT = ("mask_iou", "mask_f1", "static_psnr", "static_psnr_pooled", "psnr", "psnr_pooled", "num_images")
 
 
-def screen(name: str, steps: int, seed: int, minutes: float | None = None, tag: str = "", chamfer: bool = False
-           ) -> dict:
+def screen(name: str, steps: int, seed: int, minutes: float | None = None, tag: str = "", chamfer: bool = False,
+           video: str = "synthetic", eval_every: int = 1) -> dict:
     """One setting; ``minutes``: a time budget instead of ``steps`` (then nothing else may run meanwhile);
-    ``chamfer``: also the static mesh's Chamfer distance (exported from the training cameras)."""
-    data, run = synthetic_video(), WORK / f"screen_{name}{tag}"
+    ``chamfer``: also the static mesh's Chamfer distance (exported from the training cameras); ``eval_every``:
+    score every such held-out frame."""
+    make_data, downscale = VIDEOS[video]
+    data, run = make_data(), WORK / f"screen_{name}{tag}"
+    model, overrides = OTHER_MODELS.get(name, "decomp"), SETTINGS.get(name, {})
     start = time.perf_counter()
     budget = dict(steps=steps) if minutes is None else dict(steps=10**6, max_minutes=minutes)
-    summary = train(TrainConfig(data=str(data), model="decomp", model_overrides=SETTINGS[name], downscale=DOWNSCALE,
+    summary = train(TrainConfig(data=str(data), model=model, model_overrides=overrides, downscale=downscale,
                                 holdout_times=HOLDOUT, seed=seed, **budget), run, overwrite=True,
                     show_progress=False)
     seconds = time.perf_counter() - start
-    metrics = evaluate(run, "heldout_times", 1, show_progress=False)
+    metrics = evaluate(run, "heldout_times", eval_every, show_progress=False)
     resolved = read_run_config(run).model_config.resolved()
     extra = {}
     if chamfer:
         score = static_mesh_chamfer(run, WORK / f"screen_{name}{tag}_export")
         extra = {"chamfer_fraction_of_extent": score["chamfer_fraction_of_extent"], "chamfer": score["chamfer"]}
-    return {"setting": name, "overrides": SETTINGS[name], "resolved": resolved, "steps": summary["step"],
-            "minutes": minutes, "seed": seed,
+    return {"setting": name, "video": video, "model": model, "overrides": overrides, "resolved": resolved,
+            "steps": summary["step"], "minutes": minutes, "seed": seed, "eval_every": eval_every,
             "split": "heldout_times", "holdout_times": HOLDOUT, "train_wall_seconds": round(seconds, 1), "train": summary,
             "metrics": {**{k: metrics[k] for k in KEPT if k in metrics}, **extra}}
 
 
 def main() -> None:
     parser = argparse.ArgumentParser()
-    parser.add_argument("--settings", nargs="+", choices=sorted(SETTINGS), default=sorted(SETTINGS))
+    parser.add_argument("--settings", nargs="+", choices=sorted(SETTINGS) + sorted(OTHER_MODELS),
+                        default=sorted(SETTINGS))
+    parser.add_argument("--video", choices=sorted(VIDEOS), default="synthetic")
+    parser.add_argument("--eval-every", type=int, default=1, help="score every such held-out frame")
     parser.add_argument("--steps", type=int, default=700)
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--minutes", type=float, default=None,
@@ -104,9 +123,11 @@ def main() -> None:
     parser.add_argument("--tag", default="", help="a suffix of the record's name (a rerun beside earlier ones)")
     args = parser.parse_args()
     for name in args.settings:
-        tag = (f"_seed{args.seed}" if args.seed else "") + (f"_{args.minutes:g}min" if args.minutes else "") + \
-            ("_chamfer" if args.chamfer else "") + (f"_{args.tag}" if args.tag else "")
-        record = {"cpu": cpu_record(), **screen(name, args.steps, args.seed, args.minutes, tag, args.chamfer)}
+        tag = "".join([f"_{args.video}" if args.video != "synthetic" else "", f"_seed{args.seed}" if args.seed else "",
+                       f"_{args.minutes:g}min" if args.minutes else "", "_chamfer" if args.chamfer else "",
+                       f"_{args.tag}" if args.tag else ""])
+        record = {"cpu": cpu_record(), **screen(name, args.steps, args.seed, args.minutes, tag, args.chamfer,
+                                                args.video, args.eval_every)}
         atomic_write_json(RESULTS / f"screen_{name}{tag}.json", record)
         print(json.dumps({"setting": name, **record["metrics"]}), flush=True)
 
