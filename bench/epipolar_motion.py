@@ -19,7 +19,6 @@ import sys
 from pathlib import Path
 
 import cv2
-import imageio.v3 as iio
 import numpy as np
 import torch
 from kornia.geometry.epipolar import fundamental_from_projections, sampson_epipolar_distance
@@ -30,16 +29,11 @@ sys.path.insert(0, str(ROOT))
 from bench.cpu import cpu_record  # noqa: E402
 from bench.decomposition import DOWNSCALE, RESULTS, synthetic_video  # noqa: E402
 from pipeline.data.datasets import load_dataset  # noqa: E402
+from pipeline.data.references import LayerReferences  # noqa: E402
 from pipeline.io import atomic_write_json  # noqa: E402
 
 GAPS = (1, 2, 3, 5, 8)
 THRESHOLDS = (0.5, 1.0, 2.0, 4.0)  # pixels
-
-
-def true_mask(root: Path, name: str, size: tuple[int, int]) -> np.ndarray:
-    mask = iio.imread(root / "masks" / f"{name.removeprefix('frame_')}.png")
-    mask = cv2.resize(mask[..., 0] if mask.ndim == 3 else mask, size, interpolation=cv2.INTER_AREA)
-    return mask > 127
 
 
 def main() -> None:
@@ -50,7 +44,8 @@ def main() -> None:
     cameras = split.cameras[torch.tensor(order)]
     projections = (cameras.K.double() @ cameras.w2c.double()[:, :3, :]).float()  # [N, 3, 4]
     height, width = gray[0].shape
-    masks = [true_mask(data, split.names[i], (width, height)) for i in order]
+    references = LayerReferences.find(data)
+    masks = [references.load("mask", split.names[i], width, height).numpy() for i in order]
     ys, xs = np.mgrid[0:height, 0:width].astype(np.float32) + 0.5
     pixels = torch.from_numpy(np.stack([xs, ys], -1).reshape(-1, 2))
     flow = cv2.DISOpticalFlow_create(cv2.DISOPTICAL_FLOW_PRESET_MEDIUM)

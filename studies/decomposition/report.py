@@ -83,10 +83,16 @@ def screen_video(record: dict) -> str:
 
 
 def cat_screen_rows(records: dict[str, dict]) -> list[str]:
-    """The screens on cat.mp4's held-out training times: the full render of each setting (and of fastdyn)."""
+    """The screens on cat.mp4's held-out training times: the full render of each setting (and of fastdyn), after a
+    line that says how they ran; nothing without such screens."""
     screens = sorted((r for k, r in records.items() if k.startswith("screen_") and screen_video(r) == "cat"),
                      key=lambda r: (r.get("minutes") or 0, r["model"] != "decomp", r["setting"], r["seed"]))
-    rows = ["| setting | model | overrides | seed | minutes | steps | held-out frames | full PSNR (mean / pooled) | "
+    if not screens:
+        return []
+    rows = ["Screening on cat.mp4's validation frames (`bench/decomposition_screen.py --video cat`: every 7th "
+            "training frame held out, a time budget each, one run after another; the test frames above are not "
+            "used):", "",
+            "| setting | model | overrides | seed | minutes | steps | held-out frames | full PSNR (mean / pooled) | "
             "training PSNR |", "|---|---|---|---:|---:|---:|---:|---:|---:|"]
     for record in screens:
         m, overrides = record["metrics"], record.get("overrides") or {}
@@ -94,7 +100,7 @@ def cat_screen_rows(records: dict[str, dict]) -> list[str]:
         rows.append(f"| `{record['setting']}` | {record['model']} | {changed} | {record['seed']} | "
                     f"{record['minutes']:g} | {record['steps']} | {m.get('num_images', '-')} | {_fmt(m.get('psnr'))} / "
                     f"{_fmt(m.get('psnr_pooled'))} | {_fmt(record['train'].get('last_psnr'))} |")
-    return rows
+    return rows + [""]
 
 
 def screen_rows(records: dict[str, dict]) -> list[str]:
@@ -297,10 +303,7 @@ def write_report(out: Path, root: Path | None = None) -> Path:
         "`vidnerf ingest` then 10 minutes of training each; held-out frames (every 8th). No ground truth of the "
         "layers exists, so only the full render is scored.", "",
         *cat_rows(records), "",
-        *(["Screening on cat.mp4's validation frames (`bench/decomposition_screen.py --video cat`: every 7th "
-           "training frame held out, a time budget each, one run after another; the test frames above are not "
-           "used):", "", *cat_screen_rows(records), ""] if any(screen_video(r) == "cat" for k, r in records.items()
-                                                              if k.startswith("screen_")) else []),
+        *cat_screen_rows(records),
         *figure("cat_decomp.jpg", "`decomp` on cat.mp4's held-out frames: input | full | static | dynamic | mask"),
         *figure("cat_mesh.png", "cat.mp4: exported static mesh and dynamic point clouds"),
         "## Export", "",
