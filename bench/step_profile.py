@@ -15,6 +15,7 @@ in these, not in the phases). Nothing else should run meanwhile.
     .venv/bin/python bench/step_profile.py --resume runs/bench_dynamic/fastdyn_standup --warmup 4 --steps 32 --ops 15
     .venv/bin/python bench/step_profile.py --resume runs/bench_dynamic/fastdyn_standup --overrides '{"precision": "bf16"}'
     .venv/bin/python bench/step_profile.py --resume runs/bench_dynamic/fastdyn_standup --march tensor --tag tensor
+    .venv/bin/python bench/step_profile.py --resume runs/bench_dynamic/fastdyn_standup --encoding lookup --tag lookup
 """
 
 from __future__ import annotations
@@ -25,7 +26,7 @@ import sys
 import time
 from collections import defaultdict
 from contextlib import contextmanager
-from dataclasses import replace
+from dataclasses import fields, replace
 from pathlib import Path
 
 import torch
@@ -35,6 +36,7 @@ sys.path.insert(0, str(ROOT))
 
 from bench.cpu import cpu_record  # noqa: E402
 from models import fused  # noqa: E402
+from models.registry import model_spec  # noqa: E402
 from pipeline.data.datasets import load_dataset  # noqa: E402
 from pipeline.distributed import TrainSync  # noqa: E402
 from pipeline.io import atomic_write_json  # noqa: E402
@@ -93,6 +95,8 @@ def timed_steps(state, config: TrainConfig, dataset, steps: int) -> tuple[float,
     model, timer = state.model, PhaseTimer()
     timer.wrap(model, "march", "march")  # the walk and grid lookups; its density pass is timed apart
     timer.wrap(model.field, "density", "density_without_gradients")  # the march's pass and the grid refresh's probes
+    if hasattr(model.field, "density_and_encoding"):  # the march's pass when it keeps the plane features
+        timer.wrap(model.field, "density_and_encoding", "density_without_gradients")
     counts = defaultdict(int)
     start = time.perf_counter()
     for _ in range(steps):
@@ -128,12 +132,15 @@ def parse_args() -> argparse.Namespace:
     parser.add_argument("--warmup", type=int, default=300)
     parser.add_argument("--steps", type=int, default=48)
     parser.add_argument("--overrides", default="",
-                        help="JSON model overrides (with --resume: field settings over the run's saved ones)")
+                        help="JSON model overrides (with --resume: over the run's saved settings)")
     parser.add_argument("--tag", default="", help="suffix of the result file")
     parser.add_argument("--resume", type=Path, default=None, metavar="RUN",
                         help="start from a training run's checkpoint (its config; the run is only read)")
     parser.add_argument("--march", choices=("kernel", "tensor"), default="kernel",
                         help="the compiled march where it runs (default) or the tensor one")
+    parser.add_argument("--encoding", choices=("reuse", "lookup"), default="reuse",
+                        help="the pass with gradients takes the density pass's plane features (default) or looks "
+                             "the planes up again")
     parser.add_argument("--ops", type=int, default=0, metavar="N",
                         help="also profile as many steps again and record the N operators with most self time")
     return parser.parse_args()
@@ -146,10 +153,13 @@ def profiled_config(args: argparse.Namespace) -> tuple[TrainConfig, str, str]:
     overrides = json.loads(args.overrides) if args.overrides else {}
     if args.resume is not None:
         config = read_run_config(args.resume)
-        if overrides:
+        if overrides:  # field settings into the saved field, the others (sampler, losses) beside it
             saved = config.model_saved or {}
+            field_keys = {f.name for f in fields(model_spec(config.model).field_config)}
+            field = {k: v for k, v in overrides.items() if k in field_keys}
+            others = {k: v for k, v in overrides.items() if k not in field_keys}
             config = replace(config, model_overrides=overrides,
-                             model_saved={**saved, "field": {**saved.get("field", {}), **overrides}})
+                             model_saved={**saved, **others, "field": {**saved.get("field", {}), **field}})
         return config, config.model, Path(config.data).name
     data = args.data if args.data is not None else DNERF / args.scene
     config = TrainConfig(data=str(data), model=args.model, steps=10**6, downscale=args.downscale,
@@ -165,6 +175,7 @@ def main() -> None:
     saved = None if args.resume is None else load_checkpoint(args.resume, device)
     state = init_state(config, dataset, device, saved, args.resume)
     state.model.use_kernel = args.march == "kernel"
+    state.model.reuse_encoding = args.encoding == "reuse"
     start_step = state.step
     start = time.perf_counter()
     for _ in range(args.warmup):
@@ -187,6 +198,7 @@ def main() -> None:
         "torch": torch.__version__, "threads": torch.get_num_threads(),
         "plane_kernel": fused.kernel_name(),
         "march": "kernel" if state.model.use_kernel and fused.march_usable(model.grid.aabb) else "tensor",
+        "encoding": args.encoding,
     }
     out = ROOT / "bench" / "results" / f"step_profile_{model_name}_{scene}{'_' + args.tag if args.tag else ''}.json"
     atomic_write_json(out, result)

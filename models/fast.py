@@ -26,7 +26,7 @@ from geometry.boxes import normalize_to_box
 from models.encodings import PositionalEncoding
 from models.field import FieldOutput, RadianceField, require_times
 from models.mlp import MLP
-from models.planes import TimePlanes, TriPlaneEncoding, space_time_features
+from models.planes import TimePlanes, TriPlaneEncoding, sample_plane_product, space_time_inputs
 
 
 @dataclass(frozen=True)
@@ -94,25 +94,29 @@ class FastField(RadianceField):
     def _autocast(self, like: Tensor) -> torch.autocast:
         return torch.autocast(like.device.type, dtype=torch.bfloat16, enabled=self.config.precision == "bf16")
 
-    def _geometry(self, positions: Tensor, times: Tensor | None, space_only: bool = False) -> tuple[Tensor, Tensor]:
+    def _geometry(self, positions: Tensor, times: Tensor | None, space_only: bool = False,
+                  known: Tensor | None = None) -> tuple[Tensor, Tensor, Tensor]:
+        """Density ``[...]``, the geometry features ``[..., F]`` and the plane features ``[N, E]`` they come from;
+        ``known``: those plane features from an earlier pass (see :meth:`density_and_encoding`)."""
         shape = positions.shape[:-1]
         normalized = normalize_to_box(positions.reshape(-1, 3), self.aabb)
         if self.time_planes is None or space_only:  # space_only: the space-time planes read as 1 (K-Planes)
-            features = self.encoding(normalized)
+            inputs = self.encoding.inputs(normalized)
         else:  # the six-plane product: space planes x space-time planes, per level
-            features = space_time_features(self.encoding, self.time_planes, normalized,
-                                           require_times(times, "the dynamic fast field"))
+            inputs = space_time_inputs(self.encoding, self.time_planes, normalized,
+                                       require_times(times, "the dynamic fast field"))
+        features = sample_plane_product(*inputs, known=None if known is None else known.reshape(-1, known.shape[-1]))
         with self._autocast(positions):
             raw = self.density_mlp(features).float()
         density = torch.exp((raw[:, 0] + self.config.density_bias).clamp(max=15.0))
         # The field is the box: outside it the planes would repeat their border, so there is nothing there.
         density = torch.where((normalized.abs() <= 1).all(dim=-1), density, torch.zeros_like(density))
-        return density.reshape(shape), raw[:, 1:].reshape(*shape, raw.shape[-1] - 1)
+        return density.reshape(shape), raw[:, 1:].reshape(*shape, raw.shape[-1] - 1), features
 
-    def _raw(self, positions: Tensor, viewdirs: Tensor, times: Tensor | None, space_only: bool = False
-             ) -> tuple[Tensor, Tensor]:
+    def _raw(self, positions: Tensor, viewdirs: Tensor, times: Tensor | None, space_only: bool = False,
+             known: Tensor | None = None) -> tuple[Tensor, Tensor]:
         """Density ``[...]`` and the colour MLP's whole raw output ``[..., 3 + aux_outputs]``."""
-        density, geometry = self._geometry(positions, times, space_only)
+        density, geometry, _ = self._geometry(positions, times, space_only, known)
         return density, self._color_raw(geometry, viewdirs)
 
     def _color_raw(self, geometry: Tensor, viewdirs: Tensor) -> Tensor:
@@ -133,10 +137,12 @@ class FastField(RadianceField):
         return density, raw[..., :3]
 
     def forward(self, positions: Tensor, viewdirs: Tensor, times: Tensor | None = None,
-                space_only: bool = False) -> FieldOutput:
+                space_only: bool = False, encoding: Tensor | None = None) -> FieldOutput:
         """``space_only``: a dynamic field's K-Planes "space-only" render, its space-time planes read as 1 (no
-        time needed), what is the same in every frame."""
-        return self._output(*self._raw(positions, viewdirs, times, space_only))
+        time needed), what is the same in every frame. ``encoding``: the plane features at these points from
+        :meth:`density_and_encoding`, the planes unchanged since: the same output and gradients, without a
+        second plane lookup."""
+        return self._output(*self._raw(positions, viewdirs, times, space_only, encoding))
 
     def density(self, positions: Tensor, times: Tensor | None = None, space_only: bool = False) -> Tensor:
         return self._geometry(positions, times, space_only)[0]
@@ -144,7 +150,13 @@ class FastField(RadianceField):
     def density_and_geometry(self, positions: Tensor, times: Tensor | None = None) -> tuple[Tensor, Tensor]:
         """Density ``[...]`` and the geometry features ``[..., F]`` that the colour reads: a renderer that has
         them from its density pass shades with :meth:`from_geometry` without a second plane lookup."""
-        return self._geometry(positions, times)
+        return self._geometry(positions, times)[:2]
+
+    def density_and_encoding(self, positions: Tensor, times: Tensor | None = None) -> tuple[Tensor, Tensor]:
+        """Density ``[...]`` and the plane features ``[..., E]`` it was computed from: a training step's pass
+        without gradients hands them to :meth:`forward` (``encoding``) for the samples it keeps."""
+        density, _, features = self._geometry(positions, times)
+        return density, features.reshape(*positions.shape[:-1], features.shape[-1])
 
     def from_geometry(self, density: Tensor, geometry: Tensor, viewdirs: Tensor) -> FieldOutput:
         """What :meth:`forward` gives, from :meth:`density_and_geometry`'s outputs at the same points."""

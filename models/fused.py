@@ -178,6 +178,40 @@ class _PlaneProduct(torch.autograd.Function):
         return (None, *grads)
 
 
+class _KnownPlaneProduct(torch.autograd.Function):
+    """``known``, the plane product computed before at ``coords`` from the planes unchanged, with the gradient
+    with respect to the planes that :class:`_PlaneProduct` gives (its backward needs only the coordinates)."""
+
+    @staticmethod
+    def forward(ctx, known: Tensor, coords: Tensor, sizes: tuple[int, ...], *levels: Tensor) -> Tensor:
+        ctx.sizes = sizes
+        ctx.save_for_backward(coords, *[channel_last(level) for level in levels])
+        return known.view_as(known)
+
+    @staticmethod
+    def backward(ctx, grad: Tensor):
+        coords, *levels = ctx.saved_tensors
+        grads, start, column = [], 0, 0
+        for size in ctx.sizes:  # plane sets per level; each level's channels are a block of the columns
+            sets = levels[start:start + size]
+            channels = sets[0].shape[1]
+            part = grad[:, column:column + channels].contiguous()
+            grads.extend(torch.ops.vidnerf.plane_product_backward(part, sets, coords))
+            start, column = start + size, column + channels
+        return (None, None, None, *grads)
+
+
+def known_plane_product(levels: list[list[Tensor]], coords: Tensor, known: Tensor) -> Tensor:
+    """``known [N, sum C_l]``, what ``torch.cat([plane_product(sets, coords) for sets in levels], -1)`` gave
+    before, with the planes unchanged since (a pass without gradients): returned as it is, differentiable with
+    respect to the levels as that expression is, without looking the planes up again."""
+    if not available():
+        raise RuntimeError("the fused plane kernel is not available here (VIDNERF_FUSED=0 or no C++ compiler); "
+                           "use models.planes' grid_sample path")
+    flat = [level for sets in levels for level in sets]
+    return _KnownPlaneProduct.apply(known, coords.contiguous(), tuple(len(sets) for sets in levels), *flat)
+
+
 def usable(levels: list[Tensor], coords: Tensor) -> bool:
     """Whether :func:`plane_product` can serve these inputs: float32 on the CPU, coordinates without gradients,
     and the kernel built."""

@@ -30,11 +30,18 @@ def grid_sample_product(planes: Tensor, coords: Tensor) -> Tensor:
     return product.T
 
 
-def sample_plane_product(levels: list[list[Tensor]], coords: Tensor) -> Tensor:
+def sample_plane_product(levels: list[list[Tensor]], coords: Tensor, known: Tensor | None = None) -> Tensor:
     """Per level, the product of its plane sets' bilinear features (each set ``[P_i, C, H_i, W_i]``), concatenated
     over levels: ``[N, levels * C]``. ``coords [sum P_i, N, 2]`` (u along W, v along H, in [-1, 1], clamped at
-    the border) are each set's coordinates in order, the same for every level."""
+    the border) are each set's coordinates in order, the same for every level.
+
+    ``known``: this result, computed before from the same planes at the same coordinates (a pass without
+    gradients): the fused kernel's gradient needs only the coordinates, so it is returned as it is, with the
+    gradient with respect to the planes it would have had if computed here; where the kernel cannot serve these
+    inputs it is computed again."""
     if fused.usable([s for sets in levels for s in sets], coords):
+        if known is not None:
+            return fused.known_plane_product(levels, coords, known)
         return torch.cat([fused.plane_product(sets, coords) for sets in levels], dim=-1)
     features = []
     for sets in levels:
@@ -46,12 +53,18 @@ def sample_plane_product(levels: list[list[Tensor]], coords: Tensor) -> Tensor:
     return torch.cat(features, dim=-1)
 
 
-def space_time_features(space: "TriPlaneEncoding", time: "TimePlanes", x: Tensor, times: Tensor) -> Tensor:
-    """K-Planes' six-plane product per level: space planes times space-time planes at ``x [N, 3]`` in [-1, 1]
-    and ``times`` (``N`` values in [0, 1], any shape) -> ``[N, levels * channels]``."""
+def space_time_inputs(space: "TriPlaneEncoding", time: "TimePlanes", x: Tensor, times: Tensor
+                      ) -> tuple[list[list[Tensor]], Tensor]:
+    """What :func:`sample_plane_product` takes for K-Planes' six-plane product per level (space planes times
+    space-time planes) at ``x [N, 3]`` in [-1, 1] and ``times`` (``N`` values in [0, 1], any shape): the plane
+    sets per level and their coordinates ``[6, N, 2]``."""
     t = times.reshape(-1, 1).to(x) * 2 - 1
-    coords = torch.cat([space.coords(x), time.coords(x, t)])
-    return sample_plane_product([[s, p] for s, p in zip(space.planes, time.planes)], coords)
+    return [[s, p] for s, p in zip(space.planes, time.planes)], torch.cat([space.coords(x), time.coords(x, t)])
+
+
+def space_time_features(space: "TriPlaneEncoding", time: "TimePlanes", x: Tensor, times: Tensor) -> Tensor:
+    """K-Planes' six-plane product per level at ``x [N, 3]`` and ``times`` -> ``[N, levels * channels]``."""
+    return sample_plane_product(*space_time_inputs(space, time, x, times))
 
 
 def mean_squared_second_difference(values: Tensor, dim: int) -> Tensor:
@@ -83,9 +96,13 @@ class TriPlaneEncoding(Encoding):
         """``x [N, in_dim]`` -> each plane's coordinates ``[P, N, 2]``."""
         return torch.stack([x[:, list(a)] for a in self.axes])
 
+    def inputs(self, x: Tensor) -> tuple[list[list[Tensor]], Tensor]:
+        """What :func:`sample_plane_product` takes for :meth:`forward`: one plane set per level, the coordinates."""
+        return [[planes] for planes in self.planes], self.coords(x)
+
     def forward(self, x: Tensor) -> Tensor:
         """``x [N, in_dim]`` in [-1, 1] (outside is clamped to the border) -> ``[N, out_dim]``."""
-        return sample_plane_product([[planes] for planes in self.planes], self.coords(x))
+        return sample_plane_product(*self.inputs(x))
 
     def total_variation(self) -> Tensor:
         """Mean squared difference between neighbouring plane cells (smoothness prior, K-Planes Eq. 5)."""

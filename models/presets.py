@@ -31,12 +31,14 @@ FAST = {
                     steps_per_cell=4.0, update_every=16, probe_fraction=1.0, tv_weight=0.0, occupancy=True,
                     early_stop=1e-4, time_bins=1, skip_factor=4,
                     lr=2e-2, lr_final=2e-3, batch_rays=4096, target_samples=2**17, adam_betas=(0.9, 0.999),
-                    adam_eps=1e-8, random_background=True, error_sampling=0.0, distortion_weight=0.0),
+                    adam_eps=1e-8, random_background=True, error_sampling=0.0, distortion_weight=0.0,
+                    train_min_weight=0.0),
     "small": dict(field=dict(resolutions=(64, 128), channels=8, hidden=32), grid_resolution=32,
                   steps_per_cell=4.0, update_every=16, probe_fraction=1.0, tv_weight=1e-4, occupancy=True,
                   early_stop=1e-4, time_bins=1, skip_factor=4,
                   lr=1e-2, lr_final=1e-3, batch_rays=2048, target_samples=2**15, adam_betas=(0.9, 0.999),
-                  adam_eps=1e-8, random_background=True, error_sampling=0.0, distortion_weight=0.0),
+                  adam_eps=1e-8, random_background=True, error_sampling=0.0, distortion_weight=0.0,
+                  train_min_weight=0.0),
 }
 # D-NeRF's deformation network: 8x256, skip at 4, L = 10 for x and for t (as its canonical network).
 DEFORMATION = {"paper": dict(width=256, depth=8, skip=4), "small": dict(width=128, depth=6, skip=3),
@@ -59,13 +61,17 @@ PRESETS = {
     # time_staticness_weight 0: K-Planes' pull towards static planes did not help
     # target_samples 2^15: steps of 2^15 samples (steps limit a 15-minute budget more than samples a step)
     # steps_per_cell 2 (default): half the samples a ray, twice the rays a step
+    # train_min_weight 1e-4 with target_samples 2^13 (default): gradients only where a sample carries weight, and
+    # steps of 2^13 such samples (on held-out times at 5 minutes 31.24 dB against the preset's 30.90, with 2.2x
+    # the steps; 2^12, 2^14 and 2^15 lower)
     "fastdyn": {name: _with(preset, {"time_resolution": 32,
                                      **({"resolutions": (32, 64, 128), "channels": 16,
                                          "color_padding": 1e-3, "color_leak": 1e-2}
                                         if name == "default" else {})},
                             time_smoothness_weight=1e-2 if name == "default" else 1e-3,
                             time_staticness_weight=0.0,
-                            target_samples=min(preset["target_samples"], 2**15),
+                            target_samples=2**13 if name == "default" else min(preset["target_samples"], 2**15),
+                            train_min_weight=1e-4 if name == "default" else preset["train_min_weight"],
                             steps_per_cell=2.0 if name == "default" else preset["steps_per_cell"])
                 for name, preset in FAST.items()},
     # fastdef: the static fast field (canonical) seen through a grid deformation, at fastdyn's sampling and

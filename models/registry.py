@@ -93,7 +93,8 @@ def _occupancy_settings(values: dict) -> dict:
                                               "time_smoothness": values.get("time_smoothness_weight", 0.0),
                                               "time_staticness": values.get("time_staticness_weight", 0.0)},
                                 distortion=values.get("distortion_weight", 0.0)),
-                early_stop=values["early_stop"], skip_factor=values["skip_factor"])
+                early_stop=values["early_stop"], skip_factor=values["skip_factor"],
+                train_min_weight=values.get("train_min_weight", 0.0))
 
 
 def _decomposition(values: dict, aabb: Tensor) -> nn.Module:

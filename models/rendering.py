@@ -16,6 +16,7 @@ photometric MSE, is always there). A field's regularisers come from ``RadianceFi
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 from dataclasses import dataclass, field
 
 import torch
@@ -207,9 +208,15 @@ class OccupancyRenderer(Renderer):
 
     def __init__(self, field: RadianceField, grid, steps_per_cell: float = 2.0, update_every: int = 16,
                  probe_fraction: float = 0.125, loss: LossConfig | None = None, early_stop: float = 1e-4,
-                 segment: int = 32, skip_factor: int = 4):
+                 segment: int = 32, skip_factor: int = 4, train_min_weight: float = 0.0):
         super().__init__(loss)
         self.field, self.grid = field, grid
+        # training with early stopping: the pass with gradients sees only the samples whose weight in the density
+        # pass exceeds this (0: every sample the ray still sees, transmittance above early_stop). Why it loses
+        # nothing: with density exp(raw), |d colour / d raw_i| <= 2 w_i and d colour / d c_i = w_i, so a sample's
+        # whole gradient is bounded by its weight, and most samples a ray still sees lie in empty space with
+        # weights far below 1e-4 (a late standup step: 81 % of them)
+        self.train_min_weight = train_min_weight
         self.step_size = float(grid.cell_size.min()) / steps_per_cell
         diagonal = float((grid.aabb[1] - grid.aabb[0]).norm())
         self.max_samples = int(diagonal / self.step_size) + 1
@@ -217,6 +224,9 @@ class OccupancyRenderer(Renderer):
         self.early_stop, self.segment = early_stop, segment
         # rendering: shade from the density pass's features when the field offers them (False: a second lookup)
         self.shade_from_density_pass = True
+        # training: the pass with gradients takes the density pass's plane features where the field offers them
+        # and the fused kernel serves its planes (False: a second lookup; the same numbers either way)
+        self.reuse_encoding = True
         # empty-space skipping on a coarse grid of skip_factor^3-cell blocks (0: off, every step is looked up).
         # A block of steps is skipped when the coarse grid is empty at its middle: safe while half a block
         # (block / 2 steps) is at most skip_factor cells, so `block` is kept to half that, and it divides `segment`
@@ -248,13 +258,13 @@ class OccupancyRenderer(Renderer):
         return OccupancyRenderer(field, grid, float(grid.cell_size.min()) / self.step_size, update_every=0,
                                  early_stop=self.early_stop, segment=self.segment, skip_factor=self.skip_factor)
 
-    def march(self, rays: RayBundle, randomized: bool, keep_geometry: bool = False
+    def march(self, rays: RayBundle, randomized: bool, keep: Callable | None = None
               ) -> tuple[Tensor, Tensor, Tensor | None, Reordered | None]:
         """Packed samples in occupied cells, ``ray_ids [M]`` (sorted by ray, then along it) and ``t [M]``, and
-        with ``early_stop > 0`` their densities ``[M]`` from a pass without gradients; with ``keep_geometry``
-        (and early stopping) also the field's geometry features ``[M, F]`` from that pass
-        (``field.density_and_geometry``; gathered in the samples' order only for the rows selected from it),
-        else None.
+        with ``early_stop > 0`` their densities ``[M]`` from a pass without gradients; with ``keep`` (and early
+        stopping), the field's method that gives that pass's density and per-sample features (``[M, F]``:
+        ``field.density_and_geometry``, ``field.density_and_encoding``), also those features, gathered in the
+        samples' order only for the rows selected from them; else None.
 
         Rays march in rounds (``models.march``: :class:`KernelSteps` on the CPU, else :class:`TensorSteps`);
         with ``early_stop`` a ray stops marching once its transmittance falls below it, so the inside of a solid
@@ -282,9 +292,9 @@ class OccupancyRenderer(Renderer):
             if self.early_stop > 0:
                 with torch.no_grad():
                     sample_times = None if rays.times is None else rays.times[rows]
-                    if keep_geometry:
-                        sigma, geometry = self.field.density_and_geometry(points, sample_times)
-                        geometries.append(geometry)
+                    if keep is not None:
+                        sigma, features = keep(points, sample_times)
+                        geometries.append(features)
                     else:
                         sigma = self.field.density(points, sample_times)
                     sigma = sigma.float()
@@ -313,18 +323,19 @@ class OccupancyRenderer(Renderer):
         num_rays = rays.shape[0]
         # rendering with early stopping: the density pass's features shade the samples that count, when the
         # field can hand them over (one plane lookup a sample instead of two)
-        reuse = (self.shade_from_density_pass and self.early_stop > 0 and not torch.is_grad_enabled()
-                 and hasattr(self.field, "from_geometry"))
-        ray_ids, t, sigma, geometry = self.march(rays, randomized, keep_geometry=reuse)
+        ray_ids, t, sigma, geometry = self.march(rays, randomized, keep=self._density_pass_features(rays))
         marched = ray_ids.shape[0]
         if sigma is not None:
             weights, transmittance, _ = packed_weights(sigma, torch.full_like(t, self.step_size), ray_ids)
         if sigma is None or torch.is_grad_enabled():
             # training: the full field with gradients, on every sample the ray still sees (T > early_stop)
+            known = {}
             if sigma is not None:
-                keep = transmittance > self.early_stop
+                keep = weights > self.train_min_weight if self.train_min_weight > 0 else \
+                    transmittance > self.early_stop
                 ray_ids, t = ray_ids[keep], t[keep]
-            out = self.field(*self._inputs(rays, ray_ids, t))
+                known = {} if geometry is None else {"encoding": geometry[keep]}
+            out = self.field(*self._inputs(rays, ray_ids, t), **known)
             weights, transmittance, _ = packed_weights(out.density.float(), torch.full_like(t, self.step_size), ray_ids)
             distances = t * rays.directions.norm(dim=-1)[ray_ids] if self.loss.distortion else None
             seen = Seen(ray_ids, weights, transmittance, distances)
@@ -350,6 +361,18 @@ class OccupancyRenderer(Renderer):
         return RenderOutput(rgb, depth, opacity, samples_per_ray=counts.float()[:, None],
                             marched_per_ray=torch.full((num_rays, 1), marched / max(num_rays, 1), device=t.device),
                             deformation_magnitude=magnitude, layers=layers, terms=terms)
+
+    def _density_pass_features(self, rays: RayBundle) -> Callable | None:
+        """The field's method whose features the density pass keeps for the pass after it, or None: in a render
+        the geometry features the colour reads (``from_geometry``), in training the plane features the pass with
+        gradients takes (``forward(..., encoding=)``), where the fused kernel gives their gradient."""
+        if self.early_stop <= 0:
+            return None
+        if not torch.is_grad_enabled():
+            return self.field.density_and_geometry if self.shade_from_density_pass and \
+                hasattr(self.field, "from_geometry") else None
+        return self.field.density_and_encoding if self.reuse_encoding and \
+            hasattr(self.field, "density_and_encoding") and fused.march_usable(rays.origins) else None
 
     def distortion(self, weights: Tensor, seen: "Seen", num_rays: int) -> Tensor:
         """The batch's mean distortion loss of ``weights [M]`` at the ``seen`` samples (training only)."""

@@ -291,7 +291,94 @@ def test_rendering_shades_from_the_density_pass_features_as_a_second_lookup_woul
     plain.shade_from_density_pass = False
     with torch.no_grad():
         fast, slow = shortcut(rays, randomized=False), plain(rays, randomized=False)
-        assert shortcut.march(rays, False, keep_geometry=True)[3] is not None  # the shortcut was taken
+        assert shortcut.march(rays, False, keep=field.density_and_geometry)[3] is not None  # the shortcut was taken
     assert float(fast.opacity.max()) > 0.5  # something was rendered
     for name in ("rgb", "depth", "opacity"):
         torch.testing.assert_close(getattr(fast, name), getattr(slow, name), atol=1e-5, rtol=1e-5)
+
+
+@pytest.mark.parametrize("dynamic", [False, True])
+def test_a_training_step_takes_the_density_pass_plane_features_with_the_same_loss_and_gradients(dynamic):
+    """Training hands the density pass's plane features to the pass with gradients (FastField.forward's
+    ``encoding``) instead of looking the planes up again: the same colour and, through the fused kernel's
+    backward, the same gradient of every parameter as the second lookup gives."""
+    from models import fused
+    from models.fast import FastField, FastFieldConfig
+
+    if not fused.available():
+        pytest.skip("the fused kernel is not built here: training looks the planes up again")
+    torch.manual_seed(0)
+    field = FastField(FastFieldConfig(resolutions=(16, 32), time_resolution=6 if dynamic else None,
+                                      density_bias=0.5), AABB)
+    with torch.no_grad():
+        for p in field.parameters():
+            p.add_(torch.randn_like(p) * 0.3)
+    grid = OccupancyGrid(AABB, resolution=16)
+    grid.update(field.density, 0.05)
+    rays = _random_rays(600, seed=5, times=dynamic)
+    planes = list(field.encoding.planes) + ([] if field.time_planes is None else list(field.time_planes.planes))
+    results = []
+    for reuse in (True, False):
+        renderer = OccupancyRenderer(field, grid)
+        renderer.reuse_encoding = reuse
+        assert (renderer._density_pass_features(rays) is not None) == reuse
+        field.zero_grad()
+        out = renderer(rays, randomized=False)
+        (out.rgb.square().sum() + out.depth.sum()).backward()
+        results.append((out.rgb.detach(), [p.grad.clone() for p in field.parameters()]))
+    (rgb, grads), (rgb_again, grads_again) = results
+    assert float(rgb.std()) > 0.01  # an image with content
+    torch.testing.assert_close(rgb, rgb_again, atol=1e-6, rtol=1e-6)
+    assert all(float(p.grad.abs().max()) > 0 for p in planes)  # every plane level got a gradient
+    for g, g_again in zip(grads, grads_again):
+        torch.testing.assert_close(g, g_again, atol=1e-6, rtol=1e-5)
+
+
+class SoftBlobs(Blobs):
+    """:class:`Blobs` with soft edges, a faint fog between them and learnable density scale and colour."""
+
+    def __init__(self):
+        super().__init__()
+        self.log_scale = torch.nn.Parameter(torch.zeros(()))
+        self.colour = torch.nn.Linear(3, 3)
+
+    def forward(self, positions, viewdirs, times=None) -> FieldOutput:
+        return FieldOutput(density=self.density(positions, times), rgb=torch.sigmoid(self.colour(positions)))
+
+    def density(self, positions, times=None):
+        distance = (positions[..., None, :] - self.centres).norm(dim=-1).amin(dim=-1)
+        return self.log_scale.exp() * (30.0 * torch.sigmoid((0.3 - distance) * 40) + 1e-3)
+
+
+def test_training_on_the_weighted_samples_only_keeps_the_image_and_gradient_within_the_dropped_weight():
+    """``train_min_weight``: the pass with gradients sees only the samples whose density-pass weight exceeds it.
+    Each dropped sample's whole contribution (its colour, and the light its density takes from those behind) is
+    bounded by its weight, so the image moves by at most twice the dropped weight a ray, and the gradient
+    barely."""
+    torch.manual_seed(0)
+    field = SoftBlobs()
+    grid = OccupancyGrid(AABB, resolution=16)
+    grid.update(field.density, 0.05)
+    rays = _random_rays(2000, seed=6, times=False)
+    target = torch.rand(2000, 3, generator=torch.Generator().manual_seed(1))
+    outputs, grads = [], []
+    for threshold in (0.0, 1e-2):
+        renderer = OccupancyRenderer(field, grid, train_min_weight=threshold)
+        field.zero_grad()
+        out = renderer(rays, randomized=False)
+        renderer.losses(out, target)["rgb"].backward()
+        outputs.append((out.rgb.detach(), out.opacity.detach(), float(out.samples_per_ray.sum())))
+        grads.append(torch.cat([p.grad.flatten() for p in field.parameters()]))
+    (rgb, opacity, samples), (weighted_rgb, _, weighted_samples) = outputs
+    assert float(opacity.max()) > 0.9  # the blobs are there
+    assert weighted_samples < 0.8 * samples  # samples were dropped
+    with torch.no_grad():  # per ray, the weight of the samples the second pass dropped
+        renderer = OccupancyRenderer(field, grid)
+        ids, t, sigma, _ = renderer.march(rays, False)
+        w, T, _ = packed_weights(sigma, torch.full_like(t, renderer.step_size), ids)
+        dropped = (T > renderer.early_stop) & (w <= 1e-2)
+        lost = w.new_zeros(2000).index_add_(0, ids, w * dropped)
+    assert float(lost.max()) > 0  # some ray lost a sample
+    assert bool(((weighted_rgb - rgb).abs().max(-1).values <= 2 * lost + 1e-6).all())
+    cosine = torch.nn.functional.cosine_similarity(grads[0], grads[1], dim=0)
+    assert float(cosine) > 0.999
