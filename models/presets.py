@@ -61,16 +61,16 @@ PRESETS = {
     # time_staticness_weight 0: K-Planes' pull towards static planes did not help
     # target_samples 2^15: steps of 2^15 samples (steps limit a 15-minute budget more than samples a step)
     # steps_per_cell 2 (default): half the samples a ray, twice the rays a step
-    # train_min_weight 1e-4 with target_samples 2^13 (default): gradients only where a sample carries weight, and
-    # steps of 2^13 such samples (on held-out times at 5 minutes 31.24 dB against the preset's 30.90, with 2.2x
-    # the steps; 2^12, 2^14 and 2^15 lower)
+    # train_min_weight 1e-4 (default): gradients only for the samples that carry weight, steps of 2^15 of them
+    # (on held-out times at 15 minutes level with every sample to +0.1 dB on jumpingjacks and hook, with 2.0-2.3x
+    # the rays a second; at 5 minutes +0.21 dB, and 2^13 samples a step +0.34 there but level at 15 minutes)
     "fastdyn": {name: _with(preset, {"time_resolution": 32,
                                      **({"resolutions": (32, 64, 128), "channels": 16,
                                          "color_padding": 1e-3, "color_leak": 1e-2}
                                         if name == "default" else {})},
                             time_smoothness_weight=1e-2 if name == "default" else 1e-3,
                             time_staticness_weight=0.0,
-                            target_samples=2**13 if name == "default" else min(preset["target_samples"], 2**15),
+                            target_samples=min(preset["target_samples"], 2**15),
                             train_min_weight=1e-4 if name == "default" else preset["train_min_weight"],
                             steps_per_cell=2.0 if name == "default" else preset["steps_per_cell"])
                 for name, preset in FAST.items()},
