@@ -284,7 +284,7 @@ class OccupancyRenderer(Renderer):
         steps = stepper(path, self.grid, self)
         optical_depth = torch.zeros_like(t_enter, dtype=torch.float64)
         stop_depth = -math.log(self.early_stop) if self.early_stop > 0 else math.inf
-        ids, ts, sigmas, geometries = [], [], [], []
+        ids, ts, sigmas, kept = [], [], [], []
         while (found := steps.next()) is not None:
             rows, t, points = found
             ids.append(rows)
@@ -293,8 +293,8 @@ class OccupancyRenderer(Renderer):
                 with torch.no_grad():
                     sample_times = None if rays.times is None else rays.times[rows]
                     if keep is not None:
-                        sigma, features = keep(points, sample_times)
-                        geometries.append(features)
+                        sigma, sample_features = keep(points, sample_times)
+                        kept.append(sample_features)
                     else:
                         sigma = self.field.density(points, sample_times)
                     sigma = sigma.float()
@@ -306,8 +306,8 @@ class OccupancyRenderer(Renderer):
         order = torch.sort(ray_ids, stable=True).indices  # rounds were appended in order along each ray
         ray_ids, t = ray_ids[order], t[order]
         sigma = (torch.cat(sigmas)[order] if sigmas else t) if self.early_stop > 0 else None
-        geometry = Reordered(torch.cat(geometries), order) if geometries else None
-        return ray_ids, t, sigma, geometry
+        features = Reordered(torch.cat(kept), order) if kept else None
+        return ray_ids, t, sigma, features
 
     def _inputs(self, rays: RayBundle, ray_ids: Tensor, t: Tensor) -> tuple[Tensor, Tensor, Tensor | None]:
         positions = rays.origins[ray_ids] + t[:, None] * rays.directions[ray_ids]
@@ -323,26 +323,28 @@ class OccupancyRenderer(Renderer):
         num_rays = rays.shape[0]
         # rendering with early stopping: the density pass's features shade the samples that count, when the
         # field can hand them over (one plane lookup a sample instead of two)
-        ray_ids, t, sigma, geometry = self.march(rays, randomized, keep=self._density_pass_features(rays))
+        ray_ids, t, sigma, features = self.march(rays, randomized, keep=self._density_pass_features(rays))
         marched = ray_ids.shape[0]
         if sigma is not None:
             weights, transmittance, _ = packed_weights(sigma, torch.full_like(t, self.step_size), ray_ids)
         if sigma is None or torch.is_grad_enabled():
-            # training: the full field with gradients, on every sample the ray still sees (T > early_stop)
+            # training: the full field with gradients, on the samples the ray still sees (T > early_stop) or, with
+            # train_min_weight, on those that carry weight; given the density pass's plane features where it kept them
             known = {}
             if sigma is not None:
                 keep = weights > self.train_min_weight if self.train_min_weight > 0 else \
                     transmittance > self.early_stop
                 ray_ids, t = ray_ids[keep], t[keep]
-                known = {} if geometry is None else {"encoding": geometry[keep]}
+                if features is not None:
+                    known = {"encoding": features[keep]}
             out = self.field(*self._inputs(rays, ray_ids, t), **known)
             weights, transmittance, _ = packed_weights(out.density.float(), torch.full_like(t, self.step_size), ray_ids)
             distances = t * rays.directions.norm(dim=-1)[ray_ids] if self.loss.distortion else None
             seen = Seen(ray_ids, weights, transmittance, distances)
         else:  # rendering: colour only where a sample contributes; the weights are the first pass's
             keep = weights > self.early_stop
-            if geometry is not None:
-                out = self.field.from_geometry(sigma[keep], geometry[keep], rays.viewdirs[ray_ids[keep]])
+            if features is not None:
+                out = self.field.from_geometry(sigma[keep], features[keep], rays.viewdirs[ray_ids[keep]])
             else:
                 out = self.field(*self._inputs(rays, ray_ids[keep], t[keep]))
             seen = Seen(ray_ids[keep], weights[keep], transmittance[keep])
