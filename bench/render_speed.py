@@ -6,10 +6,17 @@ alternately -> bench/results/render_speed_<choice>.json.
 - ``--choice layout``: the plane levels stored channel-last (``models.planes.plane_parameter``, the default: the
   kernel reads them in place) against the plain layout (the kernel copies every level at every renderer forward).
 - ``--choice march``: the compiled march (``models.fused.march``, the default on a CPU) against the tensor march.
+- ``--choice refine``: each image marched through the grid refined for its time (``OccupancyRenderer.for_image``,
+  the default) against the trained grid (``refine_images = False``).
+- ``--choice chunk``: ``--chunk`` rays a renderer call (the default ``pipeline.evaluate.DEFAULT_CHUNK``) against
+  ``--other-chunk``.
+- ``--choice rounds``: the kernel march's samples a ray a round (``round_samples``, the renderer's) against
+  ``--other-rounds``.
 
 Both settings must render the same image; the largest difference is recorded.
 
     .venv/bin/python bench/render_speed.py --run runs/bench_lego_fast_10min --views 6 --choice layout
+    .venv/bin/python bench/render_speed.py --run runs/bench_dynamic/fastdyn_lego --choice chunk --tag fastdyn_lego
 """
 
 from __future__ import annotations
@@ -28,18 +35,44 @@ sys.path.insert(0, str(ROOT))
 
 from bench.cpu import cpu_record  # noqa: E402
 from models import fused  # noqa: E402
-from pipeline.evaluate import load_run, render_view  # noqa: E402
+from pipeline.evaluate import DEFAULT_CHUNK, load_run, render_view, time_of  # noqa: E402
 from pipeline.io import atomic_write_json  # noqa: E402
 
 
-def settings(loaded, choice: str) -> dict:
-    """The two settings of ``choice`` (the default first), each a function that puts the model in it."""
-    renderer = loaded.model
+def settings(loaded, args) -> dict:
+    """The two settings of ``args.choice`` (the default first), each a function that puts the model in it and
+    returns the chunk to render with."""
+    choice, renderer = args.choice, loaded.model
+
+    def then_chunk(put, chunk: int = args.chunk):
+        def setting() -> int:
+            put()
+            return chunk
+        return setting
+
+    if choice == "chunk":
+        return {f"chunk_{args.chunk}": then_chunk(lambda: None),
+                f"chunk_{args.other_chunk}": then_chunk(lambda: None, args.other_chunk)}
+    if choice == "rounds":
+        if not hasattr(renderer, "round_samples"):
+            raise SystemExit("the run's renderer does not march in rounds")
+        return {f"rounds_{samples}": then_chunk(lambda samples=samples: setattr(renderer, "round_samples", samples))
+                for samples in (renderer.round_samples, args.other_rounds)}
+    return {name: then_chunk(put) for name, put in _model_settings(renderer, choice).items()}
+
+
+def _model_settings(renderer, choice: str) -> dict:
+    """``shortcut``, ``refine``, ``march`` and ``layout``: a function per setting that puts the model in it."""
     if choice == "shortcut":
         if not hasattr(renderer, "field") or not hasattr(renderer.field, "from_geometry"):
             raise SystemExit("the run's renderer's field has no from_geometry shortcut to compare")
         return {"shortcut": lambda: setattr(renderer, "shade_from_density_pass", True),
                 "second_lookup": lambda: setattr(renderer, "shade_from_density_pass", False)}
+    if choice == "refine":
+        if not hasattr(renderer, "refine_images"):
+            raise SystemExit("the run's renderer does not march an occupancy grid")
+        return {"refined": lambda: setattr(renderer, "refine_images", True),
+                "trained_grid": lambda: setattr(renderer, "refine_images", False)}
     if choice == "march":
         if not hasattr(renderer, "use_kernel"):
             raise SystemExit("the run's renderer does not march an occupancy grid")
@@ -61,33 +94,39 @@ def main() -> None:
     parser = argparse.ArgumentParser()
     parser.add_argument("--run", type=Path, default=ROOT / "runs" / "bench_lego_fast_10min")
     parser.add_argument("--views", type=int, default=6)
-    parser.add_argument("--choice", choices=("shortcut", "layout", "march"), default="layout")
+    parser.add_argument("--choice", choices=("shortcut", "layout", "march", "refine", "chunk", "rounds"),
+                        default="layout")
+    parser.add_argument("--chunk", type=int, default=DEFAULT_CHUNK, help="rays a renderer call")
+    parser.add_argument("--other-chunk", type=int, default=4 * DEFAULT_CHUNK, help="--choice chunk: the other")
+    parser.add_argument("--other-rounds", type=int, default=8, help="--choice rounds: the other samples a round")
+    parser.add_argument("--tag", default="", help="suffix of the result file")
     args = parser.parse_args()
     fused.flush_denormals()  # as eval does
     loaded = load_run(args.run)
-    options = settings(loaded, args.choice)
+    options = settings(loaded, args)
     test = loaded.dataset.split("test")
     indices = list(range(0, len(test), max(1, len(test) // args.views)))[:args.views]
     seconds = {name: [] for name in options}
     largest = 0.0
-    render_view(loaded, test.cameras, indices[0], None)  # warm up
+    render_view(loaded, test.cameras, indices[0], time_of(test, indices[0]))  # warm up
     for i in indices:
         outs = {}
         for name, put in options.items():
-            put()
+            chunk = put()
             start = time.perf_counter()
-            outs[name] = render_view(loaded, test.cameras, i, None)
+            outs[name] = render_view(loaded, test.cameras, i, time_of(test, i), chunk)
             seconds[name].append(time.perf_counter() - start)
         first, second = outs.values()
         largest = max(largest, float((first.rgb - second.rgb).abs().max()))
     median = {k: round(statistics.median(v), 3) for k, v in seconds.items()}
     default, other = median
     record = {"cpu": cpu_record(), "torch": torch.__version__, "threads": torch.get_num_threads(),
-              "run": str(args.run), "choice": args.choice, "views": len(indices),
+              "run": str(args.run), "choice": args.choice, "views": len(indices), "step": loaded.step,
               "resolution": [int(test.cameras.height[0]), int(test.cameras.width[0])],
               "seconds_per_view_median": median, "speedup": round(median[other] / median[default], 3),
               "max_abs_rgb_difference": largest}
-    atomic_write_json(ROOT / "bench" / "results" / f"render_speed_{args.choice}.json", record)
+    suffix = f"_{args.tag}" if args.tag else ""
+    atomic_write_json(ROOT / "bench" / "results" / f"render_speed_{args.choice}{suffix}.json", record)
     print(json.dumps(record, indent=2))
 
 

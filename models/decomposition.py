@@ -246,10 +246,10 @@ class DecompositionRenderer(OccupancyRenderer):
             self.field.dynamic_sparse = progress >= self.decomposition.dynamic_sparse_from
 
     def forward(self, rays: RayBundle, randomized: bool, background: Tensor | None = None,
-                generator: torch.Generator | None = None) -> RenderOutput:
+                generator: torch.Generator | None = None, grid: OccupancyGrid | None = None) -> RenderOutput:
         d = self.decomposition
         self.field.static_apart = torch.is_grad_enabled() and d.robust_static > 0 and self.progress < d.robust_until
-        out = super().forward(rays, randomized, background, generator)
+        out = super().forward(rays, randomized, background, generator, grid)
         if background is not None and "static_alone_rgb" in out.layers:  # the static field's own render's too
             out.layers["static_alone_rgb"] = out.layers["static_alone_rgb"] + \
                 (1.0 - out.layers["static_alone_opacity"]) * background.to(out.rgb)

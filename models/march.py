@@ -24,6 +24,15 @@ class MarchSettings(Protocol):
     round_samples: int  # samples a ray keeps a kernel round
 
 
+@dataclass(frozen=True)
+class MarchValues:
+    """:class:`MarchSettings` as plain values (a renderer's own, changed for another grid)."""
+    segment: int
+    skip_factor: int
+    skip_block: int
+    round_samples: int
+
+
 @dataclass
 class Reordered:
     """The rows of ``source [M, F]`` taken in the order ``order [M]``, gathered when selected: ``rows[keep]``

@@ -20,6 +20,29 @@ import torch
 from torch import Tensor, nn
 
 
+def dilated(occupied: Tensor) -> Tensor:
+    """``occupied [..., X, Y, Z]`` (bool) or'ed with each cell's 26 neighbours (a 3x3x3 maximum filter, nothing
+    beyond the borders), one axis at a time: the box filter is separable, and shifted or-ing of bools is cheap
+    where ``max_pool3d`` of a float copy took 47 ms at 128^3 on a 2-core CPU."""
+    out = occupied.clone()
+    for dim in (-3, -2, -1):
+        before, n = out.clone(), out.shape[dim]
+        if n > 1:
+            out.narrow(dim, 1, n - 1).logical_or_(before.narrow(dim, 0, n - 1))
+            out.narrow(dim, 0, n - 1).logical_or_(before.narrow(dim, 1, n - 1))
+    return out
+
+
+def any_in_blocks(occupied: Tensor, factor: int) -> Tensor:
+    """``occupied [T, X, X, X]`` (bool) -> ``[T, B, B, B]``, ``B = ceil(X / factor)``: whether any cell of each
+    ``factor^3`` block is true (the last blocks hold what is left), as ``max_pool3d(..., ceil_mode=True)``."""
+    bins, size = occupied.shape[0], occupied.shape[1]
+    blocks = -(-size // factor)
+    padded = occupied.new_zeros((bins,) + (blocks * factor,) * 3)
+    padded[:, :size, :size, :size] = occupied
+    return padded.view(bins, blocks, factor, blocks, factor, blocks, factor).any(6).any(4).any(2)
+
+
 class OccupancyGrid(nn.Module):
     def __init__(self, aabb: Tensor, resolution: int = 64, decay: float = 0.95, threshold: float = 0.01,
                  dilate: bool = False, time_bins: int = 1, absolute: bool = False):
@@ -76,8 +99,7 @@ class OccupancyGrid(nn.Module):
         the box) is false, every occupied cell is more than ``factor`` cells from the point's cell along some axis."""
         key = (factor, self.occupied.device)  # update() and loading empty the cache; a device move changes the key
         if key not in self._coarse:
-            blocks = nn.functional.max_pool3d(self.occupied[:, None].float(), factor, stride=factor, ceil_mode=True)
-            self._coarse = {key: nn.functional.max_pool3d(blocks, 3, stride=1, padding=1)[:, 0] > 0}
+            self._coarse = {key: dilated(any_in_blocks(self.occupied, factor))}
         return self._coarse[key]
 
     def query_coarse(self, positions: Tensor, times: Tensor | None, factor: int) -> Tensor:
@@ -121,10 +143,42 @@ class OccupancyGrid(nn.Module):
             min(self.threshold, float(alpha[known].mean()))
         occupied = ~known | (alpha > threshold)
         if self.dilate:
-            occupied = torch.nn.functional.max_pool3d(occupied[:, None].float(), 3, stride=1, padding=1)[:, 0] > 0
+            occupied = dilated(occupied)
         self.occupied = occupied
         self._coarse = {}
         self.occupied_aabb = self.bounds(occupied.any(dim=0))
+
+    @torch.no_grad()
+    def refined(self, density_fn, step_size: float, threshold: float, time: float | None = None,
+                chunk: int = 65536) -> "OccupancyGrid":
+        """A grid of twice the resolution and one time bin, for rendering at ``time`` (None: a static field) with
+        the field as it is now: each occupied cell of this grid (of ``time``'s bin) split in eight, each kept
+        where ``density_fn(points [N, 3], times [N, 1] or None) -> [N]`` at its centre gives one step an opacity
+        above ``threshold``, or where one of its 26 neighbours is (a centre probe can miss a sliver of content).
+
+        What it saves: a grid refreshed during training marks a cell occupied where anything was at any time,
+        and as a whole even where only a corner holds content (the union over a jumpingjacks clip at 64^3: 70 %
+        of a render's density pass at samples whose opacity was below 1e-4). It never marks a cell this grid has
+        empty, and its box is this grid's occupied box (a march starts where it did), so a march through it
+        takes a subset of this grid's samples: those it drops lie where the probes saw nothing."""
+        times = None if time is None else torch.tensor([[float(time)]], device=self.aabb.device)
+        occupied = self.occupied[int(self.time_bin(times, torch.Size([1]))[0])]  # [R, R, R] of time's bin
+        cells = occupied.nonzero()  # [C, 3]
+        corners = torch.stack(torch.meshgrid(*[torch.arange(2, device=cells.device)] * 3, indexing="ij"), -1)
+        fine = (cells[:, None, :] * 2 + corners.reshape(1, 8, 3)).reshape(-1, 3)  # [8C, 3] cells of the finer grid
+        points = self.aabb[0] + (fine + 0.5) * (self.cell_size / 2)
+        density = torch.cat([density_fn(part, None if times is None else times.expand(part.shape[0], 1)).float()
+                             for part in points.split(chunk)]) if points.shape[0] else points[:, 0]
+        resolution = 2 * self.resolution
+        seen = torch.zeros((resolution,) * 3, dtype=torch.bool, device=occupied.device)
+        kept = fine[1 - torch.exp(-density * step_size) > threshold]
+        seen[kept[:, 0], kept[:, 1], kept[:, 2]] = True
+        seen = dilated(seen)
+        within = occupied.repeat_interleave(2, 0).repeat_interleave(2, 1).repeat_interleave(2, 2)
+        grid = OccupancyGrid(self.aabb, resolution, self.decay, threshold, absolute=True).to(self.aabb.device)
+        grid.occupied = (seen & within)[None]  # set, never refreshed: its densities are not kept
+        grid.occupied_aabb = self.occupied_aabb.clone()
+        return grid
 
     def bounds(self, occupied: Tensor) -> Tensor:
         """``[2, 3]`` box around the ``occupied [R, R, R]`` cells (a zero-size box at the centre when none is)."""

@@ -9,12 +9,14 @@ Chunking for images of any size is :func:`render_chunked`.
 
 The contract the trainer and the evaluator rely on (:class:`Renderer`): ``forward(rays [R], randomized,
 background, generator) -> RenderOutput``; ``before_step(step, progress)`` before each training step (nothing by default);
+``for_image(time)``, what renders the rays of one image (the renderer itself by default);
 ``losses(output, target) -> dict[str, Tensor]``, already weighted, whose sum is the training loss (``rgb``, the
 photometric MSE, is always there). A field's regularisers come from ``RadianceField.regularizers(names)``.
 """
 
 from __future__ import annotations
 
+import functools
 import math
 from collections.abc import Callable
 from dataclasses import dataclass, field
@@ -40,7 +42,8 @@ from geometry import (
 )
 from models import fused
 from models.field import FieldOutput, RadianceField
-from models.march import KernelSteps, RayPath, Reordered, TensorSteps
+from models.march import KernelSteps, MarchSettings, MarchValues, RayPath, Reordered, TensorSteps
+from models.occupancy import OccupancyGrid
 
 
 @dataclass
@@ -100,6 +103,13 @@ class Renderer(nn.Module):
     def before_step(self, step: int, progress: float = 0.0) -> None:
         """Called before training step ``step``, ``progress`` in [0, 1] of the way through training (an occupancy
         grid refreshes here, a loss weight ramps); nothing by default."""
+
+    def for_image(self, time: float | None = None) -> Callable[..., RenderOutput]:
+        """What renders the rays of one image, all at ``time`` (None: a static field), without gradients and
+        with the weights as they are now, called as the renderer is: a renderer that can prepare for such a
+        render returns a prepared one (the occupancy renderer, through a grid refined for the image); this
+        renderer by default."""
+        return self
 
     def losses(self, output: RenderOutput, target: Tensor, uniform: Tensor | None = None) -> dict[str, Tensor]:
         """Weighted losses by name: the photometric MSE (``rgb``), the coarse pass's, the regularisers'.
@@ -178,9 +188,10 @@ class HierarchicalRenderer(Renderer):
         return fine
 
 
-def render_chunked(renderer: nn.Module, rays: RayBundle, chunk: int, background: Tensor | None = None
+def render_chunked(renderer: Callable[..., RenderOutput], rays: RayBundle, chunk: int, background: Tensor | None = None
                    ) -> RenderOutput:
-    """Render rays of any batch shape ``[...]`` without gradients, ``chunk`` rays at a time (bounded memory).
+    """Render rays of any batch shape ``[...]`` without gradients, ``chunk`` rays at a time (bounded memory), with
+    a renderer (or what its ``for_image`` gives).
     Every output, the optional per-ray ones too (e.g. ``deformation_magnitude``), comes back shaped ``[..., k]``."""
     shape = rays.shape
     flat = rays.reshape(-1)
@@ -237,6 +248,27 @@ class OccupancyRenderer(Renderer):
         # the compiled march (models.fused.march) where it can run, else the tensor one; a ray keeps at most
         # round_samples samples a round before its density is looked at
         self.use_kernel, self.round_samples = True, 16
+        # for_image: march through the grid refined for the image's time (OccupancyGrid.refined)
+        self.refine_images = True
+
+    def for_image(self, time: float | None = None) -> Callable[..., RenderOutput]:
+        """This renderer marching through its grid refined for ``time`` (:meth:`OccupancyGrid.refined`: twice the
+        resolution, the cells empty at that time dropped), probed here from the field as it is now: a subset of
+        the samples, without those whose opacity is below what a render shades (``early_stop``) where the probes
+        saw nothing; about a third of them in a jumpingjacks render."""
+        if not self.refine_images:
+            return self
+        with torch.no_grad():
+            grid = self.grid.refined(self.field.density, self.step_size, self.early_stop, time)
+        return functools.partial(self, grid=grid)
+
+    def _march_settings(self, grid) -> MarchSettings:
+        """This renderer's march settings for ``grid``: on a finer grid than its own, coarse blocks of as many
+        more cells, as large in the world (so the steps skipped are as safely empty)."""
+        if grid.resolution == self.grid.resolution:
+            return self
+        return MarchValues(self.segment, self.skip_factor * grid.resolution // self.grid.resolution, self.skip_block,
+                           self.round_samples)
 
     def before_step(self, step: int, progress: float = 0.0) -> None:
         """The field's own schedule, then refresh the occupancy grid every ``update_every`` steps (never if 0),
@@ -260,7 +292,7 @@ class OccupancyRenderer(Renderer):
         return OccupancyRenderer(field, grid, float(grid.cell_size.min()) / self.step_size, update_every=0,
                                  early_stop=self.early_stop, segment=self.segment, skip_factor=self.skip_factor)
 
-    def march(self, rays: RayBundle, randomized: bool, keep: Callable | None = None
+    def march(self, rays: RayBundle, randomized: bool, keep: Callable | None = None, grid: OccupancyGrid | None = None
               ) -> tuple[Tensor, Tensor, Tensor | None, Reordered | None]:
         """Packed samples in occupied cells, ``ray_ids [M]`` (sorted by ray, then along it) and ``t [M]``, and
         with ``early_stop > 0`` their densities ``[M]`` from a pass without gradients; with ``keep`` (and early
@@ -272,7 +304,8 @@ class OccupancyRenderer(Renderer):
         with ``early_stop`` a ray stops marching once its transmittance falls below it, so the inside of a solid
         object is never sampled. Either stepper gives every sample a later pass keeps (transmittance above
         ``early_stop``)."""
-        t_enter, t_exit = ray_box_interval(rays, self.grid.occupied_aabb)  # nothing to sample outside it
+        grid = self.grid if grid is None else grid
+        t_enter, t_exit = ray_box_interval(rays, grid.occupied_aabb)  # nothing to sample outside it
         dt = (self.step_size / rays.directions.norm(dim=-1, keepdim=True))[:, 0]  # world step -> ray parameter
         t_enter, t_exit = t_enter[:, 0], t_exit[:, 0]
         if not randomized:
@@ -283,7 +316,7 @@ class OccupancyRenderer(Renderer):
         total = min(int(span.max().ceil()) if span.numel() else 0, self.max_samples)
         path = RayPath(rays, t_enter, t_exit, dt, offset, total)
         stepper = KernelSteps if self.use_kernel and fused.march_usable(t_enter) else TensorSteps
-        steps = stepper(path, self.grid, self)
+        steps = stepper(path, grid, self._march_settings(grid))
         optical_depth = torch.zeros_like(t_enter, dtype=torch.float64)
         stop_depth = -math.log(self.early_stop) if self.early_stop > 0 else math.inf
         ids, ts, sigmas, kept = [], [], [], []
@@ -317,15 +350,17 @@ class OccupancyRenderer(Renderer):
         return positions, rays.viewdirs[ray_ids], times
 
     def forward(self, rays: RayBundle, randomized: bool, background: Tensor | None = None,
-                generator: torch.Generator | None = None) -> RenderOutput:
+                generator: torch.Generator | None = None, grid: OccupancyGrid | None = None) -> RenderOutput:
+        """``grid``: march through it instead of the trained grid (a render's refined one, :meth:`for_image`)."""
         with fused.same_planes():  # no optimizer step within a forward: the kernel copies each plane once
-            return self._forward(rays, randomized, background)
+            return self._forward(rays, randomized, background, grid)
 
-    def _forward(self, rays: RayBundle, randomized: bool, background: Tensor | None) -> RenderOutput:
+    def _forward(self, rays: RayBundle, randomized: bool, background: Tensor | None, grid: OccupancyGrid | None
+                 ) -> RenderOutput:
         num_rays = rays.shape[0]
         # rendering with early stopping: the density pass's features shade the samples that count, when the
         # field can hand them over (one plane lookup a sample instead of two)
-        ray_ids, t, sigma, features = self.march(rays, randomized, keep=self._density_pass_features(rays))
+        ray_ids, t, sigma, features = self.march(rays, randomized, keep=self._density_pass_features(rays), grid=grid)
         marched = ray_ids.shape[0]
         if sigma is not None:
             weights, transmittance, _ = packed_weights(sigma, torch.full_like(t, self.step_size), ray_ids)

@@ -86,9 +86,14 @@ def render_view(loaded: LoadedRun, cameras: Cameras, index: int, time_value: flo
     """One view at ``time_value``."""
     ds = loaded.dataset
     rays = image_rays(cameras, index, ds.near, ds.far, time_value).map(lambda t: t.to(loaded.device))
-    out = render_chunked(loaded.model, rays, chunk, ds.background.to(loaded.device))
+    out = render_chunked(loaded.model.for_image(time_value), rays, chunk, ds.background.to(loaded.device))
     return out.with_per_ray(out.rgb.cpu(), out.depth.cpu(), out.opacity.cpu(),
                             {k: v.cpu() for k, v in out.per_ray().items()})
+
+
+def time_of(data, index: int) -> float | None:
+    """The time of view ``index`` of a split (None for a static dataset), as :func:`render_view` takes it."""
+    return None if data.times is None else float(data.times[index])
 
 
 def camera_motion(dataset: Dataset) -> dict:
@@ -305,7 +310,7 @@ def _views(loaded: LoadedRun, plan: EvalPlan, chunk: int, mask_threshold: float,
 def _evaluate_view(loaded: LoadedRun, plan: EvalPlan, i: int, chunk: int, mask_threshold: float
                    ) -> tuple[dict, dict[str, bytes]]:
     ds, data = loaded.dataset, plan.data
-    time_value = None if data.times is None else float(data.times[i])
+    time_value = time_of(data, i)
     result = render_view(loaded, data.cameras, i, time_value, chunk)
     target = data.colors(i, ds.background)
     name = data.names[i]

@@ -399,3 +399,81 @@ def test_training_on_the_weighted_samples_only_keeps_the_image_and_gradient_with
     assert bool(((weighted_rgb - rgb).abs().max(-1).values <= 2 * lost + 1e-6).all())
     cosine = torch.nn.functional.cosine_similarity(grads[0], grads[1], dim=0)
     assert float(cosine) > 0.999
+
+
+def _one_time(rays: RayBundle, time: float | None) -> RayBundle:
+    """``rays`` all at ``time`` (None: no times), as the rays of one rendered image are."""
+    times = None if time is None else torch.full_like(rays.near, time)
+    return RayBundle(rays.origins, rays.directions, rays.viewdirs, rays.near, rays.far, times)
+
+
+def _union_grid(field: RadianceField, step_size: float) -> OccupancyGrid:
+    """A grid as training leaves a dynamic one (one time bin): probed at many times, the union of them."""
+    grid = OccupancyGrid(AABB, resolution=20)
+    torch.manual_seed(1)
+    for _ in range(12):
+        grid.update(field.density, step_size, fraction=1.0)
+    return grid
+
+
+def test_a_refined_grid_keeps_the_cells_with_content_at_its_time_and_no_cell_the_grid_has_empty():
+    field = Blobs()
+    step_size = 3.0 / 20 / 2
+    grid = _union_grid(field, step_size)
+    refined = grid.refined(field.density, step_size, 1e-4, time=0.0)
+    assert refined.resolution == 40 and refined.occupied.shape == (1, 40, 40, 40)
+    within = grid.occupied[0].repeat_interleave(2, 0).repeat_interleave(2, 1).repeat_interleave(2, 2)
+    assert not bool((refined.occupied[0] & ~within).any())  # never a cell the trained grid has empty
+    assert torch.equal(refined.occupied_aabb, grid.occupied_aabb)  # marches start where they did
+    centres = AABB[0] + (torch.stack(torch.meshgrid(*[torch.arange(40)] * 3, indexing="ij"), -1) + 0.5) * (3.0 / 40)
+    at_zero = field.density(centres.reshape(-1, 3), torch.zeros(40**3, 1)).reshape(40, 40, 40) > 0
+    at_one = field.density(centres.reshape(-1, 3), torch.ones(40**3, 1)).reshape(40, 40, 40) > 0
+    assert bool(refined.occupied[0][at_zero & within].all())  # every cell whose centre holds content at t = 0
+    assert int(refined.occupied.sum()) < 0.5 * int(within.sum())  # most of the union is dropped
+    assert not bool(refined.occupied[0][at_one & ~at_zero].any())  # where the blobs are at t = 1 only: empty
+    static = grid.refined(lambda points, times: field.density(points), step_size, 1e-4)  # a static field's
+    assert static.occupied.shape == (1, 40, 40, 40) and bool(static.occupied.any())
+
+
+@pytest.mark.parametrize("kernel", [True, False])
+@pytest.mark.parametrize("time", [None, 0.25])
+def test_an_image_renderer_marches_a_subset_of_the_samples_and_renders_the_same_image(kernel, time):
+    """``for_image`` renders through the grid refined for the image's time: fewer samples, all of them samples
+    of the plain march (the same steps from the same box), and the same image where the dropped samples are
+    empty (the blobs' density is zero there); the renderer itself keeps its trained grid."""
+    if kernel and not fused.available():
+        pytest.skip("the compiled kernels are not built here (no C++ compiler)")
+    field = Blobs()
+    grid = OccupancyGrid(AABB, resolution=20)
+    renderer = OccupancyRenderer(field, grid, steps_per_cell=2.0)
+    renderer.use_kernel = kernel
+    grid = renderer.grid = _union_grid(field, renderer.step_size)
+    rays = _one_time(_random_rays(1500, seed=7, times=False), time)
+    background = torch.ones(3)
+    with torch.no_grad():
+        plain_samples, plain = renderer.march(rays, False), renderer(rays, randomized=False, background=background)
+        for_image = renderer.for_image(time)
+        image = for_image(rays, randomized=False, background=background)
+        samples = renderer.march(rays, False, grid=for_image.keywords["grid"])
+    assert renderer.grid is grid and for_image.keywords["grid"].resolution == 40
+    plain_pairs = set(zip(plain_samples[0].tolist(), plain_samples[1].tolist()))
+    pairs = set(zip(samples[0].tolist(), samples[1].tolist()))
+    assert pairs < plain_pairs and len(pairs) < 0.8 * len(plain_pairs)  # a strict subset, and a smaller one
+    assert float(plain.opacity.max()) > 0.9  # the blobs are in the image
+    for name in ("rgb", "depth", "opacity"):
+        torch.testing.assert_close(getattr(image, name), getattr(plain, name), atol=1e-6, rtol=1e-6)
+    assert float(image.marched_per_ray.mean()) < float(plain.marched_per_ray.mean())
+    renderer.refine_images = False
+    assert renderer.for_image(time) is renderer
+
+
+@pytest.mark.parametrize("size, factor", [(24, 4), (20, 3), (7, 8)])
+def test_dilation_and_blocks_are_max_pooling_of_the_grid(size, factor):
+    """The bool filters of the occupancy grid against ``max_pool3d`` on floats (the slow, plain reference)."""
+    from models.occupancy import any_in_blocks, dilated
+
+    occupied = torch.rand(2, size, size, size, generator=torch.Generator().manual_seed(size)) > 0.97
+    pooled = torch.nn.functional.max_pool3d(occupied.float(), 3, stride=1, padding=1) > 0
+    assert torch.equal(dilated(occupied), pooled)
+    blocks = torch.nn.functional.max_pool3d(occupied.float(), factor, stride=factor, ceil_mode=True) > 0
+    assert torch.equal(any_in_blocks(occupied, factor), blocks)
