@@ -252,11 +252,12 @@ class OccupancyRenderer(Renderer):
         self.refine_images = True
 
     def for_image(self, time: float | None = None) -> Callable[..., RenderOutput]:
-        """This renderer marching through its grid refined for ``time`` (:meth:`OccupancyGrid.refined`: twice the
-        resolution, the cells empty at that time dropped), probed here from the field as it is now: a subset of
-        the samples, without those whose opacity is below what a render shades (``early_stop``) where the probes
-        saw nothing; about a third of them in a jumpingjacks render."""
-        if not self.refine_images:
+        """At a ``time``, this renderer marching through its grid refined for it (:meth:`OccupancyGrid.refined`:
+        twice the resolution, the cells empty at that time dropped), probed here from the field as it is now: a
+        subset of the samples, without those whose opacity is below what a render shades (``early_stop``) where
+        the probes saw nothing; about a third of them in a jumpingjacks render. A static render (None) keeps the
+        trained grid: refined, lego's kept 99.6 % of its cells, and the probes cost 5 % of a render."""
+        if not self.refine_images or time is None:
             return self
         with torch.no_grad():
             grid = self.grid.refined(self.field.density, self.step_size, self.early_stop, time)

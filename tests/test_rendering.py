@@ -436,11 +436,14 @@ def test_a_refined_grid_keeps_the_cells_with_content_at_its_time_and_no_cell_the
 
 
 @pytest.mark.parametrize("kernel", [True, False])
-@pytest.mark.parametrize("time", [None, 0.25])
+@pytest.mark.parametrize("time", [0.0, 0.25])
 def test_an_image_renderer_marches_a_subset_of_the_samples_and_renders_the_same_image(kernel, time):
     """``for_image`` renders through the grid refined for the image's time: fewer samples, all of them samples
     of the plain march (the same steps from the same box), and the same image where the dropped samples are
-    empty (the blobs' density is zero there); the renderer itself keeps its trained grid."""
+    empty (the blobs' density is zero there), but for what lies behind an opaque surface: a kernel round stops a
+    ray after the round in which its transmittance falls below ``early_stop``, and with fewer samples a round
+    that is at another sample, so the opacity behind it differs by less than ``early_stop`` (the depth by as much
+    of its value). The renderer itself keeps its trained grid."""
     if kernel and not fused.available():
         pytest.skip("the compiled kernels are not built here (no C++ compiler)")
     field = Blobs()
@@ -461,8 +464,10 @@ def test_an_image_renderer_marches_a_subset_of_the_samples_and_renders_the_same_
     assert pairs < plain_pairs and len(pairs) < 0.8 * len(plain_pairs)  # a strict subset, and a smaller one
     assert float(plain.opacity.max()) > 0.9  # the blobs are in the image
     for name in ("rgb", "depth", "opacity"):
-        torch.testing.assert_close(getattr(image, name), getattr(plain, name), atol=1e-6, rtol=1e-6)
+        torch.testing.assert_close(getattr(image, name), getattr(plain, name), atol=renderer.early_stop,
+                                   rtol=renderer.early_stop)
     assert float(image.marched_per_ray.mean()) < float(plain.marched_per_ray.mean())
+    assert renderer.for_image(None) is renderer  # a static render keeps the trained grid
     renderer.refine_images = False
     assert renderer.for_image(time) is renderer
 
