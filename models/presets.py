@@ -60,7 +60,8 @@ PRESETS = {
     # color_padding, color_leak: a widened sigmoid with a slope beyond it, so dark colours cannot die
     # time_smoothness_weight 1e-2 (default): a tie between neighbouring times (1e-1 lower, 1e-3 within the spread)
     # time_staticness_weight 0: K-Planes' pull towards static planes did not help
-    # time_tv_weight 0: K-Planes' plane TV on the space-time planes (along space) is not screened yet
+    # time_tv_weight 0: K-Planes' plane TV on the space-time planes (along space), 1e-4 on held-out times at 15
+    # minutes: level on hook and jumpingjacks (+0.03, -0.05 dB)
     # target_samples 2^15: steps of 2^15 samples (steps limit a 15-minute budget more than samples a step)
     # steps_per_cell 2 (default): half the samples a ray, twice the rays a step
     # train_min_weight 1e-4 (default): gradients only for the samples that carry weight, steps of 2^15 of them
