@@ -59,7 +59,8 @@ from geometry.errors import InputError
 from models.fast import FastField
 from models.field import FieldOutput, RadianceField, require_times, summed_regularizers
 from models.occupancy import OccupancyGrid
-from models.rendering import LossConfig, OccupancyRenderer, RenderOutput, Seen, ray_squared_errors
+from models.occupancy_renderer import OccupancyRenderer, Seen
+from models.rendering import LossConfig, RenderOutput, ray_squared_errors
 
 LAYERS = ("full", "static", "dynamic")
 ENTROPY_CLAMP = 1e-6  # H(x) is evaluated on x clamped into [eps, 1 - eps]: finite log and gradient at 0 and 1

@@ -26,8 +26,9 @@ from geometry.triangulation import hat_weights
 from models.encodings import PositionalEncoding
 from models.field import FieldOutput, RadianceField, encode_time, require_times, summed_regularizers
 from models.mlp import MLP
+from models.occupancy_renderer import OccupancyRenderer
 from models.planes import TimePlanes, TriPlaneEncoding, mean_squared_second_difference, space_time_features
-from models.rendering import HierarchicalRenderer, OccupancyRenderer
+from models.rendering import HierarchicalRenderer
 
 
 @dataclass(frozen=True)

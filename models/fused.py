@@ -2,7 +2,7 @@
 
 - ``csrc/plane_product.cpp``, the fused plane features: K planes sampled bilinearly at N points and multiplied,
   forward and backward in one pass each (below);
-- ``csrc/march.cpp``, the occupancy grid march of :class:`models.rendering.OccupancyRenderer` (:func:`march`).
+- ``csrc/march.cpp``, the occupancy grid march of :class:`models.occupancy_renderer.OccupancyRenderer` (:func:`march`).
 
 Why: a late ``fastdyn`` step spent more than half its field time in ``grid_sample``'s backward pass, the products
 between planes and their autograd bookkeeping (one zero-filled full-size gradient per selected plane). The

@@ -1,4 +1,4 @@
-"""The occupancy renderer's march (:meth:`models.rendering.OccupancyRenderer.march`): where its rays go
+"""The occupancy renderer's march (:meth:`models.occupancy_renderer.OccupancyRenderer.march`): where its rays go
 (:class:`RayPath`) and the two steppers that walk them through the grid in rounds, returning each round's
 samples in occupied cells: :class:`TensorSteps` in tensor operations (any device) and :class:`KernelSteps` in
 the compiled kernel (:func:`models.fused.march`, CPU), which give the same samples."""

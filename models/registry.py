@@ -27,8 +27,9 @@ from models.dynamic import (
 from models.fast import FastField, FastFieldConfig
 from models.nerf import NeRFField, NeRFFieldConfig
 from models.occupancy import OccupancyGrid
+from models.occupancy_renderer import OccupancyRenderer
 from models.presets import PRESETS
-from models.rendering import HierarchicalRenderer, LossConfig, OccupancyRenderer
+from models.rendering import HierarchicalRenderer, LossConfig
 
 
 @dataclass(frozen=True)

@@ -26,8 +26,8 @@ from models.decomposition import (
 )
 from models.field import FieldOutput, RadianceField
 from models.occupancy import OccupancyGrid
+from models.occupancy_renderer import OccupancyRenderer
 from models.registry import ModelConfig, build_model
-from models.rendering import OccupancyRenderer
 
 BOX = torch.tensor([[-1.0, -1.0, -1.0], [1.0, 1.0, 1.0]])
 

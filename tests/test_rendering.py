@@ -11,7 +11,8 @@ from geometry.compositing import packed_weights
 from models import fused
 from models.field import FieldOutput, RadianceField
 from models.occupancy import OccupancyGrid
-from models.rendering import HierarchicalRenderer, OccupancyRenderer, render_chunked
+from models.occupancy_renderer import OccupancyRenderer
+from models.rendering import HierarchicalRenderer, render_chunked
 
 AABB = torch.tensor([[-1.5, -1.5, -1.5], [1.5, 1.5, 1.5]])
 
