@@ -20,8 +20,11 @@ $(STAMP): pyproject.toml constraints.txt tools/system_deps.sh
 demo: venv
 	$(BIN)/vidnerf demo --out runs/demo --overwrite
 
+# one pytest-xdist worker a core, a test file to a worker (a file's fixtures are trained once), the files with slow
+# tests first (tests/conftest.py, which also gives each worker its share of the threads): on 2 cores 9.9 minutes
+# against 12.0 in one process
 test: venv
-	$(BIN)/python -m pytest
+	$(BIN)/python -m pytest -n auto --dist loadfile --no-loadscope-reorder
 
 clean:
 	rm -rf $(VENV) runs .pytest_cache

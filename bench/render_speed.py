@@ -12,11 +12,15 @@ alternately -> bench/results/render_speed_<choice>.json.
   ``--other-chunk``.
 - ``--choice rounds``: the kernel march's samples a ray a round (``round_samples``, the renderer's) against
   ``--other-rounds``.
+- ``--choice shade``: a render's samples shaded where their weight exceeds the renderer's ``shade_min_weight``
+  (its ``early_stop``) against ``--other-shade`` (fewer samples shaded: not the same image).
 
-Both settings must render the same image; the largest difference is recorded.
+The largest difference between the two settings' images is recorded, and each setting's pooled PSNR on the views
+rendered (against the split's images, on its background as eval scores them); only ``shade`` may differ.
 
     .venv/bin/python bench/render_speed.py --run runs/bench_lego_fast_10min --views 6 --choice layout
     .venv/bin/python bench/render_speed.py --run runs/bench_dynamic/fastdyn_lego --choice chunk --tag fastdyn_lego
+    .venv/bin/python bench/render_speed.py --run runs/bench_lego_fast_10min_val-s25 --split val --choice shade
 """
 
 from __future__ import annotations
@@ -37,6 +41,7 @@ from bench.cpu import cpu_record  # noqa: E402
 from models import fused  # noqa: E402
 from pipeline.evaluate import DEFAULT_CHUNK, load_run, render_view, time_of  # noqa: E402
 from pipeline.io import atomic_write_json  # noqa: E402
+from pipeline.metrics import mse, pooled_psnr  # noqa: E402
 
 
 def settings(loaded, args) -> dict:
@@ -58,6 +63,11 @@ def settings(loaded, args) -> dict:
             raise SystemExit("the run's renderer does not march in rounds")
         return {f"rounds_{samples}": then_chunk(lambda samples=samples: setattr(renderer, "round_samples", samples))
                 for samples in (renderer.round_samples, args.other_rounds)}
+    if choice == "shade":
+        if not hasattr(renderer, "shade_min_weight"):
+            raise SystemExit("the run's renderer does not shade by weight")
+        return {f"shade_{weight:g}": then_chunk(lambda weight=weight: setattr(renderer, "shade_min_weight", weight))
+                for weight in (renderer.shade_min_weight, args.other_shade)}
     return {name: then_chunk(put) for name, put in _model_settings(renderer, choice).items()}
 
 
@@ -94,37 +104,42 @@ def main() -> None:
     parser = argparse.ArgumentParser()
     parser.add_argument("--run", type=Path, default=ROOT / "runs" / "bench_lego_fast_10min")
     parser.add_argument("--views", type=int, default=6)
-    parser.add_argument("--choice", choices=("shortcut", "layout", "march", "refine", "chunk", "rounds"),
+    parser.add_argument("--choice", choices=("shortcut", "layout", "march", "refine", "chunk", "rounds", "shade"),
                         default="layout")
+    parser.add_argument("--split", default="test", help="the views rendered (val for a choice that changes images)")
     parser.add_argument("--chunk", type=int, default=DEFAULT_CHUNK, help="rays a renderer call")
     parser.add_argument("--other-chunk", type=int, default=4 * DEFAULT_CHUNK, help="--choice chunk: the other")
     parser.add_argument("--other-rounds", type=int, default=8, help="--choice rounds: the other samples a round")
+    parser.add_argument("--other-shade", type=float, default=1e-3, help="--choice shade: the other least weight")
     parser.add_argument("--tag", default="", help="suffix of the result file")
     args = parser.parse_args()
     fused.flush_denormals()  # as eval does
     loaded = load_run(args.run)
     options = settings(loaded, args)
-    test = loaded.dataset.split("test")
+    test = loaded.dataset.split(args.split)
     indices = list(range(0, len(test), max(1, len(test) // args.views)))[:args.views]
-    seconds = {name: [] for name in options}
+    seconds, errors = {name: [] for name in options}, {name: [] for name in options}
     largest = 0.0
     render_view(loaded, test.cameras, indices[0], time_of(test, indices[0]))  # warm up
     for i in indices:
-        outs = {}
+        outs, target = {}, test.colors(i, loaded.dataset.background)
         for name, put in options.items():
             chunk = put()
             start = time.perf_counter()
             outs[name] = render_view(loaded, test.cameras, i, time_of(test, i), chunk)
             seconds[name].append(time.perf_counter() - start)
+            errors[name].append(mse(outs[name].rgb, target))
         first, second = outs.values()
         largest = max(largest, float((first.rgb - second.rgb).abs().max()))
     median = {k: round(statistics.median(v), 3) for k, v in seconds.items()}
     default, other = median
     record = {"cpu": cpu_record(), "torch": torch.__version__, "threads": torch.get_num_threads(),
-              "run": str(args.run), "choice": args.choice, "views": len(indices), "step": loaded.step,
+              "run": str(args.run), "choice": args.choice, "split": args.split, "views": len(indices),
+              "step": loaded.step,
               "resolution": [int(test.cameras.height[0]), int(test.cameras.width[0])],
               "seconds_per_view_median": median, "speedup": round(median[other] / median[default], 3),
-              "max_abs_rgb_difference": largest}
+              "max_abs_rgb_difference": largest,
+              "psnr_pooled": {k: round(pooled_psnr(v), 4) for k, v in errors.items()}}
     suffix = f"_{args.tag}" if args.tag else ""
     atomic_write_json(ROOT / "bench" / "results" / f"render_speed_{args.choice}{suffix}.json", record)
     print(json.dumps(record, indent=2))

@@ -66,6 +66,8 @@ class OccupancyRenderer(Renderer):
         self.use_kernel, self.round_samples = True, 16
         # for_image: march through the grid refined for the image's time (OccupancyGrid.refined)
         self.refine_images = True
+        # rendering: the samples shaded (the colour MLP run) are those whose weight exceeds this
+        self.shade_min_weight = early_stop
 
     def for_image(self, time: float | None = None) -> Callable[..., RenderOutput]:
         """At a ``time``, this renderer marching through its grid refined for it (:meth:`OccupancyGrid.refined`:
@@ -196,7 +198,7 @@ class OccupancyRenderer(Renderer):
             distances = t * rays.directions.norm(dim=-1)[ray_ids] if self.loss.distortion else None
             seen = Seen(ray_ids, weights, transmittance, distances)
         else:  # rendering: colour only where a sample contributes; the weights are the first pass's
-            keep = weights > self.early_stop
+            keep = weights > self.shade_min_weight
             if features is not None:
                 out = self.field.from_geometry(sigma[keep], features[keep], rays.viewdirs[ray_ids[keep]])
             else:

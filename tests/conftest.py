@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import os
 from pathlib import Path
 
 import pytest
@@ -11,6 +12,28 @@ from geometry import Cameras, look_at
 from pipeline.data.synthetic import SyntheticConfig, render_synthetic_video, write_synthetic_video
 
 DEVICES = ["cpu"] + (["cuda"] if torch.cuda.is_available() else [])
+
+
+def _xdist_workers() -> int:
+    return int(os.environ.get("PYTEST_XDIST_WORKER_COUNT", "0"))
+
+
+def pytest_configure(config) -> None:
+    """Under pytest-xdist (``make test`` runs one worker a core) each worker gets its share of the cores, and so do
+    the processes it starts (CLI subprocesses, ranks): workers of all the cores' threads each would fight over
+    them."""
+    if _xdist_workers() > 1:
+        threads = max(1, (os.cpu_count() or 1) // _xdist_workers())
+        torch.set_num_threads(threads)
+        os.environ["OMP_NUM_THREADS"] = str(threads)
+
+
+def pytest_collection_modifyitems(config, items) -> None:
+    """Under pytest-xdist, the files with slow tests first (in their order): the workers take files in this order
+    (``--no-loadscope-reorder``), so the long ones start together and the many short files fill in after them."""
+    if _xdist_workers() > 1:
+        slow = {item.path for item in items if item.get_closest_marker("slow")}
+        items.sort(key=lambda item: item.path not in slow)
 
 
 @pytest.fixture(params=DEVICES)

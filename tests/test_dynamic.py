@@ -1,74 +1,24 @@
-"""Dynamic models on a tiny synthetic moving scene: a ball that slides along x while one camera circles it
-(monocular: every frame is a new view at a new time). Held-out frames are novel views at novel times."""
+"""Dynamic models on a tiny synthetic moving scene (``tests/moving_ball.py``): a ball that slides along x while one
+camera circles it (monocular: every frame is a new view at a new time). Held-out frames are novel views at novel
+times. The MLP models' learning test is in ``test_dynamic_mlp.py``."""
 
 from __future__ import annotations
-
-import math
 
 import numpy as np
 import pytest
 import torch
+from moving_ball import FOCAL, SIZE, cameras, render_ball, train_and_score, write_scene
 
-from geometry import Cameras, InputError, RayBundle, image_rays, look_at, opencv_to_opengl_c2w
+from geometry import InputError, image_rays, opencv_to_opengl_c2w
 from models.dynamic import DeformationConfig, DeformationField
 from models.registry import ModelConfig, build_model
 from pipeline.evaluate import evaluate
 from pipeline.train import TrainConfig, train
 
-SIZE, FRAMES, FOCAL = 24, 48, 30.0
-RADIUS, TRAVEL = 0.4, 1.2  # the ball slides from x = -TRAVEL / 2 at t = 0 to +TRAVEL / 2 at t = 1
-
-
-def ball_center(t: float, travel: float = TRAVEL) -> torch.Tensor:
-    return torch.tensor([travel * (t - 0.5), 0.0, 0.0], dtype=torch.float64)
-
-
-def render_ball(rays: RayBundle, t: float, radius: float = RADIUS, travel: float = TRAVEL) -> torch.Tensor:
-    """Exact colour ``[..., 3]``: the ball's normal as colour where a ray hits it, black elsewhere."""
-    d = torch.nn.functional.normalize(rays.directions.double(), dim=-1)
-    oc = rays.origins.double() - ball_center(t, travel)
-    b = (oc * d).sum(-1)
-    disc = b * b - ((oc * oc).sum(-1) - radius**2)
-    hit = disc > 0
-    s = -b - disc.clamp(min=0).sqrt()
-    normal = (oc + s[..., None] * d) / radius
-    return torch.where(hit[..., None], 0.5 + 0.45 * normal, torch.zeros_like(normal)).float()
-
-
-def _cameras() -> Cameras:
-    angles = torch.linspace(0, 2 * math.pi, FRAMES + 1, dtype=torch.float64)[:-1]
-    eyes = torch.stack([2.5 * angles.cos(), 2.5 * angles.sin(), 0.8 + 0.3 * torch.sin(3 * angles)], dim=-1)
-    c2w = look_at(eyes, torch.zeros_like(eyes), torch.tensor([0.0, 0.0, 1.0], dtype=torch.float64).expand_as(eyes))
-    return Cameras.from_params(FOCAL, FOCAL, SIZE / 2, SIZE / 2, SIZE, SIZE, c2w)
-
-
-def _write_scene(folder, radius: float = RADIUS, travel: float = TRAVEL, **extra) -> str:
-    """The scene as a tiny-D-NeRF-style ``.npz`` (images, OpenGL poses, times, focal, any ``extra`` arrays such as
-    near and far): every 8th frame held out."""
-    cameras = _cameras()
-    times = np.linspace(0, 1, FRAMES)
-    images = np.stack([render_ball(image_rays(cameras, i, 0.1, 10.0), float(times[i]), radius, travel).numpy()
-                       for i in range(FRAMES)])
-    path = folder / f"ball_{radius:g}_{travel:g}.npz"
-    np.savez(path, images=images.astype(np.float32), poses=opencv_to_opengl_c2w(cameras.c2w.double()).numpy(),
-             times=times.astype(np.float32), focal=FOCAL, **extra)
-    return str(path)
-
 
 @pytest.fixture(scope="module")
 def moving_ball(tmp_path_factory) -> str:
-    return _write_scene(tmp_path_factory.mktemp("ball"))
-
-
-def _train_and_score(data: str, tmp_path, model: str, preset: str, steps: int, **overrides) -> tuple[float, float]:
-    """Held-out PSNR before training (step 0) and after ``steps``."""
-    run = tmp_path / model
-    config = TrainConfig(data=data, model=model, preset=preset, steps=steps, seed=0, log_every=50,
-                         checkpoint_every=10**6, **overrides)
-    train(TrainConfig(**{**config.__dict__, "steps": 1}), run, overwrite=True, show_progress=False)
-    before = evaluate(run, "test", show_progress=False)["psnr"]
-    train(config, run, overwrite=True, show_progress=False)
-    return before, evaluate(run, "test", show_progress=False)["psnr"]
+    return write_scene(tmp_path_factory.mktemp("ball"))
 
 
 FAST_TRAINING = dict(lr=2e-2, lr_final=2e-3, batch_rays=2048,
@@ -82,57 +32,25 @@ FAST_MOTION = {"fastdyn": {"time_resolution": 12, "time_bins": 4},
 
 @pytest.fixture(scope="module")
 def static_fast_psnr(moving_ball, tmp_path_factory) -> float:
-    return _train_and_score(moving_ball, tmp_path_factory.mktemp("fast"), "fast", "small", 200, **FAST_TRAINING)[1]
+    return train_and_score(moving_ball, tmp_path_factory.mktemp("fast"), "fast", "small", 200, **FAST_TRAINING)[1]
 
 
 @pytest.mark.parametrize("model", ["fastdyn", "fastdef"])
 @pytest.mark.slow
 def test_the_fast_models_learn_the_motion_and_beat_the_static_model_on_held_out_times(model, moving_ball,
                                                                                       static_fast_psnr, tmp_path):
-    before, dynamic = _train_and_score(moving_ball, tmp_path, model, "small", 200,
+    before, dynamic = train_and_score(moving_ball, tmp_path, model, "small", 200,
                                        **{**FAST_TRAINING, "model_overrides": {**FAST_TRAINING["model_overrides"],
                                                                                **FAST_MOTION[model]}})
     assert dynamic > before + 8, (before, dynamic)
     assert dynamic > static_fast_psnr + 2, (static_fast_psnr, dynamic)  # measured: fastdyn 23.3 against 20.2 dB
 
 
-# The MLP models learn slowly: their scene is a ball that fills more of the frame and travels less, between tight
-# near and far planes (the cameras are 2.5 from the centre), with low frequencies and 16 coarse samples only: after
-# 600 steps nerf 21.2 dB, tnerf 26.2, dnerf 25.2 in 31, 27 and 49 s, where 32 samples gave 21.0, 26.3 and 25.4
-# and the suite spent 98, 95 and 161 s on them.
-MLP_STEPS = 600
-MLP_TRAINING = dict(lr=5e-3, lr_final=5e-4, batch_rays=1024,
-                    model_overrides={"position_frequencies": 4, "num_coarse": 16, "num_fine": 0})
-
-
-@pytest.fixture(scope="module")
-def big_ball(tmp_path_factory) -> str:
-    return _write_scene(tmp_path_factory.mktemp("big_ball"), radius=0.7, travel=0.6, near=1.2, far=3.8)
-
-
-@pytest.fixture(scope="module")
-def static_nerf_psnr(big_ball, tmp_path_factory) -> float:
-    return _train_and_score(big_ball, tmp_path_factory.mktemp("nerf"), "nerf", "tiny", MLP_STEPS, **MLP_TRAINING)[1]
-
-
-@pytest.mark.parametrize("model", ["tnerf", "dnerf"])
-@pytest.mark.slow
-def test_the_mlp_models_learn_the_motion_and_beat_a_static_nerf_on_held_out_times(model, big_ball, static_nerf_psnr,
-                                                                                  tmp_path):
-    overrides = {**MLP_TRAINING["model_overrides"], **({"time_frequencies": 4} if model == "tnerf" else {
-        "deformation": {"width": 64, "depth": 4, "skip": 2, "position_frequencies": 4, "time_frequencies": 4}})}
-    before, after = _train_and_score(big_ball, tmp_path, model, "tiny", MLP_STEPS,
-                                     **{**MLP_TRAINING, "model_overrides": overrides})
-    # measured (600 steps): tnerf 7.9 -> 26.2 dB, dnerf 7.7 -> 25.2, the static nerf 7.8 -> 21.2
-    assert after > before + 12, (before, after)
-    assert after > static_nerf_psnr + 3, (static_nerf_psnr, after)
-
-
 def test_npz_near_and_far_are_read_when_given(moving_ball, tmp_path):
     from pipeline.data.datasets import load_dataset
 
     assert (load_dataset(moving_ball).near, load_dataset(moving_ball).far) == (2.0, 6.0)  # Blender's
-    tight = load_dataset(_write_scene(tmp_path, near=1.2, far=3.8))  # cameras 2.5 from the centre
+    tight = load_dataset(write_scene(tmp_path, near=1.2, far=3.8))  # cameras 2.5 from the centre
     assert (tight.near, tight.far) == pytest.approx((1.2, 3.8))
 
 
@@ -151,7 +69,7 @@ def test_deformation_is_exactly_zero_at_time_zero():
 def test_dynamic_models_refuse_missing_times_and_times_outside_the_clip(model):
     renderer = build_model(ModelConfig(model, "small" if model.startswith("fast") else "tiny"),
                            torch.tensor([[-1.0, -1.0, -1.0], [1.0, 1.0, 1.0]]))
-    rays = image_rays(_cameras().to(dtype=torch.float32), 0, 0.5, 4.0).reshape(-1)
+    rays = image_rays(cameras().to(dtype=torch.float32), 0, 0.5, 4.0).reshape(-1)
     with pytest.raises(InputError, match="needs a time"):
         renderer(rays, randomized=False)
     with pytest.raises(InputError, match=r"\[0, 1\]"):
@@ -161,9 +79,9 @@ def test_dynamic_models_refuse_missing_times_and_times_outside_the_clip(model):
 
 
 def test_a_dataset_without_times_is_refused_by_dynamic_models(tmp_path):
-    cameras = _cameras()
-    images = np.stack([render_ball(image_rays(cameras, i, 0.1, 10.0), 0.0).numpy() for i in range(8)])
-    np.savez(tmp_path / "static.npz", images=images, poses=opencv_to_opengl_c2w(cameras.c2w[:8].double()).numpy(),
+    views = cameras()
+    images = np.stack([render_ball(image_rays(views, i, 0.1, 10.0), 0.0).numpy() for i in range(8)])
+    np.savez(tmp_path / "static.npz", images=images, poses=opencv_to_opengl_c2w(views.c2w[:8].double()).numpy(),
              focal=FOCAL)
     with pytest.raises(InputError, match="no frame times"):
         train(TrainConfig(data=str(tmp_path / "static.npz"), model="tnerf", preset="tiny", steps=1), tmp_path / "run",
@@ -257,7 +175,7 @@ def test_dnerf_renders_its_canonical_scene_and_the_deformation_size(tmp_path):
     for field in (renderer.coarse, renderer.fine):  # a deformation that moves every point by exactly 0.1 along z
         torch.nn.init.zeros_(field.deformation.mlp.output.weight)
         field.deformation.mlp.output.bias.data = torch.tensor([0.0, 0.0, 0.1])
-    rays = image_rays(_cameras().to(dtype=torch.float32), 0, 0.5, 4.0).reshape(-1)
+    rays = image_rays(cameras().to(dtype=torch.float32), 0, 0.5, 4.0).reshape(-1)
     background = torch.ones(3)
     canonical = render_chunked(canonical_renderer(renderer), rays, 1024, background)
     at_zero = render_chunked(renderer, rays.with_times(0.0), 1024, background)
@@ -284,7 +202,7 @@ def test_fastdef_renders_its_canonical_scene_and_the_deformation_size():
     torch.manual_seed(1)  # the same probe points
     canonical = canonical_renderer(renderer)
     assert torch.equal(canonical.grid.occupied, renderer.grid.occupied) and 0 < canonical.grid.occupied_fraction() < 1
-    rays = image_rays(_cameras().to(dtype=torch.float32), 0, 0.5, 4.0).reshape(-1)
+    rays = image_rays(cameras().to(dtype=torch.float32), 0, 0.5, 4.0).reshape(-1)
     background = torch.ones(3)
     still = render_chunked(canonical, rays, 1024, background)
     assert still.opacity.max() > 0.1  # something to see

@@ -402,6 +402,30 @@ def test_training_on_the_weighted_samples_only_keeps_the_image_and_gradient_with
     assert float(cosine) > 0.999
 
 
+def test_a_render_shades_only_the_samples_above_its_least_weight_and_moves_by_at_most_their_weight():
+    """``shade_min_weight``: a render runs the colour only where a sample's weight exceeds it (the density, the
+    opacity and the depth are the density pass's, unchanged). A dropped sample's colour in [0, 1] counted with its
+    weight, so each pixel moves by at most the weight its ray dropped."""
+    torch.manual_seed(0)
+    field = SoftBlobs()
+    grid = OccupancyGrid(AABB, resolution=16)
+    grid.update(field.density, 0.05)
+    rays = _random_rays(2000, seed=6, times=False)
+    renderer = OccupancyRenderer(field, grid)
+    assert renderer.shade_min_weight == renderer.early_stop  # the default: every sample a render counts
+    with torch.no_grad():
+        full = renderer(rays, randomized=False)
+        renderer.shade_min_weight = 1e-2
+        fewer = renderer(rays, randomized=False)
+        ids, t, sigma, _ = renderer.march(rays, False)
+        w, _, _ = packed_weights(sigma, torch.full_like(t, renderer.step_size), ids)
+        lost = w.new_zeros(2000).index_add_(0, ids, w * ((w > renderer.early_stop) & (w <= 1e-2)))
+    assert float(full.opacity.max()) > 0.9 and float(lost.max()) > 0  # the blobs are there; some ray lost a sample
+    assert float(fewer.samples_per_ray.sum()) < 0.8 * float(full.samples_per_ray.sum())
+    assert torch.equal(fewer.opacity, full.opacity) and torch.equal(fewer.depth, full.depth)
+    assert bool(((full.rgb - fewer.rgb).abs().max(-1).values <= lost + 1e-6).all())
+
+
 def _one_time(rays: RayBundle, time: float | None) -> RayBundle:
     """``rays`` all at ``time`` (None: no times), as the rays of one rendered image are."""
     times = None if time is None else torch.full_like(rays.near, time)
