@@ -1,6 +1,6 @@
 """Benchmark (a count): where one rendered view's marched samples go -> bench/results/march_shares_<tag>.json.
 
-Marches the view's rays as a render does (``OccupancyRenderer.march`` through ``for_image``'s grid, in chunks of
+Marches the view's rays as a render does (``OccupancyRenderer.march`` through its ``image_grid``, in chunks of
 8,192 rays) and counts the samples by kind: behind an opaque surface (transmittance already at or below
 ``early_stop``: marched only because a kernel round goes on past the surface), in front without weight (weight
 at or below ``early_stop``) and shaded (the rest, what the colour MLP sees).
@@ -39,8 +39,7 @@ def main() -> None:
         raise SystemExit("the run's renderer does not march an occupancy grid")
     time_value = time_of(views, args.view)
     rays = image_rays(views.cameras, args.view, loaded.dataset.near, loaded.dataset.far, time_value).reshape(-1)
-    image = renderer.for_image(time_value)
-    grid = getattr(image, "keywords", {}).get("grid")  # the refined grid of a dynamic render, else the trained one
+    grid = renderer.image_grid(time_value)  # refined for a dynamic render's time, else the trained grid
     counts = dict(marched=0, behind=0, front_without_weight=0, shaded=0, rays_with_samples_behind=0)
     with torch.no_grad():
         for start in range(0, rays.shape[0], 8192):

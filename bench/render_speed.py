@@ -116,17 +116,17 @@ def main() -> None:
     fused.flush_denormals()  # as eval does
     loaded = load_run(args.run)
     options = settings(loaded, args)
-    test = loaded.dataset.split(args.split)
-    indices = list(range(0, len(test), max(1, len(test) // args.views)))[:args.views]
+    views = loaded.dataset.split(args.split)
+    indices = list(range(0, len(views), max(1, len(views) // args.views)))[:args.views]
     seconds, errors = {name: [] for name in options}, {name: [] for name in options}
     largest = 0.0
-    render_view(loaded, test.cameras, indices[0], time_of(test, indices[0]))  # warm up
+    render_view(loaded, views.cameras, indices[0], time_of(views, indices[0]))  # warm up
     for i in indices:
-        outs, target = {}, test.colors(i, loaded.dataset.background)
+        outs, target = {}, views.colors(i, loaded.dataset.background)
         for name, put in options.items():
             chunk = put()
             start = time.perf_counter()
-            outs[name] = render_view(loaded, test.cameras, i, time_of(test, i), chunk)
+            outs[name] = render_view(loaded, views.cameras, i, time_of(views, i), chunk)
             seconds[name].append(time.perf_counter() - start)
             errors[name].append(mse(outs[name].rgb, target))
         first, second = outs.values()
@@ -136,7 +136,7 @@ def main() -> None:
     record = {"cpu": cpu_record(), "torch": torch.__version__, "threads": torch.get_num_threads(),
               "run": str(args.run), "choice": args.choice, "split": args.split, "views": len(indices),
               "step": loaded.step,
-              "resolution": [int(test.cameras.height[0]), int(test.cameras.width[0])],
+              "resolution": [int(views.cameras.height[0]), int(views.cameras.width[0])],
               "seconds_per_view_median": median, "speedup": round(median[other] / median[default], 3),
               "max_abs_rgb_difference": largest,
               "psnr_pooled": {k: round(pooled_psnr(v), 4) for k, v in errors.items()}}

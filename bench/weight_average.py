@@ -52,11 +52,12 @@ def main() -> None:
     views = loaded.dataset.split(args.split)
 
     def score(model: torch.nn.Module) -> float:
-        loaded.model.load_state_dict(model.state_dict())
-        errors = []
+        """``model``'s pooled PSNR on the views, rendered as eval does (in eval mode, left in it)."""
+        model.eval()
+        scored, errors = dataclasses.replace(loaded, model=model), []
         with torch.no_grad():
             for i in range(0, len(views), args.every):
-                out = render_view(loaded, views.cameras, i, time_of(views, i))
+                out = render_view(scored, views.cameras, i, time_of(views, i))
                 errors.append(mse(out.rgb, views.colors(i, loaded.dataset.background)))
         return round(pooled_psnr(errors), 4)
 

@@ -75,11 +75,15 @@ class OccupancyRenderer(Renderer):
         subset of the samples, without those whose opacity is below what a render shades (``early_stop``) where
         the probes saw nothing; about a third of them in a jumpingjacks render. A static render (None) keeps the
         trained grid: refined, lego's kept 99.6 % of its cells, and the probes cost 5 % of a render."""
+        grid = self.image_grid(time)
+        return self if grid is self.grid else functools.partial(self, grid=grid)
+
+    def image_grid(self, time: float | None = None) -> OccupancyGrid:
+        """The grid a render at ``time`` marches (:meth:`for_image`): refined for it, or the trained grid."""
         if not self.refine_images or time is None:
-            return self
+            return self.grid
         with torch.no_grad():
-            grid = self.grid.refined(self.field.density, self.step_size, self.early_stop, time)
-        return functools.partial(self, grid=grid)
+            return self.grid.refined(self.field.density, self.step_size, self.early_stop, time)
 
     def _march_settings(self, grid) -> MarchSettings:
         """This renderer's march settings for ``grid``: on a finer grid than its own, coarse blocks of as many

@@ -22,8 +22,9 @@ def pytest_configure(config) -> None:
     """Under pytest-xdist (``make test`` runs one worker a core) each worker gets its share of the cores, and so do
     the processes it starts (CLI subprocesses, ranks): workers of all the cores' threads each would fight over
     them."""
-    if _xdist_workers() > 1:
-        threads = max(1, (os.cpu_count() or 1) // _xdist_workers())
+    workers = _xdist_workers()
+    if workers > 1:
+        threads = max(1, (os.cpu_count() or 1) // workers)
         torch.set_num_threads(threads)
         os.environ["OMP_NUM_THREADS"] = str(threads)
 
