@@ -12,6 +12,9 @@ alternately -> bench/results/render_speed_<choice>.json.
   ``--other-chunk``.
 - ``--choice rounds``: the kernel march's samples a ray a round (``round_samples``, the renderer's) against
   ``--other-rounds``.
+- ``--choice predict``: kernel rounds ended ``predict_slack`` samples after the grid's densities predict a ray's
+  stop (the renderer's, ``models.march.KernelSteps``) against ``--other-slack`` (-1: no prediction, each round
+  keeps its ``round_samples``).
 - ``--choice shade``: a render's samples shaded where their weight exceeds the renderer's ``shade_min_weight``
   (its ``early_stop``) against ``--other-shade`` (fewer samples shaded: not the same image).
 
@@ -63,6 +66,12 @@ def settings(loaded, args) -> dict:
             raise SystemExit("the run's renderer does not march in rounds")
         return {f"rounds_{samples}": then_chunk(lambda samples=samples: setattr(renderer, "round_samples", samples))
                 for samples in (renderer.round_samples, args.other_rounds)}
+    if choice == "predict":
+        if not hasattr(renderer, "predict_slack"):
+            raise SystemExit("the run's renderer does not predict where its rays stop")
+        other = None if args.other_slack < 0 else args.other_slack
+        return {f"slack_{slack}": then_chunk(lambda slack=slack: setattr(renderer, "predict_slack", slack))
+                for slack in (renderer.predict_slack, other)}
     if choice == "shade":
         if not hasattr(renderer, "shade_min_weight"):
             raise SystemExit("the run's renderer does not shade by weight")
@@ -104,12 +113,14 @@ def main() -> None:
     parser = argparse.ArgumentParser()
     parser.add_argument("--run", type=Path, default=ROOT / "runs" / "bench_lego_fast_10min")
     parser.add_argument("--views", type=int, default=6)
-    parser.add_argument("--choice", choices=("shortcut", "layout", "march", "refine", "chunk", "rounds", "shade"),
-                        default="layout")
+    parser.add_argument("--choice", default="layout",
+                        choices=("shortcut", "layout", "march", "refine", "chunk", "rounds", "predict", "shade"))
     parser.add_argument("--split", default="test", help="the views rendered (val for a choice that changes images)")
     parser.add_argument("--chunk", type=int, default=DEFAULT_CHUNK, help="rays a renderer call")
     parser.add_argument("--other-chunk", type=int, default=4 * DEFAULT_CHUNK, help="--choice chunk: the other")
     parser.add_argument("--other-rounds", type=int, default=8, help="--choice rounds: the other samples a round")
+    parser.add_argument("--other-slack", type=int, default=-1,
+                        help="--choice predict: the other slack (-1: no prediction)")
     parser.add_argument("--other-shade", type=float, default=1e-3, help="--choice shade: the other least weight")
     parser.add_argument("--tag", default="", help="suffix of the result file")
     args = parser.parse_args()

@@ -16,6 +16,7 @@ in these, not in the phases). Nothing else should run meanwhile.
     .venv/bin/python bench/step_profile.py --resume runs/bench_dynamic/fastdyn_standup --overrides '{"precision": "bf16"}'
     .venv/bin/python bench/step_profile.py --resume runs/bench_dynamic/fastdyn_standup --march tensor --tag tensor
     .venv/bin/python bench/step_profile.py --resume runs/bench_dynamic/fastdyn_standup --encoding lookup --tag lookup
+    .venv/bin/python bench/step_profile.py --resume runs/bench_dynamic/fastdyn_standup --slack -1 --tag no-predict
 """
 
 from __future__ import annotations
@@ -138,6 +139,8 @@ def parse_args() -> argparse.Namespace:
                         help="start from a training run's checkpoint (its config; the run is only read)")
     parser.add_argument("--march", choices=("kernel", "tensor"), default="kernel",
                         help="the compiled march where it runs (default) or the tensor one")
+    parser.add_argument("--slack", type=int, default=None,
+                        help="the kernel march's predict_slack (default the renderer's; -1: no predicted stops)")
     parser.add_argument("--encoding", choices=("reuse", "lookup"), default="reuse",
                         help="the pass with gradients takes the density pass's plane features (default) or looks "
                              "the planes up again")
@@ -176,6 +179,8 @@ def main() -> None:
     state = init_state(config, dataset, device, saved, args.resume)
     state.model.use_kernel = args.march == "kernel"
     state.model.reuse_encoding = args.encoding == "reuse"
+    if args.slack is not None:
+        state.model.predict_slack = None if args.slack < 0 else args.slack
     start_step = state.step
     start = time.perf_counter()
     for _ in range(args.warmup):
@@ -199,6 +204,7 @@ def main() -> None:
         "plane_kernel": fused.kernel_name(),
         "march": "kernel" if state.model.use_kernel and fused.march_usable(model.grid.aabb) else "tensor",
         "encoding": args.encoding,
+        "predict_slack": state.model.predict_slack,
     }
     out = ROOT / "bench" / "results" / f"step_profile_{model_name}_{scene}{'_' + args.tag if args.tag else ''}.json"
     atomic_write_json(out, result)

@@ -20,6 +20,7 @@ from __future__ import annotations
 
 import contextlib
 import hashlib
+import math
 import os
 import subprocess
 import sys
@@ -250,8 +251,9 @@ def march_usable(like: Tensor) -> bool:
 
 def march(origins: Tensor, directions: Tensor, t_enter: Tensor, t_exit: Tensor, dt: Tensor, offset: Tensor,
           rays: Tensor, first_step: Tensor, bins: Tensor, occupied: Tensor, aabb: Tensor, total_steps: int,
-          budget: int, coarse: Tensor | None = None, skip_factor: int = 0, skip_block: int = 1
-          ) -> tuple[Tensor, Tensor, Tensor, Tensor, Tensor]:
+          budget: int, coarse: Tensor | None = None, skip_factor: int = 0, skip_block: int = 1,
+          density: Tensor | None = None, depth: Tensor | None = None, stop_depth: float = math.inf,
+          step_size: float = 0.0, slack: int = 0) -> tuple[Tensor, Tensor, Tensor, Tensor, Tensor]:
     """March rays ``rays [A]`` (indices into the per-ray ``origins [R, 3]``, ``directions [R, 3]``, ``t_enter``,
     ``t_exit``, ``dt``, ``offset [R]``) from their steps ``first_step [A]``: step ``s`` is at ``t = t_enter + (s +
     offset) * dt``, while ``s < total_steps`` and ``t < t_exit``. Each ray keeps at most ``budget`` samples whose
@@ -259,9 +261,17 @@ def march(origins: Tensor, directions: Tensor, t_enter: Tensor, t_exit: Tensor, 
     [2, 3]``. With ``skip_factor`` > 0, a block of ``skip_block`` steps whose middle is in an empty block of
     ``coarse [T, B, B, B]`` (``OccupancyGrid.coarse_occupied(skip_factor)``) is passed over whole. Returns the
     packed samples, ray by ray and in order along each: their rays ``[M]``, ``t [M]`` and points ``[M, 3]``, then
-    per marching ray the step to go on from ``[A]`` and whether it is done ``[A]``."""
+    per marching ray the step to go on from ``[A]`` and whether it is done ``[A]``.
+
+    With ``density [T, G, G, G]`` (the grid's per-cell densities, float32) and ``depth [A]`` (each ray's optical
+    depth so far), a ray's round also ends ``slack`` kept samples after the one where ``depth`` plus its kept
+    samples' cell densities times ``step_size`` reach ``stop_depth``: the round's samples are a prefix of those
+    without it, and the ray is not done (a prediction that came too soon costs it one more round)."""
     if coarse is None or skip_factor == 0:
         coarse, skip_factor = occupied, 0
+    if density is None or not math.isfinite(stop_depth):
+        density, depth = None, None
     return torch.ops.vidnerf.march_occupied(origins, directions, t_enter, t_exit, dt, offset, rays, first_step, bins,
                                             occupied, aabb, int(total_steps), int(budget), coarse, int(skip_factor),
-                                            int(skip_block))
+                                            int(skip_block), density, depth, float(stop_depth), float(step_size),
+                                            int(slack))

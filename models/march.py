@@ -22,6 +22,7 @@ class MarchSettings(Protocol):
     skip_factor: int  # the coarse grid's blocks, in cells a side (0: no skipping)
     skip_block: int  # steps passed over at once where the coarse grid is empty
     round_samples: int  # samples a ray keeps a kernel round
+    predict_slack: int | None  # kernel rounds: samples kept past a predicted stop (None: no prediction)
 
 
 @dataclass(frozen=True)
@@ -31,6 +32,7 @@ class MarchValues:
     skip_factor: int
     skip_block: int
     round_samples: int
+    predict_slack: int | None
 
 
 @dataclass
@@ -42,6 +44,16 @@ class Reordered:
 
     def __getitem__(self, keep: Tensor) -> Tensor:
         return self.source[self.order[keep]]
+
+
+@dataclass
+class Stopping:
+    """How the march's early stopping stands: each ray's optical depth so far ``depth [R]`` (the renderer's,
+    updated in place after every round), the depth at which a ray stops (``stop_depth``) and the world length of
+    a step (``step_size``)."""
+    depth: Tensor
+    stop_depth: float
+    step_size: float
 
 
 @dataclass
@@ -65,7 +77,9 @@ class TensorSteps:
     occupancy looked up for all of them at once, except blocks of steps that the coarse grid shows far from any
     occupied cell."""
 
-    def __init__(self, path: RayPath, grid: OccupancyGrid, settings: "MarchSettings"):
+    def __init__(self, path: RayPath, grid: OccupancyGrid, settings: "MarchSettings",
+                 stopping: Stopping | None = None):
+        """``stopping`` is not read: a round marches ``segment`` steps of every ray whatever their depth."""
         self.path, self.grid = path, grid
         self.segment, self.block, self.factor = settings.segment, settings.skip_block, settings.skip_factor
         self.alive = path.entering()
@@ -106,10 +120,18 @@ class TensorSteps:
 class KernelSteps:
     """The march in the compiled kernel (:func:`models.fused.march`, CPU): each marching ray steps on until it
     has ``round_samples`` samples in occupied cells (or leaves), one loop per ray, passing over the blocks of
-    steps the coarse grid shows far from any occupied cell as :class:`TensorSteps` does."""
+    steps the coarse grid shows far from any occupied cell as :class:`TensorSteps` does.
 
-    def __init__(self, path: RayPath, grid: OccupancyGrid, settings: "MarchSettings"):
+    With ``stopping`` and a ``predict_slack``, a ray's round also ends that many samples after the one where the
+    grid's cell densities (``OccupancyGrid.density``) predict that the ray stops: without it a round goes on
+    past an opaque surface to its 16th sample, samples the density pass evaluates and the ray's stop then drops
+    (23 % of a lego render's, 43 % of a jumpingjacks one's, ``bench/march_shares.py``). The samples kept are a
+    prefix of the same round's; a prediction that came too soon costs the ray another round."""
+
+    def __init__(self, path: RayPath, grid: OccupancyGrid, settings: "MarchSettings",
+                 stopping: Stopping | None = None):
         self.path, self.grid, self.budget = path, grid, settings.round_samples
+        self.stopping, self.slack = stopping, settings.predict_slack
         self.factor, self.block = settings.skip_factor, settings.skip_block
         self.coarse = self.grid.coarse_occupied(self.factor) if self.factor else None
         self.alive = path.entering()
@@ -120,10 +142,14 @@ class KernelSteps:
         path, alive = self.path, self.alive
         if alive.numel() == 0 or path.total == 0:
             return None
+        predict = {}
+        if self.stopping is not None and self.slack is not None:
+            predict = dict(density=self.grid.density, depth=self.stopping.depth[alive],
+                           stop_depth=self.stopping.stop_depth, step_size=self.stopping.step_size, slack=self.slack)
         rows, t, points, first, done = fused.march(
             path.rays.origins, path.rays.directions, path.t_enter, path.t_exit, path.dt, path.offset, alive,
             self.first, self.bins[alive], self.grid.occupied, self.grid.aabb, path.total, self.budget, self.coarse,
-            self.factor, self.block)
+            self.factor, self.block, **predict)
         self.alive, self.first = alive[~done], first[~done]
         return rows, t, points
 

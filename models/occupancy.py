@@ -176,7 +176,10 @@ class OccupancyGrid(nn.Module):
         seen = dilated(seen)
         within = occupied.repeat_interleave(2, 0).repeat_interleave(2, 1).repeat_interleave(2, 2)
         grid = OccupancyGrid(self.aabb, resolution, self.decay, threshold, absolute=True).to(self.aabb.device)
-        grid.occupied = (seen & within)[None]  # set, never refreshed: its densities are not kept
+        grid.occupied = (seen & within)[None]  # set, never refreshed
+        cell_density = torch.zeros_like(seen, dtype=torch.float32)  # the probes, for a march's predicted stops
+        cell_density[fine[:, 0], fine[:, 1], fine[:, 2]] = density
+        grid.density = cell_density[None]
         grid.occupied_aabb = self.occupied_aabb.clone()
         return grid
 

@@ -16,7 +16,7 @@ from torch import Tensor
 from geometry import RayBundle, packed_accumulate, packed_distortion, packed_weights, ray_box_interval
 from models import fused
 from models.field import FieldOutput, RadianceField
-from models.march import KernelSteps, MarchSettings, MarchValues, RayPath, Reordered, TensorSteps
+from models.march import KernelSteps, MarchSettings, MarchValues, RayPath, Reordered, Stopping, TensorSteps
 from models.occupancy import OccupancyGrid
 from models.rendering import LossConfig, Renderer, RenderOutput
 
@@ -64,6 +64,11 @@ class OccupancyRenderer(Renderer):
         # the compiled march (models.fused.march) where it can run, else the tensor one; a ray keeps at most
         # round_samples samples a round before its density is looked at
         self.use_kernel, self.round_samples = True, 16
+        # rendering with early stopping: a kernel round ends this many samples after the grid's densities predict
+        # the ray's stop (models.march.KernelSteps; None: each round keeps round_samples). Not in training, where
+        # the rounds it adds cost more than the samples it saves (bench/step_profile.py on jumpingjacks: 217 ms a
+        # step against 201, 12 % fewer samples marched); a render gains 1.03-1.12x (bench/render_speed.py)
+        self.predict_slack: int | None = 4
         # for_image: march through the grid refined for the image's time (OccupancyGrid.refined)
         self.refine_images = True
         # rendering: the samples shaded (the colour MLP run) are those whose weight exceeds this
@@ -91,7 +96,7 @@ class OccupancyRenderer(Renderer):
         if grid.resolution == self.grid.resolution:
             return self
         return MarchValues(self.segment, self.skip_factor * grid.resolution // self.grid.resolution, self.skip_block,
-                           self.round_samples)
+                           self.round_samples, self.predict_slack)
 
     def before_step(self, step: int, progress: float = 0.0) -> None:
         """The field's own schedule, then refresh the occupancy grid every ``update_every`` steps (never if 0),
@@ -138,10 +143,12 @@ class OccupancyRenderer(Renderer):
         span = ((t_exit - t_enter) / dt).clamp(min=0)
         total = min(int(span.max().ceil()) if span.numel() else 0, self.max_samples)
         path = RayPath(rays, t_enter, t_exit, dt, offset, total)
-        stepper = KernelSteps if self.use_kernel and fused.march_usable(t_enter) else TensorSteps
-        steps = stepper(path, grid, self._march_settings(grid))
         optical_depth = torch.zeros_like(t_enter, dtype=torch.float64)
         stop_depth = -math.log(self.early_stop) if self.early_stop > 0 else math.inf
+        stepper = KernelSteps if self.use_kernel and fused.march_usable(t_enter) else TensorSteps
+        predict = self.early_stop > 0 and self.predict_slack is not None and not torch.is_grad_enabled()
+        stopping = Stopping(optical_depth, stop_depth, self.step_size) if predict else None
+        steps = stepper(path, grid, self._march_settings(grid), stopping)
         ids, ts, sigmas, kept = [], [], [], []
         while (found := steps.next()) is not None:
             rows, t, points = found
@@ -202,6 +209,8 @@ class OccupancyRenderer(Renderer):
             distances = t * rays.directions.norm(dim=-1)[ray_ids] if self.loss.distortion else None
             seen = Seen(ray_ids, weights, transmittance, distances)
         else:  # rendering: colour only where a sample contributes; the weights are the first pass's
+            if self.early_stop > 0:  # none past a ray's stop: how far its last round went is not the ray's
+                weights = weights.where(transmittance > self.early_stop, 0.0)
             keep = weights > self.shade_min_weight
             if features is not None:
                 out = self.field.from_geometry(sigma[keep], features[keep], rays.viewdirs[ray_ids[keep]])

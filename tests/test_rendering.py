@@ -240,6 +240,80 @@ def test_the_compiled_march_gives_the_tensor_marchs_samples_and_image(time_bins,
                 assert torch.equal(getattr(a, value), getattr(b, value)), (early_stop, name, value)
 
 
+@pytest.mark.skipif(not fused.available(), reason="the compiled kernels are not built here (no C++ compiler)")
+def test_a_predicted_stop_ends_the_kernels_round_that_many_samples_later_by_hand():
+    """One ray along x through a 4^3 grid, every cell occupied at density 1 and each kept sample adding 0.5 to
+    the predicted depth: from depth 0 the stop at 2 is predicted at the 4th sample, so slack 3 ends the round
+    at the 7th; from depth 1.5 at the 1st (4 samples). Never-probed cells (-1) predict nothing. The samples are
+    the first of the round without prediction, and the ray is not done."""
+    origins, directions = torch.tensor([[-2.0, 0.1, 0.1]]), torch.tensor([[1.0, 0.0, 0.0]])
+    path = (origins, directions, torch.tensor([0.5]), torch.tensor([3.5]), torch.tensor([0.1]), torch.tensor([0.5]))
+    occupied = torch.ones(1, 4, 4, 4, dtype=torch.bool)
+    ray, first, bins = torch.tensor([0]), torch.tensor([0]), torch.tensor([0])
+    box = AABB
+
+    def march(density=None, depth=0.0, slack=3):
+        return fused.march(*path, ray, first, bins, occupied, box, 30, 16, density=density,
+                           depth=torch.tensor([depth], dtype=torch.float64), stop_depth=2.0, step_size=0.5,
+                           slack=slack)
+
+    plain = march()
+    assert plain[1].numel() == 16 and int(plain[3][0]) == 16
+    for density, depth, slack, kept in ((1.0, 0.0, 3, 7), (1.0, 1.5, 3, 4), (1.0, 0.0, 0, 4), (1.0, 0.0, 20, 16),
+                                        (-1.0, 0.0, 3, 16)):
+        rows, t, points, next_step, done = march(torch.full((1, 4, 4, 4), density), depth, slack)
+        assert t.numel() == kept and torch.equal(t, plain[1][:kept]) and torch.equal(points, plain[2][:kept])
+        assert int(next_step[0]) == kept and not bool(done[0])
+
+
+class DenseBlobs(Blobs):
+    """The blobs, opaque: a ray through one's middle stops inside it."""
+
+    def density(self, positions, times=None):
+        return super().density(positions, times) * 20.0
+
+
+@pytest.mark.skipif(not fused.available(), reason="the compiled kernels are not built here (no C++ compiler)")
+@pytest.mark.parametrize("field, time_bins", [(Ball(radius=0.8), 1), (DenseBlobs(), 3)])
+def test_predicted_stops_march_fewer_samples_and_keep_every_sample_and_the_image(field, time_bins):
+    """Rounds ended where the grid predicts a ray's stop (rendering only): fewer samples marched (those behind
+    the surfaces), every sample a later pass keeps the same, and the same image in training and rendering,
+    through the trained grid and through a render's refined one; training marches full rounds."""
+    grid = OccupancyGrid(AABB, resolution=40, time_bins=time_bins)
+    renderer = OccupancyRenderer(field, grid, steps_per_cell=2.0, skip_factor=4)
+    for _ in range(3):
+        grid.update(field.density, renderer.step_size, fraction=1.0)
+    rays = _random_rays(2000, seed=11, times=time_bins > 1)
+    images = [("train", True, grid), ("render", False, grid)]
+    if time_bins > 1:
+        images.append(("refined", False, renderer.image_grid(0.3)))  # one time's grid for rays at any time: a
+        # picture of nothing, but the same one with or without predicted stops
+    results = {}
+    for slack in (None, 0, 4):
+        renderer.predict_slack = slack
+        torch.manual_seed(0)  # the same jitter
+        with torch.no_grad():
+            results[slack, "march"] = renderer.march(rays, randomized=True)
+        torch.manual_seed(0)
+        results[slack, "training march"] = renderer.march(rays, randomized=True)
+        for name, grad, through in images:
+            with torch.set_grad_enabled(grad):
+                results[slack, name] = renderer(rays, randomized=False, background=torch.ones(3), grid=through)
+    want = _kept(renderer, results[None, "march"])
+    stopped = int((results[None, "render"].opacity > 1 - renderer.early_stop).sum())
+    assert stopped > 150, stopped  # enough rays stop for the prediction to matter (measured: 195 of the blobs)
+    for slack in (0, 4):
+        got = _kept(renderer, results[slack, "march"])
+        assert all(torch.equal(a, b) for a, b in zip(got, want))
+        marched, before = results[slack, "march"][0].numel(), results[None, "march"][0].numel()
+        assert marched < 0.9 * before, (slack, marched, before)
+        assert torch.equal(results[slack, "training march"][1], results[None, "training march"][1])
+        for name, _, _ in images:
+            a, b = results[slack, name], results[None, name]
+            for value in ("rgb", "depth", "opacity"):
+                torch.testing.assert_close(getattr(a, value), getattr(b, value), rtol=0, atol=1e-6)
+
+
 def test_coarse_blocks_are_empty_only_with_nothing_occupied_within_the_factor():
     g = torch.Generator().manual_seed(3)
     grid = OccupancyGrid(AABB, resolution=24)

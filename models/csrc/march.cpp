@@ -11,6 +11,7 @@
 #include <ATen/Parallel.h>
 #include <torch/library.h>
 
+#include <optional>
 #include <tuple>
 
 namespace {
@@ -27,7 +28,11 @@ inline int64_t cell_along(float normalized, float cells, int64_t resolution) {
 // budget samples whose point is inside the box and in an occupied cell of the ray's time bin. With skip_factor
 // > 0, a block of skip_block steps (starting at a multiple of it) whose middle lies in an empty block of the
 // coarse grid (skip_factor^3 cells and their neighbours, OccupancyGrid.coarse_occupied) is passed over whole, as
-// the tensor march does: none of its steps can be in an occupied cell. Returns the
+// the tensor march does: none of its steps can be in an occupied cell. With a density grid (`density`, the grid's
+// [time_bins, R, R, R] per-cell densities; undefined for none), a ray's round also ends `slack` kept samples after
+// the one where its optical depth so far (depth[a]) and that predicted from the cells' densities of its kept
+// samples (density * step_size each) reach stop_depth: a round's samples stay a prefix of the same steps, and a
+// prediction that came too soon only costs the ray another round (it is not done). Returns the
 // packed samples (rows: the ray of each [M], t [M], points [M, 3]; ray by ray, in order along each) and for
 // every marching ray the step to go on from and whether it is done (out of steps, or past t_exit).
 std::tuple<at::Tensor, at::Tensor, at::Tensor, at::Tensor, at::Tensor> march_occupied(
@@ -35,7 +40,8 @@ std::tuple<at::Tensor, at::Tensor, at::Tensor, at::Tensor, at::Tensor> march_occ
     const at::Tensor& t_exit_in, const at::Tensor& dt_in, const at::Tensor& offset_in, const at::Tensor& rays_in,
     const at::Tensor& first_step_in, const at::Tensor& bins_in, const at::Tensor& occupied_in,
     const at::Tensor& aabb_in, int64_t total_steps, int64_t budget, const at::Tensor& coarse_in, int64_t skip_factor,
-    int64_t skip_block) {
+    int64_t skip_block, const std::optional<at::Tensor>& density_in, const std::optional<at::Tensor>& depth_in,
+    double stop_depth, double step_size, int64_t slack) {
   TORCH_CHECK(origins_in.scalar_type() == at::kFloat && directions_in.scalar_type() == at::kFloat,
               "march_occupied: rays must be float32");
   TORCH_CHECK(occupied_in.dim() == 4 && occupied_in.scalar_type() == at::kBool,
@@ -54,6 +60,17 @@ std::tuple<at::Tensor, at::Tensor, at::Tensor, at::Tensor, at::Tensor> march_occ
               "march_occupied: the grid must be cubic");
   TORCH_CHECK(first_step.size(0) == marching && bins.size(0) == marching,
               "march_occupied: rays, first_step and bins must have one entry per marching ray");
+
+  const bool predict = density_in.has_value() && density_in->defined();
+  TORCH_CHECK(!predict || (density_in->sizes() == occupied.sizes() && density_in->scalar_type() == at::kFloat &&
+                           depth_in.has_value() && depth_in->size(0) == marching && slack >= 0),
+              "march_occupied: predicting needs float32 densities shaped as the grid, a depth per marching ray and "
+              "a slack >= 0");
+  const at::Tensor densities = predict ? density_in->contiguous() : at::Tensor();
+  const at::Tensor depths = predict ? depth_in->to(at::kFloat).contiguous() : at::Tensor();
+  const float* cell_density = predict ? densities.data_ptr<float>() : nullptr;
+  const float* depth = predict ? depths.data_ptr<float>() : nullptr;
+  const float stop = static_cast<float>(stop_depth), step_length = static_cast<float>(step_size);
 
   const float* o = origins.data_ptr<float>();
   const float* d = directions.data_ptr<float>();
@@ -99,9 +116,11 @@ std::tuple<at::Tensor, at::Tensor, at::Tensor, at::Tensor, at::Tensor> march_occ
       const float te = enter[r], tx = exit[r], h = step_dt[r], u = off[r];
       const bool* cells_of_bin = grid + bin[a] * per_bin;
       const bool* blocks_of_bin = skip_factor > 0 ? coarse + bin[a] * coarse_per_bin : nullptr;
-      int64_t step = first[a], kept = 0;
-      bool out = false;
-      while (kept < budget) {
+      const float* density_of_bin = predict ? cell_density + bin[a] * per_bin : nullptr;
+      float predicted = predict ? depth[a] : 0.0f;  // optical depth so far, then predicted along the round
+      int64_t step = first[a], kept = 0, limit = budget;
+      bool out = false, ending = false;
+      while (kept < limit) {
         if (step >= total_steps) {
           out = true;
           break;
@@ -135,11 +154,18 @@ std::tuple<at::Tensor, at::Tensor, at::Tensor, at::Tensor, at::Tensor> march_occ
           inside = inside && normalized >= 0.0f && normalized < 1.0f;
           index[k] = cell_along(normalized, cells, resolution);
         }
-        if (inside && cells_of_bin[(index[0] * resolution + index[1]) * resolution + index[2]]) {
+        const int64_t cell = (index[0] * resolution + index[1]) * resolution + index[2];
+        if (inside && cells_of_bin[cell]) {
           st[a * budget + kept] = t;
           float* slot = sp + (a * budget + kept) * 3;
           slot[0] = p[0], slot[1] = p[1], slot[2] = p[2];
           ++kept;
+          if (predict && !ending) {
+            const float sigma = density_of_bin[cell];  // < 0 for a cell never probed: nothing predicted
+            predicted += (sigma > 0.0f ? sigma : 0.0f) * step_length;
+            ending = predicted >= stop;
+            if (ending) limit = kept + slack < budget ? kept + slack : budget;
+          }
         }
         ++step;
       }
@@ -179,7 +205,8 @@ std::tuple<at::Tensor, at::Tensor, at::Tensor, at::Tensor, at::Tensor> march_occ
 TORCH_LIBRARY_FRAGMENT(vidnerf, m) {
   m.def("march_occupied(Tensor origins, Tensor directions, Tensor t_enter, Tensor t_exit, Tensor dt, "
         "Tensor offset, Tensor rays, Tensor first_step, Tensor bins, Tensor occupied, Tensor aabb, "
-        "int total_steps, int budget, Tensor coarse, int skip_factor, int skip_block) "
+        "int total_steps, int budget, Tensor coarse, int skip_factor, int skip_block, Tensor? density, "
+        "Tensor? depth, float stop_depth, float step_size, int slack) "
         "-> (Tensor, Tensor, Tensor, Tensor, Tensor)");
 }
 
