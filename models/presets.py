@@ -64,14 +64,14 @@ PRESETS = {
     # minutes: level on hook and jumpingjacks (+0.03, -0.05 dB)
     # target_samples 2^15: steps of 2^15 samples (steps limit a 15-minute budget more than samples a step)
     # steps_per_cell 2 (default): half the samples a ray, twice the rays a step
-    # level_ramp 0 (for now): coarse-to-fine levels, 0.3, led on held-out times at 15 minutes (+0.40 dB pooled on
-    # jumpingjacks, +0.16 on hook); it becomes the preset with the six-scene headline that measures it
+    # level_ramp 0.3: coarse-to-fine levels (the 64 level fades in over the first 15 % of training, the 128 level
+    # over the next 15 %); on held-out times at 15 minutes +0.40 dB pooled on jumpingjacks, +0.16 on hook
     # train_min_weight 1e-4 (default): gradients only for the samples that carry weight, steps of 2^15 of them
     # (on held-out times at 15 minutes level with every sample to +0.1 dB on jumpingjacks and hook, with 2.0-2.3x
     # the rays a second; at 5 minutes +0.21 dB, and 2^13 samples a step +0.34 there but level at 15 minutes)
     "fastdyn": {name: _with(preset, {"time_resolution": 32,
                                      **({"resolutions": (32, 64, 128), "channels": 16,
-                                         "color_padding": 1e-3, "color_leak": 1e-2}
+                                         "color_padding": 1e-3, "color_leak": 1e-2, "level_ramp": 0.3}
                                         if name == "default" else {})},
                             time_smoothness_weight=1e-2 if name == "default" else 1e-3,
                             time_staticness_weight=0.0, time_tv_weight=0.0,

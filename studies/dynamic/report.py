@@ -136,7 +136,8 @@ def run_sections(results: list[dict], root: Path) -> list[str]:
                  "Single changes at the headline budget (`bench/dynamic.py --tag ab-... | tune15-... --overrides "
                  "...`), all 20 evaluation views, to compare with each other and with the preset's run of their "
                  "scene that differs only by the run's overrides and was made with the same plane kernel: the headline, "
-                 "or the kept copy of the headline they were made against (`every-sample`: the runs that trained on "
+                 "or the kept copy of the headline they were made against (`weighted`: the runs with every plane level "
+                 "trained from the first step, before `level_ramp`; `every-sample`: the runs that trained on "
                  "every sample a ray marched, before `train_min_weight`; `ch8`: the fused kernel's runs with 8 "
                  "channels a plane; `grid-sample`: the runs before the fused kernel). This machine's speed drifts (the "
                  "same late step took 176 and 248 ms hours apart): compare the steps too.", "", *comparisons, ""]
