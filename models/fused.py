@@ -20,7 +20,6 @@ from __future__ import annotations
 
 import contextlib
 import hashlib
-import math
 import os
 import subprocess
 import sys
@@ -252,7 +251,7 @@ def march_usable(like: Tensor) -> bool:
 def march(origins: Tensor, directions: Tensor, t_enter: Tensor, t_exit: Tensor, dt: Tensor, offset: Tensor,
           rays: Tensor, first_step: Tensor, bins: Tensor, occupied: Tensor, aabb: Tensor, total_steps: int,
           budget: int, coarse: Tensor | None = None, skip_factor: int = 0, skip_block: int = 1,
-          density: Tensor | None = None, depth: Tensor | None = None, stop_depth: float = math.inf,
+          density: Tensor | None = None, depth: Tensor | None = None, stop_depth: float = 0.0,
           step_size: float = 0.0, slack: int = 0) -> tuple[Tensor, Tensor, Tensor, Tensor, Tensor]:
     """March rays ``rays [A]`` (indices into the per-ray ``origins [R, 3]``, ``directions [R, 3]``, ``t_enter``,
     ``t_exit``, ``dt``, ``offset [R]``) from their steps ``first_step [A]``: step ``s`` is at ``t = t_enter + (s +
@@ -269,8 +268,6 @@ def march(origins: Tensor, directions: Tensor, t_enter: Tensor, t_exit: Tensor, 
     without it, and the ray is not done (a prediction that came too soon costs it one more round)."""
     if coarse is None or skip_factor == 0:
         coarse, skip_factor = occupied, 0
-    if density is None or not math.isfinite(stop_depth):
-        density, depth = None, None
     return torch.ops.vidnerf.march_occupied(origins, directions, t_enter, t_exit, dt, offset, rays, first_step, bins,
                                             occupied, aabb, int(total_steps), int(budget), coarse, int(skip_factor),
                                             int(skip_block), density, depth, float(stop_depth), float(step_size),

@@ -22,7 +22,6 @@ class MarchSettings(Protocol):
     skip_factor: int  # the coarse grid's blocks, in cells a side (0: no skipping)
     skip_block: int  # steps passed over at once where the coarse grid is empty
     round_samples: int  # samples a ray keeps a kernel round
-    predict_slack: int | None  # kernel rounds: samples kept past a predicted stop (None: no prediction)
 
 
 @dataclass(frozen=True)
@@ -32,7 +31,6 @@ class MarchValues:
     skip_factor: int
     skip_block: int
     round_samples: int
-    predict_slack: int | None
 
 
 @dataclass
@@ -48,12 +46,13 @@ class Reordered:
 
 @dataclass
 class Stopping:
-    """How the march's early stopping stands: each ray's optical depth so far ``depth [R]`` (the renderer's,
-    updated in place after every round), the depth at which a ray stops (``stop_depth``) and the world length of
-    a step (``step_size``)."""
+    """Where a kernel round may end early: each ray's optical depth so far ``depth [R]`` (the renderer's,
+    updated in place after every round), the depth at which a ray stops (``stop_depth``), the world length of a
+    step (``step_size``) and the samples kept past a predicted stop (``slack``)."""
     depth: Tensor
     stop_depth: float
     step_size: float
+    slack: int
 
 
 @dataclass
@@ -122,8 +121,8 @@ class KernelSteps:
     has ``round_samples`` samples in occupied cells (or leaves), one loop per ray, passing over the blocks of
     steps the coarse grid shows far from any occupied cell as :class:`TensorSteps` does.
 
-    With ``stopping`` and a ``predict_slack``, a ray's round also ends that many samples after the one where the
-    grid's cell densities (``OccupancyGrid.density``) predict that the ray stops: without it a round goes on
+    With ``stopping``, a ray's round also ends ``stopping.slack`` samples after the one where the grid's cell
+    densities (``OccupancyGrid.density``) predict that the ray stops: without it a round goes on
     past an opaque surface to its 16th sample, samples the density pass evaluates and the ray's stop then drops
     (23 % of a lego render's, 43 % of a jumpingjacks one's, ``bench/march_shares.py``). The samples kept are a
     prefix of the same round's; a prediction that came too soon costs the ray another round."""
@@ -131,7 +130,7 @@ class KernelSteps:
     def __init__(self, path: RayPath, grid: OccupancyGrid, settings: "MarchSettings",
                  stopping: Stopping | None = None):
         self.path, self.grid, self.budget = path, grid, settings.round_samples
-        self.stopping, self.slack = stopping, settings.predict_slack
+        self.stopping = stopping
         self.factor, self.block = settings.skip_factor, settings.skip_block
         self.coarse = self.grid.coarse_occupied(self.factor) if self.factor else None
         self.alive = path.entering()
@@ -142,10 +141,10 @@ class KernelSteps:
         path, alive = self.path, self.alive
         if alive.numel() == 0 or path.total == 0:
             return None
-        predict = {}
-        if self.stopping is not None and self.slack is not None:
-            predict = dict(density=self.grid.density, depth=self.stopping.depth[alive],
-                           stop_depth=self.stopping.stop_depth, step_size=self.stopping.step_size, slack=self.slack)
+        stopping, predict = self.stopping, {}
+        if stopping is not None:
+            predict = dict(density=self.grid.density, depth=stopping.depth[alive], stop_depth=stopping.stop_depth,
+                           step_size=stopping.step_size, slack=stopping.slack)
         rows, t, points, first, done = fused.march(
             path.rays.origins, path.rays.directions, path.t_enter, path.t_exit, path.dt, path.offset, alive,
             self.first, self.bins[alive], self.grid.occupied, self.grid.aabb, path.total, self.budget, self.coarse,

@@ -96,7 +96,7 @@ class OccupancyRenderer(Renderer):
         if grid.resolution == self.grid.resolution:
             return self
         return MarchValues(self.segment, self.skip_factor * grid.resolution // self.grid.resolution, self.skip_block,
-                           self.round_samples, self.predict_slack)
+                           self.round_samples)
 
     def before_step(self, step: int, progress: float = 0.0) -> None:
         """The field's own schedule, then refresh the occupancy grid every ``update_every`` steps (never if 0),
@@ -147,7 +147,7 @@ class OccupancyRenderer(Renderer):
         stop_depth = -math.log(self.early_stop) if self.early_stop > 0 else math.inf
         stepper = KernelSteps if self.use_kernel and fused.march_usable(t_enter) else TensorSteps
         predict = self.early_stop > 0 and self.predict_slack is not None and not torch.is_grad_enabled()
-        stopping = Stopping(optical_depth, stop_depth, self.step_size) if predict else None
+        stopping = Stopping(optical_depth, stop_depth, self.step_size, self.predict_slack) if predict else None
         steps = stepper(path, grid, self._march_settings(grid), stopping)
         ids, ts, sigmas, kept = [], [], [], []
         while (found := steps.next()) is not None:
