@@ -15,6 +15,8 @@ alternately -> bench/results/render_speed_<choice>.json.
 - ``--choice predict``: kernel rounds ended ``predict_slack`` samples after the grid's densities predict a ray's
   stop (the renderer's, ``models.march.KernelSteps``) against ``--other-slack`` (-1: no prediction, each round
   keeps its ``round_samples``).
+- ``--choice compiled``: a fast field's passes without gradients in the compiled kernels (``models.fused``'s
+  ``plane_mlp`` and ``mlp``, ``FastField.compiled_passes``, the default) against torch's ops.
 - ``--choice shade``: a render's samples shaded where their weight exceeds the renderer's ``shade_min_weight``
   (its ``early_stop``) against ``--other-shade`` (fewer samples shaded: not the same image).
 
@@ -92,6 +94,16 @@ def _model_settings(renderer, choice: str) -> dict:
             raise SystemExit("the run's renderer does not march an occupancy grid")
         return {"refined": lambda: setattr(renderer, "refine_images", True),
                 "trained_grid": lambda: setattr(renderer, "refine_images", False)}
+    if choice == "compiled":
+        fields = [m for m in renderer.modules() if hasattr(m, "compiled_passes")]
+        if not fields:
+            raise SystemExit("the run's model has no fast field with compiled passes")
+
+        def compiled(on: bool) -> None:
+            for field in fields:
+                field.compiled_passes = on
+
+        return {"compiled": lambda: compiled(True), "torch": lambda: compiled(False)}
     if choice == "march":
         if not hasattr(renderer, "use_kernel"):
             raise SystemExit("the run's renderer does not march an occupancy grid")
@@ -114,7 +126,8 @@ def main() -> None:
     parser.add_argument("--run", type=Path, default=ROOT / "runs" / "bench_lego_fast_10min")
     parser.add_argument("--views", type=int, default=6)
     parser.add_argument("--choice", default="layout",
-                        choices=("shortcut", "layout", "march", "refine", "chunk", "rounds", "predict", "shade"))
+                        choices=("shortcut", "layout", "march", "refine", "chunk", "rounds", "predict", "shade",
+                                 "compiled"))
     parser.add_argument("--split", default="test", help="the views rendered (val for a choice that changes images)")
     parser.add_argument("--chunk", type=int, default=DEFAULT_CHUNK, help="rays a renderer call")
     parser.add_argument("--other-chunk", type=int, default=4 * DEFAULT_CHUNK, help="--choice chunk: the other")

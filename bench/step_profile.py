@@ -17,6 +17,7 @@ in these, not in the phases). Nothing else should run meanwhile.
     .venv/bin/python bench/step_profile.py --resume runs/bench_dynamic/fastdyn_standup --march tensor --tag tensor
     .venv/bin/python bench/step_profile.py --resume runs/bench_dynamic/fastdyn_standup --encoding lookup --tag lookup
     .venv/bin/python bench/step_profile.py --resume runs/bench_dynamic/fastdyn_standup --slack -1 --tag no-predict
+    .venv/bin/python bench/step_profile.py --scene jumpingjacks --warmup 300 --steps 32 --passes torch --tag torch
 """
 
 from __future__ import annotations
@@ -144,6 +145,9 @@ def parse_args() -> argparse.Namespace:
     parser.add_argument("--encoding", choices=("reuse", "lookup"), default="reuse",
                         help="the pass with gradients takes the density pass's plane features (default) or looks "
                              "the planes up again")
+    parser.add_argument("--passes", choices=("compiled", "torch"), default="compiled",
+                        help="a fast field's passes without gradients: the compiled kernels (models.fused.plane_mlp, "
+                             "the default) or torch's ops")
     parser.add_argument("--ops", type=int, default=0, metavar="N",
                         help="also profile as many steps again and record the N operators with most self time")
     return parser.parse_args()
@@ -179,6 +183,9 @@ def main() -> None:
     state = init_state(config, dataset, device, saved, args.resume)
     state.model.use_kernel = args.march == "kernel"
     state.model.reuse_encoding = args.encoding == "reuse"
+    for module in state.model.modules():
+        if hasattr(module, "compiled_passes"):
+            module.compiled_passes = args.passes == "compiled"
     if args.slack is not None:
         state.model.predict_slack = None if args.slack < 0 else args.slack
     start_step = state.step
@@ -204,6 +211,7 @@ def main() -> None:
         "plane_kernel": fused.kernel_name(),
         "march": "kernel" if state.model.use_kernel and fused.march_usable(model.grid.aabb) else "tensor",
         "encoding": args.encoding,
+        "passes": args.passes,
         "predict_slack": state.model.predict_slack,
     }
     out = ROOT / "bench" / "results" / f"step_profile_{model_name}_{scene}{'_' + args.tag if args.tag else ''}.json"

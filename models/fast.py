@@ -23,6 +23,7 @@ import torch
 from torch import Tensor
 
 from geometry.boxes import normalize_to_box
+from models import fused
 from models.encodings import PositionalEncoding
 from models.field import FieldOutput, RadianceField, require_times
 from models.mlp import MLP
@@ -109,6 +110,8 @@ class FastField(RadianceField):
         # per plane feature, its level's weight (level_weights); not saved: a trained field has every level on
         self.register_buffer("feature_weights", torch.ones(self.encoding.out_dim), persistent=False)
         self.ramping = False  # some level is below 1: the features are weighted
+        # passes without gradients in the compiled kernels where they can run (_fused); False: torch's ops
+        self.compiled_passes = True
 
     def before_step(self, progress: float) -> None:
         """Set the plane levels' weights for training at ``progress`` (``level_ramp``; nothing without it)."""
@@ -121,10 +124,17 @@ class FastField(RadianceField):
     def _autocast(self, like: Tensor) -> torch.autocast:
         return torch.autocast(like.device.type, dtype=torch.bfloat16, enabled=self.config.precision == "bf16")
 
+    def _fused(self, like: Tensor) -> bool:
+        """Whether this pass runs in the compiled kernels without gradients (:mod:`models.fused`'s ``plane_mlp``
+        and ``mlp``): none wanted, float32, and the kernels can run the MLPs."""
+        return self.compiled_passes and self.config.precision == "fp32" and fused.mlp_usable(self.density_mlp, like) and \
+            fused.mlp_usable(self.color_mlp, like)
+
     def _geometry(self, positions: Tensor, times: Tensor | None, space_only: bool = False,
-                  known: Tensor | None = None) -> tuple[Tensor, Tensor, Tensor]:
-        """Density ``[...]``, the geometry features ``[..., F]`` and the plane features ``[N, E]`` they come from;
-        ``known``: those plane features from an earlier pass (see :meth:`density_and_encoding`)."""
+                  known: Tensor | None = None, with_features: bool = True) -> tuple[Tensor, Tensor, Tensor | None]:
+        """Density ``[...]``, the geometry features ``[..., F]`` and the plane features ``[N, E]`` they come from
+        (None without ``with_features`` in a compiled pass); ``known``: those plane features from an earlier pass
+        (see :meth:`density_and_encoding`)."""
         shape = positions.shape[:-1]
         normalized = normalize_to_box(positions.reshape(-1, 3), self.aabb)
         if self.time_planes is None or space_only:  # space_only: the space-time planes read as 1 (K-Planes)
@@ -132,10 +142,15 @@ class FastField(RadianceField):
         else:  # the six-plane product: space planes x space-time planes, per level
             inputs = space_time_inputs(self.encoding, self.time_planes, normalized,
                                        require_times(times, "the dynamic fast field"))
-        features = sample_plane_product(*inputs, known=None if known is None else known.reshape(-1, known.shape[-1]))
-        weighted = features * self.feature_weights if self.ramping else features
-        with self._autocast(positions):
-            raw = self.density_mlp(weighted).float()
+        scale = self.feature_weights if self.ramping else None
+        if known is None and self._fused(normalized) and fused.usable([p for sets in inputs[0] for p in sets],
+                                                                       inputs[1]):
+            # without gradients: the planes straight into the MLP in one compiled pass (models.fused.plane_mlp)
+            raw, features = fused.plane_mlp(*inputs, self.density_mlp, scale, return_features=with_features)
+        else:
+            features = sample_plane_product(*inputs, known=None if known is None else known.reshape(-1, known.shape[-1]))
+            with self._autocast(positions):
+                raw = self.density_mlp(features if scale is None else features * scale).float()
         density = torch.exp((raw[:, 0] + self.config.density_bias).clamp(max=15.0))
         # The field is the box: outside it the planes would repeat their border, so there is nothing there.
         density = torch.where((normalized.abs() <= 1).all(dim=-1), density, torch.zeros_like(density))
@@ -144,7 +159,7 @@ class FastField(RadianceField):
     def _raw(self, positions: Tensor, viewdirs: Tensor, times: Tensor | None, space_only: bool = False,
              known: Tensor | None = None) -> tuple[Tensor, Tensor]:
         """Density ``[...]`` and the colour MLP's whole raw output ``[..., 3 + aux_outputs]``."""
-        density, geometry, _ = self._geometry(positions, times, space_only, known)
+        density, geometry, _ = self._geometry(positions, times, space_only, known, with_features=False)
         return density, self._color_raw(geometry, viewdirs)
 
     def _color_raw(self, geometry: Tensor, viewdirs: Tensor) -> Tensor:
@@ -152,6 +167,9 @@ class FastField(RadianceField):
         with self._autocast(geometry):
             inputs = geometry if self.direction_encoding is None else \
                 torch.cat([geometry, self.direction_encoding(viewdirs)], dim=-1)
+            if self._fused(inputs):
+                return fused.mlp(self.color_mlp, inputs.reshape(-1, inputs.shape[-1])).reshape(
+                    *inputs.shape[:-1], self.color_mlp.out_dim)
             return self.color_mlp(inputs).float()
 
     def _output(self, density: Tensor, raw: Tensor) -> FieldOutput:
@@ -173,12 +191,12 @@ class FastField(RadianceField):
         return self._output(*self._raw(positions, viewdirs, times, space_only, encoding))
 
     def density(self, positions: Tensor, times: Tensor | None = None, space_only: bool = False) -> Tensor:
-        return self._geometry(positions, times, space_only)[0]
+        return self._geometry(positions, times, space_only, with_features=False)[0]
 
     def density_and_geometry(self, positions: Tensor, times: Tensor | None = None) -> tuple[Tensor, Tensor]:
         """Density ``[...]`` and the geometry features ``[..., F]`` that the colour reads: a renderer that has
         them from its density pass shades with :meth:`from_geometry` without a second plane lookup."""
-        return self._geometry(positions, times)[:2]
+        return self._geometry(positions, times, with_features=False)[:2]
 
     def density_and_encoding(self, positions: Tensor, times: Tensor | None = None) -> tuple[Tensor, Tensor]:
         """Density ``[...]`` and the plane features ``[..., E]`` it was computed from: a training step's pass

@@ -2,7 +2,9 @@
 
 - ``csrc/plane_product.cpp``, the fused plane features: K planes sampled bilinearly at N points and multiplied,
   forward and backward in one pass each (below);
-- ``csrc/march.cpp``, the occupancy grid march of :class:`models.occupancy_renderer.OccupancyRenderer` (:func:`march`).
+- ``csrc/march.cpp``, the occupancy grid march of :class:`models.occupancy_renderer.OccupancyRenderer` (:func:`march`);
+- ``csrc/field_mlp.cpp``, the fast field's passes without gradients: the planes straight into the density MLP
+  (:func:`plane_mlp`) and a small ReLU MLP alone (:func:`mlp`).
 
 Why: a late ``fastdyn`` step spent more than half its field time in ``grid_sample``'s backward pass, the products
 between planes and their autograd bookkeeping (one zero-filled full-size gradient per selected plane). The
@@ -33,7 +35,8 @@ from torch import Tensor
 
 from models.hardware import cpu_fields
 
-SOURCES = tuple(Path(__file__).parent / "csrc" / name for name in ("plane_product.cpp", "march.cpp"))
+SOURCES = tuple(Path(__file__).parent / "csrc" / name for name in ("plane_product.cpp", "march.cpp", "field_mlp.cpp"))
+HEADERS = tuple(Path(__file__).parent / "csrc" / name for name in ("planes.h",))
 
 
 def cache_dir() -> Path:
@@ -57,7 +60,7 @@ def library_path() -> Path:
     live."""
     compiles, link = compile_commands(Path("out"), Path("work"))
     commands = " ".join(" ".join(command) for command in (*compiles, link))
-    recipe = (b"".join(source.read_bytes() for source in SOURCES) + commands.encode() + sys.version.encode()
+    recipe = (b"".join(source.read_bytes() for source in (*SOURCES, *HEADERS)) + commands.encode() + sys.version.encode()
               + cpu_signature().encode())
     key = hashlib.sha256(recipe).hexdigest()[:16]
     return cache_dir() / f"kernels_{key}.so"
@@ -272,3 +275,58 @@ def march(origins: Tensor, directions: Tensor, t_enter: Tensor, t_exit: Tensor, 
                                             occupied, aabb, int(total_steps), int(budget), coarse, int(skip_factor),
                                             int(skip_block), density, depth, float(stop_depth), float(step_size),
                                             int(slack))
+
+
+def mlp_usable(mlp, x: Tensor) -> bool:
+    """Whether :func:`mlp` and :func:`plane_mlp` can run ``mlp`` (a :class:`models.mlp.MLP`) on ``x``: no
+    gradients wanted, float32 on the CPU, no skip connections, every width at most 256, the kernels built."""
+    widths = [mlp.in_dim, mlp.out_dim, *(layer.out_features for layer in mlp.hidden)]
+    return (not torch.is_grad_enabled() and x.device.type == "cpu" and x.dtype == torch.float32 and not mlp.skips
+            and max(-(-w // 8) * 8 for w in widths) <= 256 and mlp.output.weight.dtype == torch.float32
+            and available())
+
+
+def _padded(value: Tensor, rows: int, columns: int) -> Tensor:
+    out = value.new_zeros(rows, columns)
+    out[:value.shape[0], :value.shape[1]] = value
+    return out
+
+
+def mlp_layers(mlp) -> tuple[list[Tensor], list[Tensor]]:
+    """``mlp``'s layers as the kernels read them: each weight transposed to ``[in, out]``, ``out`` padded with
+    zeros to a multiple of 8 (and the next layer's ``in`` with it), each bias padded as its ``out``. The padded
+    units are 0 after the ReLU and meet zero weights, so the outputs are the MLP's (the last ``out - out_dim``
+    columns 0). Inside :func:`same_planes`, made once per block."""
+    copies = getattr(_SCOPE, "copies", None)
+    key = ("mlp", id(mlp))
+    if copies is not None and key in copies:
+        return copies[key][1]
+    weights, biases, rows = [], [], mlp.in_dim
+    for linear in (*mlp.hidden, mlp.output):
+        columns = -(-linear.out_features // 8) * 8
+        weights.append(_padded(linear.weight.detach().T, rows, columns))
+        biases.append(_padded(linear.bias.detach()[None], 1, columns)[0])
+        rows = columns
+    if copies is not None:
+        copies[key] = (mlp, (weights, biases))
+    return weights, biases
+
+
+def mlp(module, x: Tensor) -> Tensor:
+    """``module(x)`` (a :class:`models.mlp.MLP`, :func:`mlp_usable`) for ``x [N, in]``, without gradients: ``[N,
+    out]``, the same numbers to float rounding."""
+    weights, biases = mlp_layers(module)
+    return torch.ops.vidnerf.mlp(x, weights, biases)[:, :module.out_dim]
+
+
+def plane_mlp(levels: list[list[Tensor]], coords: Tensor, module, scale: Tensor | None = None,
+              return_features: bool = False) -> tuple[Tensor, Tensor | None]:
+    """``module(features * scale)`` for the plane features ``features = sample_plane_product(levels, coords)``
+    (:func:`models.planes.sample_plane_product`'s arguments; :func:`usable` and :func:`mlp_usable`), in one pass
+    over the points without gradients: ``[N, out]``, and with ``return_features`` those features ``[N, E]`` (the
+    plane kernel's numbers to the bit), else None."""
+    flat = [channel_last(level) for sets in levels for level in sets]
+    weights, biases = mlp_layers(module)
+    out, features = torch.ops.vidnerf.plane_mlp(flat, [len(sets) for sets in levels], coords, scale, weights,
+                                                biases, return_features)
+    return out[:, :module.out_dim], features if return_features else None

@@ -174,3 +174,95 @@ def test_planes_are_stored_channel_last_and_stay_so_through_a_training_step():
     optimizer.step()
     assert all(p.is_contiguous(memory_format=torch.channels_last) for p in levels)
     assert all(optimizer.state[p]["exp_avg_sq"].stride() == p.stride() for p in levels)
+
+
+def _mlp(in_dim: int, out_dim: int, width: int, depth: int, seed: int):
+    from models.mlp import MLP
+
+    torch.manual_seed(seed)
+    return MLP(in_dim, out_dim, width, depth)
+
+
+@needs_kernel
+@pytest.mark.parametrize("in_dim, out_dim, width, depth", [(40, 16, 64, 1), (30, 3, 64, 2), (7, 5, 20, 3),
+                                                           (48, 16, 128, 1)])
+def test_the_compiled_mlp_gives_the_mlps_outputs(in_dim, out_dim, width, depth):
+    """``fused.mlp``: the module's outputs, for widths that are and are not multiples of 8 (zero-padded in
+    the kernel), to float rounding; and the padded layers it reads hold the module's weights and zeros."""
+    module = _mlp(in_dim, out_dim, width, depth, seed=in_dim)
+    x = torch.randn(1000, in_dim)
+    with torch.no_grad():
+        assert fused.mlp_usable(module, x)
+        want, got = module(x), fused.mlp(module, x)
+        weights, biases = fused.mlp_layers(module)
+    assert got.shape == want.shape
+    torch.testing.assert_close(got, want, rtol=1e-5, atol=1e-5)
+    first = weights[0]
+    assert first.shape == (in_dim, -(-width // 8) * 8)
+    assert torch.equal(first[:, :width], module.hidden[0].weight.T) and not first[:, width:].any()
+    assert not biases[-1][out_dim:].any()
+
+
+@needs_kernel
+def test_the_compiled_mlp_is_not_used_with_gradients_or_skips():
+    module = _mlp(8, 4, 16, 2, seed=0)
+    x = torch.randn(10, 8)
+    assert not fused.mlp_usable(module, x)  # gradients are on
+    with torch.no_grad():
+        assert fused.mlp_usable(module, x) and not fused.mlp_usable(module, x.double())
+        from models.mlp import MLP
+
+        assert not fused.mlp_usable(MLP(8, 4, 16, 3, skips=(1,)), x)
+        assert not fused.mlp_usable(_mlp(8, 4, 300, 1, seed=0), x)  # wider than the kernel holds
+
+
+@needs_kernel
+@pytest.mark.parametrize("channels", [3, 8, 16])
+@pytest.mark.parametrize("scaled", [False, True])
+def test_the_planes_straight_into_the_mlp_give_the_features_and_outputs_of_the_two_steps(channels, scaled):
+    """``fused.plane_mlp``: the plane features of ``sample_plane_product`` to the bit (a training step's density
+    pass hands them on) and the MLP of the (scaled) features to float rounding, for space and space-time sets."""
+    generator = torch.Generator().manual_seed(10 + channels)
+    levels = [[p.detach() for p in sets] for sets in random_levels(channels, generator)]
+    coords = torch.rand(6, 3000, 2, generator=generator) * 2.4 - 1.2
+    module = _mlp(2 * channels, 16, 64, 1, seed=channels)
+    scale = torch.rand(2 * channels, generator=generator) if scaled else None
+    with torch.no_grad():
+        features = sample_plane_product(levels, coords)
+        want = module(features if scale is None else features * scale)
+        got, got_features = fused.plane_mlp(levels, coords, module, scale, return_features=True)
+        alone, none = fused.plane_mlp(levels, coords, module, scale)
+    assert torch.equal(got_features, features) and none is None and torch.equal(alone, got)
+    torch.testing.assert_close(got, want, rtol=1e-5, atol=1e-5)
+
+
+@needs_kernel
+@pytest.mark.parametrize("dynamic", [False, True])
+def test_a_fast_fields_passes_without_gradients_run_compiled_and_give_the_same_numbers(dynamic, monkeypatch):
+    """Without gradients a fast field's density, geometry, plane features and colour come from the compiled
+    passes, as the plain torch ones give them (the level ramp's weights too)."""
+    torch.manual_seed(1)
+    field = FastField(FastFieldConfig(resolutions=(8, 16, 32), channels=8, time_resolution=5 if dynamic else None,
+                                      level_ramp=0.5), torch.tensor([[-1.0] * 3, [1.0] * 3]))
+    field.before_step(0.3)  # the finest level half on
+    assert field.ramping
+    with torch.no_grad():
+        for p in field.parameters():
+            p.add_(0.1 * torch.randn_like(p))
+    x, d = torch.rand(500, 3) * 2.2 - 1.1, torch.nn.functional.normalize(torch.randn(500, 3), dim=-1)
+    t = torch.rand(500, 1) if dynamic else None
+    calls = []
+    real = fused.plane_mlp
+    monkeypatch.setattr(fused, "plane_mlp", lambda *a, **k: calls.append(1) or real(*a, **k))
+    results = []
+    for compiled in (True, False):
+        monkeypatch.setattr(fused, "mlp_usable", lambda module, like, on=compiled: on and not torch.is_grad_enabled())
+        with torch.no_grad():
+            density, geometry = field.density_and_geometry(x, t)
+            _, encoding = field.density_and_encoding(x, t)
+            out = field.from_geometry(density, geometry, d)
+        results.append((density, geometry, encoding, out.rgb))
+    assert len(calls) == 2  # the compiled run's two density passes, none in the plain one
+    for got, want in zip(*results):
+        torch.testing.assert_close(got, want, rtol=1e-5, atol=1e-6)
+    assert torch.equal(results[0][2], results[1][2])  # the plane features to the bit
