@@ -44,6 +44,7 @@ sys.path.insert(0, str(ROOT))
 
 from bench.cpu import cpu_record  # noqa: E402
 from models import fused  # noqa: E402
+from models.fast import set_compiled_passes  # noqa: E402
 from pipeline.evaluate import DEFAULT_CHUNK, load_run, render_view, time_of  # noqa: E402
 from pipeline.io import atomic_write_json  # noqa: E402
 from pipeline.metrics import mse, pooled_psnr  # noqa: E402
@@ -95,15 +96,10 @@ def _model_settings(renderer, choice: str) -> dict:
         return {"refined": lambda: setattr(renderer, "refine_images", True),
                 "trained_grid": lambda: setattr(renderer, "refine_images", False)}
     if choice == "compiled":
-        fields = [m for m in renderer.modules() if hasattr(m, "compiled_passes")]
-        if not fields:
+        if not set_compiled_passes(renderer, True):
             raise SystemExit("the run's model has no fast field with compiled passes")
-
-        def compiled(on: bool) -> None:
-            for field in fields:
-                field.compiled_passes = on
-
-        return {"compiled": lambda: compiled(True), "torch": lambda: compiled(False)}
+        return {"compiled": lambda: set_compiled_passes(renderer, True),
+                "torch": lambda: set_compiled_passes(renderer, False)}
     if choice == "march":
         if not hasattr(renderer, "use_kernel"):
             raise SystemExit("the run's renderer does not march an occupancy grid")

@@ -38,6 +38,7 @@ sys.path.insert(0, str(ROOT))
 
 from bench.cpu import cpu_record  # noqa: E402
 from models import fused  # noqa: E402
+from models.fast import set_compiled_passes  # noqa: E402
 from models.registry import model_spec  # noqa: E402
 from pipeline.data.datasets import load_dataset  # noqa: E402
 from pipeline.distributed import TrainSync  # noqa: E402
@@ -183,9 +184,7 @@ def main() -> None:
     state = init_state(config, dataset, device, saved, args.resume)
     state.model.use_kernel = args.march == "kernel"
     state.model.reuse_encoding = args.encoding == "reuse"
-    for module in state.model.modules():
-        if hasattr(module, "compiled_passes"):
-            module.compiled_passes = args.passes == "compiled"
+    set_compiled_passes(state.model, args.passes == "compiled")
     if args.slack is not None:
         state.model.predict_slack = None if args.slack < 0 else args.slack
     start_step = state.step

@@ -124,11 +124,10 @@ class FastField(RadianceField):
     def _autocast(self, like: Tensor) -> torch.autocast:
         return torch.autocast(like.device.type, dtype=torch.bfloat16, enabled=self.config.precision == "bf16")
 
-    def _fused(self, like: Tensor) -> bool:
-        """Whether this pass runs in the compiled kernels without gradients (:mod:`models.fused`'s ``plane_mlp``
-        and ``mlp``): none wanted, float32, and the kernels can run the MLPs."""
-        return self.compiled_passes and self.config.precision == "fp32" and fused.mlp_usable(self.density_mlp, like) and \
-            fused.mlp_usable(self.color_mlp, like)
+    def _fused(self, mlp: MLP, like: Tensor) -> bool:
+        """Whether a pass through ``mlp`` runs in the compiled kernels without gradients (:mod:`models.fused`'s
+        ``plane_mlp`` and ``mlp``): none wanted, float32, and the kernels can run it."""
+        return self.compiled_passes and self.config.precision == "fp32" and fused.mlp_usable(mlp, like)
 
     def _geometry(self, positions: Tensor, times: Tensor | None, space_only: bool = False,
                   known: Tensor | None = None, with_features: bool = True) -> tuple[Tensor, Tensor, Tensor | None]:
@@ -143,8 +142,8 @@ class FastField(RadianceField):
             inputs = space_time_inputs(self.encoding, self.time_planes, normalized,
                                        require_times(times, "the dynamic fast field"))
         scale = self.feature_weights if self.ramping else None
-        if known is None and self._fused(normalized) and fused.usable([p for sets in inputs[0] for p in sets],
-                                                                       inputs[1]):
+        planes = [p for sets in inputs[0] for p in sets]
+        if known is None and self._fused(self.density_mlp, normalized) and fused.usable(planes, inputs[1]):
             # without gradients: the planes straight into the MLP in one compiled pass (models.fused.plane_mlp)
             raw, features = fused.plane_mlp(*inputs, self.density_mlp, scale, return_features=with_features)
         else:
@@ -167,7 +166,7 @@ class FastField(RadianceField):
         with self._autocast(geometry):
             inputs = geometry if self.direction_encoding is None else \
                 torch.cat([geometry, self.direction_encoding(viewdirs)], dim=-1)
-            if self._fused(inputs):
+            if self._fused(self.color_mlp, inputs):
                 return fused.mlp(self.color_mlp, inputs.reshape(-1, inputs.shape[-1])).reshape(
                     *inputs.shape[:-1], self.color_mlp.out_dim)
             return self.color_mlp(inputs).float()
@@ -222,3 +221,12 @@ class FastField(RadianceField):
             if "time_tv" in names:
                 values["time_tv"] = self.time_planes.total_variation()
         return values
+
+
+def set_compiled_passes(module: torch.nn.Module, on: bool) -> int:
+    """Switch every fast field in ``module`` to the compiled passes without gradients (``on``) or torch's ops;
+    returns how many fields there were (benchmarks compare the two)."""
+    fields = [m for m in module.modules() if isinstance(m, FastField)]
+    for field in fields:
+        field.compiled_passes = on
+    return len(fields)

@@ -158,12 +158,18 @@ def same_planes():
 def channel_last(level: Tensor) -> Tensor:
     """``level [P, C, H, W]`` as the kernel reads it (channel-last): inside :func:`same_planes` one copy per level
     for the block; outside it the level itself (the kernel then copies it)."""
+    return _scoped(level, lambda: level.detach().contiguous(memory_format=torch.channels_last), level)
+
+
+def _scoped(owner, make, outside):
+    """Inside :func:`same_planes`, ``make()`` made once per block for ``owner`` (a parameter or module, which
+    outlives the block, so its id is not reused inside it); outside it ``outside``."""
     copies = getattr(_SCOPE, "copies", None)
     if copies is None:
-        return level
-    key = id(level)
-    if key not in copies:  # the level outlives the block (it is a parameter), so its id is not reused inside it
-        copies[key] = (level, level.detach().contiguous(memory_format=torch.channels_last))
+        return outside
+    key = id(owner)
+    if key not in copies:
+        copies[key] = (owner, make())
     return copies[key][1]
 
 
@@ -282,8 +288,12 @@ def mlp_usable(mlp, x: Tensor) -> bool:
     gradients wanted, float32 on the CPU, no skip connections, every width at most 256, the kernels built."""
     widths = [mlp.in_dim, mlp.out_dim, *(layer.out_features for layer in mlp.hidden)]
     return (not torch.is_grad_enabled() and x.device.type == "cpu" and x.dtype == torch.float32 and not mlp.skips
-            and max(-(-w // 8) * 8 for w in widths) <= 256 and mlp.output.weight.dtype == torch.float32
-            and available())
+            and max(map(_eights, widths)) <= 256 and mlp.output.weight.dtype == torch.float32 and available())
+
+
+def _eights(width: int) -> int:
+    """``width`` rounded up to a multiple of 8 (the kernels' vectors)."""
+    return -(-width // 8) * 8
 
 
 def _padded(value: Tensor, rows: int, columns: int) -> Tensor:
@@ -297,19 +307,17 @@ def mlp_layers(mlp) -> tuple[list[Tensor], list[Tensor]]:
     zeros to a multiple of 8 (and the next layer's ``in`` with it), each bias padded as its ``out``. The padded
     units are 0 after the ReLU and meet zero weights, so the outputs are the MLP's (the last ``out - out_dim``
     columns 0). Inside :func:`same_planes`, made once per block."""
-    copies = getattr(_SCOPE, "copies", None)
-    key = ("mlp", id(mlp))
-    if copies is not None and key in copies:
-        return copies[key][1]
-    weights, biases, rows = [], [], mlp.in_dim
-    for linear in (*mlp.hidden, mlp.output):
-        columns = -(-linear.out_features // 8) * 8
-        weights.append(_padded(linear.weight.detach().T, rows, columns))
-        biases.append(_padded(linear.bias.detach()[None], 1, columns)[0])
-        rows = columns
-    if copies is not None:
-        copies[key] = (mlp, (weights, biases))
-    return weights, biases
+    def make() -> tuple[list[Tensor], list[Tensor]]:
+        weights, biases, rows = [], [], mlp.in_dim
+        for linear in (*mlp.hidden, mlp.output):
+            columns = _eights(linear.out_features)
+            weights.append(_padded(linear.weight.detach().T, rows, columns))
+            biases.append(_padded(linear.bias.detach()[None], 1, columns)[0])
+            rows = columns
+        return weights, biases
+
+    layers = _scoped(mlp, make, None)
+    return make() if layers is None else layers
 
 
 def mlp(module, x: Tensor) -> Tensor:
