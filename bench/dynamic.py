@@ -12,6 +12,7 @@ Every pair runs in its own process, so peak memory is that run's. Pairs with a r
     .venv/bin/python bench/dynamic.py --ablations --scenes standup --minutes 5 --downscale 2 --every 2 --holdout-times 10
     .venv/bin/python bench/dynamic.py --ablations abl-base,abl-no-smoothness --scenes standup --minutes 2 --downscale 2
     .venv/bin/python bench/dynamic.py --scenes standup --minutes 4 --tag tune-tv-1e-4 --overrides '{"tv_weight": 1e-4}'
+    .venv/bin/python bench/dynamic.py --scenes jumpingjacks --split val --tag val-jitter --overrides '{"time_jitter": 0.02}'
 
 With ``--holdout-times`` every ablation also scores the held-out training times: what each component does for
 time interpolation, not only for the test views. Tuning runs (``--tag tune-<what>`` beside ``tune-base``) try a
@@ -96,7 +97,7 @@ def run_one(args: argparse.Namespace, model: str, scene: str) -> dict:
                          model_overrides=overrides, **train_overrides)
     start = time.perf_counter()
     summary = train(config, run, overwrite=True)
-    split = "test"
+    split = args.split
     metrics = evaluate(run, split, every=args.every)
     saved = json.loads((run / "config.json").read_text())
     record = {
@@ -110,7 +111,7 @@ def run_one(args: argparse.Namespace, model: str, scene: str) -> dict:
         "render_seconds_per_image": metrics["seconds_per_image"],
         "per_image": metrics["per_image"], **camera_motion(load_dataset(DNERF / scene, downscale=8)),  # cameras only
     }
-    if scene in ALSO_SCORED:
+    if scene in ALSO_SCORED and split == "test":
         other = evaluate(run, ALSO_SCORED[scene], every=args.every)
         record["also_scored"] = {ALSO_SCORED[scene]: {k: other[k] for k in ("psnr", "psnr_pooled", "ssim", "ssim_valid",
                                                                           "num_images", "per_image")}}
@@ -137,6 +138,8 @@ def main() -> None:
     parser.add_argument("--preset", default=None)
     parser.add_argument("--every", type=int, default=1, help="render every k-th view of the split (1: all 20)")
     parser.add_argument("--downscale", type=int, default=1, help="1 = 400x400")
+    parser.add_argument("--split", default="test", choices=("test", "val"),
+                        help="the split scored: test for the headline, val to screen a setting (docs/TUNING.md)")
     parser.add_argument("--holdout-times", type=int, default=0, help="also score every k-th training time, held out")
     parser.add_argument("--overrides", default="", help='JSON model overrides, e.g. \'{"time_resolution": 16}\'')
     parser.add_argument("--train-overrides", default="",

@@ -41,6 +41,11 @@ class TrainConfig:
     # this share of each batch is drawn where the model is still wrong (pipeline.data.error_map), the rest
     # uniformly; None: the preset's (off where a preset does not name it)
     error_sampling: float | None = None
+    # dynamic data: each training ray's time moved by up to this share of the clip (pipeline.data.datasets
+    # .jitter_times), shrinking linearly to none at time_jitter_until of training (1: over the whole run; None:
+    # constant); None: the preset's (off where a preset does not name it)
+    time_jitter: float | None = None
+    time_jitter_until: float | None = None
     log_every: int = 25
     checkpoint_every: int = 500
     checkpoint_minutes: float = 2.0  # also a checkpoint after this much training time since the last one
@@ -51,7 +56,8 @@ class TrainConfig:
     def with_preset_defaults(self) -> "TrainConfig":
         """The same config with every ``None`` filled from the model preset (what config.json records)."""
         values = self.model_config.resolved()
-        keys = ("batch_rays", "lr", "lr_final", "target_samples", "random_background", "error_sampling")
+        keys = ("batch_rays", "lr", "lr_final", "target_samples", "random_background", "error_sampling",
+                "time_jitter", "time_jitter_until")
         filled = {k: values.get(k) for k in keys if getattr(self, k) is None}
         return TrainConfig(**{**asdict(self), **filled, "preset": self.model_config.preset_name})
 
@@ -70,6 +76,11 @@ class TrainConfig:
         if not 0 <= (self.error_sampling or 0.0) < 1:
             raise InputError(f"--error-sampling is the share of a batch drawn by error, in [0, 1); got "
                              f"{self.error_sampling}")
+        if not 0 <= (self.time_jitter or 0.0) <= 1:
+            raise InputError(f"time_jitter is a share of the clip in [0, 1], got {self.time_jitter}")
+        if self.time_jitter_until is not None and not 0 < self.time_jitter_until <= 1:
+            raise InputError(f"time_jitter_until is a share of training in (0, 1] (or unset: constant), got "
+                             f"{self.time_jitter_until}")
         if self.holdout_times < 0:
             raise InputError(f"--holdout-times must be 0 (off) or at least 2, got {self.holdout_times}")
         self.model_config.resolved()
@@ -95,6 +106,15 @@ def training_progress(config: TrainConfig, step: int, seconds: float) -> float:
     minutes = config.schedule_minutes or config.max_minutes
     by_time = seconds / (60 * minutes) if minutes else 0.0
     return min(1.0, max(step / config.steps, by_time))
+
+
+def time_jitter(config: TrainConfig, progress: float) -> float:
+    """How far a training ray's time may move at ``progress``: ``time_jitter``, shrinking linearly to 0 at
+    ``time_jitter_until`` of training when that is set."""
+    amount = config.time_jitter or 0.0
+    if config.time_jitter_until is None:
+        return amount
+    return amount * max(0.0, 1.0 - progress / config.time_jitter_until)
 
 
 def learning_rate(config: TrainConfig, progress: float) -> float:

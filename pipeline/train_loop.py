@@ -9,7 +9,7 @@ import json
 import math
 import os
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 
 import torch
@@ -19,13 +19,13 @@ from geometry import RayBundle
 from geometry.errors import InputError, Interrupted, RunError
 from models import fused
 from models.registry import build_model
-from pipeline.data.datasets import Dataset, sample_batch, whole_batch
+from pipeline.data.datasets import Dataset, jitter_times, sample_batch, whole_batch
 from pipeline.data.error_map import DrawnBatch, ErrorMap, mixed_draw
 from pipeline.distributed import TrainSync, batch_seed
 from pipeline.metrics import mse_to_psnr
 from pipeline.progress import progress
 from pipeline.run import LOG, kept_message, load_weights, save_checkpoint
-from pipeline.train_config import TrainConfig, learning_rate, training_progress
+from pipeline.train_config import TrainConfig, learning_rate, time_jitter, training_progress
 
 
 def make_adam(parameters, lr: float, betas: tuple[float, float] = (0.9, 0.999), eps: float = 1e-8
@@ -110,6 +110,9 @@ def training_batch(state: TrainState, config: TrainConfig, dataset: Dataset, syn
         drawn = mixed_draw(state.error_map, num_rays, config.error_sampling, generator)
     rays, target = sample_batch(split, dataset, num_rays, generator, background, patch,
                                 None if drawn is None else (drawn.camera_indices, drawn.pixels))
+    jitter = time_jitter(config, training_progress(config, state.step, state.seconds))
+    if jitter > 0 and rays.times is not None:  # drawn after the rest: without it a batch is what it was
+        rays = replace(rays, times=jitter_times(rays.times, jitter, generator))
     share = sync.share(num_rays)
     if background.ndim == 2:
         background = background[share]

@@ -221,3 +221,54 @@ def test_the_fused_adam_makes_the_same_updates_as_the_default_one():
         fused.step()
         plain.step()
     assert max(float((p - q).detach().abs().max()) for p, q in zip(ours, reference)) < 1e-6
+
+
+def test_jittered_times_stay_in_the_clip_move_at_most_the_amount_and_cover_the_ends_evenly():
+    from pipeline.data.datasets import jitter_times
+
+    generator = torch.Generator().manual_seed(0)
+    times = torch.rand(200_000, 1, generator=generator)
+    moved = jitter_times(times, 0.1, generator)
+    assert moved.shape == times.shape and float(moved.min()) >= 0 and float(moved.max()) <= 1
+    # reflected at the ends: a time within the amount of an end moves at most the amount, folded back
+    fold = torch.minimum((moved - times).abs(), (moved + times).abs()).minimum((2 - moved - times).abs())
+    assert float(fold.max()) <= 0.1 + 1e-6
+    # uniform times stay uniform (reflection piles nothing at 0 or 1): each tenth of the clip holds a tenth
+    counts = torch.histc(moved, bins=10, min=0, max=1) / len(times)
+    assert counts.sub(0.1).abs().max() < 0.005
+    # a frame at t = 0 spreads over [0, amount] evenly, none below 0
+    ends = jitter_times(torch.zeros(100_000, 1), 0.05, generator)
+    assert float(ends.max()) <= 0.05 and float(ends.mean()) == pytest.approx(0.025, abs=1e-3)
+    assert torch.equal(jitter_times(times, 0.0, generator), times)
+
+
+def test_the_time_jitter_shrinks_to_nothing_at_its_end_and_bad_values_are_refused():
+    from pipeline.train_config import time_jitter
+
+    constant = TrainConfig(data="x", time_jitter=0.02)
+    assert time_jitter(constant, 0.0) == time_jitter(constant, 1.0) == 0.02
+    decaying = TrainConfig(data="x", time_jitter=0.04, time_jitter_until=0.5)
+    assert time_jitter(decaying, 0.0) == 0.04 and time_jitter(decaying, 0.25) == pytest.approx(0.02)
+    assert time_jitter(decaying, 0.5) == 0.0 and time_jitter(decaying, 0.9) == 0.0
+    assert time_jitter(TrainConfig(data="x"), 0.3) == 0.0  # unset: off
+    for bad, match in (({"time_jitter": -0.1}, "time_jitter is"), ({"time_jitter": 1.5}, "time_jitter is"),
+                       ({"time_jitter": 0.1, "time_jitter_until": 0.0}, "time_jitter_until")):
+        with pytest.raises(InputError, match=match):
+            TrainConfig(data="x", lr=1e-2, lr_final=1e-3, batch_rays=8, **bad).validate()
+
+
+def test_a_jittered_batch_differs_only_in_its_times(synthetic_video):
+    from pipeline.distributed import TrainSync
+    from pipeline.train_loop import init_state, training_batch
+
+    dataset = load_dataset(synthetic_video)
+    batches = {}
+    for amount in (0.0, 0.2):
+        config = TrainConfig(data=str(synthetic_video), model="fastdyn", steps=2,
+                             model_overrides={"time_jitter": amount}).with_preset_defaults()
+        state = init_state(config, dataset, torch.device("cpu"))
+        batches[amount] = training_batch(state, config, dataset, TrainSync())
+    (plain, target, _, _), (jittered, jittered_target, _, _) = batches[0.0], batches[0.2]
+    assert torch.equal(plain.origins, jittered.origins) and torch.equal(target, jittered_target)
+    shift = (jittered.times - plain.times).abs()
+    assert float(shift.max()) <= 0.2 + 1e-6 and float(shift.mean()) > 0.02

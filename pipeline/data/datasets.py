@@ -67,6 +67,22 @@ def sample_batch(split: Split, dataset: Dataset, num_rays: int, generator: torch
     return replace(rays, jitter=torch.rand(rays.shape[0], 1, generator=generator)), colors
 
 
+def jitter_times(times: Tensor, amount: float, generator: torch.Generator) -> Tensor:
+    """``[R, 1]`` times in [0, 1], each moved by a uniform draw from ``[-amount, amount]`` and reflected back into
+    [0, 1] at the clip's ends (so the ends get as many jittered rays as any other time, none piled on them).
+
+    Training on jittered times lets each frame's rays also fit the times beside its own: a time is then fitted
+    by the cameras of every frame within ``amount`` of it, which matters most at the clip's ends, where only
+    the frames on one side exist."""
+    if amount < 0 or amount > 1:
+        raise InputError(f"time_jitter is a share of the clip in [0, 1], got {amount}")
+    if amount == 0:
+        return times
+    moved = times + (torch.rand(times.shape, generator=generator) * 2 - 1).to(times) * amount
+    moved = moved.abs()  # reflect below 0 ...
+    return torch.where(moved > 1, 2 - moved, moved)  # ... and above 1
+
+
 HELD_OUT_TIMES = "heldout_times"
 
 

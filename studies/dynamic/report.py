@@ -21,6 +21,7 @@ from studies.dynamic.tables import (
     interpolation_rows,
     speed_rows,
     subset_note,
+    val_rows,
     variant_rows,
 )
 
@@ -150,6 +151,14 @@ def run_sections(results: list[dict], root: Path) -> list[str]:
                  "10 --every 2 --tag tune15-heldout-...`) against the preset run beside them (`base`): the column "
                  "that decides the preset is the held-out times' PSNR (docs/TUNING.md); these runs trained on 90 % "
                  "of the frames.", "", *validation, ""]
+    screens = val_rows(results)
+    if screens:
+        text += ["## Validation on D-NeRF's `val` split", "",
+                 "Screens scored on each scene's `val` views (`bench/dynamic.py --minutes 15 --split val --tag "
+                 "val-...`; 20 novel views at novel times, t = 0 and t = 1 among them as in `test`, which these runs "
+                 "never score). Held-out training times leave the clip's ends out, so settings meant for the ends "
+                 "are screened here (docs/TUNING.md); `base` is the preset run beside them on the same day.", "",
+                 *screens, ""]
     text += colour_section(results, load_colour_health(root))
     if tuning:
         text += ["## Tuning runs of `fastdyn`", "",

@@ -115,6 +115,22 @@ def comparison_rows(results: list[dict],
     return rows
 
 
+def val_rows(results: list[dict], prefix: str = "val-") -> list[str]:
+    """Screens scored on D-NeRF's ``val`` split (``bench/dynamic.py --split val --tag val-...``), each with the clip
+    ends' gap (:func:`end_gap`): the validation that sees the ends, which held-out training times do not."""
+    runs = [r for r in results if r.get("tag", "").startswith(prefix) and r.get("split") == "val"]
+    if not runs:
+        return []
+    rows = ["| run | scene | overrides | steps | val PSNR (mean / pooled) | SSIM (valid) | ends below the rest |",
+            "|---|---|---|---|---|---|---|"]
+    for r in sorted(runs, key=lambda r: (r["scene"], r["tag"])):
+        overrides = ", ".join(f"`{k}={v}`" for k, v in r["overrides"].items()) or "-"
+        gap = end_gap(r)
+        rows.append(f"| {r['tag'][len(prefix):]} | {r['scene']} | {overrides} | {r['steps']} | {r['psnr']:.2f} / "
+                    f"{r['psnr_pooled']:.2f} | {r['ssim_valid']:.3f} | {'-' if gap is None else f'{gap:.2f} dB'} |")
+    return rows
+
+
 def colour_rows(results: list[dict], health: dict[str, dict]) -> list[str]:
     """Each checked run: its colour logits (where they sit against the sigmoid's live range) beside its PSNR."""
     runs = [(r, health[r["run"]]) for r in results if checked(r, health)]
