@@ -204,6 +204,9 @@ def add_export(sub) -> None:
     p.add_argument("--method", default="tsdf", choices=["tsdf", "density"],
                    help="mesh: TSDF fusion of rendered depth from the training cameras, or marching cubes of the "
                         "density")
+    p.add_argument("--depth", default="median", choices=["median", "expected"],
+                   help="a pixel's depth for the mesh and points: where its opacity reaches 1/2, or the expected "
+                        "depth (which a faint layer in front of a surface pulls forward)")
     p.add_argument("--voxels", type=int, default=256, help="mesh voxels along the scene box's longest side")
     p.add_argument("--every", type=int, default=1, help="use every K-th training camera for the mesh and points")
     p.add_argument("--scale", type=float, default=1.0, help="render resolution relative to the training images")
@@ -221,7 +224,8 @@ def add_export(sub) -> None:
     def run(args: argparse.Namespace) -> str:
         from pipeline.export import ExportConfig, export
 
-        config = ExportConfig(what=tuple(args.what), method=args.method, every=args.every, scale=args.scale,
+        config = ExportConfig(what=tuple(args.what), method=args.method, depth=args.depth, every=args.every,
+                              scale=args.scale,
                               voxels=args.voxels, opacity_threshold=args.opacity_threshold, times=args.times,
                               max_points=args.max_points, colmap_frame=args.colmap_frame)
         s = export(args.run_dir, args.out, config, overwrite=args.overwrite, device=args.device, chunk=args.chunk,

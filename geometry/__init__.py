@@ -15,6 +15,7 @@ from geometry.compositing import (
     deltas_from_t,
     packed_accumulate,
     packed_distortion,
+    packed_median_depth,
     packed_transmittance,
     packed_weights,
     segment_starts,

@@ -98,6 +98,24 @@ def packed_accumulate(weights: Tensor, ray_ids: Tensor, num_rays: int, values: T
     return torch.zeros(num_rays, src.shape[1], dtype=src.dtype, device=src.device).index_add(0, ray_ids, src)
 
 
+def packed_median_depth(t: Tensor, dt: Tensor, transmittance: Tensor, alpha: Tensor, ray_ids: Tensor, num_rays: int,
+                        level: float = 0.5) -> Tensor:
+    """``[num_rays, 1]``: where each ray's accumulated opacity first reaches ``level``, as a ray parameter (a
+    z-depth for rays of camera-z 1); 0 for a ray that never reaches it. Packed samples at ``t [M]`` (the middle
+    of steps ``dt [M]`` long, in the same parameter), ``transmittance [M]`` in front of each and its ``alpha
+    [M]``. Within the step that crosses, the density is constant, so the crossing lies
+    ``ln(T / (1 - level)) / -ln(1 - alpha)`` of the way through it.
+
+    Unlike the expected depth ``sum_i w_i t_i / sum_i w_i``, a faint layer in front of a surface (fog, a soft
+    rim of density) does not pull it towards the camera: it is the depth of the surface that hides what lies
+    behind it, the one a mesh should carry."""
+    remaining = 1.0 - level
+    crossing = (transmittance >= remaining) & (transmittance * (1 - alpha) < remaining)
+    through = torch.log(transmittance[crossing] / remaining) / -torch.log1p(-alpha[crossing].clamp(max=1 - 1e-7))
+    depth = t[crossing] + (through.clamp(0, 1) - 0.5) * dt[crossing]
+    return torch.zeros(num_rays, 1, dtype=t.dtype, device=t.device).index_add(0, ray_ids[crossing], depth[:, None])
+
+
 def packed_distortion(weights: Tensor, distances: Tensor, interval: float, ray_ids: Tensor, num_rays: int) -> Tensor:
     """Mip-NeRF 360's distortion loss of each ray ``[num_rays]`` for packed samples at world ``distances [M]``
     along their rays (ascending within a ray), each the middle of an ``interval``-long step:

@@ -13,7 +13,14 @@ from dataclasses import dataclass
 import torch
 from torch import Tensor
 
-from geometry import RayBundle, packed_accumulate, packed_distortion, packed_weights, ray_box_interval
+from geometry import (
+    RayBundle,
+    packed_accumulate,
+    packed_distortion,
+    packed_median_depth,
+    packed_weights,
+    ray_box_interval,
+)
 from models import fused
 from models.field import FieldOutput, RadianceField
 from models.march import KernelSteps, MarchSettings, MarchValues, RayPath, Reordered, Stopping, TensorSteps
@@ -73,6 +80,9 @@ class OccupancyRenderer(Renderer):
         self.refine_images = True
         # rendering: the samples shaded (the colour MLP run) are those whose weight exceeds this
         self.shade_min_weight = early_stop
+        # rendering: also the depth where each ray's opacity reaches 1/2 (RenderOutput.median_depth), for a mesh
+        # or point cloud (vidnerf export turns it on); off elsewhere: 1-3 % of a lego render's time
+        self.render_median_depth = False
 
     def for_image(self, time: float | None = None) -> Callable[..., RenderOutput]:
         """At a ``time``, this renderer marching through its grid refined for it (:meth:`OccupancyGrid.refined`:
@@ -192,8 +202,12 @@ class OccupancyRenderer(Renderer):
         # field can hand them over (one plane lookup a sample instead of two)
         ray_ids, t, sigma, features = self.march(rays, randomized, keep=self._density_pass_features(rays), grid=grid)
         marched = ray_ids.shape[0]
+        median = None
         if sigma is not None:
-            weights, transmittance, _ = packed_weights(sigma, torch.full_like(t, self.step_size), ray_ids)
+            weights, transmittance, alpha = packed_weights(sigma, torch.full_like(t, self.step_size), ray_ids)
+            if self.render_median_depth and not torch.is_grad_enabled():  # a render for a mesh or point cloud
+                dt = (self.step_size / rays.directions.norm(dim=-1))[ray_ids]
+                median = packed_median_depth(t, dt, transmittance, alpha, ray_ids, num_rays)
         if sigma is None or torch.is_grad_enabled():
             # training: the full field with gradients, on the samples the ray still sees (T > early_stop) or, with
             # train_min_weight, on those that carry weight; given the density pass's plane features where it kept them
@@ -231,7 +245,7 @@ class OccupancyRenderer(Renderer):
                                           out.extras["deformation"].norm(dim=-1, keepdim=True))
         return RenderOutput(rgb, depth, opacity, samples_per_ray=counts.float()[:, None],
                             marched_per_ray=torch.full((num_rays, 1), marched / max(num_rays, 1), device=t.device),
-                            deformation_magnitude=magnitude, layers=layers, terms=terms)
+                            deformation_magnitude=magnitude, median_depth=median, layers=layers, terms=terms)
 
     def _density_pass_features(self, rays: RayBundle) -> Callable | None:
         """The field's method whose features the density pass keeps for the pass after it, or None: in a render

@@ -66,6 +66,7 @@ PRESETS = {
     # steps_per_cell 2 (default): half the samples a ray, twice the rays a step
     # level_ramp 0.3: coarse-to-fine levels (the 64 level fades in over the first 15 % of training, the 128 level
     # over the next 15 %); on held-out times at 15 minutes +0.40 dB pooled on jumpingjacks, +0.16 on hook
+    # time_jitter 0: training rays at their own frame's time (pipeline.data.datasets.jitter_times)
     # train_min_weight 1e-4 (default): gradients only for the samples that carry weight, steps of 2^15 of them
     # (on held-out times at 15 minutes level with every sample to +0.1 dB on jumpingjacks and hook, with 2.0-2.3x
     # the rays a second; at 5 minutes +0.21 dB, and 2^13 samples a step +0.34 there but level at 15 minutes)
@@ -77,7 +78,8 @@ PRESETS = {
                             time_staticness_weight=0.0, time_tv_weight=0.0,
                             target_samples=min(preset["target_samples"], 2**15),
                             train_min_weight=1e-4 if name == "default" else preset["train_min_weight"],
-                            steps_per_cell=2.0 if name == "default" else preset["steps_per_cell"])
+                            steps_per_cell=2.0 if name == "default" else preset["steps_per_cell"],
+                            time_jitter=0.0, time_jitter_until=None)
                 for name, preset in FAST.items()},
     # fastdef: the static fast field (canonical) seen through a grid deformation, at fastdyn's sampling and
     # smoothness (on the deformation's time planes).
@@ -96,6 +98,9 @@ PRESETS = {
 # robust_static 0.9: the static field learns from its own render, the worst tenth of each batch's rays trimmed
 # (validation mask IoU 0.36-0.53 against 0.21 without; 0.8 and 0.99 lower), dynamic_area 1e-2 with it (runs R-W);
 # robust_final 1: the trim relaxed to nothing by the end (Z8-Z10: the static layer +1.9 dB at the same IoU);
+# robust_until 0.5: both fields learn from the full render over the second half (cat.mp4 validation +1.74 dB;
+# synthetic validation, two seeds at 2.5 minutes: the full render +1.08/+1.79 dB, mask IoU +0.02/-0.03 and the
+# static layer -0.31/+0.62 dB, within a seed's spread: screen robust_until_0.5_2.5min_s29);
 # persistence 0: level at equal steps, better at equal time, its steps cheaper (Z13-Z15, Z17-Z20)
 # dynamic_track None: a rigid path for the dynamic field did not find the motion from rest (screen track_8)
 # dynamic_occupancy, dynamic_sparse_from 0.25, dynamic_threshold 1e-2: from a quarter of training on, the dynamic
@@ -106,7 +111,7 @@ PRESETS["decomp"] = {
     "default": _with(FAST["default"], {"resolutions": (32, 64, 128, 256), "color_padding": 1e-3},
                      dynamic=DECOMP_DYNAMIC, shadow=False, entropy_weight=1e-2, entropy_skew=2.0, entropy_ramp=1e-2,
                      mask_entropy_weight=1e-2, dynamic_area_weight=1e-2, shadow_weight=1e-1, persistence_weight=0.0,
-                     static_delay=0.0, robust_static=0.9, robust_until=1.0, robust_patch=1, robust_share=0.5,
+                     static_delay=0.0, robust_static=0.9, robust_until=0.5, robust_patch=1, robust_share=0.5,
                      robust_release=1.0, robust_final=1.0, time_smoothness_weight=1e-2, time_staticness_weight=0.0,
                      target_samples=2**15, steps_per_cell=2.0, dynamic_deformation=None, dynamic_track=None,
                      dynamic_occupancy=True, dynamic_sparse_from=0.25, dynamic_threshold=1e-2),

@@ -46,11 +46,13 @@ class RenderOutput:
     samples_per_ray: Tensor | None = None  # [R, 1] occupancy renderer: samples the field saw (sizes the batch)
     marched_per_ray: Tensor | None = None  # [R, 1] occupancy renderer: steps marched per ray, on average
     deformation_magnitude: Tensor | None = None  # [R, 1] deformation models: |dx| weighted along the ray
+    # [R, 1] occupancy renderer, rendering: z-depth where the opacity reaches 1/2 (0: never), packed_median_depth
+    median_depth: Tensor | None = None
     layers: dict[str, Tensor] = field(default_factory=dict)  # [R, k] per-ray outputs of layered models
     # training only: scalars over the batch's samples that a renderer's losses weight (a decomposition's entropy)
     terms: dict[str, Tensor] = field(default_factory=dict)
 
-    PER_RAY = ("coarse_rgb", "samples_per_ray", "marched_per_ray", "deformation_magnitude")
+    PER_RAY = ("coarse_rgb", "samples_per_ray", "marched_per_ray", "deformation_magnitude", "median_depth")
 
     def per_ray(self) -> dict[str, Tensor]:
         """The optional per-ray outputs that are set, by name (layers included)."""

@@ -3,8 +3,9 @@
 - ``mesh``: the static scene as a coloured triangle mesh, by TSDF fusion (open3d's ``VoxelBlockGrid``) of the
   depth and colour the run renders from its training cameras (``--method tsdf``), or by marching cubes of its
   density on a grid (``--method density``, open3d's ``create_isosurfaces``, coloured by the field);
-- ``points``: a coloured point cloud, pixels whose opacity exceeds 1/2 back-projected to their expected depth,
-  statistical outliers removed, normals estimated (as nerfstudio's ``ns-export pointcloud``);
+- ``points``: a coloured point cloud, pixels whose opacity exceeds 1/2 back-projected to the depth where their
+  opacity reaches 1/2 (``--depth median``; or their expected depth), statistical outliers removed, normals
+  estimated (as nerfstudio's ``ns-export pointcloud``);
 - ``dynamic``: for a dynamic run, one point cloud per time (``dynamic_t{k:03d}.ply``) of what moves: the
   dynamic layer of a decomposition, the full scene of another dynamic model;
 - ``cameras``: the training cameras as a line set of frustums.
@@ -29,6 +30,7 @@ from torch import Tensor
 from geometry import Cameras, InputError, image_rays
 from geometry.errors import require_choice
 from models.decomposition import layer_renderer, layers_of
+from models.rendering import RenderOutput
 from pipeline.evaluate import DEFAULT_CHUNK, LoadedRun, render_view, run_for_rendering
 from pipeline.io import atomic_write_json, write_ply
 from pipeline.outputs import check_output, check_output_path, staged_output
@@ -36,6 +38,7 @@ from pipeline.progress import progress
 
 WHAT = ("mesh", "points", "dynamic", "cameras")
 METHODS = ("tsdf", "density")
+DEPTHS = ("median", "expected")
 
 
 @dataclass(frozen=True)
@@ -46,6 +49,9 @@ class ExportConfig:
     scale: float = 1.0  # render resolution relative to the training images
     voxels: int = 256  # TSDF voxels (or density samples) along the scene box's longest side
     opacity_threshold: float = 0.5  # a pixel is a surface point where its opacity exceeds this
+    # a pixel's depth: where its opacity reaches 1/2 (median; the expected depth where a renderer has no median)
+    # or the expected depth sum_i w_i t_i / opacity, which a faint layer in front of a surface pulls forward
+    depth: str = "median"
     times: int = 8  # dynamic: point clouds at this many times spread over [0, 1]
     max_points: int = 1_000_000  # the point cloud is randomly thinned to at most this many points
     colmap_frame: bool = False  # map everything back to COLMAP's frame (sparse/0) through normalization.matrix
@@ -55,6 +61,7 @@ class ExportConfig:
         for item in self.what:
             require_choice("--what", item, WHAT)
         require_choice("--method", self.method, METHODS)
+        require_choice("--depth", self.depth, DEPTHS)
         if not self.what:
             raise InputError(f"--what needs at least one of: {', '.join(WHAT)}")
         if self.every < 1 or self.times < 1 or self.max_points < 1:
@@ -70,15 +77,26 @@ class ExportConfig:
 # ----------------------------------------------------------------------------------------------- geometry
 
 
-def backproject(depth: Tensor, opacity: Tensor, cameras: Cameras, index: int, threshold: float
-                ) -> tuple[Tensor, Tensor]:
-    """World points ``[M, 3]`` of the pixels of ``depth, opacity [H, W, 1]`` (rendered from camera ``index``)
-    whose opacity exceeds ``threshold``, at the expected depth ``D / opacity`` along their rays, and the mask
-    ``[H, W]`` of those pixels. Rays have camera-z 1, so a ray parameter is a z-depth."""
+def surface_depth(result: RenderOutput, threshold: float, kind: str = "median") -> tuple[Tensor, Tensor]:
+    """The z-depth ``[H, W]`` of a rendered view's surface pixels (0 elsewhere) and their mask ``[H, W]``: the
+    pixels whose opacity exceeds ``threshold``, at the depth where their opacity reaches 1/2 (``median``, from
+    renderers that give it; a pixel that never reaches 1/2 is left out) or at the expected depth ``D /
+    opacity`` (``expected``, and ``median`` from a renderer without one)."""
+    opacity = result.opacity[..., 0]
+    keep = opacity > threshold
+    if kind == "median" and result.median_depth is not None:
+        z = result.median_depth[..., 0]
+        keep = keep & (z > 0)
+    else:
+        z = result.depth[..., 0] / opacity.clamp(min=1e-6)
+    return torch.where(keep, z, torch.zeros_like(z)), keep
+
+
+def backproject(depth: Tensor, keep: Tensor, cameras: Cameras, index: int) -> Tensor:
+    """World points ``[M, 3]`` of the ``keep [H, W]`` pixels of camera ``index`` at z-depths ``depth [H, W]``
+    along their rays (rays have camera-z 1, so a ray parameter is a z-depth)."""
     rays = image_rays(cameras, index, 0.0, 1.0)
-    keep = opacity[..., 0] > threshold
-    z = depth[..., 0][keep] / opacity[..., 0][keep]
-    return rays.origins[keep] + z[:, None] * rays.directions[keep], keep
+    return rays.origins[keep] + depth[keep][:, None] * rays.directions[keep]
 
 
 def tsdf_mesh(frames, voxel_size: float, depth_max: float, trunc_voxels: float = 4.0, show_progress: bool = False):
@@ -216,7 +234,15 @@ def _to_colmap(loaded: LoadedRun) -> np.ndarray:
 def _surface_renderer(loaded: LoadedRun) -> tuple[str, torch.nn.Module]:
     """The layer the mesh and the points are made of: the static layer where the model has one."""
     layer = "static" if "static" in layers_of(loaded.model) else "full"
-    return layer, layer_renderer(loaded.model, layer)
+    return layer, with_median_depth(layer_renderer(loaded.model, layer))
+
+
+def with_median_depth(renderer: torch.nn.Module) -> torch.nn.Module:
+    """``renderer``, rendering the depth where each pixel's opacity reaches 1/2 too where it can (an occupancy
+    renderer, ``RenderOutput.median_depth``; :func:`surface_depth` falls back to the expected depth elsewhere)."""
+    if hasattr(renderer, "render_median_depth"):
+        renderer.render_median_depth = True
+    return renderer
 
 
 def _renders(loaded: LoadedRun, renderer, cameras: Cameras, indices: list[int], times, chunk: int, label: str,
@@ -249,11 +275,9 @@ def _export_into(tmp: Path, out: Path, run: Path, loaded: LoadedRun, config: Exp
         if "points" in config.what or config.method == "tsdf":
             for i, result in _renders(loaded, renderer, cameras, indices, train.times, chunk, f"render {layer}",
                                       show_progress):
-                p, keep = backproject(result.depth, result.opacity, cameras, i, config.opacity_threshold)
-                points.append(p)
+                depth, keep = surface_depth(result, config.opacity_threshold, config.depth)
+                points.append(backproject(depth, keep, cameras, i))
                 colors.append(result.rgb[keep])
-                depth = torch.where(keep, result.depth[..., 0] / result.opacity[..., 0].clamp(min=1e-6),
-                                    torch.zeros_like(result.depth[..., 0]))
                 frames.append((depth.numpy(), result.rgb.clamp(0, 1).numpy(), cameras.K[i].numpy(),
                                cameras.c2w[i].numpy()))
         summary["seconds"]["render"] = round(time.perf_counter() - t0, 2)
@@ -308,7 +332,7 @@ def _dynamic_clouds(tmp: Path, loaded: LoadedRun, cameras: Cameras, config: Expo
     """``dynamic_t{k:03d}.ply``: at each of ``config.times`` times, the pixels of what moves (the dynamic layer,
     or the full scene for a model without one) from a spread of training cameras, back-projected."""
     layer = "dynamic" if "dynamic" in layers_of(loaded.model) else "full"
-    renderer = layer_renderer(loaded.model, layer)
+    renderer = with_median_depth(layer_renderer(loaded.model, layer))
     views = sorted(set(np.linspace(0, len(cameras) - 1, min(8, len(cameras))).round().astype(int).tolist()))
     times = [k / max(1, config.times - 1) for k in range(config.times)]
     files, counts = [], []
@@ -317,8 +341,8 @@ def _dynamic_clouds(tmp: Path, loaded: LoadedRun, cameras: Cameras, config: Expo
         points, colors = [], []
         for i in views:
             result = render_view(model, cameras, i, times[k], chunk)
-            p, keep = backproject(result.depth, result.opacity, cameras, i, config.opacity_threshold)
-            points.append(p)
+            depth, keep = surface_depth(result, config.opacity_threshold, config.depth)
+            points.append(backproject(depth, keep, cameras, i))
             colors.append(result.rgb[keep])
         cloud, _ = point_cloud(torch.cat(points), torch.cat(colors), config.max_points, config.seed)
         name = f"dynamic_t{k:03d}.ply"

@@ -15,6 +15,7 @@ from geometry import (
     deltas_from_t,
     packed_accumulate,
     packed_distortion,
+    packed_median_depth,
     packed_weights,
     segment_starts,
     weights_from_density,
@@ -151,3 +152,39 @@ def test_packed_distortion_is_the_double_sum_ray_by_ray_and_its_analytic_values(
     torch.testing.assert_close(one, torch.tensor([0.36 * 0.1]))
     torch.testing.assert_close(two, torch.tensor([2 * 0.5 * 0.4 * 0.5 + (0.25 + 0.16) * 0.1]))
 
+
+
+def test_packed_median_depth_is_where_each_rays_opacity_reaches_one_half_as_a_fine_march_finds_it():
+    """Random packed rays of constant density within each step: the crossing against a march of each ray in
+    10,000 substeps; a ray whose opacity stays below 1/2 has none (0)."""
+    generator = torch.Generator().manual_seed(3)
+    counts = [5, 1, 12, 8, 3]
+    ray_ids = torch.cat([torch.full((n,), r) for r, n in enumerate(counts)])
+    dt = 0.1 + 0.2 * torch.rand(len(ray_ids), generator=generator, dtype=torch.float64)
+    sigma = 4.0 * torch.rand(len(ray_ids), generator=generator, dtype=torch.float64)
+    sigma[ray_ids == 4] = 0.1  # this ray stays nearly transparent
+    t = torch.cat([torch.cumsum(d, 0) - d / 2 for d in dt.split(counts)]) + 2.0  # step middles from t = 2
+    weights, transmittance, alpha = packed_weights(sigma, dt, ray_ids)
+    depth = packed_median_depth(t, dt, transmittance, alpha, ray_ids, len(counts))
+    for r, (steps, densities, middles) in enumerate(zip(dt.split(counts), sigma.split(counts), t.split(counts))):
+        fine = torch.cat([torch.full((10_000,), float(s)) for s in densities])
+        widths = torch.cat([torch.full((10_000,), float(d) / 10_000) for d in steps])
+        ends = (middles[0] - steps[0] / 2) + torch.cumsum(widths.double(), 0)
+        opacity = 1 - torch.exp(-torch.cumsum(fine.double() * widths, 0))
+        if float(opacity[-1]) < 0.5:
+            assert float(depth[r]) == 0.0
+        else:
+            assert float(depth[r]) == pytest.approx(float(ends[int((opacity >= 0.5).nonzero()[0])]), abs=1e-4)
+    assert float(depth[4]) == 0.0 and float(depth[0]) > 2.0
+
+
+def test_the_median_depth_ignores_a_faint_layer_that_pulls_the_expected_depth_forward():
+    # a faint slab (opacity 1 - exp(-0.3 * 1) = 0.26) from t = 1 to 2, then an opaque one from t = 3
+    t = torch.arange(0.05, 5.0, 0.1, dtype=torch.float64)
+    sigma = torch.where((t > 1) & (t < 2), 0.3, 0.0) + torch.where(t > 3, 50.0, 0.0)
+    ids = torch.zeros(len(t), dtype=torch.long)
+    weights, transmittance, alpha = packed_weights(sigma, torch.full_like(t, 0.1), ids)
+    median = float(packed_median_depth(t, torch.full_like(t, 0.1), transmittance, alpha, ids, 1))
+    expected = float((weights * t).sum() / weights.sum())
+    assert median == pytest.approx(3.0 + math.log(math.exp(-0.3) / 0.5) / 50.0, abs=1e-6)
+    assert expected < median - 0.3  # the expected depth sits between the layers

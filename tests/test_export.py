@@ -11,7 +11,8 @@ import pytest
 import torch
 
 from geometry import Cameras, image_rays, look_at
-from pipeline.export import backproject, camera_lines, density_mesh, point_cloud, tsdf_mesh
+from models.rendering import RenderOutput
+from pipeline.export import backproject, camera_lines, density_mesh, point_cloud, surface_depth, tsdf_mesh
 
 CENTRE, RADIUS = torch.tensor([0.1, -0.05, 0.2], dtype=torch.float64), 0.5
 
@@ -69,7 +70,9 @@ def test_backprojected_points_lie_on_the_surface_they_were_rendered_from():
     cameras = _ring_cameras(4)
     depth = _sphere_depth(cameras, 1)[..., None].float()
     opacity = (depth > 0).float() * 0.8  # the expected depth is depth / opacity: render it as D = 0.8 z
-    points, keep = backproject(depth * 0.8, opacity, cameras.to(dtype=torch.float32), 1, 0.5)
+    rendered = RenderOutput(torch.zeros(*depth.shape[:2], 3), depth * 0.8, opacity)
+    z, keep = surface_depth(rendered, 0.5, "median")  # no median from this renderer: the expected depth
+    points = backproject(z, keep, cameras.to(dtype=torch.float32), 1)
     assert int(keep.sum()) == int((depth[..., 0] > 0).sum()) > 100
     assert float(((points.double() - CENTRE).norm(dim=-1) - RADIUS).abs().max()) < 1e-4
     cloud, removed = point_cloud(points, torch.rand(len(points), 3), max_points=200, seed=0)
@@ -172,3 +175,13 @@ def test_fusing_the_synthetic_videos_exact_depth_gives_a_mesh_within_one_percent
     assert score["chamfer"] < 0.01 * extent
     mesh.translate((0.0, 0.0, 0.05 * extent))  # off the ground plane
     assert surface_chamfer(mesh, truth, static_surface_distance, samples=50_000)["chamfer"] > 0.02 * extent
+
+
+def test_surface_depth_takes_the_median_where_the_renderer_gives_one_and_leaves_out_pixels_without():
+    opacity = torch.tensor([[[0.9], [0.9], [0.3]]])  # [1, 3, 1]
+    rendered = RenderOutput(torch.zeros(1, 3, 3), opacity * 2.0, opacity, median_depth=torch.tensor([[[2.5], [0.0],
+                                                                                                      [4.0]]]))
+    z, keep = surface_depth(rendered, 0.5, "median")
+    assert keep.tolist() == [[True, False, False]] and z.tolist() == [[2.5, 0.0, 0.0]]
+    z, keep = surface_depth(rendered, 0.5, "expected")
+    assert keep.tolist() == [[True, True, False]] and torch.allclose(z, torch.tensor([[2.0, 2.0, 0.0]]))

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import math
+
 import pytest
 import torch
 
@@ -581,3 +583,33 @@ def test_dilation_and_blocks_are_max_pooling_of_the_grid(size, factor):
     assert torch.equal(dilated(occupied), pooled)
     blocks = torch.nn.functional.max_pool3d(occupied.float(), factor, stride=factor, ceil_mode=True) > 0
     assert torch.equal(any_in_blocks(occupied, factor), blocks)
+
+
+def test_a_render_gives_the_depth_where_each_pixels_opacity_reaches_one_half():
+    """A semi-transparent ball (sigma 5): a pixel's opacity reaches 1/2 ln 2 / sigma into the ball along its ray,
+    where its ray has that much length inside; rays with less stay below 1/2 and get no median depth."""
+    cameras = _camera(size=12)
+    rays = image_rays(cameras, 0, near=2.0, far=6.0)
+    ball = Ball(radius=1.0, sigma=5.0)
+    grid = OccupancyGrid(AABB, resolution=32, dilate=True)
+    renderer = OccupancyRenderer(ball, grid, steps_per_cell=8.0)
+    grid.update(lambda p, t: ball.density(p), renderer.step_size, fraction=1.0)
+    assert render_chunked(renderer, rays, 4096).median_depth is None  # only where asked for (export)
+    renderer.render_median_depth = True
+    out = render_chunked(renderer, rays, 4096)
+    assert out.median_depth is not None and out.median_depth.shape == out.depth.shape
+    flat = rays.reshape(-1)
+    speed = flat.directions.norm(dim=-1)  # world length per unit of z-depth
+    along = -(flat.origins * flat.directions).sum(-1) / speed ** 2  # ray parameter nearest the centre
+    miss = flat.origins.norm(dim=-1) ** 2 - along ** 2 * speed ** 2  # squared distance of that point
+    half_chord = torch.sqrt((1.0 - miss).clamp(min=0)) / speed
+    enters, inside = along - half_chord, 2 * half_chord * speed  # world length inside the ball
+    crossing = enters + math.log(2.0) / (ball.sigma * speed)
+    median = out.median_depth.reshape(-1)
+    reaches = inside * ball.sigma > math.log(2.0) + 0.1  # clear of the rim, where the steps' edges matter
+    assert int(reaches.sum()) > 20
+    assert float((median[reaches] - crossing[reaches]).abs().max()) < renderer.step_size
+    assert bool((median[inside * ball.sigma < math.log(2.0) - 0.1] == 0).all())
+    # the expected depth of a semi-transparent ball lies deeper than its median: it averages the whole chord
+    expected = (out.depth / out.opacity.clamp(min=1e-6)).reshape(-1)
+    assert bool((expected[reaches] > median[reaches]).all())

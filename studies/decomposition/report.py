@@ -21,7 +21,7 @@ MAX_STRIP_WIDTH = 900
 RESULTS = Path("bench") / "results" / "decomposition"
 RUNS = Path("runs") / "bench_decomposition"
 VARIANT_NOTES = {
-    "decomp": "the default preset (robust static field, its trim relaxed from a tenth of the rays to none)",
+    "decomp": "the default preset (robust static field for the first half, its trim relaxed from a tenth of the rays)",
     "entropy0": "no entropy (sample and mask)",
     "skew1": "entropy skew k = 1 (plain binary entropy)",
     "robust0": "no robust static field (it learns from the full render; area 1e-3, no persistence: the previous preset)",
@@ -135,8 +135,8 @@ def cat_rows(records: dict[str, dict]) -> list[str]:
 
 
 def export_rows(records: dict[str, dict]) -> list[str]:
-    rows = ["| run | layer | mesh vertices | triangles | points | dynamic clouds (points each) | render s | mesh s | "
-            "points s | total s |", "|---|---|---:|---:|---:|---|---:|---:|---:|---:|"]
+    rows = ["| run | layer | depth | mesh vertices | triangles | points | dynamic clouds (points each) | render s | "
+            "mesh s | points s | total s |", "|---|---|---|---:|---:|---:|---|---:|---:|---:|---:|"]
     for key, label in (("synthetic_decomp", "synthetic, decomp"), ("cat_decomp", "cat.mp4, decomp"),
                        ("lego_export", "lego 400x400, fast")):
         record = records.get(key)
@@ -146,7 +146,8 @@ def export_rows(records: dict[str, dict]) -> list[str]:
         files, seconds = summary["files"], summary["seconds"]
         dynamic = files.get("dynamic")
         clouds = "-" if dynamic is None else f"{len(dynamic['files'])} ({', '.join(str(n) for n in dynamic['points'])})"
-        rows.append(f"| {label} | {summary['layer']} | {files.get('mesh', {}).get('vertices', '-')} | "
+        depth = summary["config"].get("depth", "expected")  # exports before the median depth used the expected one
+        rows.append(f"| {label} | {summary['layer']} | {depth} | {files.get('mesh', {}).get('vertices', '-')} | "
                     f"{files.get('mesh', {}).get('triangles', '-')} | {files.get('points', {}).get('points', '-')} | "
                     f"{clouds} | {_fmt(seconds.get('render'), 1)} | {_fmt(seconds.get('mesh'), 1)} | "
                     f"{_fmt(seconds.get('points'), 1)} | {_fmt(seconds.get('total'), 1)} |")
