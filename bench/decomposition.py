@@ -15,6 +15,7 @@ Cases (each skipped when its result file exists; ``--force`` reruns):
 
     .venv/bin/python bench/decomposition.py                       # everything (about 80 minutes)
     .venv/bin/python bench/decomposition.py --cases synthetic_decomp synthetic_fastdyn --minutes 5
+    .venv/bin/python bench/decomposition.py --cases synthetic_decomp --seed 1   # -> synthetic_decomp_seed1.json
 """
 
 from __future__ import annotations
@@ -70,11 +71,11 @@ def synthetic_video() -> Path:
 
 
 def train_and_eval(data: Path, run: Path, model: str, preset, overrides: dict, minutes: float, downscale: int,
-                   split: str = "test", every: int = 1) -> dict:
+                   split: str = "test", every: int = 1, seed: int = 0) -> dict:
     start = time.perf_counter()
     summary = train(TrainConfig(data=str(data), model=model, preset=preset, model_overrides=overrides,
-                                downscale=downscale, max_minutes=minutes, steps=1_000_000), run, overwrite=True,
-                    show_progress=False)
+                                downscale=downscale, max_minutes=minutes, steps=1_000_000, seed=seed), run,
+                    overwrite=True, show_progress=False)
     trained = time.perf_counter() - start
     metrics = evaluate(run, split, every, show_progress=False)
     resolved = json.loads((run / "config.json").read_text())["model"]["resolved"]
@@ -82,16 +83,21 @@ def train_and_eval(data: Path, run: Path, model: str, preset, overrides: dict, m
             "metrics": {k: v for k, v in metrics.items() if k != "protocol"}}
 
 
-def synthetic_case(variant: str, minutes: float) -> dict:
+def seed_suffix(seed: int) -> str:
+    """What a run's folder and record add to their case's name for another seed than 0 (the headline's)."""
+    return f"_seed{seed}" if seed else ""
+
+
+def synthetic_case(variant: str, minutes: float, seed: int = 0) -> dict:
     model, preset, overrides = VARIANTS[variant]
     data = synthetic_video()
-    run = WORK / f"synthetic_{variant}"
+    run = WORK / f"synthetic_{variant}{seed_suffix(seed)}"
     record = {"case": f"synthetic_{variant}", "model": model, "preset": preset, "overrides": overrides,
-              "minutes": minutes, "video": {"frames": VIDEO.num_frames, "size": [VIDEO.width // DOWNSCALE,
-                                                                                  VIDEO.height // DOWNSCALE]},
-              **train_and_eval(data, run, model, preset, overrides, minutes, DOWNSCALE)}
+              "minutes": minutes, "seed": seed, "video": {"frames": VIDEO.num_frames, "size": [
+                  VIDEO.width // DOWNSCALE, VIDEO.height // DOWNSCALE]},
+              **train_and_eval(data, run, model, preset, overrides, minutes, DOWNSCALE, seed=seed)}
     if variant == "decomp":  # the static layer as a mesh, scored against the generator's surfaces
-        record["export"] = static_mesh_chamfer(run, WORK / "synthetic_decomp_export",
+        record["export"] = static_mesh_chamfer(run, WORK / f"synthetic_decomp{seed_suffix(seed)}_export",
                                                ("mesh", "points", "dynamic", "cameras"))
     return record
 
@@ -154,17 +160,22 @@ def main() -> None:
     parser.add_argument("--lego-minutes", type=float, default=5.0, help="the lego run whose export is timed")
     parser.add_argument("--cat-no-export", action="store_true",
                         help="cat_decomp without its export (about 20 minutes of rendering on 2 cores)")
+    parser.add_argument("--seed", type=int, default=0,
+                        help="synthetic cases: train with this seed (records and runs named ..._seed<N>), to see "
+                             "how far a seed moves a single run")
     parser.add_argument("--force", action="store_true")
     args = parser.parse_args()
+    if args.seed and not all(case.startswith("synthetic_") for case in args.cases):
+        parser.error("--seed is for the synthetic cases only")
     RESULTS.mkdir(parents=True, exist_ok=True)
     for case in args.cases:
-        path = RESULTS / f"{case}.json"
+        path = RESULTS / f"{case}{seed_suffix(args.seed)}.json"
         if path.exists() and not args.force:
             print(f"{case}: done ({path})", flush=True)
             continue
         start = time.perf_counter()
         if case.startswith("synthetic_"):
-            record = synthetic_case(case.removeprefix("synthetic_"), args.minutes)
+            record = synthetic_case(case.removeprefix("synthetic_"), args.minutes, args.seed)
         elif case.startswith("cat_"):
             record = cat_case(case.removeprefix("cat_"), args.cat_minutes, not args.cat_no_export)
         else:

@@ -40,16 +40,17 @@ def _fmt(value, digits: int = 2) -> str:
 
 
 def synthetic_rows(records: dict[str, dict]) -> list[str]:
-    rows = ["| variant | what | steps | PSNR (mean / pooled) | SSIM | mask IoU | mask F1 | static PSNR | static SSIM |",
-            "|---|---|---:|---:|---:|---:|---:|---:|---:|"]
+    rows = ["| variant | what | seed | steps | PSNR (mean / pooled) | SSIM | mask IoU | mask F1 | static PSNR | "
+            "static SSIM |", "|---|---|---:|---:|---:|---:|---:|---:|---:|---:|"]
     for variant, note in VARIANT_NOTES.items():
-        record = records.get(f"synthetic_{variant}")
-        if record is None:
-            continue
-        m = record["metrics"]
-        rows.append(f"| `{variant}` | {note} | {record['train']['step']} | {_fmt(m['psnr'])} / {_fmt(m['psnr_pooled'])} | "
-                    f"{_fmt(m['ssim'], 3)} | {_fmt(m.get('mask_iou'), 3)} | {_fmt(m.get('mask_f1'), 3)} | "
-                    f"{_fmt(m.get('static_psnr'))} | {_fmt(m.get('static_ssim'), 3)} |")
+        # the headline run (seed 0), then any other seed's (bench/decomposition.py --seed N)
+        keys = [f"synthetic_{variant}", *sorted(k for k in records if k.startswith(f"synthetic_{variant}_seed"))]
+        for record in (records[k] for k in keys if k in records):
+            m = record["metrics"]
+            rows.append(f"| `{variant}` | {note} | {record.get('seed', 0)} | {record['train']['step']} | "
+                        f"{_fmt(m['psnr'])} / {_fmt(m['psnr_pooled'])} | {_fmt(m['ssim'], 3)} | "
+                        f"{_fmt(m.get('mask_iou'), 3)} | {_fmt(m.get('mask_f1'), 3)} | {_fmt(m.get('static_psnr'))} | "
+                        f"{_fmt(m.get('static_ssim'), 3)} |")
     return rows
 
 
