@@ -231,16 +231,18 @@ def _to_colmap(loaded: LoadedRun) -> np.ndarray:
     return np.linalg.inv(np.asarray(normalization["matrix"], dtype=np.float64))
 
 
-def _surface_renderer(loaded: LoadedRun) -> tuple[str, torch.nn.Module]:
+def _surface_renderer(loaded: LoadedRun, depth: str) -> tuple[str, torch.nn.Module]:
     """The layer the mesh and the points are made of: the static layer where the model has one."""
     layer = "static" if "static" in layers_of(loaded.model) else "full"
-    return layer, with_median_depth(layer_renderer(loaded.model, layer))
+    return layer, _layer_for_depth(loaded, layer, depth)
 
 
-def with_median_depth(renderer: torch.nn.Module) -> torch.nn.Module:
-    """``renderer``, rendering the depth where each pixel's opacity reaches 1/2 too where it can (an occupancy
-    renderer, ``RenderOutput.median_depth``; :func:`surface_depth` falls back to the expected depth elsewhere)."""
-    if hasattr(renderer, "render_median_depth"):
+def _layer_for_depth(loaded: LoadedRun, layer: str, depth: str) -> torch.nn.Module:
+    """The renderer of ``layer``, rendering the depth where each pixel's opacity reaches 1/2 too when ``depth`` is
+    ``median`` and it can (an occupancy renderer, ``RenderOutput.median_depth``; :func:`surface_depth` falls back
+    to the expected depth elsewhere)."""
+    renderer = layer_renderer(loaded.model, layer)
+    if depth == "median" and hasattr(renderer, "render_median_depth"):
         renderer.render_median_depth = True
     return renderer
 
@@ -264,7 +266,7 @@ def _export_into(tmp: Path, out: Path, run: Path, loaded: LoadedRun, config: Exp
     indices = list(range(0, len(cameras), config.every))
     aabb = loaded.dataset.aabb
     extent = float((aabb[1] - aabb[0]).max())
-    layer, renderer = _surface_renderer(loaded)
+    layer, renderer = _surface_renderer(loaded, config.depth)
     summary = {"run": str(run), "out": str(out), "config": {**asdict(config), "what": list(config.what)},
                "layer": layer, "frame": "colmap" if back is not None else "dataset", "files": {}, "seconds": {}}
     finish = (lambda g: g.transform(back)) if back is not None else (lambda g: g)  # noqa: E731  in place, returned
@@ -332,7 +334,7 @@ def _dynamic_clouds(tmp: Path, loaded: LoadedRun, cameras: Cameras, config: Expo
     """``dynamic_t{k:03d}.ply``: at each of ``config.times`` times, the pixels of what moves (the dynamic layer,
     or the full scene for a model without one) from a spread of training cameras, back-projected."""
     layer = "dynamic" if "dynamic" in layers_of(loaded.model) else "full"
-    renderer = with_median_depth(layer_renderer(loaded.model, layer))
+    renderer = _layer_for_depth(loaded, layer, config.depth)
     views = sorted(set(np.linspace(0, len(cameras) - 1, min(8, len(cameras))).round().astype(int).tolist()))
     times = [k / max(1, config.times - 1) for k in range(config.times)]
     files, counts = [], []

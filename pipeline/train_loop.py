@@ -110,8 +110,8 @@ def training_batch(state: TrainState, config: TrainConfig, dataset: Dataset, syn
         drawn = mixed_draw(state.error_map, num_rays, config.error_sampling, generator)
     rays, target = sample_batch(split, dataset, num_rays, generator, background, patch,
                                 None if drawn is None else (drawn.camera_indices, drawn.pixels))
-    jitter = time_jitter(config, training_progress(config, state.step, state.seconds))
-    if jitter > 0 and rays.times is not None:  # drawn after the rest: without it a batch is what it was
+    if config.time_jitter and rays.times is not None:  # drawn after the rest: without it a batch is what it was
+        jitter = time_jitter(config, training_progress(config, state.step, state.seconds))
         rays = replace(rays, times=jitter_times(rays.times, jitter, generator))
     share = sync.share(num_rays)
     if background.ndim == 2:

@@ -73,9 +73,7 @@ def jitter_times(times: Tensor, amount: float, generator: torch.Generator) -> Te
 
     Training on jittered times lets each frame's rays also fit the times beside its own: a time is then fitted
     by the cameras of every frame within ``amount`` of it, which matters most at the clip's ends, where only
-    the frames on one side exist."""
-    if amount < 0 or amount > 1:
-        raise InputError(f"time_jitter is a share of the clip in [0, 1], got {amount}")
+    the frames on one side exist. ``amount`` in [0, 1] (TrainConfig.validate checks ``time_jitter``)."""
     if amount == 0:
         return times
     moved = times + (torch.rand(times.shape, generator=generator) * 2 - 1).to(times) * amount

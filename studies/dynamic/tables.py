@@ -81,6 +81,11 @@ def interpolation_rows(results: list[dict]) -> list[str]:
     return rows
 
 
+def overrides_cell(record: dict, none: str = "-") -> str:
+    """A run's model overrides as a table cell (``none`` when it ran the preset as it was)."""
+    return ", ".join(f"`{k}={v}`" for k, v in record["overrides"].items()) or none
+
+
 def variant_rows(results: list[dict], prefix: str = "abl-") -> list[str]:
     runs = [r for r in results if r.get("tag", "").startswith(prefix)]
     if not runs:
@@ -88,7 +93,7 @@ def variant_rows(results: list[dict], prefix: str = "abl-") -> list[str]:
     rows = ["| variant | scene | overrides | steps | rays/s | test PSNR | SSIM | held-out times PSNR | "
             "render s / frame |", "|---|---|---|---|---|---|---|---|---|"]
     for r in sorted(runs, key=lambda r: (r["scene"], r["tag"] != prefix + "base", r["tag"])):
-        overrides = ", ".join(f"`{k}={v}`" for k, v in r["overrides"].items()) or "(the preset of the day)"
+        overrides = overrides_cell(r, "(the preset of the day)")
         held = f"{r['heldout_times_psnr']:.2f}" if "heldout_times_psnr" in r else "-"
         rows.append(f"| {r['tag'][len(prefix):]} (`{r['model']}`) | {r['scene']} {'x'.join(map(str, r['resolution']))} "
                     f"| {overrides} | {r['steps']} | {r['train_rays_per_second']:,.0f} | {r['psnr']:.2f} | "
@@ -106,7 +111,7 @@ def comparison_rows(results: list[dict],
     rows = ["| run | scene | overrides | time cells | plane kernel | steps | rays/s | test PSNR | SSIM | "
             "ends below the rest |", "|---|---|---|---|---|---|---|---|---|---|"]
     for r in sorted(runs, key=lambda r: (r["scene"], r["tag"])):
-        overrides = ", ".join(f"`{k}={v}`" for k, v in r["overrides"].items()) or "-"
+        overrides = overrides_cell(r)
         cells = "centred" if r["field"].get("time_centred") else "corner-aligned"
         gap = end_gap(r)
         rows.append(f"| {r['tag']} | {r['scene']} | {overrides} | {cells} | {plane_kernel(r)} | {r['steps']} | "
@@ -124,7 +129,7 @@ def val_rows(results: list[dict], prefix: str = "val-") -> list[str]:
     rows = ["| run | scene | overrides | steps | val PSNR (mean / pooled) | SSIM (valid) | ends below the rest |",
             "|---|---|---|---|---|---|---|"]
     for r in sorted(runs, key=lambda r: (r["scene"], r["tag"])):
-        overrides = ", ".join(f"`{k}={v}`" for k, v in r["overrides"].items()) or "-"
+        overrides = overrides_cell(r)
         gap = end_gap(r)
         rows.append(f"| {r['tag'][len(prefix):]} | {r['scene']} | {overrides} | {r['steps']} | {r['psnr']:.2f} / "
                     f"{r['psnr_pooled']:.2f} | {r['ssim_valid']:.3f} | {'-' if gap is None else f'{gap:.2f} dB'} |")
