@@ -75,6 +75,25 @@ SETTINGS = {
     "static_channels_16": {"channels": 16},
     # both fields learn from the full render over the last half (the static field's own trimmed loss before)
     "robust_until_0.5": {"robust_until": 0.5},
+    # gradients only for the samples that carry weight (fastdyn's train_min_weight): cheaper steps
+    "min_weight_1e-4": {"train_min_weight": 1e-4},
+    # with the static field's levels faded in coarse to fine (fastdyn's level_ramp)
+    "min_weight_1e-4_ramp_0.3": {"train_min_weight": 1e-4, "level_ramp": 0.3},
+    # with the dynamic field as wide as fastdyn's (16 channels a plane, a 64-wide MLP)
+    "min_weight_1e-4_dynamic_wide": {"train_min_weight": 1e-4,
+                                     "dynamic": {**DECOMP_DYNAMIC, "channels": 16, "hidden": 64}},
+    "min_weight_1e-4_area_1e-3": {"train_min_weight": 1e-4, "dynamic_area_weight": 1e-3},
+    # a video's exposure drift corrected per time (models.exposure, 16 time cells), with the area penalty at 1e-3
+    "min_weight_1e-4_exposure_16": {"train_min_weight": 1e-4, "exposure_cells": 16},
+    "min_weight_1e-4_area_1e-3_exposure_16": {"train_min_weight": 1e-4, "dynamic_area_weight": 1e-3,
+                                              "exposure_cells": 16},
+    # the two fields plainly summed: no decomposition losses, no robust static field, no dynamic grid (what the
+    # decomposition's machinery costs the full render)
+    "plain_sum": {"train_min_weight": 1e-4, "dynamic_area_weight": 0.0, "entropy_weight": 0.0,
+                  "mask_entropy_weight": 0.0, "robust_static": 0.0, "dynamic_occupancy": False},
+    # no decomposition losses at all: how far the composed fields' full render gets without them
+    "min_weight_1e-4_no_losses": {"train_min_weight": 1e-4, "dynamic_area_weight": 0.0, "entropy_weight": 0.0,
+                                  "mask_entropy_weight": 0.0},
 }
 # settings that train another model than decomp, as a reference on the same split (fast: a static field alone)
 OTHER_MODELS = {"fastdyn": "fastdyn", "fast": "fast"}

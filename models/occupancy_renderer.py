@@ -22,6 +22,7 @@ from geometry import (
     ray_box_interval,
 )
 from models import fused
+from models.exposure import TimeExposure
 from models.field import FieldOutput, RadianceField
 from models.march import KernelSteps, MarchSettings, MarchValues, RayPath, Reordered, Stopping, TensorSteps
 from models.occupancy import OccupancyGrid
@@ -42,9 +43,12 @@ class OccupancyRenderer(Renderer):
 
     def __init__(self, field: RadianceField, grid, steps_per_cell: float = 2.0, update_every: int = 16,
                  probe_fraction: float = 0.125, loss: LossConfig | None = None, early_stop: float = 1e-4,
-                 segment: int = 32, skip_factor: int = 4, train_min_weight: float = 0.0):
+                 segment: int = 32, skip_factor: int = 4, train_min_weight: float = 0.0, exposure_cells: int = 0):
+        """``exposure_cells`` > 1: a video's exposure drift corrected in every render at a time
+        (:class:`models.exposure.TimeExposure`, that many time cells); 0: none."""
         super().__init__(loss)
         self.field, self.grid = field, grid
+        self.exposure = TimeExposure(exposure_cells) if exposure_cells else None
         # training with early stopping: the pass with gradients sees only the samples whose weight in the density
         # pass exceeds this (0: every sample the ray still sees, transmittance above early_stop). Why it loses
         # nothing: with density exp(raw), |d colour / d raw_i| <= 2 w_i and d colour / d c_i = w_i, so a sample's
@@ -127,8 +131,10 @@ class OccupancyRenderer(Renderer):
         if own_grid:
             grid = type(grid)(grid.aabb, grid.resolution, grid.decay, grid.threshold, grid.dilate).to(grid.aabb.device)
             grid.update(lambda points, times: field.density(points), self.step_size)
-        return OccupancyRenderer(field, grid, float(grid.cell_size.min()) / self.step_size, update_every=0,
-                                 early_stop=self.early_stop, segment=self.segment, skip_factor=self.skip_factor)
+        renderer = OccupancyRenderer(field, grid, float(grid.cell_size.min()) / self.step_size, update_every=0,
+                                     early_stop=self.early_stop, segment=self.segment, skip_factor=self.skip_factor)
+        renderer.exposure = self.exposure  # the camera's exposure is every layer's
+        return renderer
 
     def march(self, rays: RayBundle, randomized: bool, keep: Callable | None = None, grid: OccupancyGrid | None = None
               ) -> tuple[Tensor, Tensor, Tensor | None, Reordered | None]:
@@ -236,6 +242,8 @@ class OccupancyRenderer(Renderer):
             terms["distortion"] = self.distortion(seen.weights, seen, num_rays)
         counts = torch.bincount(seen.ray_ids, minlength=num_rays)
         opacity = packed_accumulate(weights, ray_ids, num_rays)
+        if self.exposure is not None and rays.times is not None:  # the colours as the camera saw them then
+            rgb, layers = self.exposure(rgb, rays.times, opacity), self._exposed_layers(layers, rays.times, opacity)
         if background is not None:
             rgb = rgb + (1.0 - opacity) * background.to(rgb)
         depth = packed_accumulate(weights, ray_ids, num_rays, t[:, None])
@@ -246,6 +254,11 @@ class OccupancyRenderer(Renderer):
         return RenderOutput(rgb, depth, opacity, samples_per_ray=counts.float()[:, None],
                             marched_per_ray=torch.full((num_rays, 1), marched / max(num_rays, 1), device=t.device),
                             deformation_magnitude=magnitude, median_depth=median, layers=layers, terms=terms)
+
+    def _exposed_layers(self, layers: dict[str, Tensor], times: Tensor, opacity: Tensor) -> dict[str, Tensor]:
+        """The colour layers (``X_rgb``, each with its own ``X_opacity`` or the ray's) as the camera saw them."""
+        return {name: self.exposure(value, times, layers.get(name[:-4] + "_opacity", opacity))
+                if name.endswith("_rgb") else value for name, value in layers.items()}
 
     def _density_pass_features(self, rays: RayBundle) -> Callable | None:
         """The field's method whose features the density pass keeps for the pass after it, or None: in a render

@@ -32,13 +32,13 @@ FAST = {
                     early_stop=1e-4, time_bins=1, skip_factor=4,
                     lr=2e-2, lr_final=2e-3, batch_rays=4096, target_samples=2**17, adam_betas=(0.9, 0.999),
                     adam_eps=1e-8, random_background=True, error_sampling=0.0, distortion_weight=0.0,
-                    train_min_weight=0.0),
+                    train_min_weight=0.0, exposure_cells=0),
     "small": dict(field=dict(resolutions=(64, 128), channels=8, hidden=32), grid_resolution=32,
                   steps_per_cell=4.0, update_every=16, probe_fraction=1.0, tv_weight=1e-4, occupancy=True,
                   early_stop=1e-4, time_bins=1, skip_factor=4,
                   lr=1e-2, lr_final=1e-3, batch_rays=2048, target_samples=2**15, adam_betas=(0.9, 0.999),
                   adam_eps=1e-8, random_background=True, error_sampling=0.0, distortion_weight=0.0,
-                  train_min_weight=0.0),
+                  train_min_weight=0.0, exposure_cells=0),
 }
 # D-NeRF's deformation network: 8x256, skip at 4, L = 10 for x and for t (as its canonical network).
 DEFORMATION = {"paper": dict(width=256, depth=8, skip=4), "small": dict(width=128, depth=6, skip=3),
@@ -67,6 +67,7 @@ PRESETS = {
     # level_ramp 0.3: coarse-to-fine levels (the 64 level fades in over the first 15 % of training, the 128 level
     # over the next 15 %); on held-out times at 15 minutes +0.40 dB pooled on jumpingjacks, +0.16 on hook
     # time_jitter 0: training rays at their own frame's time (pipeline.data.datasets.jitter_times)
+# exposure_cells 0 (every occupancy preset): no per-time exposure correction (models.exposure), screened on decomp
     # train_min_weight 1e-4 (default): gradients only for the samples that carry weight, steps of 2^15 of them
     # (on held-out times at 15 minutes level with every sample to +0.1 dB on jumpingjacks and hook, with 2.0-2.3x
     # the rays a second; at 5 minutes +0.21 dB, and 2^13 samples a step +0.34 there but level at 15 minutes)
@@ -106,6 +107,8 @@ PRESETS = {
 # dynamic_occupancy, dynamic_sparse_from 0.25, dynamic_threshold 1e-2: from a quarter of training on, the dynamic
 # field is looked up only in its own grid's cells, empty below an opacity of 1e-2 a step (two seeds at 2.5
 # minutes: validation IoU 0.603/0.638, static 26.60/24.77 dB against 0.582/0.551, 24.90/22.55 without)
+# train_min_weight 0 (fastdyn's 1e-4 not taken): synthetic validation IoU -0.17/-0.09, static layer -1.4/-1.5 dB
+# (two seeds at 2.5 minutes), cat.mp4 validation +0.34 dB; exposure_cells 0: level on cat.mp4 (+0.09 dB, s30)
 DECOMP_DYNAMIC = dict(resolutions=(32, 64, 128), channels=8, hidden=32, time_resolution=32, density_bias=-1.0)
 PRESETS["decomp"] = {
     "default": _with(FAST["default"], {"resolutions": (32, 64, 128, 256), "color_padding": 1e-3},

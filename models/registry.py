@@ -99,7 +99,7 @@ def _occupancy_settings(values: dict) -> dict:
                                               "time_tv": values.get("time_tv_weight", 0.0)},
                                 distortion=values.get("distortion_weight", 0.0)),
                 early_stop=values["early_stop"], skip_factor=values["skip_factor"],
-                train_min_weight=values.get("train_min_weight", 0.0))
+                train_min_weight=values.get("train_min_weight", 0.0), exposure_cells=values.get("exposure_cells", 0))
 
 
 def _decomposition(values: dict, aabb: Tensor) -> nn.Module:
@@ -189,7 +189,7 @@ def help_text() -> str:
 
 # Sampler settings added after runs were saved without them whose preset value changes the model's parts (its
 # state dict): a saved run that lacks one was trained without the part, so it gets this value, not the preset's.
-BEFORE_THEY_EXISTED = {"dynamic_occupancy": False}
+BEFORE_THEY_EXISTED = {"dynamic_occupancy": False, "exposure_cells": 0}
 
 
 @dataclass(frozen=True)

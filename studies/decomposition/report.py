@@ -83,22 +83,33 @@ def screen_video(record: dict) -> str:
     return record.get("video", "synthetic")
 
 
+def override_value(value) -> str:
+    """An override as a cell: a number as ``%g``, a field's settings as their ``key value`` pairs."""
+    if isinstance(value, dict):
+        return "(" + ", ".join(f"{key} {override_value(item)}" for key, item in value.items()) + ")"
+    if isinstance(value, (list, tuple)):
+        return "/".join(override_value(item) for item in value)
+    return f"{value:g}" if isinstance(value, (int, float)) and not isinstance(value, bool) else str(value)
+
+
 def cat_screen_rows(records: dict[str, dict]) -> list[str]:
     """The screens on cat.mp4's held-out training times: the full render of each setting (and of fastdyn), after a
     line that says how they ran; nothing without such screens."""
-    screens = sorted((r for k, r in records.items() if k.startswith("screen_") and screen_video(r) == "cat"),
-                     key=lambda r: (r.get("minutes") or 0, r["model"] != "decomp", r["setting"], r["seed"]))
+    screens = sorted(((k, r) for k, r in records.items() if k.startswith("screen_") and screen_video(r) == "cat"),
+                     key=lambda kr: (kr[1].get("minutes") or 0, kr[1]["model"] != "decomp", kr[1]["setting"],
+                                     kr[1]["seed"], kr[0]))
     if not screens:
         return []
     rows = ["Screening on cat.mp4's validation frames (`bench/decomposition_screen.py --video cat`: every 7th "
             "training frame held out, a time budget each, one run after another; the test frames above are not "
             "used):", "",
-            "| setting | model | overrides | seed | minutes | steps | held-out frames | full PSNR (mean / pooled) | "
-            "training PSNR |", "|---|---|---|---:|---:|---:|---:|---:|---:|"]
-    for record in screens:
+            "| setting | tag | model | overrides | seed | minutes | steps | held-out frames | "
+            "full PSNR (mean / pooled) | training PSNR |", "|---|---|---|---|---:|---:|---:|---:|---:|---:|"]
+    for key, record in screens:
         m, overrides = record["metrics"], record.get("overrides") or {}
-        changed = ", ".join(f"`{key}` {value:g}" for key, value in overrides.items()) or "-"
-        rows.append(f"| `{record['setting']}` | {record['model']} | {changed} | {record['seed']} | "
+        tag = key.removeprefix(f"screen_{record['setting']}_cat_{record['minutes']:g}min").lstrip("_") or "-"
+        changed = ", ".join(f"`{key}` {override_value(value)}" for key, value in overrides.items()) or "-"
+        rows.append(f"| `{record['setting']}` | {tag} | {record['model']} | {changed} | {record['seed']} | "
                     f"{record['minutes']:g} | {record['steps']} | {m.get('num_images', '-')} | {_fmt(m.get('psnr'))} / "
                     f"{_fmt(m.get('psnr_pooled'))} | {_fmt(record['train'].get('last_psnr'))} |")
     return rows + [""]
