@@ -87,6 +87,8 @@ SETTINGS = {
     "min_weight_1e-4_exposure_16": {"train_min_weight": 1e-4, "exposure_cells": 16},
     "min_weight_1e-4_area_1e-3_exposure_16": {"train_min_weight": 1e-4, "dynamic_area_weight": 1e-3,
                                               "exposure_cells": 16},
+    # the dynamic field looked up everywhere (no grid of its own), the rest as min_weight_1e-4
+    "min_weight_1e-4_no_dynamic_grid": {"train_min_weight": 1e-4, "dynamic_occupancy": False},
     # the two fields plainly summed: no decomposition losses, no robust static field, no dynamic grid (what the
     # decomposition's machinery costs the full render)
     "plain_sum": {"train_min_weight": 1e-4, "dynamic_area_weight": 0.0, "entropy_weight": 0.0,
