@@ -75,6 +75,7 @@ SETTINGS = {
     "static_channels_16": {"channels": 16},
     # both fields learn from the full render over the last half (the static field's own trimmed loss before)
     "robust_until_0.5": {"robust_until": 0.5},
+    "robust_until_0.25": {"robust_until": 0.25},  # a robust phase of a quarter of training (cat.mp4: the trim costs)
     # gradients only for the samples that carry weight (fastdyn's train_min_weight): cheaper steps
     "min_weight_1e-4": {"train_min_weight": 1e-4},
     # with the static field's levels faded in coarse to fine (fastdyn's level_ramp)
