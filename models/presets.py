@@ -67,7 +67,7 @@ PRESETS = {
     # level_ramp 0.3: coarse-to-fine levels (the 64 level fades in over the first 15 % of training, the 128 level
     # over the next 15 %); on held-out times at 15 minutes +0.40 dB pooled on jumpingjacks, +0.16 on hook
     # time_jitter 0: training rays at their own frame's time (pipeline.data.datasets.jitter_times)
-# exposure_cells 0 (every occupancy preset): no per-time exposure correction (models.exposure), screened on decomp
+    # exposure_cells 0 (every occupancy preset): no per-time exposure correction (models.exposure), screened on decomp
     # train_min_weight 1e-4 (default): gradients only for the samples that carry weight, steps of 2^15 of them
     # (on held-out times at 15 minutes level with every sample to +0.1 dB on jumpingjacks and hook, with 2.0-2.3x
     # the rays a second; at 5 minutes +0.21 dB, and 2^13 samples a step +0.34 there but level at 15 minutes)

@@ -95,9 +95,12 @@ def override_value(value) -> str:
 def cat_screen_rows(records: dict[str, dict]) -> list[str]:
     """The screens on cat.mp4's held-out training times: the full render of each setting (and of fastdyn), after a
     line that says how they ran; nothing without such screens."""
+    def order(item: tuple[str, dict]) -> tuple:
+        key, r = item
+        return r.get("minutes") or 0, r["model"] != "decomp", r["setting"], r["seed"], key
+
     screens = sorted(((k, r) for k, r in records.items() if k.startswith("screen_") and screen_video(r) == "cat"),
-                     key=lambda kr: (kr[1].get("minutes") or 0, kr[1]["model"] != "decomp", kr[1]["setting"],
-                                     kr[1]["seed"], kr[0]))
+                     key=order)
     if not screens:
         return []
     rows = ["Screening on cat.mp4's validation frames (`bench/decomposition_screen.py --video cat`: every 7th "
