@@ -76,6 +76,10 @@ SETTINGS = {
     # both fields learn from the full render over the last half (the static field's own trimmed loss before)
     "robust_until_0.5": {"robust_until": 0.5},
     "robust_until_0.25": {"robust_until": 0.25},  # a robust phase of a quarter of training (cat.mp4: the trim costs)
+    # the static field shaped like fastdyn's (three levels to 128 at 16 channels, not four to 256 at 8), alone and
+    # with the shorter robust phase
+    "static_fastdyn_shape": {"resolutions": (32, 64, 128), "channels": 16},
+    "robust_until_0.25_static_fastdyn_shape": {"robust_until": 0.25, "resolutions": (32, 64, 128), "channels": 16},
     # gradients only for the samples that carry weight (fastdyn's train_min_weight): cheaper steps
     "min_weight_1e-4": {"train_min_weight": 1e-4},
     # with the static field's levels faded in coarse to fine (fastdyn's level_ramp)

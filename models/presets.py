@@ -109,9 +109,12 @@ PRESETS = {
 # minutes: validation IoU 0.603/0.638, static 26.60/24.77 dB against 0.582/0.551, 24.90/22.55 without)
 # train_min_weight 0 (fastdyn's 1e-4 not taken): synthetic validation IoU -0.17/-0.09, static layer -1.4/-1.5 dB
 # (two seeds at 2.5 minutes), cat.mp4 validation +0.34 dB; exposure_cells 0: level on cat.mp4 (+0.09 dB, s30)
+# static field resolutions (32, 64, 128), channels 16 (fastdyn's shape, not four levels to 256 at 8 channels):
+# synthetic validation, two seeds at 2.5 minutes, IoU +0.18/+0.04, static layer +4.7/+5.5 dB; cat.mp4 +0.48 dB
+# (screen static_fastdyn_shape_*_s31); with robust_until 0.25 as well the static layer fell 1.0/3.1 dB from that
 DECOMP_DYNAMIC = dict(resolutions=(32, 64, 128), channels=8, hidden=32, time_resolution=32, density_bias=-1.0)
 PRESETS["decomp"] = {
-    "default": _with(FAST["default"], {"resolutions": (32, 64, 128, 256), "color_padding": 1e-3},
+    "default": _with(FAST["default"], {"resolutions": (32, 64, 128), "channels": 16, "color_padding": 1e-3},
                      dynamic=DECOMP_DYNAMIC, shadow=False, entropy_weight=1e-2, entropy_skew=2.0, entropy_ramp=1e-2,
                      mask_entropy_weight=1e-2, dynamic_area_weight=1e-2, shadow_weight=1e-1, persistence_weight=0.0,
                      static_delay=0.0, robust_static=0.9, robust_until=0.5, robust_patch=1, robust_share=0.5,

@@ -76,3 +76,16 @@ def test_the_committed_decomposition_report_regenerates_from_its_records_unchang
     committed, regenerated = _regenerated("decomposition", lambda out: write_report(out, ROOT))
     assert regenerated == committed
     assert ANALYSIS.read_text().strip() in regenerated
+
+
+def test_a_screens_tag_is_what_its_record_name_adds_after_setting_video_seed_and_budget():
+    from studies.decomposition.report import screen_tag, static_field_label
+
+    assert screen_tag("screen_base_seed1_2.5min_s31", {"setting": "base", "seed": 1, "minutes": 2.5}) == "s31"
+    assert screen_tag("screen_robust_until_0.25_cat_5min_s30",
+                      {"setting": "robust_until_0.25", "video": "cat", "seed": 0, "minutes": 5}) == "s30"
+    assert screen_tag("screen_base_chamfer", {"setting": "base", "seed": 0, "minutes": None}) == "-"
+    assert screen_tag("screen_base", {"setting": "base", "seed": 0}) == "-"
+    assert screen_tag("screen_base_2.5min_dec18", {"setting": "base", "seed": 0, "minutes": 2.5}) == "dec18"
+    assert static_field_label({"field": {"resolutions": [32, 64, 128], "channels": 16}}) == "32/64/128 x 16"
+    assert static_field_label({}) == "-"

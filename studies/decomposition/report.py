@@ -110,30 +110,55 @@ def cat_screen_rows(records: dict[str, dict]) -> list[str]:
             "full PSNR (mean / pooled) | training PSNR |", "|---|---|---|---|---:|---:|---:|---:|---:|---:|"]
     for key, record in screens:
         m, overrides = record["metrics"], record.get("overrides") or {}
-        tag = key.removeprefix(f"screen_{record['setting']}_cat_{record['minutes']:g}min").lstrip("_") or "-"
-        changed = ", ".join(f"`{key}` {override_value(value)}" for key, value in overrides.items()) or "-"
-        rows.append(f"| `{record['setting']}` | {tag} | {record['model']} | {changed} | {record['seed']} | "
-                    f"{record['minutes']:g} | {record['steps']} | {m.get('num_images', '-')} | {_fmt(m.get('psnr'))} / "
-                    f"{_fmt(m.get('psnr_pooled'))} | {_fmt(record['train'].get('last_psnr'))} |")
+        changed = ", ".join(f"`{name}` {override_value(value)}" for name, value in overrides.items()) or "-"
+        rows.append(f"| `{record['setting']}` | {screen_tag(key, record)} | {record['model']} | {changed} | "
+                    f"{record['seed']} | {record['minutes']:g} | {record['steps']} | {m.get('num_images', '-')} | "
+                    f"{_fmt(m.get('psnr'))} / {_fmt(m.get('psnr_pooled'))} | {_fmt(record['train'].get('last_psnr'))} |")
     return rows + [""]
+
+
+def screen_tag(key: str, record: dict) -> str:
+    """What a screen's record name adds after its setting, seed, budget and video (``--tag``: the day it ran
+    beside others), or "-"."""
+    rest = key.removeprefix(f"screen_{record['setting']}")
+    parts = [f"_{screen_video(record)}" if screen_video(record) != "synthetic" else "",
+             f"_seed{record['seed']}" if record.get("seed") else "",
+             f"_{record['minutes']:g}min" if record.get("minutes") else "", "_chamfer" if "chamfer" in rest else ""]
+    for part in parts:
+        rest = rest.removeprefix(part)
+    return rest.lstrip("_") or "-"
+
+
+def static_field_label(resolved: dict) -> str:
+    """The static field's planes as a screen resolved them: its levels' cells and channels, or "-" for the
+    records from before screens kept their settings."""
+    field = resolved.get("field")
+    if not field:
+        return "-"
+    return f"{'/'.join(str(r) for r in field['resolutions'])} x {field['channels']}"
 
 
 def screen_rows(records: dict[str, dict]) -> list[str]:
     """The validation screens (``bench/decomposition_screen.py``) with the settings they varied as each run
     resolved them: the earlier preset's first, then the current one's (step budgets, then time budgets)."""
-    screens = sorted((r for k, r in records.items() if k.startswith("screen_") and screen_video(r) == "synthetic"),
-                     key=lambda r: ("resolved" in r, r.get("minutes") or 0, r["setting"], r["seed"]))
-    rows = [f"| setting | seed | minutes | steps | {' | '.join(f'`{key}`' for key in SCREENED)} | dynamic field | "
-            "mask IoU | static PSNR | full PSNR |",
-            "|---|---:|---:|---:|" + "---:|" * len(SCREENED) + "---|---:|---:|---:|"]
-    for record in screens:
+    def order(item: tuple[str, dict]) -> tuple:
+        key, r = item
+        return "resolved" in r, r.get("minutes") or 0, r["setting"], r["seed"], key
+
+    screens = sorted(((k, r) for k, r in records.items() if k.startswith("screen_") and screen_video(r) == "synthetic"),
+                     key=order)
+    rows = [f"| setting | tag | seed | minutes | steps | {' | '.join(f'`{key}`' for key in SCREENED)} | "
+            "static field (cells x channels) | dynamic field | mask IoU | static PSNR | full PSNR |",
+            "|---|---|---:|---:|---:|" + "---:|" * len(SCREENED) + "---|---|---:|---:|---:|"]
+    for key, record in screens:
         resolved = record.get("resolved", {**EARLIER_PRESET, **record.get("overrides", {})})
         values = " | ".join(f"{resolved.get(key, EARLIER_PRESET[key]):g}" for key in SCREENED)
         m = record["metrics"]
         minutes = f"{record['minutes']:g}" if record.get("minutes") else "-"
         dynamic = dynamic_field_label(resolved)
-        rows.append(f"| `{record['setting']}` | {record['seed']} | {minutes} | {record['steps']} | {values} | "
-                    f"{dynamic} | {_fmt(m.get('mask_iou'), 3)} | {_fmt(m.get('static_psnr'))} | {_fmt(m.get('psnr'))} |")
+        rows.append(f"| `{record['setting']}` | {screen_tag(key, record)} | {record['seed']} | {minutes} | "
+                    f"{record['steps']} | {values} | {static_field_label(record.get('resolved', {}))} | {dynamic} | "
+                    f"{_fmt(m.get('mask_iou'), 3)} | {_fmt(m.get('static_psnr'))} | {_fmt(m.get('psnr'))} |")
     return rows
 
 
