@@ -112,6 +112,7 @@ PRESETS = {
 # static field resolutions (32, 64, 128), channels 16 (fastdyn's shape, not four levels to 256 at 8 channels):
 # synthetic validation, two seeds at 2.5 minutes, IoU +0.18/+0.04, static layer +4.7/+5.5 dB; cat.mp4 +0.48 dB
 # (screen static_fastdyn_shape_*_s31); with robust_until 0.25 as well the static layer fell 1.0/3.1 dB from that
+# dynamic_area_weight 1e-2 with that shape: 1e-3 halved the synthetic validation IoU (0.39/0.36 against 0.72/0.70, s31b)
 DECOMP_DYNAMIC = dict(resolutions=(32, 64, 128), channels=8, hidden=32, time_resolution=32, density_bias=-1.0)
 PRESETS["decomp"] = {
     "default": _with(FAST["default"], {"resolutions": (32, 64, 128), "channels": 16, "color_padding": 1e-3},
