@@ -31,8 +31,10 @@ from pipeline.evaluate import evaluate  # noqa: E402
 from pipeline.io import atomic_write_json  # noqa: E402
 from pipeline.train import TrainConfig, train  # noqa: E402
 from pipeline.train_config import read_run_config  # noqa: E402
+from studies.decomposition.report import screen_suffix  # noqa: E402
 
 HOLDOUT = 7
+STATIC_FASTDYN_SHAPE = {"resolutions": (32, 64, 128), "channels": 16}  # the static field's planes as fastdyn's
 # name -> decomp model overrides of the preset as it is when run (each record holds the settings it resolved to:
 # the results before robust_final 1 became the default ran with a constant trim)
 SETTINGS = {
@@ -78,8 +80,8 @@ SETTINGS = {
     "robust_until_0.25": {"robust_until": 0.25},  # a robust phase of a quarter of training (cat.mp4: the trim costs)
     # the static field shaped like fastdyn's (three levels to 128 at 16 channels, not four to 256 at 8), alone and
     # with the shorter robust phase
-    "static_fastdyn_shape": {"resolutions": (32, 64, 128), "channels": 16},
-    "robust_until_0.25_static_fastdyn_shape": {"robust_until": 0.25, "resolutions": (32, 64, 128), "channels": 16},
+    "static_fastdyn_shape": STATIC_FASTDYN_SHAPE,
+    "robust_until_0.25_static_fastdyn_shape": {"robust_until": 0.25, **STATIC_FASTDYN_SHAPE},
     # gradients only for the samples that carry weight (fastdyn's train_min_weight): cheaper steps
     "min_weight_1e-4": {"train_min_weight": 1e-4},
     # with the static field's levels faded in coarse to fine (fastdyn's level_ramp)
@@ -149,9 +151,7 @@ def main() -> None:
     parser.add_argument("--tag", default="", help="a suffix of the record's name (a rerun beside earlier ones)")
     args = parser.parse_args()
     for name in args.settings:
-        tag = "".join([f"_{args.video}" if args.video != "synthetic" else "", f"_seed{args.seed}" if args.seed else "",
-                       f"_{args.minutes:g}min" if args.minutes else "", "_chamfer" if args.chamfer else "",
-                       f"_{args.tag}" if args.tag else ""])
+        tag = screen_suffix(args.video, args.seed, args.minutes, args.chamfer) + (f"_{args.tag}" if args.tag else "")
         record = {"cpu": cpu_record(), **screen(name, args.steps, args.seed, args.minutes, tag, args.chamfer,
                                                 args.video, args.eval_every)}
         atomic_write_json(RESULTS / f"screen_{name}{tag}.json", record)

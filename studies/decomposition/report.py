@@ -83,6 +83,17 @@ def screen_video(record: dict) -> str:
     return record.get("video", "synthetic")
 
 
+def screens_on(records: dict[str, dict], video: str) -> list[tuple[str, dict]]:
+    """The screening records (name, record) that ran on ``video``."""
+    return [(k, r) for k, r in records.items() if k.startswith("screen_") and screen_video(r) == video]
+
+
+def screen_suffix(video: str, seed: int, minutes: float | None, chamfer: bool) -> str:
+    """What ``bench/decomposition_screen.py`` adds to a setting's name for its record, before its ``--tag``."""
+    return "".join([f"_{video}" if video != "synthetic" else "", f"_seed{seed}" if seed else "",
+                    f"_{minutes:g}min" if minutes else "", "_chamfer" if chamfer else ""])
+
+
 def override_value(value) -> str:
     """An override as a cell: a number as ``%g``, a field's settings as their ``key value`` pairs."""
     if isinstance(value, dict):
@@ -99,8 +110,7 @@ def cat_screen_rows(records: dict[str, dict]) -> list[str]:
         key, r = item
         return r.get("minutes") or 0, r["model"] != "decomp", r["setting"], r["seed"], key
 
-    screens = sorted(((k, r) for k, r in records.items() if k.startswith("screen_") and screen_video(r) == "cat"),
-                     key=order)
+    screens = sorted(screens_on(records, "cat"), key=order)
     if not screens:
         return []
     rows = ["Screening on cat.mp4's validation frames (`bench/decomposition_screen.py --video cat`: every 7th "
@@ -120,13 +130,8 @@ def cat_screen_rows(records: dict[str, dict]) -> list[str]:
 def screen_tag(key: str, record: dict) -> str:
     """What a screen's record name adds after its setting, seed, budget and video (``--tag``: the day it ran
     beside others), or "-"."""
-    rest = key.removeprefix(f"screen_{record['setting']}")
-    parts = [f"_{screen_video(record)}" if screen_video(record) != "synthetic" else "",
-             f"_seed{record['seed']}" if record.get("seed") else "",
-             f"_{record['minutes']:g}min" if record.get("minutes") else "", "_chamfer" if "chamfer" in rest else ""]
-    for part in parts:
-        rest = rest.removeprefix(part)
-    return rest.lstrip("_") or "-"
+    suffix = screen_suffix(screen_video(record), record.get("seed", 0), record.get("minutes"), "_chamfer" in key)
+    return key.removeprefix(f"screen_{record['setting']}{suffix}").lstrip("_") or "-"
 
 
 def static_field_label(resolved: dict) -> str:
@@ -145,8 +150,7 @@ def screen_rows(records: dict[str, dict]) -> list[str]:
         key, r = item
         return "resolved" in r, r.get("minutes") or 0, r["setting"], r["seed"], key
 
-    screens = sorted(((k, r) for k, r in records.items() if k.startswith("screen_") and screen_video(r) == "synthetic"),
-                     key=order)
+    screens = sorted(screens_on(records, "synthetic"), key=order)
     rows = [f"| setting | tag | seed | minutes | steps | {' | '.join(f'`{key}`' for key in SCREENED)} | "
             "static field (cells x channels) | dynamic field | mask IoU | static PSNR | full PSNR |",
             "|---|---|---:|---:|---:|" + "---:|" * len(SCREENED) + "---|---|---:|---:|---:|"]
@@ -157,7 +161,7 @@ def screen_rows(records: dict[str, dict]) -> list[str]:
         minutes = f"{record['minutes']:g}" if record.get("minutes") else "-"
         dynamic = dynamic_field_label(resolved)
         rows.append(f"| `{record['setting']}` | {screen_tag(key, record)} | {record['seed']} | {minutes} | "
-                    f"{record['steps']} | {values} | {static_field_label(record.get('resolved', {}))} | {dynamic} | "
+                    f"{record['steps']} | {values} | {static_field_label(resolved)} | {dynamic} | "
                     f"{_fmt(m.get('mask_iou'), 3)} | {_fmt(m.get('static_psnr'))} | {_fmt(m.get('psnr'))} |")
     return rows
 
