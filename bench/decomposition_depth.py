@@ -10,7 +10,10 @@ quantiles over those pixels):
 - ``dynamic_surface_offset``: where the dynamic opacity crosses 1/2, minus the true depth (negative: nearer the
   camera than the sphere is);
 - ``static_ahead``: the static field's opacity before the true surface, and ``static_before_dynamic``, the part
-  of it in front of the dynamic field's surface (what dims the mask).
+  of it in front of the dynamic field's surface (what dims the mask);
+- ``static_ahead_seen_by``: how many training frames see the places where the static field holds that opacity
+  (each weighted by its share of it): frames into whose image a place projects no deeper than the frame's
+  exact depth there (plus a cell of the grid). Few would mean a static ghost only the sphere's own frames see.
 
     .venv/bin/python bench/decomposition_depth.py --run runs/bench_decomposition/synthetic_decomp --split test
 """
@@ -39,6 +42,24 @@ SAMPLES = 128  # along each ray, from the near plane to just before the true sur
 GAP = 0.03  # world units before the true surface where the march stops
 
 
+def seen_by(points: torch.Tensor, cameras, depths: torch.Tensor, tolerance: float) -> torch.Tensor:
+    """``[P]`` the number of the cameras (``depths [N, H, W]``, their exact z-depth, inf for the sky) whose
+    image a world point of ``points [P, 3]`` falls in, no deeper than the depth of the pixel it falls in plus
+    ``tolerance``."""
+    count = torch.zeros(points.shape[0], dtype=torch.long)
+    for i in range(len(cameras)):
+        camera = cameras[i]
+        w2c = camera.w2c[0].to(points)
+        z = (points @ w2c[:3, :3].T + w2c[:3, 3])[:, 2]
+        pixels = camera.project(points[None].to(camera.c2w.dtype))[0].float()
+        h, w = depths.shape[1:]
+        u, v = pixels[:, 0].floor().long(), pixels[:, 1].floor().long()
+        inside = (z > 0) & (u >= 0) & (u < w) & (v >= 0) & (v < h)
+        surface = depths[i][v.clamp(0, h - 1), u.clamp(0, w - 1)]
+        count += (inside & (z <= surface + tolerance)).long()
+    return count
+
+
 def quantiles(values: torch.Tensor) -> list[float] | None:
     return [round(float(q), 3) for q in np.quantile(values.numpy(), [0.1, 0.5, 0.9])] if values.numel() else None
 
@@ -50,8 +71,19 @@ def true_depth(data: Path, name: str, size: tuple[int, int]) -> torch.Tensor:
     return -torch.nn.functional.max_pool2d(-depth, factor)[0, 0] if factor > 1 else depth[0, 0]
 
 
+def weighted_quantiles(values: torch.Tensor, weights: torch.Tensor) -> list[float] | None:
+    """The 10/50/90 % quantiles of ``values [P]`` with each counted by its ``weights [P]``."""
+    if float(weights.sum()) <= 0:
+        return None
+    order = values.argsort()
+    cumulative = weights[order].cumsum(0) / weights.sum()
+    return [round(float(values[order][torch.searchsorted(cumulative, q).clamp(max=len(values) - 1)]), 1)
+            for q in (0.1, 0.5, 0.9)]
+
+
 @torch.no_grad()
-def frame_record(loaded, split, index: int, data: Path, references: LayerReferences) -> dict:
+def frame_record(loaded, split, index: int, data: Path, references: LayerReferences,
+                 train_depths: torch.Tensor) -> dict:
     dataset, field, grid = loaded.dataset, loaded.model.field, loaded.model.grid
     time = float(split.times[index])
     rays = image_rays(split.cameras, index, dataset.near, dataset.far, time)
@@ -68,11 +100,17 @@ def frame_record(loaded, split, index: int, data: Path, references: LayerReferen
     dynamic_cum, static_cum = 1 - torch.exp(-dynamic.cumsum(1)), 1 - torch.exp(-static.cumsum(1))
     crossing = (dynamic_cum > 0.5).float().argmax(1, keepdim=True)
     held = dynamic_cum[:, -1] > 0.5
+    static_weights = torch.exp(-static.cumsum(1) + static) * (1 - torch.exp(-static))  # each sample's share
+    tolerance = float(grid.cell_size.max())
+    train = dataset.split("train")
+    counts = seen_by(points.reshape(-1, 3), train.cameras, train_depths, tolerance).float()
     return {"name": split.names[index], "time": round(time, 4), "true_pixels": int(mask.sum()),
             "dynamic_ahead": quantiles(dynamic_cum[:, -1]), "static_ahead": quantiles(static_cum[:, -1]),
             "dynamic_surface_offset": quantiles((t.gather(1, crossing)[:, 0] - depth)[held]),
             "static_before_dynamic": quantiles(static_cum.gather(1, crossing)[:, 0][held]),
-            "pixels_held": int(held.sum())}
+            "pixels_held": int(held.sum()),
+            "static_ahead_seen_by": weighted_quantiles(counts, static_weights.reshape(-1)),
+            "training_frames": len(train)}
 
 
 def main() -> None:
@@ -86,7 +124,10 @@ def main() -> None:
     references = LayerReferences.find(data)
     if "mask" not in references.files:
         raise SystemExit(f"{data}: {references.missing['mask']}; this diagnostic needs the synthetic video's masks")
-    frames = [frame_record(loaded, split, i, data, references) for i in range(len(split))]
+    train = loaded.dataset.split("train")
+    size = (int(train.cameras.height[0]), int(train.cameras.width[0]))
+    train_depths = torch.stack([true_depth(data, name, size) for name in train.names])
+    frames = [frame_record(loaded, split, i, data, references, train_depths) for i in range(len(split))]
     record = {"cpu": cpu_record(), "run": str(args.run), "split": args.split, "step": loaded.step, "frames": frames}
     atomic_write_json(RESULTS / f"depth_{args.run.name}.json", record)
     for frame in frames:
