@@ -26,11 +26,13 @@ NERF = {
     "tiny": dict(field=dict(width=64, depth=4, skip=2), num_coarse=32, num_fine=32,
                  lr=1e-3, lr_final=1e-4, batch_rays=1024, random_background=False),
 }
+# fast default, target_samples 2^15: steps of 2^15 samples, not 2^17 (lego at 10 minutes on val, one day: 31.95 dB
+# pooled at 4,353 steps against 30.49 at 1,205; 2^16 31.69, 2^14 31.71: at 2^14 a step's fixed cost takes over)
 FAST = {
     "default": dict(field=dict(resolutions=(32, 64, 128, 256, 512), channels=8, hidden=64), grid_resolution=64,
                     steps_per_cell=4.0, update_every=16, probe_fraction=1.0, tv_weight=0.0, occupancy=True,
                     early_stop=1e-4, time_bins=1, skip_factor=4,
-                    lr=2e-2, lr_final=2e-3, batch_rays=4096, target_samples=2**17, adam_betas=(0.9, 0.999),
+                    lr=2e-2, lr_final=2e-3, batch_rays=4096, target_samples=2**15, adam_betas=(0.9, 0.999),
                     adam_eps=1e-8, random_background=True, error_sampling=0.0, distortion_weight=0.0,
                     train_min_weight=0.0, exposure_cells=0),
     "small": dict(field=dict(resolutions=(64, 128), channels=8, hidden=32), grid_resolution=32,

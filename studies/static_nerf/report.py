@@ -67,19 +67,25 @@ def _benchmarks(root: Path) -> list[dict]:
 
 
 def _benchmark_rows(benchmarks: list[dict]) -> list[str]:
-    rows = ["| model (preset) | resolution | training | steps | rays/s | test PSNR | SSIM | test views | render s/img "
-            "| peak memory |", "|---|---|---|---|---|---|---|---|---|---|"]
+    rows = ["| model (preset) | resolution | training | steps | rays/s | test PSNR (mean) | test PSNR (pooled) | SSIM "
+            "| test views | render s/img | peak memory |", "|---|---|---|---|---|---|---|---|---|---|---|"]
     for b in benchmarks:
         res = "x".join(str(v) for v in b.get("resolution", ["?"]))
         for snap in b.get("snapshots", []):
             rows.append(f"| `{b['model']}` ({b['preset']}) | {res} | {snap['train_minutes']:g} min (same run) | "
-                        f"{snap['steps']} | | {snap['test_psnr']:.2f} | {snap['test_ssim']:.3f} | "
+                        f"{snap['steps']} | | {snap['test_psnr']:.2f} | {_pooled(snap)} | {snap['test_ssim']:.3f} | "
                         f"{b['test_images']} (every {b['test_every']}) | | |")
         rows.append(f"| `{b['model']}` ({b['preset']}) | {res} | {b['train_minutes']:g} min | {b['steps']} | "
-                    f"{b['train_rays_per_second']:,.0f} | {b['test_psnr']:.2f} | {b['test_ssim']:.3f} | "
+                    f"{b['train_rays_per_second']:,.0f} | {b['test_psnr']:.2f} | {_pooled(b)} | {b['test_ssim']:.3f} | "
                     f"{b['test_images']} (every {b['test_every']}) | {b['render_seconds_per_image']:.2f} | "
                     f"{b['peak_memory_gb']:.1f} GB |")
     return rows
+
+
+def _pooled(result: dict) -> str:
+    """The PSNR of the MSE pooled over the test views (the published protocol's), or a dash for a record made
+    before it was kept."""
+    return f"{result['test_psnr_pooled']:.2f}" if "test_psnr_pooled" in result else "–"
 
 
 def _curves(out: Path, benchmarks: list[dict], results: dict) -> None:
@@ -150,7 +156,9 @@ def write_report(out: Path, root: Path | None = None) -> Path:
         "## Headline: lego, this CPU", "", *_benchmark_rows(benchmarks), "",
         "![psnr vs time](psnr_vs_time_lego400.png)", "",
         "PSNR curves are the training batches' (random rays of training views), logged every few steps; the table's "
-        "test PSNR is on held-out test views.", "",
+        "test PSNR is on held-out test views, as the mean of each view's PSNR and as one PSNR from the MSE pooled "
+        "over them (the protocol of D-NeRF's and TiNeuVox's evaluation code); SSIM with 'same' padding. No "
+        "published lego figure is at 400x400: NeRF's 32.54 dB and instant-ngp's 36.39 are at 800x800.", "",
     ]
     if have_renders:
         text += ["Test views r_0, r_50, r_100: ground truth, then for each benchmark its render and its depth "
