@@ -103,6 +103,12 @@ SETTINGS = {
     # no decomposition losses at all: how far the composed fields' full render gets without them
     "min_weight_1e-4_no_losses": {"train_min_weight": 1e-4, "dynamic_area_weight": 0.0, "entropy_weight": 0.0,
                                   "mask_entropy_weight": 0.0},
+    # steps of 2^14 samples, not 2^15: twice the steps of half the rays (lego `fast` at 10 minutes gained 1.2 dB
+    # on val from 2^16 against 2^17, session 32)
+    "samples_2e14": {"target_samples": 2**14},
+    # a fourth static level, 256 cells at 16 channels: a sharper silhouette where the sphere ends the clip as a
+    # crescent 2-4 pixels wide along a static sphere's edge (session 32)
+    "static_256": {"resolutions": (32, 64, 128, 256), "channels": 16},
 }
 # settings that train another model than decomp, as a reference on the same split (fast: a static field alone)
 OTHER_MODELS = {"fastdyn": "fastdyn", "fast": "fast"}
