@@ -24,6 +24,7 @@ import argparse
 import json
 import sys
 from pathlib import Path
+from typing import Callable
 
 import numpy as np
 import torch
@@ -83,7 +84,8 @@ def weighted_quantiles(values: torch.Tensor, weights: torch.Tensor) -> list[floa
 
 @torch.no_grad()
 def frame_record(loaded, split, index: int, data: Path, references: LayerReferences,
-                 train_depths: torch.Tensor) -> dict:
+                 count_seen: Callable[[torch.Tensor], torch.Tensor]) -> dict:
+    """``count_seen``: for world points ``[P, 3]``, how many training frames see each (:func:`seen_by`)."""
     dataset, field, grid = loaded.dataset, loaded.model.field, loaded.model.grid
     time = float(split.times[index])
     rays = image_rays(split.cameras, index, dataset.near, dataset.far, time)
@@ -101,16 +103,13 @@ def frame_record(loaded, split, index: int, data: Path, references: LayerReferen
     crossing = (dynamic_cum > 0.5).float().argmax(1, keepdim=True)
     held = dynamic_cum[:, -1] > 0.5
     static_weights = torch.exp(-static.cumsum(1) + static) * (1 - torch.exp(-static))  # each sample's share
-    tolerance = float(grid.cell_size.max())
-    train = dataset.split("train")
-    counts = seen_by(points.reshape(-1, 3), train.cameras, train_depths, tolerance).float()
+    counts = count_seen(points.reshape(-1, 3)).float()
     return {"name": split.names[index], "time": round(time, 4), "true_pixels": int(mask.sum()),
             "dynamic_ahead": quantiles(dynamic_cum[:, -1]), "static_ahead": quantiles(static_cum[:, -1]),
             "dynamic_surface_offset": quantiles((t.gather(1, crossing)[:, 0] - depth)[held]),
             "static_before_dynamic": quantiles(static_cum.gather(1, crossing)[:, 0][held]),
             "pixels_held": int(held.sum()),
-            "static_ahead_seen_by": weighted_quantiles(counts, static_weights.reshape(-1)),
-            "training_frames": len(train)}
+            "static_ahead_seen_by": weighted_quantiles(counts, static_weights.reshape(-1))}
 
 
 def main() -> None:
@@ -127,8 +126,14 @@ def main() -> None:
     train = loaded.dataset.split("train")
     size = (int(train.cameras.height[0]), int(train.cameras.width[0]))
     train_depths = torch.stack([true_depth(data, name, size) for name in train.names])
-    frames = [frame_record(loaded, split, i, data, references, train_depths) for i in range(len(split))]
-    record = {"cpu": cpu_record(), "run": str(args.run), "split": args.split, "step": loaded.step, "frames": frames}
+    tolerance = float(loaded.model.grid.cell_size.max())
+
+    def count_seen(points: torch.Tensor) -> torch.Tensor:
+        return seen_by(points, train.cameras, train_depths, tolerance)
+
+    frames = [frame_record(loaded, split, i, data, references, count_seen) for i in range(len(split))]
+    record = {"cpu": cpu_record(), "run": str(args.run), "split": args.split, "step": loaded.step,
+              "training_frames": len(train), "frames": frames}
     atomic_write_json(RESULTS / f"depth_{args.run.name}.json", record)
     for frame in frames:
         print(json.dumps(frame))
