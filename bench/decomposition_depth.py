@@ -34,6 +34,7 @@ sys.path.insert(0, str(ROOT))
 
 from bench.cpu import cpu_record  # noqa: E402
 from bench.decomposition import RESULTS  # noqa: E402
+from geometry.compositing import weights_from_density  # noqa: E402
 from geometry.rays import image_rays  # noqa: E402
 from pipeline.data.references import LayerReferences  # noqa: E402
 from pipeline.evaluate import load_run  # noqa: E402
@@ -47,18 +48,16 @@ def seen_by(points: torch.Tensor, cameras, depths: torch.Tensor, tolerance: floa
     """``[P]`` the number of the cameras (``depths [N, H, W]``, their exact z-depth, inf for the sky) whose
     image a world point of ``points [P, 3]`` falls in, no deeper than the depth of the pixel it falls in plus
     ``tolerance``."""
-    count = torch.zeros(points.shape[0], dtype=torch.long)
-    for i in range(len(cameras)):
-        camera = cameras[i]
-        w2c = camera.w2c[0].to(points)
-        z = (points @ w2c[:3, :3].T + w2c[:3, 3])[:, 2]
-        pixels = camera.project(points[None].to(camera.c2w.dtype))[0].float()
-        h, w = depths.shape[1:]
-        u, v = pixels[:, 0].floor().long(), pixels[:, 1].floor().long()
-        inside = (z > 0) & (u >= 0) & (u < w) & (v >= 0) & (v < h)
-        surface = depths[i][v.clamp(0, h - 1), u.clamp(0, w - 1)]
-        count += (inside & (z <= surface + tolerance)).long()
-    return count
+    world = points.to(cameras.c2w.dtype).expand(len(cameras), -1, -1)  # [N, P, 3], one copy per camera
+    w2c = cameras.w2c
+    z = (torch.einsum("nij,npj->npi", w2c[:, :3, :3], world) + w2c[:, None, :3, 3])[..., 2]
+    pixels = cameras.project(world)
+    h, w = depths.shape[1:]
+    u, v = pixels[..., 0].floor().long(), pixels[..., 1].floor().long()
+    inside = (z > 0) & (u >= 0) & (u < w) & (v >= 0) & (v < h)
+    frame = torch.arange(len(cameras))[:, None]
+    surface = depths[frame, v.clamp(0, h - 1), u.clamp(0, w - 1)].to(z)
+    return (inside & (z <= surface + tolerance)).sum(0)
 
 
 def quantiles(values: torch.Tensor) -> list[float] | None:
@@ -76,9 +75,9 @@ def weighted_quantiles(values: torch.Tensor, weights: torch.Tensor) -> list[floa
     """The 10/50/90 % quantiles of ``values [P]`` with each counted by its ``weights [P]``."""
     if float(weights.sum()) <= 0:
         return None
-    order = values.argsort()
+    ordered, order = values.sort()
     cumulative = weights[order].cumsum(0) / weights.sum()
-    return [round(float(values[order][torch.searchsorted(cumulative, q).clamp(max=len(values) - 1)]), 1)
+    return [round(float(ordered[torch.searchsorted(cumulative, q).clamp(max=len(values) - 1)]), 1)
             for q in (0.1, 0.5, 0.9)]
 
 
@@ -102,7 +101,7 @@ def frame_record(loaded, split, index: int, data: Path, references: LayerReferen
     dynamic_cum, static_cum = 1 - torch.exp(-dynamic.cumsum(1)), 1 - torch.exp(-static.cumsum(1))
     crossing = (dynamic_cum > 0.5).float().argmax(1, keepdim=True)
     held = dynamic_cum[:, -1] > 0.5
-    static_weights = torch.exp(-static.cumsum(1) + static) * (1 - torch.exp(-static))  # each sample's share
+    static_weights = weights_from_density(static, torch.ones_like(static))[0]  # `static` is already sigma * step
     counts = count_seen(points.reshape(-1, 3)).float()
     return {"name": split.names[index], "time": round(time, 4), "true_pixels": int(mask.sum()),
             "dynamic_ahead": quantiles(dynamic_cum[:, -1]), "static_ahead": quantiles(static_cum[:, -1]),

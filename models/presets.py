@@ -79,7 +79,7 @@ PRESETS = {
                                         if name == "default" else {})},
                             time_smoothness_weight=1e-2 if name == "default" else 1e-3,
                             time_staticness_weight=0.0, time_tv_weight=0.0,
-                            target_samples=min(preset["target_samples"], 2**15),
+                            target_samples=2**15,
                             train_min_weight=1e-4 if name == "default" else preset["train_min_weight"],
                             steps_per_cell=2.0 if name == "default" else preset["steps_per_cell"],
                             time_jitter=0.0, time_jitter_until=None)
@@ -89,7 +89,7 @@ PRESETS = {
     "fastdef": {name: _with(preset, deformation=dict(resolutions=(32, 64, 128), channels=8, time_resolution=32,
                                                       hidden=64),
                             time_smoothness_weight=1e-3, time_staticness_weight=0.0,
-                            target_samples=min(preset["target_samples"], 2**15),
+                            target_samples=2**15,
                             steps_per_cell=2.0 if name == "default" else preset["steps_per_cell"])
                 for name, preset in FAST.items()},
 }
