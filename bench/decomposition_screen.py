@@ -109,6 +109,13 @@ SETTINGS = {
     # a fourth static level, 256 cells at 16 channels: a sharper silhouette where the sphere ends the clip as a
     # crescent 2-4 pixels wide along a static sphere's edge (session 32)
     "static_256": {"resolutions": (32, 64, 128, 256), "channels": 16},
+    # fewer time cells in the dynamic field (the preset's 32 for the synthetic video's 48 frames give a cell to
+    # about every frame and a half, each seen by one or two cameras; 16 and 8 tie three and six frames' cameras to
+    # a cell, the sphere moving a half and a whole diameter a cell)
+    "dynamic_time_16": {"dynamic": {**DECOMP_DYNAMIC, "time_resolution": 16}},
+    "dynamic_time_8": {"dynamic": {**DECOMP_DYNAMIC, "time_resolution": 8}},
+    "dynamic_time_12": {"dynamic": {**DECOMP_DYNAMIC, "time_resolution": 12}},
+    "dynamic_time_24": {"dynamic": {**DECOMP_DYNAMIC, "time_resolution": 24}},
 }
 # settings that train another model than decomp, as a reference on the same split (fast: a static field alone)
 OTHER_MODELS = {"fastdyn": "fastdyn", "fast": "fast"}
