@@ -35,11 +35,13 @@ THRESHOLDS = (0.1, 0.2, 0.3, 0.4, 0.5, 0.6, 0.7)
 
 def pooled_iou_by_threshold(run: Path, split: str, thresholds: tuple[float, ...]) -> dict:
     """The run's mask IoU pooled over ``split``'s evaluated frames at each of ``thresholds``, and the frames."""
+    if not (run / "config.json").is_file():
+        raise FileNotFoundError(f"{run} is not a training run (no config.json): give a decomp run's folder")
     config = json.loads((run / "config.json").read_text())
     references = LayerReferences.find(Path(config["train"]["data"]))
     files = sorted((run / "eval" / split).glob("*_mask.png"))
     if not files:
-        raise SystemExit(f"{run} has no mask images under eval/{split}: run vidnerf eval {run} --split {split}")
+        raise FileNotFoundError(f"{run} has no mask images under eval/{split}: run vidnerf eval {run} --split {split}")
     both, either = np.zeros(len(thresholds)), np.zeros(len(thresholds))
     for path in files:
         soft = torch.from_numpy(iio.imread(path)[..., 0].astype(np.float32) / 255)
@@ -57,7 +59,10 @@ def main() -> None:
     parser.add_argument("runs", nargs="+", type=Path)
     parser.add_argument("--split", default="heldout_times")
     args = parser.parse_args()
-    records = [pooled_iou_by_threshold(run, args.split, THRESHOLDS) for run in sorted(args.runs)]
+    try:
+        records = [pooled_iou_by_threshold(run, args.split, THRESHOLDS) for run in sorted(args.runs)]
+    except FileNotFoundError as error:
+        raise SystemExit(f"error: {error}") from None
     for record in records:
         print(Path(record["run"]).name, record["best"], " ".join(f"{k}:{v:.3f}" for k, v in record["iou"].items()))
     atomic_write_json(RESULTS / "mask_threshold.json", {"cpu": cpu_record(), "split": args.split,
