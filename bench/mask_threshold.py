@@ -13,7 +13,6 @@ would gain there) or because the dynamic field does not hold them.
 from __future__ import annotations
 
 import argparse
-import json
 import sys
 from pathlib import Path
 
@@ -26,33 +25,30 @@ sys.path.insert(0, str(ROOT))
 
 from bench.cpu import cpu_record  # noqa: E402
 from bench.decomposition import RESULTS  # noqa: E402
-from models.decomposition import mask_scores  # noqa: E402
+from geometry.errors import InputError  # noqa: E402
+from models.decomposition import iou_and_f1, mask_scores  # noqa: E402
 from pipeline.data.references import LayerReferences  # noqa: E402
 from pipeline.io import atomic_write_json  # noqa: E402
+from pipeline.train_config import read_run_config  # noqa: E402
 
 THRESHOLDS = (0.1, 0.2, 0.3, 0.4, 0.5, 0.6, 0.7)
 
 
 def pooled_iou_by_threshold(run: Path, split: str, thresholds: tuple[float, ...]) -> dict:
     """The run's mask IoU pooled over ``split``'s evaluated frames at each of ``thresholds``, and the frames."""
-    if not (run / "config.json").is_file():
-        raise FileNotFoundError(f"{run} is not a training run (no config.json): give a decomp run's folder")
-    config = json.loads((run / "config.json").read_text())
-    references = LayerReferences.find(Path(config["train"]["data"]))
+    references = LayerReferences.find(Path(read_run_config(run).data))
     files = sorted((run / "eval" / split).glob("*_mask.png"))
     if not files:
-        raise FileNotFoundError(f"{run} has no mask images under eval/{split}: run vidnerf eval {run} --split {split}")
-    both, either = np.zeros(len(thresholds)), np.zeros(len(thresholds))
+        raise InputError(f"{run} has no mask images under eval/{split}: run vidnerf eval {run} --split {split}")
+    counts = np.zeros((len(thresholds), 3))  # per threshold: pixels in both masks, in the truth, predicted
     for path in files:
         soft = torch.from_numpy(iio.imread(path)[..., 0].astype(np.float32) / 255)
         truth = references.load("mask", path.name.removesuffix("_mask.png"), soft.shape[1], soft.shape[0])
-        for i, threshold in enumerate(thresholds):
+        for row, threshold in zip(counts, thresholds):
             scores = mask_scores(soft > threshold, truth)
-            both[i] += scores["both_pixels"]
-            either[i] += scores["true_pixels"] + scores["predicted_pixels"] - scores["both_pixels"]
-    iou = {f"{t:g}": float(b / e) if e else 1.0 for t, b, e in zip(thresholds, both, either)}
+            row += [scores["both_pixels"], scores["true_pixels"], scores["predicted_pixels"]]
+    iou = {f"{t:g}": iou_and_f1(*row)["iou"] for t, row in zip(thresholds, counts)}
     return {"run": str(run), "frames": len(files), "iou": iou, "best": max(iou, key=iou.get)}
-
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
@@ -61,7 +57,7 @@ def main() -> None:
     args = parser.parse_args()
     try:
         records = [pooled_iou_by_threshold(run, args.split, THRESHOLDS) for run in sorted(args.runs)]
-    except FileNotFoundError as error:
+    except InputError as error:
         raise SystemExit(f"error: {error}") from None
     for record in records:
         print(Path(record["run"]).name, record["best"], " ".join(f"{k}:{v:.3f}" for k, v in record["iou"].items()))

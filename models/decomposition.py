@@ -364,12 +364,19 @@ def layers_of(renderer) -> tuple[str, ...]:
     return ("full",)
 
 
+def iou_and_f1(both: float, true: float, predicted: float) -> dict[str, float]:
+    """IoU and F1 from pixel counts: ``both`` in both masks, ``true`` and ``predicted`` in each (of one image,
+    or summed over a split for the pooled scores); both 1 when both masks are empty (nothing to find, nothing
+    found)."""
+    either, total = true + predicted - both, true + predicted
+    return {"iou": both / either if either else 1.0, "f1": 2 * both / total if total else 1.0}
+
+
 def mask_scores(predicted: Tensor, truth: Tensor) -> dict[str, float]:
-    """IoU and F1 of boolean masks (any shape): ``|P & T| / |P | T|`` and ``2 |P & T| / (|P| + |T|)``; both 1
-    when both masks are empty (nothing to find, nothing found)."""
+    """IoU and F1 of boolean masks (any shape): ``|P & T| / |P | T|`` and ``2 |P & T| / (|P| + |T|)``, and the
+    pixel counts they come from."""
     p, t = predicted.bool(), truth.bool()
-    both, either = float((p & t).sum()), float((p | t).sum())
-    total = float(p.sum() + t.sum())
-    return {"iou": both / either if either else 1.0, "f1": 2 * both / total if total else 1.0,
-            "true_pixels": int(t.sum()), "predicted_pixels": int(p.sum()), "both_pixels": int(both)}
+    both, true, guessed = int((p & t).sum()), int(t.sum()), int(p.sum())
+    return {**iou_and_f1(float(both), float(true), float(guessed)),
+            "true_pixels": true, "predicted_pixels": guessed, "both_pixels": both}
 

@@ -19,7 +19,7 @@ from torch import Tensor
 
 from geometry import Cameras, InputError, image_rays
 from models import fused
-from models.decomposition import layer_renderer, layers_of, mask_scores
+from models.decomposition import iou_and_f1, layer_renderer, layers_of, mask_scores
 from models.registry import build_model
 from models.rendering import RenderOutput, render_chunked
 from pipeline.data.datasets import Dataset, load_dataset
@@ -183,11 +183,8 @@ def layer_metrics(per_image: list[dict], references: LayerReferences, layers: se
     if "dynamic" in layers:
         scored = [e for e in per_image if "mask_iou" in e]
         if scored:
-            both = sum(e["mask_both_pixels"] for e in scored)
-            true, predicted = (sum(e[k] for e in scored) for k in ("mask_true_pixels", "mask_predicted_pixels"))
-            either = true + predicted - both
-            metrics.update(mask_iou=both / either if either else 1.0,
-                           mask_f1=2 * both / (true + predicted) if true + predicted else 1.0,
+            pooled = iou_and_f1(*(sum(e[f"mask_{k}_pixels"] for e in scored) for k in ("both", "true", "predicted")))
+            metrics.update(mask_iou=pooled["iou"], mask_f1=pooled["f1"],
                            mask_iou_mean=float(np.mean([e["mask_iou"] for e in scored])), mask_images=len(scored))
         else:
             metrics.update(mask_iou=None, mask_f1=None)
