@@ -143,6 +143,9 @@ def parse_args() -> argparse.Namespace:
                         help="the compiled march where it runs (default) or the tensor one")
     parser.add_argument("--slack", type=int, default=None,
                         help="the kernel march's predict_slack (default the renderer's; -1: no predicted stops)")
+    parser.add_argument("--round-samples", type=int, default=None,
+                        help="samples a ray keeps a kernel round before its density is looked at (default the "
+                             "renderer's)")
     parser.add_argument("--encoding", choices=("reuse", "lookup"), default="reuse",
                         help="the pass with gradients takes the density pass's plane features (default) or looks "
                              "the planes up again")
@@ -185,6 +188,8 @@ def main() -> None:
     state.model.use_kernel = args.march == "kernel"
     state.model.reuse_encoding = args.encoding == "reuse"
     set_compiled_passes(state.model, args.passes == "compiled")
+    if args.round_samples is not None:
+        state.model.round_samples = args.round_samples
     if args.slack is not None:
         state.model.predict_slack = None if args.slack < 0 else args.slack
     start_step = state.step
@@ -212,6 +217,7 @@ def main() -> None:
         "encoding": args.encoding,
         "passes": args.passes,
         "predict_slack": state.model.predict_slack,
+        "round_samples": state.model.round_samples,
     }
     out = ROOT / "bench" / "results" / f"step_profile_{model_name}_{scene}{'_' + args.tag if args.tag else ''}.json"
     atomic_write_json(out, result)

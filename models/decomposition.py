@@ -171,11 +171,18 @@ class DecomposedField(RadianceField):
         return FieldOutput(density=density, rgb=mix, extras=extras)
 
     def density(self, positions: Tensor, times: Tensor | None = None) -> Tensor:
+        return self.density_and_static(positions, times)[0]
+
+    def density_and_static(self, positions: Tensor, times: Tensor | None = None) -> tuple[Tensor, Tensor]:
+        """The total density ``[...]`` and the static field's alone ``[..., 1]`` (a training step's density pass
+        keeps the second to find the samples the static field's own render sees, see
+        :meth:`DecompositionRenderer._trained_samples`)."""
+        static = self.static.density(positions)
         if not self.dynamic_sparse:
-            return self.static.density(positions) + self.dynamic.density(positions, times)
+            return static + self.dynamic.density(positions, times), static[..., None]
         where = self.dynamic_grid.query(positions)
         dynamic = self.dynamic.density(positions[where], None if times is None else times[where])
-        return self.static.density(positions).index_put((where,), dynamic, accumulate=True)
+        return static.index_put((where,), dynamic, accumulate=True), static[..., None]
 
     def _dynamic(self, positions: Tensor, viewdirs: Tensor, times: Tensor) -> FieldOutput:
         """The dynamic field at ``positions [N, 3]``; with ``dynamic_sparse`` looked up only inside its grid's
@@ -255,6 +262,34 @@ class DecompositionRenderer(OccupancyRenderer):
             out.layers["static_alone_rgb"] = out.layers["static_alone_rgb"] + \
                 (1.0 - out.layers["static_alone_opacity"]) * background.to(out.rgb)
         return out
+
+    def _static_alone_trained(self) -> bool:
+        """Whether this training step's pass with gradients also sees the samples the static field's own render
+        weighs (``train_min_weight`` > 0 while the static field learns from its own render)."""
+        return self.train_min_weight > 0 and self.field.static_apart
+
+    def _density_pass_features(self, rays: RayBundle):
+        """In training while the static field learns from its own render, with ``train_min_weight``: the static
+        density of every sample (:meth:`DecomposedField.density_and_static`); else none (no plane features are
+        handed over)."""
+        if torch.is_grad_enabled() and self.early_stop > 0 and self._static_alone_trained():
+            return self.field.density_and_static
+        return None if torch.is_grad_enabled() else super()._density_pass_features(rays)
+
+    def _trained_samples(self, weights: Tensor, transmittance: Tensor, ray_ids: Tensor, features: Tensor | None
+                         ) -> Tensor:
+        """Those of the full render's weights above ``train_min_weight``, and while the static field learns from
+        its own render, those its own weights put above it too: behind what moves, the full render's weights are
+        small where the static field's own render sees the background it must learn."""
+        keep = super()._trained_samples(weights, transmittance, ray_ids, features)
+        if features is None or not self._static_alone_trained():
+            return keep
+        static = features.source[features.order][:, 0]  # the density pass's Reordered static densities
+        alone, _, _ = packed_weights(static, torch.full_like(weights, self.step_size), ray_ids)
+        return keep | (alone > self.train_min_weight)
+
+    def _known_inputs(self, features: Tensor) -> dict[str, Tensor]:
+        return {}  # the density pass's features here are the static densities, not plane features
 
     def shade(self, out: FieldOutput, seen: Seen, num_rays: int
               ) -> tuple[Tensor, dict[str, Tensor], dict[str, Tensor]]:

@@ -23,6 +23,7 @@ import torch
 from torch import Tensor
 
 from geometry.boxes import normalize_to_box
+from geometry.errors import InputError
 from models import fused
 from models.encodings import PositionalEncoding
 from models.field import FieldOutput, RadianceField, require_times
@@ -112,6 +113,19 @@ class FastField(RadianceField):
         self.ramping = False  # some level is below 1: the features are weighted
         # passes without gradients in the compiled kernels where they can run (_fused); False: torch's ops
         self.compiled_passes = True
+
+    def share_space_planes(self, other: "FastField") -> None:
+        """Read the space planes of ``other`` (the same parameters, trained by both fields) instead of this field's
+        own; its space-time planes stay its own. A decomposition's dynamic field so becomes K-Planes' product of the
+        static field's space planes and its own time planes, as ``fastdyn`` is of its own. Raises ``InputError``
+        unless both fields have the same plane levels and channels."""
+        if self.time_planes is None:
+            raise InputError("only a space-time field (time_resolution set) can share another field's space planes")
+        mine, theirs = self.encoding, other.encoding
+        if (mine.resolutions, mine.channels) != (theirs.resolutions, theirs.channels):
+            raise InputError(f"sharing space planes needs the same levels and channels in both fields: "
+                             f"{mine.resolutions} x {mine.channels} against {theirs.resolutions} x {theirs.channels}")
+        self.encoding = theirs
 
     def before_step(self, progress: float) -> None:
         """Set the plane levels' weights for training at ``progress`` (``level_ramp``; nothing without it)."""

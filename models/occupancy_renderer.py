@@ -219,11 +219,10 @@ class OccupancyRenderer(Renderer):
             # train_min_weight, on those that carry weight; given the density pass's plane features where it kept them
             known = {}
             if sigma is not None:
-                keep = weights > self.train_min_weight if self.train_min_weight > 0 else \
-                    transmittance > self.early_stop
+                keep = self._trained_samples(weights, transmittance, ray_ids, features)
                 ray_ids, t = ray_ids[keep], t[keep]
                 if features is not None:
-                    known = {"encoding": features[keep]}
+                    known = self._known_inputs(features[keep])
             out = self.field(*self._inputs(rays, ray_ids, t), **known)
             weights, transmittance, _ = packed_weights(out.density.float(), torch.full_like(t, self.step_size), ray_ids)
             distances = t * rays.directions.norm(dim=-1)[ray_ids] if self.loss.distortion else None
@@ -259,6 +258,19 @@ class OccupancyRenderer(Renderer):
         """The colour layers (``X_rgb``, each with its own ``X_opacity`` or the ray's) as the camera saw them."""
         return {name: self.exposure(value, times, layers.get(name[:-4] + "_opacity", opacity))
                 if name.endswith("_rgb") else value for name, value in layers.items()}
+
+    def _trained_samples(self, weights: Tensor, transmittance: Tensor, ray_ids: Tensor, features: Tensor | None
+                         ) -> Tensor:
+        """Which of the density pass's samples ``[M]`` the pass with gradients sees (bool ``[M]``): with
+        ``train_min_weight``, those whose weight exceeds it; else every sample the ray still sees."""
+        if self.train_min_weight > 0:
+            return weights > self.train_min_weight
+        return transmittance > self.early_stop
+
+    def _known_inputs(self, features: Tensor) -> dict[str, Tensor]:
+        """The field's keyword inputs for the pass with gradients from the density pass's kept ``features``: the
+        plane features (``forward(..., encoding=)``)."""
+        return {"encoding": features}
 
     def _density_pass_features(self, rays: RayBundle) -> Callable | None:
         """The field's method whose features the density pass keeps for the pass after it, or None: in a render

@@ -115,6 +115,9 @@ PRESETS = {
 # synthetic validation, two seeds at 2.5 minutes, IoU +0.18/+0.04, static layer +4.7/+5.5 dB; cat.mp4 +0.48 dB
 # (screen static_fastdyn_shape_*_s31); with robust_until 0.25 as well the static layer fell 1.0/3.1 dB from that
 # dynamic_area_weight 1e-2 with that shape: 1e-3 halved the synthetic validation IoU (0.39/0.36 against 0.72/0.70, s31b)
+# dynamic_shares_space False: the dynamic field reading the static field's space planes (K-Planes' product, 16
+# channels) was mixed on the synthetic video (IoU -0.06/+0.04, static layer +2.6/-1.7 dB, seeds 0/1 at 2.5 minutes)
+# and lower on cat.mp4 (-0.32 dB pooled); plainly summed it scored as the separate fields do (s34, shared_space*)
 DECOMP_DYNAMIC = dict(resolutions=(32, 64, 128), channels=8, hidden=32, time_resolution=32, density_bias=-1.0)
 PRESETS["decomp"] = {
     "default": _with(FAST["default"], {"resolutions": (32, 64, 128), "channels": 16, "color_padding": 1e-3},
@@ -123,7 +126,8 @@ PRESETS["decomp"] = {
                      static_delay=0.0, robust_static=0.9, robust_until=0.5, robust_patch=1, robust_share=0.5,
                      robust_release=1.0, robust_final=1.0, time_smoothness_weight=1e-2, time_staticness_weight=0.0,
                      target_samples=2**15, steps_per_cell=2.0, dynamic_deformation=None, dynamic_track=None,
-                     dynamic_occupancy=True, dynamic_sparse_from=0.25, dynamic_threshold=1e-2),
+                     dynamic_occupancy=True, dynamic_sparse_from=0.25, dynamic_threshold=1e-2,
+                     dynamic_shares_space=False),
 }
 # shadow: a shadow darkens the static colour anywhere, so the dynamic field is looked up everywhere beside it
 PRESETS["decomp"]["shadow"] = _with(PRESETS["decomp"]["default"], shadow=True, dynamic_occupancy=False)

@@ -125,6 +125,11 @@ def _decomposition(values: dict, aabb: Tensor) -> nn.Module:
         dynamic = DeformedField(FastField(_fast_config(values["dynamic"]), aabb), TrackDeformation(int(track)))
     else:
         dynamic = FastField(_fast_config({**values["dynamic"], "aux_outputs": int(shadow)}), aabb)
+    if values.get("dynamic_shares_space"):  # the dynamic field's space planes are the static field's
+        if deformation or track:
+            raise InputError("decomp's dynamic_shares_space needs the space-time dynamic field; with "
+                             "dynamic_deformation or dynamic_track set, turn it off")
+        dynamic.share_space_planes(static)
     loss = DecompositionLoss(entropy=values["entropy_weight"], entropy_skew=values["entropy_skew"],
                              entropy_ramp=values["entropy_ramp"], dynamic_area=values["dynamic_area_weight"],
                              shadow=values["shadow_weight"] if shadow else 0.0,
@@ -189,7 +194,7 @@ def help_text() -> str:
 
 # Sampler settings added after runs were saved without them whose preset value changes the model's parts (its
 # state dict): a saved run that lacks one was trained without the part, so it gets this value, not the preset's.
-BEFORE_THEY_EXISTED = {"dynamic_occupancy": False, "exposure_cells": 0}
+BEFORE_THEY_EXISTED = {"dynamic_occupancy": False, "exposure_cells": 0, "dynamic_shares_space": False}
 
 
 @dataclass(frozen=True)

@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 import torch
 
-from geometry import InputError, RayBundle
+from geometry import InputError, RayBundle, packed_weights
 from models.decomposition import (
     DecomposedField,
     DecompositionLoss,
@@ -309,6 +309,44 @@ def test_robust_static_trains_each_field_from_its_own_render():
     assert "static_robust" not in late_losses and _grads(model, late_losses["rgb"], model.field.static) > 0
 
 
+def test_weighted_training_samples_include_those_the_static_fields_own_render_weighs():
+    """With ``train_min_weight`` the pass with gradients sees the samples whose full-render weight exceeds it,
+    and while the static field learns from its own render also those whose weight in that render does: behind a
+    dense dynamic blob the full render's weights are small where the static render's are not. Against a slow
+    per-ray reference; past robust_until the rule is the full render's alone."""
+    static = BlobField([0.0, 0.0, 0.5], 30.0, [1.0, 0.0, 0.0])
+    dynamic = BlobField([0.0, 0.0, -0.5], 40.0, [0.0, 1.0, 0.0])
+    loss = DecompositionLoss(robust_static=0.9, robust_until=0.5)
+    renderer = DecompositionRenderer(DecomposedField(static, dynamic), OccupancyGrid(BOX, 16), loss, 4.0,
+                                     update_every=0, early_stop=1e-4, train_min_weight=1e-4)
+    rays = _rays(16)
+    renderer.before_step(0, progress=0.0)
+    renderer.field.static_apart = True
+    ray_ids, t, sigma, features = renderer.march(rays, randomized=False,
+                                                 keep=renderer._density_pass_features(rays))
+    assert features is not None
+    static_sigma = features.source[features.order][:, 0]
+    positions = rays.origins[ray_ids] + t[:, None] * rays.directions[ray_ids]
+    torch.testing.assert_close(static_sigma, static.density(positions))
+    torch.testing.assert_close(sigma, static.density(positions) + dynamic.density(positions, rays.times[ray_ids]))
+    weights, transmittance, _ = packed_weights(sigma, torch.full_like(t, renderer.step_size), ray_ids)
+    keep = renderer._trained_samples(weights, transmittance, ray_ids, features)
+    expected = torch.zeros_like(keep)
+    for ray in ray_ids.unique():  # the reference: each ray's two renders, sample by sample
+        rows = (ray_ids == ray).nonzero()[:, 0]
+        full_t, alone_t = 1.0, 1.0
+        for row in rows.tolist():
+            alpha = 1 - math.exp(-float(sigma[row]) * renderer.step_size)
+            alpha_alone = 1 - math.exp(-float(static_sigma[row]) * renderer.step_size)
+            expected[row] = full_t * alpha > 1e-4 or alone_t * alpha_alone > 1e-4
+            full_t, alone_t = full_t * (1 - alpha), alone_t * (1 - alpha_alone)
+    assert torch.equal(keep, expected)
+    assert int(keep.sum()) > int((weights > 1e-4).sum())  # the static blob behind the dynamic one
+    renderer.field.static_apart = False  # past robust_until: the full render's weights alone
+    assert renderer._density_pass_features(rays) is None
+    assert torch.equal(renderer._trained_samples(weights, transmittance, ray_ids, None), weights > 1e-4)
+
+
 def test_the_static_fields_own_loss_sees_only_the_uniform_rays():
     """With rays drawn by error (``uniform`` marks the others) the static field's trimmed loss is the loss of the
     uniform rays alone, while the full render's loss keeps every ray."""
@@ -505,6 +543,46 @@ def test_mask_scores():
     assert scores["iou"] == pytest.approx(30 / 50) and scores["f1"] == pytest.approx(2 * 30 / 80)
     empty = torch.zeros_like(truth)
     assert mask_scores(empty, empty)["iou"] == 1.0 and scores["both_pixels"] == 30
+
+
+def test_a_dynamic_field_sharing_the_static_space_planes_is_their_product_with_its_time_planes():
+    """``dynamic_shares_space``: the dynamic field reads the static field's space planes (one set of parameters,
+    trained by both fields' losses) times its own space-time planes; a shape that does not match is refused."""
+    from models.planes import sample_plane_product, space_time_inputs
+    from models.presets import DECOMP_DYNAMIC
+
+    torch.manual_seed(0)
+    shared = {"dynamic_shares_space": True, "dynamic": {**DECOMP_DYNAMIC, "channels": 16}}
+    model = build_model(ModelConfig("decomp", overrides=shared), BOX)
+    static, dynamic = model.field.static, model.field.dynamic
+    assert dynamic.encoding is static.encoding
+    separate = build_model(ModelConfig("decomp", overrides={"dynamic": shared["dynamic"]}), BOX)
+    own_planes = sum(p.numel() for p in separate.field.dynamic.encoding.parameters())
+    assert sum(p.numel() for p in model.parameters()) == sum(p.numel() for p in separate.parameters()) - own_planes
+    points, times = torch.rand(50, 3) * 2 - 1, torch.rand(50, 1)
+    with torch.no_grad():
+        for planes in dynamic.time_planes.planes:
+            planes.uniform_(0.5, 1.5)
+        time_planes = [[planes] for planes in dynamic.time_planes.planes]
+        expected = sample_plane_product(*static.encoding.inputs(points)) * \
+            sample_plane_product(time_planes, dynamic.time_planes.coords(points, times * 2 - 1))
+        torch.testing.assert_close(sample_plane_product(*space_time_inputs(dynamic.encoding, dynamic.time_planes,
+                                                                           points, times)), expected)
+    # the dynamic field's density alone trains the shared space planes
+    dynamic.density(points, times).sum().backward()
+    assert all(p.grad is not None and p.grad.abs().sum() > 0 for p in static.encoding.parameters())
+    assert all(p.grad is None for p in static.density_mlp.parameters())
+    # a saved model loads back into the shared layout
+    copy = build_model(ModelConfig("decomp", overrides=shared), BOX)
+    copy.load_state_dict(model.state_dict())
+    assert copy.field.dynamic.encoding is copy.field.static.encoding
+    with torch.no_grad():
+        torch.testing.assert_close(copy.field.dynamic.density(points, times), dynamic.density(points, times))
+    with pytest.raises(InputError, match="same levels and channels"):
+        build_model(ModelConfig("decomp", overrides={"dynamic_shares_space": True}), BOX)
+    with pytest.raises(InputError, match="space-time dynamic field"):
+        build_model(ModelConfig("decomp", overrides={**shared, "dynamic_deformation": dict(
+            resolutions=(8, 16), channels=4, time_resolution=4, hidden=8)}), BOX)
 
 
 def test_space_only_render_of_fastdyn_is_the_field_while_its_time_planes_are_one():

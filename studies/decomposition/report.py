@@ -114,15 +114,16 @@ def cat_screen_rows(records: dict[str, dict]) -> list[str]:
     if not screens:
         return []
     rows = ["Screening on cat.mp4's validation frames (`bench/decomposition_screen.py --video cat`: every 7th "
-            "training frame held out, a time budget each, one run after another; the test frames above are not "
-            "used):", "",
+            "training frame held out, a time budget or a step count each, one run after another; the test frames "
+            "above are not used):", "",
             "| setting | tag | model | overrides | seed | minutes | steps | held-out frames | "
             "full PSNR (mean / pooled) | training PSNR |", "|---|---|---|---|---:|---:|---:|---:|---:|---:|"]
     for key, record in screens:
         m, overrides = record["metrics"], record.get("overrides") or {}
         changed = ", ".join(f"`{name}` {override_value(value)}" for name, value in overrides.items()) or "-"
+        minutes = f"{record['minutes']:g}" if record.get("minutes") else "-"
         rows.append(f"| `{record['setting']}` | {screen_tag(key, record)} | {record['model']} | {changed} | "
-                    f"{record['seed']} | {record['minutes']:g} | {record['steps']} | {m.get('num_images', '-')} | "
+                    f"{record['seed']} | {minutes} | {record['steps']} | {m.get('num_images', '-')} | "
                     f"{_fmt(m.get('psnr'))} / {_fmt(m.get('psnr_pooled'))} | {_fmt(record['train'].get('last_psnr'))} |")
     return rows + [""]
 
