@@ -71,6 +71,9 @@ SETTINGS = {
     "dynamic_grid_absolute": {"dynamic_occupancy": True, "dynamic_threshold": 1e-2},
     "dynamic_grid_absolute_from_0.25": {"dynamic_occupancy": True, "dynamic_threshold": 1e-2,
                                         "dynamic_sparse_from": 0.25},
+    # the dynamic grid in use from a tenth of training, not a quarter: a step before it costs 1.3-1.4x one after
+    # (cat.mp4, s34: 178-184 ms over the first quarter, 124-138 after)
+    "dynamic_sparse_from_0.1": {"dynamic_sparse_from": 0.1},
     # the dynamic field's area penalty a tenth of the preset's (cat.mp4: the dynamic layer stayed nearly empty)
     "area_1e-3": {"dynamic_area_weight": 1e-3},
     # the static field as wide as fastdyn's (16 channels a plane, not 8)
