@@ -119,13 +119,13 @@ SETTINGS = {
     "dynamic_time_8": {"dynamic": {**DECOMP_DYNAMIC, "time_resolution": 8}},
     "dynamic_time_12": {"dynamic": {**DECOMP_DYNAMIC, "time_resolution": 12}},
     "dynamic_time_24": {"dynamic": {**DECOMP_DYNAMIC, "time_resolution": 24}},
+    # gradients only for the samples that carry weight (fastdyn's train_min_weight 1e-4), now also those the
+    # static field's own render weighs while it learns from it (behind what moves): s30's 1e-4 screen dropped them
+    # (IoU -0.17/-0.09)
+    "min_weight_1e-4_static_alone": {"train_min_weight": 1e-4},
     # the dynamic field reads the static field's space planes (K-Planes' product of space and time planes, as
     # fastdyn's one field is): summed plainly, two fields with their own space planes fitted cat.mp4's frames as
     # well as fastdyn and scored 1.4 dB lower on new views (s30, plain_sum); 16 channels, the static field's
-    # gradients only for the samples that carry weight (fastdyn's train_min_weight 1e-4), now also those the
-    # static field's own render weighs while it learns from it (behind what moves): s30's 1e-4 screen dropped them
-    # (IoU -0.17/-0.09); a decomp step sees ~400 rays of ~86 samples on cat.mp4, fastdyn's thousands
-    "min_weight_1e-4_static_alone": {"train_min_weight": 1e-4},
     "shared_space": {"dynamic_shares_space": True, "dynamic": {**DECOMP_DYNAMIC, "channels": 16}},
     "shared_space_plain_sum": {"dynamic_shares_space": True, "dynamic": {**DECOMP_DYNAMIC, "channels": 16},
                                "train_min_weight": 1e-4, "dynamic_area_weight": 0.0, "entropy_weight": 0.0,

@@ -26,9 +26,9 @@ sys.path.insert(0, str(ROOT))
 from bench.cpu import cpu_record  # noqa: E402
 from bench.decomposition import RESULTS  # noqa: E402
 from geometry.errors import InputError  # noqa: E402
-from models.decomposition import iou_and_f1, mask_scores  # noqa: E402
 from pipeline.data.references import LayerReferences  # noqa: E402
 from pipeline.io import atomic_write_json  # noqa: E402
+from pipeline.metrics import iou_and_f1, mask_scores  # noqa: E402
 from pipeline.train_config import read_run_config  # noqa: E402
 
 THRESHOLDS = (0.1, 0.2, 0.3, 0.4, 0.5, 0.6, 0.7)

@@ -56,13 +56,11 @@ from torch import Tensor
 
 from geometry import RayBundle, alpha_from_density, packed_accumulate, packed_weights
 from geometry.errors import InputError
-from models.fast import FastField
 from models.field import FieldOutput, RadianceField, require_times, summed_regularizers
 from models.occupancy import OccupancyGrid
 from models.occupancy_renderer import OccupancyRenderer, Seen
 from models.rendering import LossConfig, RenderOutput, ray_squared_errors
 
-LAYERS = ("full", "static", "dynamic")
 ENTROPY_CLAMP = 1e-6  # H(x) is evaluated on x clamped into [eps, 1 - eps]: finite log and gradient at 0 and 1
 
 
@@ -272,9 +270,9 @@ class DecompositionRenderer(OccupancyRenderer):
         """In training while the static field learns from its own render, with ``train_min_weight``: the static
         density of every sample (:meth:`DecomposedField.density_and_static`); else none (no plane features are
         handed over)."""
-        if torch.is_grad_enabled() and self.early_stop > 0 and self._static_alone_trained():
-            return self.field.density_and_static
-        return None if torch.is_grad_enabled() else super()._density_pass_features(rays)
+        if torch.is_grad_enabled():
+            return self.field.density_and_static if self._static_alone_trained() else None
+        return super()._density_pass_features(rays)
 
     def _trained_samples(self, weights: Tensor, transmittance: Tensor, ray_ids: Tensor, features: Tensor | None
                          ) -> Tensor:
@@ -355,63 +353,3 @@ class DecompositionRenderer(OccupancyRenderer):
         """The static field's own render's error while it learns from it (robust_static): what it cannot explain,
         the moving object first, is where the batches lean, and so what the dynamic field sees most."""
         return ray_squared_errors(output.layers.get("static_alone_rgb", output.rgb).detach(), target)
-
-
-class SpaceOnlyField(RadianceField):
-    """K-Planes' "space-only" render of a dynamic plane field (``fastdyn``): its space-time planes read as 1, so
-    what is left is what every frame shares, the naive static layer a decomposition is compared with."""
-
-    def __init__(self, field: FastField):
-        super().__init__()
-        self.field = field
-
-    def forward(self, positions: Tensor, viewdirs: Tensor, times: Tensor | None = None) -> FieldOutput:
-        return self.field(positions, viewdirs, None, space_only=True)
-
-    def density(self, positions: Tensor, times: Tensor | None = None) -> Tensor:
-        return self.field.density(positions, None, space_only=True)
-
-
-def layer_renderer(renderer, layer: str):
-    """The renderer of one ``layer`` (``full``, ``static``, ``dynamic``) of a model, sharing its weights: for a
-    decomposition the static or the dynamic field alone through the model's grid; ``static`` of a ``fastdyn``
-    model is its space-only render (its own grid). Anything else has no layers but ``full``."""
-    if layer not in LAYERS:
-        raise InputError(f"unknown layer {layer!r}; choose one of: {', '.join(LAYERS)}")
-    if layer not in layers_of(renderer):
-        raise InputError(f"--layer {layer} needs the decomposition model (decomp)"
-                         f"{' or fastdyn' if layer == 'static' else ''}; this run has only the full render")
-    if layer == "full":
-        return renderer
-    if isinstance(renderer, DecompositionRenderer):
-        return renderer.over(renderer.field.static if layer == "static" else renderer.field.dynamic, own_grid=False)
-    return renderer.over(SpaceOnlyField(renderer.field), own_grid=True)
-
-
-def layers_of(renderer) -> tuple[str, ...]:
-    """The layers ``renderer`` can render (always ``full``): all three for a decomposition, ``static`` (the
-    space-only render) too for an occupancy renderer over a space-time plane field (fastdyn)."""
-    if isinstance(renderer, DecompositionRenderer):
-        return LAYERS
-    field = getattr(renderer, "field", None)
-    if isinstance(renderer, OccupancyRenderer) and isinstance(field, FastField) and field.time_planes is not None:
-        return ("full", "static")
-    return ("full",)
-
-
-def iou_and_f1(both: float, true: float, predicted: float) -> dict[str, float]:
-    """IoU and F1 from pixel counts: ``both`` in both masks, ``true`` and ``predicted`` in each (of one image,
-    or summed over a split for the pooled scores); both 1 when both masks are empty (nothing to find, nothing
-    found)."""
-    either, total = true + predicted - both, true + predicted
-    return {"iou": both / either if either else 1.0, "f1": 2 * both / total if total else 1.0}
-
-
-def mask_scores(predicted: Tensor, truth: Tensor) -> dict[str, float]:
-    """IoU and F1 of boolean masks (any shape): ``|P & T| / |P | T|`` and ``2 |P & T| / (|P| + |T|)``, and the
-    pixel counts they come from."""
-    p, t = predicted.bool(), truth.bool()
-    both, true, guessed = int((p & t).sum()), int(t.sum()), int(p.sum())
-    return {**iou_and_f1(float(both), float(true), float(guessed)),
-            "true_pixels": true, "predicted_pixels": guessed, "both_pixels": both}
-

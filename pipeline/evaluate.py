@@ -19,7 +19,7 @@ from torch import Tensor
 
 from geometry import Cameras, InputError, image_rays
 from models import fused
-from models.decomposition import iou_and_f1, layer_renderer, layers_of, mask_scores
+from models.layers import layer_renderer, layers_of
 from models.registry import build_model
 from models.rendering import RenderOutput, render_chunked
 from pipeline.data.datasets import Dataset, load_dataset
@@ -27,7 +27,7 @@ from pipeline.data.images import encode_rgb
 from pipeline.data.references import LayerReferences
 from pipeline.distributed import Rendezvous, process_group
 from pipeline.io import atomic_write_bytes, atomic_write_json
-from pipeline.metrics import mse, mse_to_psnr, pooled_psnr
+from pipeline.metrics import iou_and_f1, mask_scores, mse, mse_to_psnr, pooled_psnr
 from pipeline.outputs import locked, staged_output
 from pipeline.progress import progress
 from pipeline.run import load_checkpoint, load_weights

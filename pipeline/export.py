@@ -29,7 +29,7 @@ from torch import Tensor
 
 from geometry import Cameras, InputError, image_rays
 from geometry.errors import require_choice
-from models.decomposition import layer_renderer, layers_of
+from models.layers import layer_renderer, layers_of
 from models.rendering import RenderOutput
 from pipeline.evaluate import DEFAULT_CHUNK, LoadedRun, render_view, run_for_rendering
 from pipeline.io import atomic_write_json, write_ply

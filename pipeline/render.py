@@ -16,8 +16,8 @@ from torch import Tensor
 
 from geometry import Cameras, InputError, OrbitSpec, arc, captured_arc_deg, orbit, orbit_from_cameras
 from geometry.errors import require_choice
-from models.decomposition import LAYERS, layer_renderer, layers_of
 from models.dynamic import canonical_renderer
+from models.layers import LAYERS, layer_renderer, layers_of
 from models.registry import deformation_models
 from pipeline.data.images import save_rgb
 from pipeline.distributed import Rendezvous

@@ -15,7 +15,7 @@ import torch
 from torch import Tensor
 
 from geometry import Cameras, c2w_to_viser, image_rays, pinhole_from_fov, vertical_fov, viser_to_c2w
-from models.decomposition import layer_renderer, layers_of
+from models.layers import layer_renderer, layers_of
 from pipeline.evaluate import LoadedRun, colorize_depth
 
 OUTPUTS = ("rgb", "depth", "opacity")

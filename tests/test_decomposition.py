@@ -14,10 +14,6 @@ from models.decomposition import (
     DecomposedField,
     DecompositionLoss,
     DecompositionRenderer,
-    SpaceOnlyField,
-    layer_renderer,
-    layers_of,
-    mask_scores,
     masked_mse,
     ramped,
     skewed_binary_entropy,
@@ -25,9 +21,11 @@ from models.decomposition import (
     trimmed_mse,
 )
 from models.field import FieldOutput, RadianceField
+from models.layers import SpaceOnlyField, layer_renderer, layers_of
 from models.occupancy import OccupancyGrid
 from models.occupancy_renderer import OccupancyRenderer
 from models.registry import ModelConfig, build_model
+from pipeline.metrics import mask_scores
 
 BOX = torch.tensor([[-1.0, -1.0, -1.0], [1.0, 1.0, 1.0]])
 

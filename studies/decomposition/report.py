@@ -121,11 +121,15 @@ def cat_screen_rows(records: dict[str, dict]) -> list[str]:
     for key, record in screens:
         m, overrides = record["metrics"], record.get("overrides") or {}
         changed = ", ".join(f"`{name}` {override_value(value)}" for name, value in overrides.items()) or "-"
-        minutes = f"{record['minutes']:g}" if record.get("minutes") else "-"
         rows.append(f"| `{record['setting']}` | {screen_tag(key, record)} | {record['model']} | {changed} | "
-                    f"{record['seed']} | {minutes} | {record['steps']} | {m.get('num_images', '-')} | "
+                    f"{record['seed']} | {budget_minutes(record)} | {record['steps']} | {m.get('num_images', '-')} | "
                     f"{_fmt(m.get('psnr'))} / {_fmt(m.get('psnr_pooled'))} | {_fmt(record['train'].get('last_psnr'))} |")
     return rows + [""]
+
+
+def budget_minutes(record: dict) -> str:
+    """A screen's time budget in minutes, or "-" for one trained a step count."""
+    return f"{record['minutes']:g}" if record.get("minutes") else "-"
 
 
 def screen_tag(key: str, record: dict) -> str:
@@ -159,9 +163,8 @@ def screen_rows(records: dict[str, dict]) -> list[str]:
         resolved = record.get("resolved", {**EARLIER_PRESET, **record.get("overrides", {})})
         values = " | ".join(f"{resolved.get(key, EARLIER_PRESET[key]):g}" for key in SCREENED)
         m = record["metrics"]
-        minutes = f"{record['minutes']:g}" if record.get("minutes") else "-"
         dynamic = dynamic_field_label(resolved)
-        rows.append(f"| `{record['setting']}` | {screen_tag(key, record)} | {record['seed']} | {minutes} | "
+        rows.append(f"| `{record['setting']}` | {screen_tag(key, record)} | {record['seed']} | {budget_minutes(record)} | "
                     f"{record['steps']} | {values} | {static_field_label(resolved)} | {dynamic} | "
                     f"{_fmt(m.get('mask_iou'), 3)} | {_fmt(m.get('static_psnr'))} | {_fmt(m.get('psnr'))} |")
     return rows
