@@ -73,6 +73,9 @@ PRESETS = {
     # train_min_weight 1e-4 (default): gradients only for the samples that carry weight, steps of 2^15 of them
     # (on held-out times at 15 minutes level with every sample to +0.1 dB on jumpingjacks and hook, with 2.0-2.3x
     # the rays a second; at 5 minutes +0.21 dB, and 2^13 samples a step +0.34 there but level at 15 minutes)
+    # distortion_weight 1e-3: mip-NeRF 360's distortion loss; on val at 15 minutes beside the preset the same day,
+    # pooled: jumpingjacks +0.23 dB, hook +0.02, standup -0.07, bouncingballs +0.74 and +0.05 (two days): +0.14 on
+    # average over the four scenes (the six-scene headline with it: docs/experiments.md, session 35)
     "fastdyn": {name: _with(preset, {"time_resolution": 32,
                                      **({"resolutions": (32, 64, 128), "channels": 16,
                                          "color_padding": 1e-3, "color_leak": 1e-2, "level_ramp": 0.3}
@@ -82,6 +85,7 @@ PRESETS = {
                             target_samples=2**15,
                             train_min_weight=1e-4 if name == "default" else preset["train_min_weight"],
                             steps_per_cell=2.0 if name == "default" else preset["steps_per_cell"],
+                            distortion_weight=1e-3 if name == "default" else preset["distortion_weight"],
                             time_jitter=0.0, time_jitter_until=None)
                 for name, preset in FAST.items()},
     # fastdef: the static fast field (canonical) seen through a grid deformation, at fastdyn's sampling and
