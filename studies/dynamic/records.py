@@ -3,8 +3,7 @@ read as they are, and the few facts the tables need from them.
 
 - ``bench/results/dynamic/<model>_<scene>[_<tag>].json``: no tag, the headline runs; ``interp``: time
   interpolation; ``abl-*``/``tune-*``: ablations and tuning runs; ``ab-*``/``tune15-*``: 15-minute single changes;
-  ``no-distortion-s28``/``level-ramp-s27``/``weighted``/``every-sample``/``ch8``/``grid-sample``: earlier headline
-  runs kept when the preset, the kernel or the day moved on;
+  the tags of ``HEADLINE_COPIES``: earlier headline runs kept when the preset, the kernel or the day moved on;
 - ``bench/results/colour_health/<run>.json``: where a run's colour logits sit.
 """
 
@@ -25,13 +24,17 @@ MODELS = dynamic_models()  # the registry's dynamic models, in its order: the he
 PAPER_MODELS = ("tnerf", "dnerf")  # the published models, run here at the same budget
 SCENES = tuple(PUBLISHED)  # the published table's scenes, in its order: the headline table's rows
 NEW_MODEL = "fastdyn"
-# The preset's earlier headline runs, kept under these tags when the headline moved on, newest first:
-# `no-distortion-s28`, the runs of session 28 (before `distortion_weight` 1e-3), on a day this machine ran faster;
-# `level-ramp-s27`, the same preset's runs of session 27, on a day this machine ran slower (before the compiled
-# passes without gradients); `weighted`, the runs with every plane level trained from the first step (before
-# `level_ramp`); `every-sample`, the runs that trained every sample a ray marched (before `train_min_weight`);
-# `ch8`, the fused kernel's runs with 8 channels a plane; `grid-sample`, those from before the fused kernel.
-HEADLINE_COPIES = ("no-distortion-s28", "level-ramp-s27", "weighted", "every-sample", "ch8", "grid-sample")
+# The preset's earlier headline runs, kept under these tags when the headline moved on, newest first, each with
+# what it was (the 15-minute comparisons' caption names them with these words)
+HEADLINE_COPIES = {
+    "no-distortion-s28": "the runs of session 28, before the distortion loss, on a faster day",
+    "level-ramp-s27": "the preset's runs of session 27, on a slower day and before the compiled passes without "
+                      "gradients",
+    "weighted": "the runs with every plane level trained from the first step, before `level_ramp`",
+    "every-sample": "the runs that trained on every sample a ray marched, before `train_min_weight`",
+    "ch8": "the fused kernel's runs with 8 channels a plane",
+    "grid-sample": "the runs before the fused kernel",
+}
 DEAD_SHARE = 0.5  # a run whose dense points' colour logits are mostly beyond the live range has lost its colour
 
 

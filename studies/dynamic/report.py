@@ -12,7 +12,15 @@ from pathlib import Path
 from geometry.errors import InputError
 from pipeline.io import atomic_write_bytes
 from studies.dynamic.figures import current_renders, psnr_over_time_figure, renders_figure, video_strip
-from studies.dynamic.records import NEW_MODEL, PAPER_MODELS, SCENES, load_colour_health, load_results, pick
+from studies.dynamic.records import (
+    HEADLINE_COPIES,
+    NEW_MODEL,
+    PAPER_MODELS,
+    SCENES,
+    load_colour_health,
+    load_results,
+    pick,
+)
 from studies.dynamic.tables import (
     camera_motion_rows,
     colour_rows,
@@ -137,13 +145,9 @@ def run_sections(results: list[dict], root: Path) -> list[str]:
                  "Single changes at the headline budget (`bench/dynamic.py --tag ab-... | tune15-... --overrides "
                  "...`), all 20 evaluation views, to compare with each other and with the preset's run of their "
                  "scene that differs only by the run's overrides and was made with the same plane kernel: the headline, "
-                 "or the kept copy of the headline they were made against (`no-distortion-s28`: the runs of session "
-                 "28, before the distortion loss, on a faster day; `level-ramp-s27`: the preset's runs of "
-                 "session 27, on a slower day and before the compiled passes without gradients; `weighted`: the runs "
-                 "with every plane level "
-                 "trained from the first step, before `level_ramp`; `every-sample`: the runs that trained on "
-                 "every sample a ray marched, before `train_min_weight`; `ch8`: the fused kernel's runs with 8 "
-                 "channels a plane; `grid-sample`: the runs before the fused kernel). This machine's speed drifts (the "
+                 "or the kept copy of the headline they were made against ("
+                 + "; ".join(f"`{tag}`: {what}" for tag, what in HEADLINE_COPIES.items())
+                 + "). This machine's speed drifts (the "
                  "same late step took 176 and 248 ms hours apart): compare the steps too.", "", *comparisons, ""]
     validation = variant_rows(results, "tune15-heldout-")
     if validation:
