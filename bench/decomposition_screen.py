@@ -123,6 +123,15 @@ SETTINGS = {
     # static field's own render weighs while it learns from it (behind what moves): s30's 1e-4 screen dropped them
     # (IoU -0.17/-0.09)
     "min_weight_1e-4_static_alone": {"train_min_weight": 1e-4},
+    # the pixel mask's entropy with its peak at 1/2 (the sample entropy keeps k = 2): a pixel the dynamic field
+    # holds at 0.6-0.7, under a static haze, is pushed to 1, not to 0
+    "mask_skew_1": {"mask_entropy_skew": 1.0},
+    # the static haze in front of what the dynamic field shows (DecompositionLoss.veil)
+    "veil_1e-2": {"veil_weight": 1e-2},
+    "veil_1e-1": {"veil_weight": 1e-1},
+    # the veil from the second half on (DecompositionLoss.veil_from), once the dynamic field has found its place
+    "veil_1e-1_from_0.5": {"veil_weight": 1e-1, "veil_from": 0.5},
+    "veil_1e-2_from_0.5": {"veil_weight": 1e-2, "veil_from": 0.5},
     # the dynamic field reads the static field's space planes (K-Planes' product of space and time planes, as
     # fastdyn's one field is): summed plainly, two fields with their own space planes fitted cat.mp4's frames as
     # well as fastdyn and scored 1.4 dB lower on new views (s30, plain_sum); 16 channels, the static field's

@@ -116,6 +116,21 @@ def packed_median_depth(t: Tensor, dt: Tensor, transmittance: Tensor, alpha: Ten
     return torch.zeros(num_rays, 1, dtype=t.dtype, device=t.device).index_add(0, ray_ids[crossing], depth[:, None])
 
 
+def packed_before(values: Tensor, ray_ids: Tensor) -> Tensor:
+    """``[M]``: for each packed sample, the sum of ``values [M]`` over the same ray's earlier samples (``j < i``;
+    0 at a ray's first sample). ``ray_ids [M]`` sorted ascending."""
+    running = values.cumsum(dim=0) - values
+    return running - running[segment_starts(ray_ids)]
+
+
+def packed_from(values: Tensor, ray_ids: Tensor, num_rays: int) -> Tensor:
+    """``[M]``: for each packed sample, the sum of ``values [M]`` over it and the same ray's later samples
+    (``j >= i``), in float64 as :func:`packed_transmittance`, returned in ``values``' dtype."""
+    v = values.double()
+    total = torch.zeros(num_rays, dtype=v.dtype, device=v.device).index_add(0, ray_ids, v)
+    return (total[ray_ids] - packed_before(v, ray_ids)).to(values.dtype)
+
+
 def packed_distortion(weights: Tensor, distances: Tensor, interval: float, ray_ids: Tensor, num_rays: int) -> Tensor:
     """Mip-NeRF 360's distortion loss of each ray ``[num_rays]`` for packed samples at world ``distances [M]``
     along their rays (ascending within a ray), each the middle of an ``interval``-long step:
@@ -124,13 +139,7 @@ def packed_distortion(weights: Tensor, distances: Tensor, interval: float, ray_i
     linear time: ``2 sum_i w_i (s_i W_i - S_i)`` with ``W_i, S_i`` the ray's sums of ``w_j`` and ``w_j s_j`` over
     ``j < i`` (running sums in float64, as :func:`packed_transmittance`)."""
     w, s = weights.double(), distances.double()
-    starts = segment_starts(ray_ids)
-
-    def before(values: Tensor) -> Tensor:  # sum over the same ray's earlier samples
-        running = values.cumsum(dim=0) - values
-        return running - running[starts]
-
-    pairs = 2.0 * w * (s * before(w) - before(w * s))
+    pairs = 2.0 * w * (s * packed_before(w, ray_ids) - packed_before(w * s, ray_ids))
     per_sample = (pairs + w * w * (interval / 3.0)).to(weights.dtype)
     return torch.zeros(num_rays, dtype=weights.dtype, device=weights.device).index_add(0, ray_ids, per_sample)
 

@@ -54,7 +54,7 @@ from dataclasses import dataclass
 import torch
 from torch import Tensor
 
-from geometry import RayBundle, alpha_from_density, packed_accumulate, packed_weights
+from geometry import RayBundle, alpha_from_density, packed_accumulate, packed_from, packed_weights
 from geometry.errors import InputError
 from models.field import FieldOutput, RadianceField, require_times, summed_regularizers
 from models.occupancy import OccupancyGrid
@@ -210,6 +210,12 @@ class DecompositionLoss:
     shadow: float = 1e-1  # rendered squared shadow (with the shadow field only)
     persistence: float = 0.0  # > 0: the dynamic opacity that is there at two times (see DecompositionRenderer)
     mask_entropy: float = 0.0  # skewed binary entropy of each pixel's mask (D²NeRF's pixel blend loss), ramped too
+    mask_entropy_skew: float | None = None  # its k; None: entropy_skew's
+    # the static opacity in front of (or at) what the dynamic field shows, sum_i T_i alpha_s,i sum_{j>=i} w_d,j
+    # (T and the dynamic weights held fixed): what moves is not seen through a static haze
+    veil: float = 0.0
+    veil_from: float = 0.0  # the veil weighs nothing before this fraction of training (while the dynamic field
+    # still spreads over the whole scene, a veil from the start empties the static field: screen veil_1e-1, s36)
     static_delay: float = 0.0  # the static field learns nothing over this first fraction of training
     # with a dynamic occupancy grid (DecomposedField.dynamic_grid): from this fraction of training on, the dynamic
     # field is looked up only in the grid's occupied cells; before it, everywhere, so it can take what moves
@@ -296,6 +302,7 @@ class DecompositionRenderer(OccupancyRenderer):
         static_rgb = extras["static_rgb"].float()
         delta = torch.full_like(sigma_s, self.step_size)
         transmittance, layers, terms = seen.transmittance, {}, {}
+        sigma_s_trained = sigma_s  # the static density before the robust static field's detach below
         if torch.is_grad_enabled() and self.field.static_apart:
             # the static field learns from its own render alone (losses), the full render trains the dynamic one:
             # the field's total density already held the static part detached, so ``transmittance`` does too
@@ -316,7 +323,12 @@ class DecompositionRenderer(OccupancyRenderer):
             # weighted by what each sample adds to its pixel: empty space, where either field is free to be
             # anything, does not dilute the term at the surfaces that are seen
             terms["entropy"] = packed_accumulate(seen.weights.detach() * entropy, seen.ray_ids, num_rays).mean()
-            terms["mask_entropy"] = skewed_binary_entropy(mask.clamp(0, 1), self.decomposition.entropy_skew).mean()
+            mask_skew = self.decomposition.mask_entropy_skew or self.decomposition.entropy_skew
+            terms["mask_entropy"] = skewed_binary_entropy(mask.clamp(0, 1), mask_skew).mean()
+            if self.decomposition.veil > 0:
+                shown_behind = packed_from(weights_d.detach(), seen.ray_ids, num_rays)
+                veil = transmittance.detach() * alpha_from_density(sigma_s_trained, delta) * shown_behind
+                terms["veil"] = packed_accumulate(veil, seen.ray_ids, num_rays).mean()
             terms["dynamic_area"] = mask.mean()
             if "dynamic_density_elsewhen" in extras:  # what the dynamic field holds at both times is static
                 persistent = alpha_from_density(torch.minimum(sigma_d, extras["dynamic_density_elsewhen"].float()), delta)
@@ -344,7 +356,8 @@ class DecompositionRenderer(OccupancyRenderer):
         weights = {"entropy": ramped(d.entropy, d.entropy_ramp, self.progress), "dynamic_area": d.dynamic_area,
                    "shadow": d.shadow, "persistence": d.persistence,
                    "mask_entropy": ramped(d.mask_entropy, d.entropy_ramp, self.progress),
-                   "static_distortion": self.loss.distortion}
+                   "static_distortion": self.loss.distortion,
+                   "veil": d.veil if self.progress >= d.veil_from else 0.0}
         losses.update({name: weights[name] * value for name, value in output.terms.items()
                        if weights.get(name, 0) > 0})
         return losses

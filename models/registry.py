@@ -134,6 +134,8 @@ def _decomposition(values: dict, aabb: Tensor) -> nn.Module:
                              entropy_ramp=values["entropy_ramp"], dynamic_area=values["dynamic_area_weight"],
                              shadow=values["shadow_weight"] if shadow else 0.0,
                              persistence=values["persistence_weight"], mask_entropy=values["mask_entropy_weight"],
+                             mask_entropy_skew=values["mask_entropy_skew"], veil=values["veil_weight"],
+                             veil_from=values["veil_from"],
                              static_delay=values["static_delay"], robust_static=values["robust_static"],
                              robust_until=values["robust_until"], robust_patch=values["robust_patch"],
                              robust_share=values["robust_share"], robust_release=values["robust_release"],

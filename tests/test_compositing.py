@@ -14,7 +14,9 @@ from geometry import (
     composite_rgb,
     deltas_from_t,
     packed_accumulate,
+    packed_before,
     packed_distortion,
+    packed_from,
     packed_median_depth,
     packed_weights,
     segment_starts,
@@ -124,6 +126,21 @@ def test_packed_compositing_matches_the_dense_layout_ray_by_ray():
             dense_color.sum().backward()
             torch.testing.assert_close(flat_sigma.grad[offset:offset + n], s.grad, atol=1e-6, rtol=1e-4)
         offset += n
+
+
+def test_packed_sums_before_and_from_each_sample_stay_within_its_ray():
+    """Against per-ray loops on rays of different lengths (one empty): the sum over the earlier samples, and
+    over the sample itself and the later ones; each ray's first sample has nothing before it, its last only
+    itself from it."""
+    lengths = [3, 0, 1, 4]
+    values = torch.tensor([1.0, 2.0, 4.0, 8.0, 16.0, 32.0, 64.0, 128.0])
+    ray_ids = torch.cat([torch.full((n,), i) for i, n in enumerate(lengths)])
+    before = packed_before(values, ray_ids)
+    from_here = packed_from(values, ray_ids, len(lengths))
+    torch.testing.assert_close(before, torch.tensor([0.0, 1.0, 3.0, 0.0, 0.0, 16.0, 48.0, 112.0]))
+    torch.testing.assert_close(from_here, torch.tensor([7.0, 6.0, 4.0, 8.0, 240.0, 224.0, 192.0, 128.0]))
+    assert from_here.dtype == values.dtype
+    torch.testing.assert_close(before + from_here, torch.tensor([7.0, 7.0, 7.0, 8.0, 240.0, 240.0, 240.0, 240.0]))
 
 
 def test_packed_distortion_is_the_double_sum_ray_by_ray_and_its_analytic_values():

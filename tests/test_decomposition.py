@@ -4,6 +4,7 @@ single-field formula, each loss at known values, the mask metrics, the layers, a
 from __future__ import annotations
 
 import math
+from dataclasses import replace
 
 import numpy as np
 import pytest
@@ -175,11 +176,54 @@ def test_training_terms_and_their_weights():
     assert float(out.terms["entropy"]) == pytest.approx(h * float(out.opacity.mean()), abs=1e-5)
     assert float(out.terms["dynamic_area"]) == pytest.approx(float(out.layers["mask"].mean()), abs=1e-6)
     expected_mask_entropy = skewed_binary_entropy(out.layers["mask"].detach(), 2.0).mean()
-    assert float(out.terms["mask_entropy"]) == pytest.approx(float(expected_mask_entropy), abs=1e-6)
+    assert float(out.terms["mask_entropy"].detach()) == pytest.approx(float(expected_mask_entropy), abs=1e-6)
     losses = renderer.losses(out, torch.zeros(rays.shape[0], 3))
     assert float(losses["entropy"]) == pytest.approx(2.0 * float(out.terms["entropy"]))
     assert float(losses["dynamic_area"]) == pytest.approx(3.0 * float(out.terms["dynamic_area"]))
     assert "shadow" not in losses and "shadow" not in out.terms
+
+
+def test_the_veil_is_the_static_opacity_in_front_of_what_the_dynamic_field_shows_and_moves_only_the_static_field():
+    """Against a loop over each ray's samples, sum_i T_i alpha_s,i sum_{j>=i} T_j alpha_d,j, averaged over the
+    rays; with the robust static field's detach its gradient still reaches the static field only, and nothing
+    of it is left where the dynamic field is empty. The mask entropy takes its own skew when given one."""
+    torch.manual_seed(0)
+    model = build_model(ModelConfig("decomp", overrides={"robust_static": 0.9, "veil_weight": 2.0,
+                                                         "mask_entropy_skew": 1.0}), BOX)
+    assert model.decomposition.veil == 2.0 and model.decomposition.mask_entropy_skew == 1.0
+    renderer = DecompositionRenderer(model.field, OccupancyGrid(BOX, 16), model.decomposition, 4.0,
+                                     update_every=0, early_stop=0.0)
+    rays = _rays()
+    out = renderer(rays, randomized=False, background=torch.ones(3))
+    with torch.no_grad():
+        ray_ids, t, _, _ = renderer.march(rays, randomized=False)
+        delta, expected = renderer.step_size, []
+        for r in range(rays.shape[0]):
+            points = rays.origins[r] + t[ray_ids == r][:, None] * rays.directions[r]
+            field = model.field(points, rays.viewdirs[r].expand_as(points), rays.times[r].expand(len(points), 1))
+            sigma_s, sigma_d = (field.extras[k].double() for k in ("static_density", "dynamic_density"))
+            a_s, a_d = 1 - torch.exp(-sigma_s * delta), 1 - torch.exp(-sigma_d * delta)
+            transmittance = torch.exp(-torch.cumsum((sigma_s + sigma_d) * delta, 0) + (sigma_s + sigma_d) * delta)
+            shown = transmittance * a_d
+            expected.append(float((transmittance * a_s * shown.flip(0).cumsum(0).flip(0)).sum()))
+    assert float(out.terms["veil"].detach()) == pytest.approx(float(np.mean(expected)), rel=1e-4, abs=1e-7)
+    assert float(out.terms["veil"].detach()) > 0
+    expected_mask_entropy = skewed_binary_entropy(out.layers["mask"].detach(), 1.0).mean()
+    assert float(out.terms["mask_entropy"].detach()) == pytest.approx(float(expected_mask_entropy), abs=1e-6)
+    losses = renderer.losses(out, torch.zeros(rays.shape[0], 3))
+    assert float(losses["veil"]) == pytest.approx(2.0 * float(out.terms["veil"]))
+    assert _grads(model, losses["veil"], model.field.static) > 0
+    assert _grads(model, losses["veil"], model.field.dynamic) == 0
+    # with veil_from, nothing of it before that fraction of training, all of it from there on
+    renderer.decomposition = replace(renderer.decomposition, veil_from=0.5)
+    renderer.progress = 0.4
+    assert "veil" not in renderer.losses(out, torch.zeros(rays.shape[0], 3))
+    renderer.progress = 0.5
+    assert float(renderer.losses(out, torch.zeros(rays.shape[0], 3))["veil"]) == pytest.approx(float(losses["veil"]))
+    # no dynamic density, nothing for a static haze to veil
+    static = BlobField([0.0, 0.0, 0.2], 6.0, [0.9, 0.2, 0.1])
+    alone = _renderer(static, BlobField([0.0, 0.0, 0.0], 0.0, [0.0, 0.0, 1.0]), DecompositionLoss(veil=1.0))
+    assert float(alone(rays, randomized=False, background=torch.ones(3)).terms["veil"]) == 0.0
 
 
 def test_shadow_darkens_only_the_static_colour_and_is_penalised():
