@@ -76,6 +76,8 @@ PRESETS = {
     # distortion_weight 1e-3: mip-NeRF 360's distortion loss; on val at 15 minutes beside the preset the same day,
     # pooled: jumpingjacks +0.23 dB, hook +0.02, standup -0.07, bouncingballs +0.74 and +0.05 (two days): +0.14 on
     # average over the four scenes (the six-scene headline with it: docs/experiments.md, session 35)
+    # adam_eps 1e-8 (fast's): instant-ngp's 1e-15, a 2-6x larger step for the planes, on val at 15 minutes beside
+    # the preset the same day: jumpingjacks +0.02 dB pooled, hook -0.19 (session 37)
     "fastdyn": {name: _with(preset, {"time_resolution": 32,
                                      **({"resolutions": (32, 64, 128), "channels": 16,
                                          "color_padding": 1e-3, "color_leak": 1e-2, "level_ramp": 0.3}
