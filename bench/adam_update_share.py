@@ -24,9 +24,12 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 from bench.cpu import cpu_record  # noqa: E402
-from pipeline.evaluate import load_run  # noqa: E402
+from models.registry import build_model  # noqa: E402
 from pipeline.io import atomic_write_json  # noqa: E402
 from pipeline.run import load_checkpoint  # noqa: E402
+from pipeline.train_config import read_run_config  # noqa: E402
+
+UNIT_BOX = torch.tensor([[-1.0, -1.0, -1.0], [1.0, 1.0, 1.0]])
 
 
 def update_share(scale: torch.Tensor, eps: float) -> float:
@@ -37,19 +40,23 @@ def update_share(scale: torch.Tensor, eps: float) -> float:
 
 
 def shares(run: Path, eps_values: list[float]) -> dict:
-    model = load_run(run, "cpu").model  # its parameters in the order the optimiser was given them
+    # the run's model built only for its parameters' names, in the order the optimiser was given them (the scene's
+    # box changes no parameter, so the dataset is not read)
+    parameters = list(build_model(read_run_config(run).model_config, UNIT_BOX).named_parameters())
     checkpoint = load_checkpoint(run, torch.device("cpu"))
     optimizer = checkpoint["optimizer"]
     group = optimizer["param_groups"][0]
     beta2 = group["betas"][1]
-    names = [name for name, _ in model.named_parameters()]
-    if len(names) != len(group["params"]):
-        raise SystemExit(f"error: the optimiser holds {len(group['params'])} tensors, the model {len(names)}")
+    if len(parameters) != len(group["params"]):
+        raise SystemExit(f"error: the optimiser holds {len(group['params'])} tensors, the model {len(parameters)}")
     tensors = []
-    for name, index in zip(names, group["params"]):
+    for (name, parameter), index in zip(parameters, group["params"]):
         state = optimizer["state"].get(index)
         if state is None:
             continue
+        if state["exp_avg_sq"].shape != parameter.shape:
+            raise SystemExit(f"error: {name} is {tuple(parameter.shape)} in the model, "
+                             f"{tuple(state['exp_avg_sq'].shape)} in the optimiser")
         step = float(state["step"])
         scale = (state["exp_avg_sq"].double() / (1 - beta2**step)).sqrt().flatten()
         sample = scale[torch.randperm(scale.numel(), generator=torch.Generator().manual_seed(0))[:1_000_000]]

@@ -131,7 +131,6 @@ SETTINGS = {
     "veil_1e-1": {"veil_weight": 1e-1},
     # the veil from the second half on (DecompositionLoss.veil_from), once the dynamic field has found its place
     "veil_1e-1_from_0.5": {"veil_weight": 1e-1, "veil_from": 0.5},
-    "veil_1e-2_from_0.5": {"veil_weight": 1e-2, "veil_from": 0.5},
     # the dynamic field reads the static field's space planes (K-Planes' product of space and time planes, as
     # fastdyn's one field is): summed plainly, two fields with their own space planes fitted cat.mp4's frames as
     # well as fastdyn and scored 1.4 dB lower on new views (s30, plain_sum); 16 channels, the static field's

@@ -234,6 +234,11 @@ class DecompositionLoss:
     # trimmed (the trim found what moves; it would keep dropping the hardest detail too). 1: never
     robust_release: float = 1.0
 
+    @property
+    def pixel_entropy_skew(self) -> float:
+        """The mask entropy's k: its own when given, else the per-sample entropy's."""
+        return self.entropy_skew if self.mask_entropy_skew is None else self.mask_entropy_skew
+
 
 class DecompositionRenderer(OccupancyRenderer):
     """The occupancy renderer over a :class:`DecomposedField`: one grid (the union of both fields' densities),
@@ -323,8 +328,7 @@ class DecompositionRenderer(OccupancyRenderer):
             # weighted by what each sample adds to its pixel: empty space, where either field is free to be
             # anything, does not dilute the term at the surfaces that are seen
             terms["entropy"] = packed_accumulate(seen.weights.detach() * entropy, seen.ray_ids, num_rays).mean()
-            mask_skew = self.decomposition.mask_entropy_skew or self.decomposition.entropy_skew
-            terms["mask_entropy"] = skewed_binary_entropy(mask.clamp(0, 1), mask_skew).mean()
+            terms["mask_entropy"] = skewed_binary_entropy(mask.clamp(0, 1), self.decomposition.pixel_entropy_skew).mean()
             if self.decomposition.veil > 0:
                 shown_behind = packed_from(weights_d.detach(), seen.ray_ids, num_rays)
                 veil = transmittance.detach() * alpha_from_density(sigma_s_trained, delta) * shown_behind
