@@ -128,6 +128,13 @@ SETTINGS = {
     "mask_skew_1": {"mask_entropy_skew": 1.0},
     # the static haze in front of what the dynamic field shows (DecompositionLoss.veil)
     "veil_1e-2": {"veil_weight": 1e-2},
+    # the dynamic field's grid per stretch of the clip (OccupancyGrid time bins): at a time, the dynamic field only
+    # near where it was in that stretch, not anywhere the sphere passes over the clip
+    "dynamic_bins_8": {"dynamic_time_bins": 8},
+    "dynamic_bins_16": {"dynamic_time_bins": 16},
+    # the renderer's grid per eighth of the clip (fastdyn's time bins, session 38): fewer samples where the sphere
+    # is at other times
+    "bins_8": {"time_bins": 8},
     "veil_1e-1": {"veil_weight": 1e-1},
     # the veil from the second half on (DecompositionLoss.veil_from), once the dynamic field has found its place
     "veil_1e-1_from_0.5": {"veil_weight": 1e-1, "veil_from": 0.5},

@@ -178,7 +178,7 @@ class DecomposedField(RadianceField):
         static = self.static.density(positions)
         if not self.dynamic_sparse:
             return static + self.dynamic.density(positions, times), static[..., None]
-        where = self.dynamic_grid.query(positions)
+        where = self.dynamic_grid.query(positions, times)
         dynamic = self.dynamic.density(positions[where], None if times is None else times[where])
         return static.index_put((where,), dynamic, accumulate=True), static[..., None]
 
@@ -187,7 +187,7 @@ class DecomposedField(RadianceField):
         occupied cells, empty (density and colour 0) elsewhere."""
         if not self.dynamic_sparse:
             return self.dynamic(positions, viewdirs, times)
-        where = self.dynamic_grid.query(positions)
+        where = self.dynamic_grid.query(positions, times)
         inside = self.dynamic(positions[where], viewdirs[where], times[where])
         return FieldOutput(density=scattered(inside.density, where), rgb=scattered(inside.rgb, where),
                            extras={name: scattered(value, where) for name, value in inside.extras.items()})

@@ -10,9 +10,10 @@ three space-time planes (x,t), (y,t), (z,t) (K-Planes' factorisation), which sta
 field begins as the static one and its time planes learn only what changes. Why it should be fast on a CPU:
 the work per sample is a dozen bilinear lookups and two tiny MLPs (no 8x256 MLP per sample, no deformation
 network), and the marching, occupancy grid and early termination of ``fast`` keep the samples per ray low: a
-moving object only occupies the union of the places it visits (``time_bins`` > 1 splits the grid per stretch of
-the clip). Temporal smoothness (a second difference along the time planes) ties neighbouring times together
-where a monocular video sees each time from one camera only.
+moving object occupies the grid only where it is in each stretch of the clip (``time_bins``: eight in
+``fastdyn``'s preset; one grid would hold the union of every place it visits). Temporal smoothness (a second
+difference along the time planes) ties neighbouring times together where a monocular video sees each time from
+one camera only.
 """
 
 from __future__ import annotations

@@ -11,10 +11,16 @@ occupied cells are evaluated.
 For dynamic fields the grid is time-aware: ``time_bins`` grids, one per stretch of [0, 1], each probed at
 random times inside its stretch, so a ray at time t samples only where something is *at that time* (a
 moving object's cells are empty in the bins it has left). ``time_bins = 1`` with a dynamic field keeps the
-union over time.
+union over time. A refresh probes a cell occupied at any time in every bin (so each bin follows its content as
+often as one union grid would), and every other cell in one bin drawn at random (so content appearing where
+nothing was is still found): about the union grid's cost, not ``time_bins`` times it. Each bin's cells are
+dilated by one cell within the union of the bins: one random point a refresh finds a thin or fast part in a
+bin's stretch less often than in the whole clip.
 """
 
 from __future__ import annotations
+
+import math
 
 import torch
 from torch import Tensor, nn
@@ -45,14 +51,15 @@ def any_in_blocks(occupied: Tensor, factor: int) -> Tensor:
 
 class OccupancyGrid(nn.Module):
     def __init__(self, aabb: Tensor, resolution: int = 64, decay: float = 0.95, threshold: float = 0.01,
-                 dilate: bool = False, time_bins: int = 1, absolute: bool = False):
+                 dilate: bool = False, time_bins: int = 1, absolute: bool = False, dilate_bins: bool = True):
         """``dilate``: also mark the 26 neighbours of occupied cells, so rays that graze a cell's thin sliver of
         content (which random probes may miss) are still sampled; exact rims for about twice the samples.
         ``absolute``: the threshold alone decides, never lowered to the mean: a grid that may empty, for a field
-        that should be empty nearly everywhere (a decomposition's dynamic field)."""
+        that should be empty nearly everywhere (a decomposition's dynamic field). ``dilate_bins`` (with time bins):
+        each bin's cells dilated by one within the union of the bins (see the module's notes)."""
         super().__init__()
         self.resolution, self.decay, self.threshold, self.dilate = resolution, decay, threshold, dilate
-        self.absolute = absolute
+        self.absolute, self.dilate_bins = absolute, dilate_bins
         self.time_bins = time_bins
         self.register_buffer("aabb", aabb.clone().float())
         # EMA of probed densities per time bin; -1 marks a cell never probed, which counts as occupied
@@ -62,11 +69,16 @@ class OccupancyGrid(nn.Module):
         self._coarse: dict = {}  # coarse_occupied's blocks, by factor; emptied whenever occupancy changes
 
     def _load_from_state_dict(self, state_dict, prefix, *args, **kwargs):
-        """Runs saved before grids had a time axis stored ``density`` / ``occupied`` as ``[R, R, R]``."""
+        """Runs saved before grids had a time axis stored ``density`` / ``occupied`` as ``[R, R, R]``. A grid of
+        one bin (the union over time) loads into a time-binned one as every bin's occupancy, with its densities
+        unknown: a superset of each bin's content until the next refresh probes every cell of every bin."""
         for name in ("density", "occupied"):
             key = prefix + name
             if key in state_dict and state_dict[key].ndim == 3:
                 state_dict[key] = state_dict[key][None]
+            if key in state_dict and state_dict[key].shape[0] == 1 and self.time_bins > 1:
+                union = state_dict[key].expand(self.time_bins, *state_dict[key].shape[1:])
+                state_dict[key] = union.clone() if name == "occupied" else torch.full_like(union, -1.0)
         self._coarse = {}
         super()._load_from_state_dict(state_dict, prefix, *args, **kwargs)
 
@@ -112,15 +124,12 @@ class OccupancyGrid(nn.Module):
 
     @torch.no_grad()
     def update(self, density_fn, step_size: float, fraction: float = 1.0, chunk: int = 65536) -> None:
-        """Probe ``fraction`` of the cells (of every time bin) with ``density_fn(points [N, 3], times [N, 1])
-        -> [N]`` (static fields ignore the times) and refresh occupancy."""
+        """Probe the cells :meth:`probed_cells` names (``fraction`` of them, every cell the first time) with
+        ``density_fn(points [N, 3], times [N, 1]) -> [N]`` (static fields ignore the times), each at a random point
+        and a random time of its bin, and refresh occupancy."""
         r = self.resolution
-        cells = self.time_bins * r**3
-        if bool((self.density < 0).any()):
-            fraction = 1.0  # the first refresh probes every cell: an unprobed cell counts as occupied
-        count = max(1, int(cells * fraction))
-        flat = torch.randperm(cells, device=self.density.device)[:count] if count < cells else \
-            torch.arange(cells, device=self.density.device)
+        flat = self.probed_cells(fraction)
+        count = flat.shape[0]
         bins, spatial = flat // r**3, flat % r**3
         index = torch.stack([spatial // (r * r), (spatial // r) % r, spatial % r], dim=-1)
         points = self.aabb[0] + (index + torch.rand_like(index, dtype=torch.float32)) * self.cell_size
@@ -132,16 +141,40 @@ class OccupancyGrid(nn.Module):
         current[flat] = torch.where(old < 0, probed, (old * self.decay).maximum(probed))
         self.refresh_occupancy(step_size)
 
+    def probed_cells(self, fraction: float = 1.0) -> Tensor:
+        """Flat indices ``[N]`` into ``density`` (bin-major) of the cells a refresh probes, each once: every cell
+        at the first refresh (an unprobed cell counts as occupied); with one bin, ``fraction`` of them at random;
+        with time bins, the cells occupied in any bin at every bin, and ``fraction`` of the others each at one
+        random bin."""
+        device, cells = self.density.device, self.resolution**3
+        if bool((self.density < 0).any()):
+            return torch.arange(self.time_bins * cells, device=device)
+        count = max(1, int(cells * fraction))
+        spatial = torch.randperm(cells, device=device)[:count] if count < cells else torch.arange(cells, device=device)
+        if self.time_bins == 1:
+            return spatial
+        anywhen = self.occupied.any(dim=0).view(-1)  # [R^3]
+        spatial = spatial[~anywhen[spatial]]
+        elsewhere = torch.randint(0, self.time_bins, spatial.shape, device=device) * cells + spatial
+        tracked = torch.arange(self.time_bins, device=device)[:, None] * cells + anywhen.nonzero()[:, 0]
+        return torch.cat([tracked.reshape(-1), elsewhere])
+
     @torch.no_grad()
     def refresh_occupancy(self, step_size: float) -> None:
         """Occupancy from the cells' ``density`` as it now is (after a probe, or after the densities of several
         training processes were combined): a cell is occupied where its opacity over one step exceeds the
-        threshold (or the mean, if lower), or where it was never probed; dilated by a cell with ``dilate``."""
+        threshold (or the mean, if lower), or where it was never probed; with time bins and ``dilate_bins``, each
+        bin dilated by a cell within the bins' union; dilated by a cell with ``dilate``."""
         known = self.density >= 0
-        alpha = 1 - torch.exp(-self.density.clamp(min=0) * step_size)
-        threshold = self.threshold if self.absolute or not bool(known.any()) else \
-            min(self.threshold, float(alpha[known].mean()))
-        occupied = ~known | (alpha > threshold)
+        threshold = self.threshold
+        if not self.absolute and bool(known.any()):  # an unknown cell's -1 is clamped to an opacity of 0
+            transmitted = self.density.clamp(min=0).mul_(-step_size).exp_().sum(dtype=torch.float64)
+            threshold = min(threshold, (self.density.numel() - float(transmitted)) / int(known.sum()))
+        # opacity above the threshold <=> density above this (no opacity of every cell to compare)
+        occupied = ~known | (self.density > -math.log1p(-threshold) / step_size)
+        if self.time_bins > 1 and self.dilate_bins:  # a bin's probes miss thin content more often than the
+            # union's do (bench/time_bins.py: a jumpingjacks checkpoint's training rays, docs/experiments.md)
+            occupied = dilated(occupied) & occupied.any(dim=0)
         if self.dilate:
             occupied = dilated(occupied)
         self.occupied = occupied

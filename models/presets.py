@@ -78,6 +78,10 @@ PRESETS = {
     # average over the four scenes (the six-scene headline with it: docs/experiments.md, session 35)
     # adam_eps 1e-8 (fast's): instant-ngp's 1e-15, a 2-6x larger step for the planes, on val at 15 minutes beside
     # the preset the same day: jumpingjacks +0.02 dB pooled, hook -0.19 (session 37)
+    # time_bins 8: the occupancy grid per eighth of the clip (models.occupancy: each bin refreshed as often as the
+    # union was, dilated within it); on val at 15 minutes beside the preset the same day, pooled: jumpingjacks
+    # +0.57 dB (20 of 20 views higher) at 1.17x the steps, hook +0.04 (10 of 20) at 1.15x, standup -0.12 (10 of 20)
+    # at 1.02x: +0.16 on average (session 38)
     "fastdyn": {name: _with(preset, {"time_resolution": 32,
                                      **({"resolutions": (32, 64, 128), "channels": 16,
                                          "color_padding": 1e-3, "color_leak": 1e-2, "level_ramp": 0.3}
@@ -88,6 +92,7 @@ PRESETS = {
                             train_min_weight=1e-4 if name == "default" else preset["train_min_weight"],
                             steps_per_cell=2.0 if name == "default" else preset["steps_per_cell"],
                             distortion_weight=1e-3 if name == "default" else preset["distortion_weight"],
+                            time_bins=8 if name == "default" else preset["time_bins"],
                             time_jitter=0.0, time_jitter_until=None)
                 for name, preset in FAST.items()},
     # fastdef: the static fast field (canonical) seen through a grid deformation, at fastdyn's sampling and
@@ -133,7 +138,7 @@ PRESETS["decomp"] = {
                      static_delay=0.0, robust_static=0.9, robust_until=0.5, robust_patch=1, robust_share=0.5,
                      robust_release=1.0, robust_final=1.0, time_smoothness_weight=1e-2, time_staticness_weight=0.0,
                      target_samples=2**15, steps_per_cell=2.0, dynamic_deformation=None, dynamic_track=None,
-                     dynamic_occupancy=True, dynamic_sparse_from=0.25, dynamic_threshold=1e-2,
+                     dynamic_occupancy=True, dynamic_sparse_from=0.25, dynamic_threshold=1e-2, dynamic_time_bins=1,
                      dynamic_shares_space=False),
 }
 # shadow: a shadow darkens the static colour anywhere, so the dynamic field is looked up everywhere beside it

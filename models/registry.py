@@ -143,9 +143,12 @@ def _decomposition(values: dict, aabb: Tensor) -> nn.Module:
                              dynamic_sparse_from=values.get("dynamic_sparse_from", 0.0))
     # the dynamic field's own grid, half the renderer's resolution (a probe of every cell costs an eighth), its
     # cells dilated by one: what moves is looked up with a margin around where it was seen; with
-    # dynamic_threshold, a cell is empty below that opacity a step (else the renderer's grid's rule)
+    # dynamic_threshold, a cell is empty below that opacity a step (else the renderer's grid's rule);
+    # dynamic_time_bins: one grid per stretch of the clip, so that at a time the dynamic field is looked up only
+    # near where it was in that stretch (1: the union over the clip)
     threshold = values.get("dynamic_threshold")
     dynamic_grid = OccupancyGrid(enclosing_cube(aabb), max(8, values["grid_resolution"] // 2), dilate=True,
+                                 time_bins=values.get("dynamic_time_bins", 1),
                                  **({} if threshold is None else dict(threshold=threshold, absolute=True))) \
         if values.get("dynamic_occupancy") else None
     field = DecomposedField(static, dynamic, shadow, persistence=values["persistence_weight"] > 0,

@@ -548,7 +548,21 @@ def test_the_dynamic_grid_is_probed_with_the_dynamic_field_and_used_from_its_sta
         expected = model.field.static.density(points) + \
             torch.where(where, model.field.dynamic.density(points, torch.full((64, 1), 0.3)), 0.0)
         torch.testing.assert_close(model.field.density(points, torch.full((64, 1), 0.3)), expected)
+    binned = build_model(ModelConfig("decomp", overrides={"dynamic_time_bins": 4, "grid_resolution": 16}), BOX)
+    grid, field = binned.field.dynamic_grid, binned.field
+    assert grid.time_bins == 4
+    grid.occupied = torch.zeros_like(grid.occupied)
+    grid.occupied[2] = True  # the dynamic field only at times in [0.5, 0.75)
+    field.dynamic_sparse = True
+    times = torch.rand(64, 1)
+    with torch.no_grad():
+        at_bin = ((times[:, 0] >= 0.5) & (times[:, 0] < 0.75))
+        dynamic = torch.where(at_bin, field.dynamic.density(points, times), 0.0)
+        torch.testing.assert_close(field.density(points, times), field.static.density(points) + dynamic)
+        torch.testing.assert_close(field(points, torch.ones(64, 3) / 3**0.5, times).extras["dynamic_density"], dynamic)
+    assert 0 < int(at_bin.sum()) < 64
     default = build_model(ModelConfig("decomp"), BOX)  # the preset's: empty below 1e-2 a step, from a quarter on
+    assert default.field.dynamic_grid.time_bins == 1
     assert default.field.dynamic_grid.absolute and default.field.dynamic_grid.threshold == 1e-2
     assert default.decomposition.dynamic_sparse_from == 0.25
     assert build_model(ModelConfig("decomp", overrides={"dynamic_occupancy": False}), BOX).field.dynamic_grid is None

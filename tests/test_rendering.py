@@ -6,6 +6,7 @@ import math
 
 import pytest
 import torch
+from torch import Tensor
 
 from geometry import Cameras, RayBundle, image_rays, look_at
 from geometry.boxes import ray_box_interval
@@ -146,6 +147,100 @@ def test_grids_saved_before_the_time_axis_still_load():
     fresh = OccupancyGrid(AABB, resolution=8)
     fresh.load_state_dict(old)
     assert fresh.occupied.shape == (1, 8, 8, 8) and not fresh.occupied[0, 3].any() and fresh.occupied[0, 6].all()
+
+
+def test_refreshed_occupancy_is_the_opacity_above_the_threshold_or_the_mean_by_hand():
+    """Against the rule written out: a cell is occupied where never probed or where its opacity over a step
+    exceeds min(threshold, the mean opacity of the probed cells); with time bins, each bin's cells dilated by
+    one within the union of the bins."""
+    g = torch.Generator().manual_seed(3)
+    for time_bins, scale, dilate_bins in ((1, 1.0, True), (1, 0.01, True), (3, 0.01, True), (3, 0.01, False)):
+        grid = OccupancyGrid(AABB, resolution=6, time_bins=time_bins, dilate_bins=dilate_bins)
+        grid.density = torch.rand(grid.density.shape, generator=g).pow(8) * scale * 40
+        grid.density[torch.rand(grid.density.shape, generator=g) < 0.1] = -1.0  # never probed
+        grid.refresh_occupancy(step_size=0.05)
+        known = grid.density >= 0
+        alpha = 1 - torch.exp(-grid.density.clamp(min=0) * 0.05)
+        threshold = min(0.01, float(alpha[known].mean()))
+        want = ~known | (alpha > threshold)
+        if time_bins > 1 and dilate_bins:
+            union = want.any(dim=0)
+            grown = want.clone()
+            for b, x, y, z in want.nonzero().tolist():  # each occupied cell's 26 neighbours, in its own bin
+                grown[b, max(x - 1, 0):x + 2, max(y - 1, 0):y + 2, max(z - 1, 0):z + 2] = True
+            want = grown & union
+        assert (threshold < 0.01) == (scale < 1)  # both branches of the rule are taken
+        assert torch.equal(grid.occupied, want), (time_bins, dilate_bins)
+
+
+def test_a_time_binned_refresh_probes_the_cells_occupied_at_any_time_in_every_bin_and_the_others_once():
+    grid = OccupancyGrid(AABB, resolution=8, time_bins=4)
+    assert torch.equal(grid.probed_cells(), torch.arange(4 * 8**3))  # never probed: every cell of every bin
+    grid.density = torch.zeros_like(grid.density)
+    occupied = torch.zeros_like(grid.occupied)
+    occupied[1, 2:4, 2:4, 2:4] = True  # 8 cells in bin 1, 1 cell in bin 3
+    occupied[3, 6, 6, 6] = True
+    grid.occupied = occupied
+    torch.manual_seed(0)
+    flat = grid.probed_cells(fraction=1.0)
+    assert flat.unique().numel() == flat.numel()  # each once
+    bins, spatial = flat // 8**3, flat % 8**3
+    anywhen = occupied.any(dim=0).view(-1)
+    for cell in anywhen.nonzero()[:, 0].tolist():  # the union's cells at every bin
+        assert sorted(bins[spatial == cell].tolist()) == [0, 1, 2, 3]
+    others = spatial[~anywhen[spatial]]
+    assert torch.equal(others.sort().values, (~anywhen).nonzero()[:, 0])  # every other cell, at one bin
+    assert flat.numel() == 8**3 + 3 * 9  # the union grid's probes, plus the union's cells at three more bins
+    part = grid.probed_cells(fraction=0.25)
+    union_cells = anywhen.nonzero()[:, 0].tolist()
+    assert all(int(((part % 8**3) == cell).sum()) == 4 for cell in union_cells)  # the union's cells always
+    assert 128 - 9 <= part.numel() - 4 * 9 <= 128  # and a quarter of all cells drawn, less those of the union
+
+
+class Crossing(RadianceField):
+    """A ball of radius 0.3 crossing the box along x over the clip (centre at x = -0.9 + 1.8 t)."""
+
+    def forward(self, positions, viewdirs, times=None) -> FieldOutput:
+        return FieldOutput(density=self.density(positions, times), rgb=(positions.clamp(-1, 1) + 1) / 2)
+
+    def density(self, positions, times=None):
+        centre = torch.zeros_like(positions)
+        centre[..., 0] = -0.9 + 1.8 * (0.5 if times is None else times[..., 0])
+        return ((positions - centre).norm(dim=-1) < 0.3).float() * 10.0
+
+
+def test_a_time_binned_grid_keeps_each_stretchs_content_and_drops_where_it_is_at_other_times():
+    """After some refreshes each bin holds every cell whose centre is inside the ball at the middle of its
+    stretch, none where the ball is at the clip's other end, and far fewer cells than the clip's union."""
+    field = Crossing()
+    binned, union = OccupancyGrid(AABB, resolution=20, time_bins=4), OccupancyGrid(AABB, resolution=20)
+    torch.manual_seed(0)
+    for _ in range(60):  # a cell at the ball's side holds it over part of its volume and part of the stretch
+        binned.update(field.density, step_size=0.05)
+        union.update(field.density, step_size=0.05)
+    centres = (AABB[0] + (torch.stack(torch.meshgrid(*[torch.arange(20)] * 3, indexing="ij"), -1) + 0.5) * 0.15
+               ).reshape(-1, 3)
+
+    def inside(t: float) -> Tensor:
+        return field.density(centres, torch.full((20**3, 1), t)).reshape(20, 20, 20) > 0
+
+    for b in range(4):
+        assert bool(binned.occupied[b][inside((b + 0.5) / 4)].all()), b
+    assert not bool(binned.occupied[0][inside(1.0)].any()) and not bool(binned.occupied[3][inside(0.0)].any())
+    assert bool(union.occupied[0][inside(0.125) | inside(0.875)].all())
+    assert int(binned.occupied[0].sum()) < 0.5 * int(union.occupied[0].sum())
+
+
+def test_a_one_bin_grid_loads_into_every_bin_with_its_densities_unknown():
+    grid = OccupancyGrid(AABB, resolution=8)
+    ball = Ball(radius=0.7)
+    grid.update(lambda p, t: ball.density(p), step_size=0.05)
+    binned = OccupancyGrid(AABB, resolution=8, time_bins=3)
+    binned.load_state_dict(grid.state_dict())
+    assert binned.occupied.shape == (3, 8, 8, 8) and not bool(grid.occupied.all())
+    assert all(torch.equal(binned.occupied[b], grid.occupied[0]) for b in range(3))
+    assert bool((binned.density < 0).all())  # unknown: the next refresh probes every cell of every bin
+    assert binned.probed_cells().numel() == 3 * 8**3
 
 
 class Blobs(RadianceField):
