@@ -124,7 +124,9 @@ def run_one(args: argparse.Namespace, model: str, scene: str) -> dict:
     record.update(
         peak_memory_gb=round(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1e6, 2),  # Linux: kB
         wall_seconds=round(time.perf_counter() - start, 1),
-        psnr_curve=[{"seconds": r["seconds"], "psnr": r["psnr"]} for r in log[:: max(1, len(log) // 50)]],
+        # with each entry's step: a run whose machine was slow shows it from its first seconds
+        psnr_curve=[{"seconds": r["seconds"], "step": r["step"], "psnr": r["psnr"]}
+                    for r in log[:: max(1, len(log) // 50)]],
         torch=torch.__version__, threads=torch.get_num_threads(),
         plane_kernel=fused.kernel_name())
     return record
