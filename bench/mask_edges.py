@@ -21,6 +21,7 @@ from pathlib import Path
 
 import imageio.v3 as iio
 import numpy as np
+import torch
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
@@ -29,9 +30,10 @@ from bench.cpu import cpu_record  # noqa: E402
 from bench.decomposition import RESULTS  # noqa: E402
 from geometry.errors import InputError  # noqa: E402
 from pipeline.data.images import read_image  # noqa: E402
-from pipeline.data.references import LayerReferences  # noqa: E402
+from pipeline.data.references import LayerReferences, object_mask  # noqa: E402
+from pipeline.evaluate import DEFAULT_MASK_THRESHOLD  # noqa: E402
 from pipeline.io import atomic_write_json  # noqa: E402
-from pipeline.metrics import iou_and_f1  # noqa: E402
+from pipeline.metrics import iou_and_f1, mask_scores  # noqa: E402
 from pipeline.train_config import read_run_config  # noqa: E402
 
 
@@ -66,7 +68,8 @@ def run_edges(run: Path, split: str) -> dict:
     if not files:
         raise InputError(f"{run} has no mask images under eval/{split}: run vidnerf eval {run} --split {split}")
     metrics = run / "eval" / split / "metrics.json"
-    threshold = json.loads(metrics.read_text()).get("mask_threshold", 0.5) if metrics.is_file() else 0.5
+    threshold = json.loads(metrics.read_text()).get("mask_threshold", DEFAULT_MASK_THRESHOLD) \
+        if metrics.is_file() else DEFAULT_MASK_THRESHOLD
     shares, coverages, frames = [], [], []
     cells = None
     for path in files:
@@ -75,19 +78,18 @@ def run_edges(run: Path, split: str) -> dict:
         reference = references.path("mask", name)
         if reference is None:
             continue
-        raw = read_image(reference, "mask reference")
-        truth = (raw.max(axis=-1) if raw.ndim == 3 else raw) > 0
+        truth = object_mask(read_image(reference, "mask reference"))
         coverage = coverage_counts(truth, *share.shape)
         cells = (truth.shape[0] // share.shape[0]) ** 2
         shares.append(share)
         coverages.append(coverage)
-        predicted, true = share > threshold, coverage * 2 >= cells
-        frames.append({"name": name, "true_pixels": int(true.sum()), "predicted_pixels": int(predicted.sum()),
-                       "both_pixels": int((predicted & true).sum())})
+        scores = mask_scores(torch.from_numpy(share > threshold), torch.from_numpy(coverage * 2 >= cells))
+        frames.append({"name": name, **{k: scores[k] for k in ("true_pixels", "predicted_pixels", "both_pixels")}})
     if not frames:
         raise InputError(f"no frame of {run}/eval/{split} has a mask beside its dataset {config.data}")
-    found = [f for f in frames if f["both_pixels"] * 2 >= f["true_pixels"]]
-    missed = [f for f in frames if f not in found]
+    found, missed = [], []
+    for frame in frames:
+        (found if frame["both_pixels"] * 2 >= frame["true_pixels"] else missed).append(frame)
 
     def pooled(group: list[dict]) -> float | None:
         if not group:

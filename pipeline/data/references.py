@@ -20,6 +20,12 @@ from pipeline.data.images import frame_keys, index_by_frame, read_image
 FOLDERS = {"mask": "masks", "static": "static"}
 
 
+def object_mask(raw: np.ndarray) -> np.ndarray:
+    """Bool ``[H, W]`` of a mask file's pixels ``[H, W]`` or ``[H, W, C]``: non-zero in any channel is the moving
+    object (as ``vidnerf ingest --masks`` reads them), at the file's own size."""
+    return (raw.max(axis=-1) if raw.ndim == 3 else raw) > 0
+
+
 @dataclass(frozen=True)
 class LayerReferences:
     """The reference files of a dataset's decomposition by kind, and why a kind is missing."""
@@ -49,12 +55,11 @@ class LayerReferences:
         if path is None:
             return None
         raw = read_image(path, f"{kind} reference")
-        image = raw.astype(np.float32) / (65535.0 if raw.dtype == np.uint16 else 255.0)
         if kind == "mask":
-            image = image.max(axis=-1) if image.ndim == 3 else image
-            image = (image > 0).astype(np.float32)
-        elif image.ndim == 2:
-            image = np.repeat(image[..., None], 3, axis=-1)
+            image = object_mask(raw).astype(np.float32)
+        else:
+            image = raw.astype(np.float32) / (65535.0 if raw.dtype == np.uint16 else 255.0)
+            image = np.repeat(image[..., None], 3, axis=-1) if image.ndim == 2 else image
         image = image[..., :3] if image.ndim == 3 else image
         if image.shape[:2] != (height, width):
             image = cv2.resize(image, (width, height), interpolation=cv2.INTER_AREA)
