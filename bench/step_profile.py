@@ -40,11 +40,10 @@ from bench.cpu import cpu_record  # noqa: E402
 from models import fused  # noqa: E402
 from models.fast import set_compiled_passes  # noqa: E402
 from models.registry import model_spec  # noqa: E402
-from pipeline.data.datasets import load_dataset  # noqa: E402
 from pipeline.distributed import TrainSync  # noqa: E402
 from pipeline.io import atomic_write_json  # noqa: E402
 from pipeline.run import load_checkpoint  # noqa: E402
-from pipeline.train_config import TrainConfig, read_run_config  # noqa: E402
+from pipeline.train_config import TrainConfig, read_run_config, run_dataset  # noqa: E402
 from pipeline.train_loop import init_state, train_step, training_batch  # noqa: E402
 
 DNERF = ROOT / ".." / "shared" / "data" / "dnerf"
@@ -182,7 +181,7 @@ def main() -> None:
     args = parse_args()
     config, model_name, scene = profiled_config(args)
     device = torch.device("cpu")
-    dataset = load_dataset(Path(config.data), config.downscale, config.background, config.holdout_times)
+    dataset = run_dataset(config)
     saved = None if args.resume is None else load_checkpoint(args.resume, device)
     state = init_state(config, dataset, device, saved, args.resume)
     state.model.use_kernel = args.march == "kernel"

@@ -27,11 +27,10 @@ sys.path.insert(0, str(ROOT))
 
 from bench.cpu import cpu_record  # noqa: E402
 from models.occupancy import OccupancyGrid  # noqa: E402
-from pipeline.data.datasets import load_dataset  # noqa: E402
 from pipeline.distributed import TrainSync  # noqa: E402
 from pipeline.io import atomic_write_json  # noqa: E402
 from pipeline.run import load_checkpoint  # noqa: E402
-from pipeline.train_config import read_run_config  # noqa: E402
+from pipeline.train_config import read_run_config, run_dataset  # noqa: E402
 from pipeline.train_loop import init_state, training_batch  # noqa: E402
 
 
@@ -56,7 +55,7 @@ def main() -> None:
     start = time.perf_counter()
     config = read_run_config(args.resume)
     device = torch.device("cpu")
-    dataset = load_dataset(Path(config.data), config.downscale, config.background, config.holdout_times)
+    dataset = run_dataset(config)
     state = init_state(config, dataset, device, load_checkpoint(args.resume, device), args.resume)
     model, union = state.model, state.model.grid
     binned = OccupancyGrid(union.aabb, union.resolution, union.decay, union.threshold, union.dilate,

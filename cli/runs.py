@@ -11,8 +11,8 @@ REGISTRY = []
 
 # train flags whose default is None here: whether the user named them matters (--resume refuses contradictions)
 TRAIN_FLAGS = ("data", "model", "preset", "steps", "max_minutes", "batch_rays", "lr", "lr_final", "seed", "device",
-               "downscale", "background", "holdout_times", "error_sampling", "checkpoint_every", "checkpoint_minutes",
-               "log_every")
+               "downscale", "background", "holdout_times", "holdout_ends", "error_sampling", "checkpoint_every",
+               "checkpoint_minutes", "log_every")
 
 
 def add_train(sub) -> None:
@@ -55,6 +55,9 @@ def _add_training_settings(p) -> None:
     p.add_argument("--holdout-times", type=int, default=None, metavar="K",
                    help="dynamic data: hold every K-th training frame (in time order) out of training, as the "
                         "split 'heldout_times' (time interpolation: vidnerf eval RUN --split heldout_times)")
+    p.add_argument("--holdout-ends", action="store_true", default=None,
+                   help="dynamic data: hold the first and last training frames out too, into 'heldout_times' "
+                        "(times one frame beyond the trained ones, as a video's last test frame is)")
     p.add_argument("--error-sampling", type=float, default=None, metavar="SHARE",
                    help="draw this share of each batch where the model is still most wrong (a per-tile error map "
                         "of the training images, as instant-ngp), the rest uniformly; default: the preset's")
@@ -103,13 +106,16 @@ def add_eval(sub) -> None:
     p.add_argument("--chunk", type=int, default=8192, help="rays per rendering chunk (memory bound)")
     p.add_argument("--mask-threshold", type=float, default=0.5,
                    help="decomp: a pixel is dynamic where its mask exceeds this (mask_iou, mask_f1 against masks/)")
+    p.add_argument("--hold-times", action="store_true",
+                   help="dynamic: render a view before the first or after the last training time at the nearest "
+                        "trained time, the scene as last seen (default: at its own time, as the field extrapolates)")
     p.add_argument("--quiet", action="store_true")
 
     def run(args: argparse.Namespace) -> str | None:
         from pipeline.evaluate import evaluate
 
         m = evaluate(args.run_dir, args.split, args.every, args.device, args.chunk, show_progress=not args.quiet,
-                     mask_threshold=args.mask_threshold)
+                     mask_threshold=args.mask_threshold, hold_times=args.hold_times)
         if not m:
             return None  # under torchrun, rank 0 says how evaluation went
         layers = "".join(f", {label} {m[key]:{fmt}}" for key, label, fmt in (

@@ -57,8 +57,10 @@ PRESETS = {
     # are in docs/experiments.md.
     # time_resolution 32: time cells ~ a quarter of a D-NeRF scene's frames (16 and 64 scored lower or the same;
     # 8 / 16 / 32 per level, coarse to fine, lower on held-out times)
-    # resolutions (32, 64, 128) and channels 16: three levels at twice fast's channels (on validation at 5 and 15
-    # minutes they led four levels to 256 by 0.03-0.6 dB with 1.35-1.5x the steps; the 512 level cost more steps)
+    # resolutions (32, 64, 128): three levels (on validation at 5 and 15 minutes they led four levels to 256 by
+    # 0.03-0.6 dB with 1.35-1.5x the steps; the 512 level cost more steps)
+    # channels 32 (K-Planes' count; 16 before): on val at 15 minutes beside the preset the same day, pooled:
+    # jumpingjacks +0.71 dB (19 of 20 views higher) at 0.80x the steps, hook +0.23 (15 of 20) at 0.82x (session 40)
     # color_padding, color_leak: a widened sigmoid with a slope beyond it, so dark colours cannot die
     # time_smoothness_weight 1e-2 (default): a tie between neighbouring times (1e-1 lower, 1e-3 within the spread)
     # time_staticness_weight 0: K-Planes' pull towards static planes did not help
@@ -83,7 +85,7 @@ PRESETS = {
     # +0.57 dB (20 of 20 views higher) at 1.17x the steps, hook +0.04 (10 of 20) at 1.15x, standup -0.12 (10 of 20)
     # at 1.02x: +0.16 on average (session 38)
     "fastdyn": {name: _with(preset, {"time_resolution": 32,
-                                     **({"resolutions": (32, 64, 128), "channels": 16,
+                                     **({"resolutions": (32, 64, 128), "channels": 32,
                                          "color_padding": 1e-3, "color_leak": 1e-2, "level_ramp": 0.3}
                                         if name == "default" else {})},
                             time_smoothness_weight=1e-2 if name == "default" else 1e-3,

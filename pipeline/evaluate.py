@@ -22,7 +22,7 @@ from models import fused
 from models.layers import layer_renderer, layers_of
 from models.registry import build_model
 from models.rendering import RenderOutput, render_chunked
-from pipeline.data.datasets import Dataset, load_dataset
+from pipeline.data.datasets import Dataset
 from pipeline.data.images import encode_rgb
 from pipeline.data.references import LayerReferences
 from pipeline.distributed import Rendezvous, process_group
@@ -31,7 +31,7 @@ from pipeline.metrics import iou_and_f1, mask_scores, mse, mse_to_psnr, pooled_p
 from pipeline.outputs import locked, staged_output
 from pipeline.progress import progress
 from pipeline.run import load_checkpoint, load_weights
-from pipeline.train_config import TrainConfig, read_run_config, resolve_device
+from pipeline.train_config import TrainConfig, read_run_config, resolve_device, run_dataset
 
 DEFAULT_CHUNK = 8192
 DEFAULT_MASK_THRESHOLD = 0.5  # a pixel is dynamic where the decomposition's mask exceeds this
@@ -44,6 +44,26 @@ class LoadedRun:
     model: torch.nn.Module
     device: torch.device
     step: int
+    # set: the first and last training time, which every render holds its time to (held_time, eval
+    # --hold-times); None: times rendered as asked (the field's own extrapolation beyond its training frames)
+    time_range: tuple[float, float] | None = None
+
+
+def trained_time_range(dataset: Dataset) -> tuple[float, float] | None:
+    """The first and last time of ``dataset``'s training frames; None for static data."""
+    times = dataset.split("train").times
+    return None if times is None else (float(times.min()), float(times.max()))
+
+
+def held_time(time_value: float | None, time_range: tuple[float, float] | None) -> float | None:
+    """``time_value`` held to ``time_range``: a dynamic field has learnt nothing of the times before its first
+    training frame or after its last, and what its time cells hold there is what the nearest frames left in them
+    (an end cell of K-Planes' time planes that one frame barely touched; an MLP's extrapolation), not the scene.
+    A time beyond them is rendered as the nearest trained time: the scene as last seen. None (static) stays None,
+    as does every time when ``time_range`` is None."""
+    if time_value is None or time_range is None:
+        return time_value
+    return min(max(time_value, time_range[0]), time_range[1])
 
 
 def load_run(run: Path, device: str = "auto") -> LoadedRun:
@@ -51,7 +71,7 @@ def load_run(run: Path, device: str = "auto") -> LoadedRun:
     config = read_run_config(run)
     if not (Path(run) / "checkpoint.pt").exists():
         load_checkpoint(Path(run), dev)  # its one-line error, before the dataset is read
-    dataset = load_dataset(Path(config.data), config.downscale, config.background, config.holdout_times)
+    dataset = run_dataset(config)
     state = load_checkpoint(Path(run), dev)
     return _loaded(config, dataset, state["model"], int(state["step"]), dev, Path(run))
 
@@ -75,7 +95,7 @@ def shared_run(loaded: LoadedRun) -> dict:
 def run_from_shared(shared: dict, device: str) -> LoadedRun:
     """A rank other than 0: rank 0's run (its settings and weights) over this machine's copy of the dataset."""
     config = shared["config"]
-    dataset = load_dataset(Path(config.data), config.downscale, config.background, config.holdout_times)
+    dataset = run_dataset(config)
     dev = resolve_device(device)
     weights = {k: v.to(dev) for k, v in shared["weights"].items()}
     return _loaded(config, dataset, weights, shared["step"], dev, Path("<process 0's run>"))
@@ -83,8 +103,8 @@ def run_from_shared(shared: dict, device: str) -> LoadedRun:
 
 def render_view(loaded: LoadedRun, cameras: Cameras, index: int, time_value: float | None = None,
                 chunk: int = DEFAULT_CHUNK) -> RenderOutput:
-    """One view at ``time_value``."""
-    ds = loaded.dataset
+    """One view at ``time_value`` (held to ``loaded.time_range`` where that is set, :func:`held_time`)."""
+    ds, time_value = loaded.dataset, held_time(time_value, loaded.time_range)
     rays = image_rays(cameras, index, ds.near, ds.far, time_value).map(lambda t: t.to(loaded.device))
     out = render_chunked(loaded.model.for_image(time_value), rays, chunk, ds.background.to(loaded.device))
     return out.with_per_ray(out.rgb.cpu(), out.depth.cpu(), out.opacity.cpu(),
@@ -243,11 +263,14 @@ def on_every_rank(what: str, device: str, main: Callable[[Rendezvous], dict],
 
 
 def evaluate(run: Path, split: str = "test", every: int = 1, device: str = "auto", chunk: int = DEFAULT_CHUNK,
-             show_progress: bool = True, mask_threshold: float = DEFAULT_MASK_THRESHOLD) -> dict:
+             show_progress: bool = True, mask_threshold: float = DEFAULT_MASK_THRESHOLD,
+             hold_times: bool = False) -> dict:
     """Render every ``every``-th image of ``split``; writes images and ``metrics.json`` to ``RUN/eval/<split>/``
     (built beside it and swapped in when complete: a failed evaluation keeps the previous one). A layered model
     also writes its static and dynamic layers and its mask, scored against the dataset's ``masks/`` and
     ``static/`` where it has them (``mask_threshold``: a pixel is dynamic where the mask exceeds it).
+    ``hold_times``: a view at a time beyond the training frames' is rendered at the nearest trained time
+    (:func:`held_time`; its entry says so as ``rendered_time``), not at its own.
 
     Under torchrun the ranks take turns at the images and rank 0 writes them all (:func:`on_every_rank`): the
     same files as one process."""
@@ -256,8 +279,12 @@ def evaluate(run: Path, split: str = "test", every: int = 1, device: str = "auto
     if not 0 < mask_threshold < 1:
         raise InputError(f"--mask-threshold must lie strictly between 0 and 1, got {mask_threshold}")
 
+    def timed(loaded: LoadedRun) -> LoadedRun:
+        return replace(loaded, time_range=trained_time_range(loaded.dataset)) if hold_times else loaded
+
     def main(rendezvous: Rendezvous) -> dict:
         with run_for_rendering(run, "eval", device, chunk) as loaded:
+            loaded = timed(loaded)
             loaded.dataset.split(split)  # an unknown split: its error before any output
             with staged_output(Path(run) / "eval" / split, "eval", overwrite=True) as out:
                 rendezvous.start(shared_run(loaded))
@@ -266,6 +293,7 @@ def evaluate(run: Path, split: str = "test", every: int = 1, device: str = "auto
                 return _write_evaluation(out, loaded, plan, views, mask_threshold)
 
     def follow(loaded: LoadedRun, rendezvous: Rendezvous) -> None:
+        loaded = timed(loaded)
         for _ in _views(loaded, EvalPlan.of(loaded, split, every), chunk, mask_threshold, rendezvous, False):
             pass
 
@@ -319,6 +347,8 @@ def _evaluate_view(loaded: LoadedRun, plan: EvalPlan, i: int, chunk: int, mask_t
              "ssim_valid": ssim(result.rgb, target, "valid")}
     if time_value is not None:
         entry["time"] = time_value
+        if held_time(time_value, loaded.time_range) != time_value:
+            entry["rendered_time"] = held_time(time_value, loaded.time_range)
     if plan.layers:
         entry.update(_evaluate_layers(files, loaded, plan.layers, plan.references, data, i, time_value, result,
                                       chunk, mask_threshold))
@@ -341,6 +371,7 @@ def _write_evaluation(out: Path, loaded: LoadedRun, plan: EvalPlan, views: Itera
         "ssim_valid": float(np.mean([e["ssim_valid"] for e in per_image])), "protocol": METRIC_PROTOCOL,
         "num_images": len(per_image),
         "every": plan.every, "resolution": [int(width), int(height)], "step": loaded.step,
+        "times_held_to": None if loaded.time_range is None else list(loaded.time_range),
         "seconds_per_image": round((time.perf_counter() - start) / len(per_image), 3), "per_image": per_image,
     }
     if plan.layers:

@@ -29,7 +29,7 @@ from models import fused
 from models.hardware import cpu_record
 from models.registry import describe
 from pipeline import train_loop
-from pipeline.data.datasets import Dataset, load_dataset
+from pipeline.data.datasets import Dataset
 from pipeline.distributed import TrainSync, check_devices, process_group
 from pipeline.io import atomic_write_json
 from pipeline.outputs import check_output, check_output_path, locked, owned, user_entries, vidnerf_version, write_marker
@@ -43,7 +43,7 @@ from pipeline.run import (
     run_artifacts,
     truncate_log,
 )
-from pipeline.train_config import TrainConfig, read_run_config, recorded_settings, resolve_device
+from pipeline.train_config import TrainConfig, read_run_config, recorded_settings, resolve_device, run_dataset
 
 __all__ = ["TrainConfig", "read_run_config", "train"]
 
@@ -195,7 +195,7 @@ def _viewer(view: dict | None, config: TrainConfig, dataset: Dataset, state, dev
 
 
 def _data_and_device(config: TrainConfig, sync: TrainSync) -> tuple[Dataset, torch.device]:
-    dataset = load_dataset(Path(config.data), config.downscale, config.background, config.holdout_times)
+    dataset = run_dataset(config)
     if config.model_config.spec.dynamic and not dataset.has_times:
         raise InputError(f"--model {config.model} is dynamic but {config.data} has no frame times; train a static "
                          f"model (--model fast or nerf) or give every frame a 'time' in [0, 1]")

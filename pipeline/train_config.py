@@ -12,6 +12,7 @@ import torch
 
 from geometry.errors import InputError
 from models.registry import ModelConfig
+from pipeline.data.datasets import Dataset, load_dataset
 from pipeline.distributed import split
 from pipeline.outputs import vidnerf_version
 
@@ -37,6 +38,7 @@ class TrainConfig:
     # off for the MLPs, which trained on the fixed background in their papers, see models.presets).
     random_background: bool | None = None
     holdout_times: int = 0  # > 0: every such training frame (in time order) is held out, see hold_out_times
+    holdout_ends: bool = False  # the first and last training frames held out too (times beyond the trained ones)
     target_samples: int | None = None  # occupancy models: rays per batch adapt to this many samples; preset's
     # this share of each batch is drawn where the model is still wrong (pipeline.data.error_map), the rest
     # uniformly; None: the preset's (off where a preset does not name it)
@@ -89,6 +91,12 @@ class TrainConfig:
     @property
     def model_config(self) -> ModelConfig:
         return ModelConfig(self.model, self.preset, dict(self.model_overrides), self.model_saved)
+
+
+def run_dataset(config: TrainConfig) -> Dataset:
+    """The dataset a run trains on, as its config names it (downscale, background, held-out times)."""
+    return load_dataset(Path(config.data), config.downscale, config.background, config.holdout_times,
+                        config.holdout_ends)
 
 
 def resolve_device(name: str) -> torch.device:

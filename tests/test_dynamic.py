@@ -133,6 +133,49 @@ def test_holding_out_times_moves_every_kth_training_time_out_of_training(moving_
                       checkpoint_every=10**6), tmp_path / "run", show_progress=False)
     metrics = evaluate(tmp_path / "run", HELD_OUT_TIMES, show_progress=False)
     assert metrics["num_images"] == len(held_times)
+
+
+def test_holding_out_the_ends_leaves_training_times_strictly_inside_the_clip(moving_ball):
+    from pipeline.data.datasets import HELD_OUT_TIMES, load_dataset
+
+    full = load_dataset(moving_ball).split("train").times
+    ends = load_dataset(moving_ball, holdout_ends=True)
+    train_times, held = ends.split("train").times, ends.split(HELD_OUT_TIMES).times
+    assert sorted(held.tolist()) == [full.min().item(), full.max().item()]  # only the first and the last
+    assert full.min() < train_times.min() and train_times.max() < full.max()
+    both = load_dataset(moving_ball, holdout_times=4, holdout_ends=True)
+    inner = load_dataset(moving_ball, holdout_times=4).split(HELD_OUT_TIMES).times
+    assert sorted(both.split(HELD_OUT_TIMES).times.tolist()) == sorted(inner.tolist() + held.tolist())
+    assert len(both.split("train")) + len(both.split(HELD_OUT_TIMES)) == len(full)
+
+
+def test_a_time_beyond_the_training_frames_is_rendered_at_the_nearest_trained_time(moving_ball, tmp_path):
+    from dataclasses import replace
+
+    from pipeline.data.datasets import HELD_OUT_TIMES
+    from pipeline.evaluate import held_time, load_run, render_view, trained_time_range
+
+    assert held_time(None, (0.1, 0.9)) is None and held_time(1.0, None) == 1.0
+    assert (held_time(0.0, (0.1, 0.9)), held_time(0.5, (0.1, 0.9)), held_time(1.0, (0.1, 0.9))) == (0.1, 0.5, 0.9)
+    train(TrainConfig(data=moving_ball, model="fastdyn", preset="small", steps=30, holdout_ends=True,
+                      checkpoint_every=10**6, **FAST_TRAINING), tmp_path / "run", show_progress=False)
+    asked = load_run(tmp_path / "run")
+    assert asked.time_range is None  # by default a view is rendered at its own time
+    trained = asked.dataset.split("train").times
+    span = trained_time_range(asked.dataset)
+    assert span == (trained.min().item(), trained.max().item())
+    held = replace(asked, time_range=span)
+    views = asked.dataset.split(HELD_OUT_TIMES)
+    last = int(views.times.argmax())
+    beyond = render_view(held, views.cameras, last, 1.0).rgb
+    assert torch.equal(beyond, render_view(held, views.cameras, last, span[1]).rgb)
+    # the field's own guess at t = 1 differs from the last trained time's
+    assert not torch.equal(beyond, render_view(asked, views.cameras, last, 1.0).rgb)
+    metrics = evaluate(tmp_path / "run", HELD_OUT_TIMES, show_progress=False, hold_times=True)
+    assert metrics["times_held_to"] == list(span)
+    assert sorted(e.get("rendered_time") for e in metrics["per_image"]) == sorted(span)
+    free = evaluate(tmp_path / "run", HELD_OUT_TIMES, show_progress=False)
+    assert free["times_held_to"] is None and not any("rendered_time" in e for e in free["per_image"])
     # both protocols in metrics.json: the mean of per-image PSNRs and the PSNR of the pooled MSE (D-NeRF's)
     from pipeline.metrics import mse_to_psnr, pooled_psnr
 

@@ -84,25 +84,36 @@ def jitter_times(times: Tensor, amount: float, generator: torch.Generator) -> Te
 HELD_OUT_TIMES = "heldout_times"
 
 
-def hold_out_times(splits: dict[str, Split], every: int) -> dict[str, Split]:
+def hold_out_times(splits: dict[str, Split], every: int, ends: bool = False) -> dict[str, Split]:
     """Move every ``every``-th training frame, in time order, to a ``heldout_times`` split: the
-    time-interpolation check (train on the other times, score the model on these unseen ones)."""
+    time-interpolation check (train on the other times, score the model on these unseen ones). ``ends``: the
+    first and the last training frame go there too, the check of times beyond the trained ones (a video's last
+    frame is a test frame by the LLFF convention, one frame past the last trained time); ``every`` 0 with
+    ``ends``: those two only."""
     train = splits["train"]
     if train.times is None:
-        raise InputError("--holdout-times needs a dynamic dataset (frames with a 'time'); this one has none")
-    if every < 2 or len(train) < 2 * every:
+        raise InputError("--holdout-times and --holdout-ends need a dynamic dataset (frames with a 'time'); "
+                         "this one has none")
+    if (every or not ends) and (every < 2 or len(train) < 2 * every):
         raise InputError(f"--holdout-times must be at least 2 and leave frames to train on; got {every} for "
                          f"{len(train)} training frames")
+    if ends and len(train) < 4:
+        raise InputError(f"--holdout-ends needs at least 4 training frames, got {len(train)}")
     order = torch.argsort(train.times, stable=True)
-    held = torch.arange(len(order)) % every == every // 2  # away from the clip's first and last time
+    position = torch.arange(len(order))
+    held = position % every == every // 2 if every else torch.zeros(len(order), dtype=torch.bool)  # inner times
+    if ends:
+        held |= (position == 0) | (position == len(order) - 1)
     pick = lambda idx: Split(train.cameras[idx], train.images[idx], train.times[idx],  # noqa: E731
                              [train.names[i] for i in idx.tolist()])
     return {**splits, "train": pick(order[~held]), HELD_OUT_TIMES: pick(order[held])}
 
 
-def load_dataset(path: Path, downscale: int = 1, background: str = "auto", holdout_times: int = 0) -> Dataset:
+def load_dataset(path: Path, downscale: int = 1, background: str = "auto", holdout_times: int = 0,
+                 holdout_ends: bool = False) -> Dataset:
     """Load any supported dataset; ``downscale`` is an integer factor, ``background`` auto, white or black;
-    ``holdout_times`` > 0 moves every such training frame (in time order) to a ``heldout_times`` split."""
+    ``holdout_times`` > 0 moves every such training frame (in time order) to a ``heldout_times`` split, and
+    ``holdout_ends`` the first and last training frames (see :func:`hold_out_times`)."""
     if downscale < 1 or int(downscale) != downscale:
         raise InputError(f"--downscale must be a whole number >= 1, got {downscale}")
     if background not in BACKGROUNDS and background != "auto":
@@ -112,6 +123,6 @@ def load_dataset(path: Path, downscale: int = 1, background: str = "auto", holdo
     splits, near, far, aabb = read_splits(kind, root, int(downscale))
     if not near < far:
         raise InputError(f"{root}: near ({near}) must be below far ({far})")
-    if holdout_times:
-        splits = hold_out_times(splits, int(holdout_times))
+    if holdout_times or holdout_ends:
+        splits = hold_out_times(splits, int(holdout_times), bool(holdout_ends))
     return Dataset(kind, Path(path), splits, near, far, aabb, torch.tensor(BACKGROUNDS[background]))
