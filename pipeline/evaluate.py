@@ -56,11 +56,11 @@ def trained_time_range(dataset: Dataset) -> tuple[float, float] | None:
 
 
 def held_time(time_value: float | None, time_range: tuple[float, float] | None) -> float | None:
-    """``time_value`` held to ``time_range``: a dynamic field has learnt nothing of the times before its first
-    training frame or after its last, and what its time cells hold there is what the nearest frames left in them
-    (an end cell of K-Planes' time planes that one frame barely touched; an MLP's extrapolation), not the scene.
-    A time beyond them is rendered as the nearest trained time: the scene as last seen. None (static) stays None,
-    as does every time when ``time_range`` is None."""
+    """``time_value`` held to ``time_range``: a time before the first training frame or after the last is
+    rendered as the nearest trained time, the scene as last seen, instead of what the field's time cells (an end
+    cell of K-Planes' time planes that one frame barely touched, an MLP's extrapolation) make of it. Neither is
+    better on the full render in bench/held_times.py's probe, so eval uses it only with ``--hold-times``. None
+    (static) stays None, as does every time when ``time_range`` is None."""
     if time_value is None or time_range is None:
         return time_value
     return min(max(time_value, time_range[0]), time_range[1])
@@ -347,8 +347,9 @@ def _evaluate_view(loaded: LoadedRun, plan: EvalPlan, i: int, chunk: int, mask_t
              "ssim_valid": ssim(result.rgb, target, "valid")}
     if time_value is not None:
         entry["time"] = time_value
-        if held_time(time_value, loaded.time_range) != time_value:
-            entry["rendered_time"] = held_time(time_value, loaded.time_range)
+        rendered = held_time(time_value, loaded.time_range)
+        if rendered != time_value:
+            entry["rendered_time"] = rendered
     if plan.layers:
         entry.update(_evaluate_layers(files, loaded, plan.layers, plan.references, data, i, time_value, result,
                                       chunk, mask_threshold))
