@@ -27,9 +27,9 @@ sys.path.insert(0, str(ROOT))
 
 from bench.cpu import cpu_record  # noqa: E402
 from bench.decomposition import DOWNSCALE, RESULTS, WORK, synthetic_video  # noqa: E402
-from pipeline.evaluate import evaluate  # noqa: E402
+from pipeline.evaluate import evaluate, pooled_mask  # noqa: E402
 from pipeline.io import atomic_write_json  # noqa: E402
-from pipeline.metrics import iou_and_f1, pooled_psnr  # noqa: E402
+from pipeline.metrics import pooled_psnr  # noqa: E402
 from pipeline.train import TrainConfig, train  # noqa: E402
 
 HOLDOUT = 7  # bench/decomposition_screen.py's held-out times, with the two ends added
@@ -43,16 +43,15 @@ def scores(entries: list[dict]) -> dict:
     if entries and "static_mse" in entries[0]:
         out["static_psnr_pooled"] = pooled_psnr([e["static_mse"] for e in entries])
     if entries and "mask_both_pixels" in entries[0]:
-        pixels = (sum(e[f"mask_{k}_pixels"] for e in entries) for k in ("both", "true", "predicted"))
-        out["mask_iou"] = iou_and_f1(*pixels)["iou"]
+        out["mask_iou"] = pooled_mask(entries)["iou"]
     return out
 
 
 def scored(metrics: dict, time_range: tuple[float, float]) -> dict:
     """The split's scores over all its frames, the two beyond the trained times (``ends``) and the others."""
-    per_image = metrics["per_image"]
-    beyond = [e for e in per_image if not time_range[0] <= e["time"] <= time_range[1]]
-    inner = [e for e in per_image if time_range[0] <= e["time"] <= time_range[1]]
+    per_image, beyond, inner = metrics["per_image"], [], []
+    for entry in per_image:
+        (inner if time_range[0] <= entry["time"] <= time_range[1] else beyond).append(entry)
     return {"all": scores(per_image), "ends": scores(beyond), "inner": scores(inner),
             "per_image": [{k: e[k] for k in ENTRY_KEYS if k in e} for e in per_image]}
 

@@ -203,7 +203,7 @@ def layer_metrics(per_image: list[dict], references: LayerReferences, layers: se
     if "dynamic" in layers:
         scored = [e for e in per_image if "mask_iou" in e]
         if scored:
-            pooled = iou_and_f1(*(sum(e[f"mask_{k}_pixels"] for e in scored) for k in ("both", "true", "predicted")))
+            pooled = pooled_mask(scored)
             metrics.update(mask_iou=pooled["iou"], mask_f1=pooled["f1"],
                            mask_iou_mean=float(np.mean([e["mask_iou"] for e in scored])), mask_images=len(scored))
         else:
@@ -223,6 +223,12 @@ def layer_metrics(per_image: list[dict], references: LayerReferences, layers: se
     if skipped:
         metrics["skipped"] = skipped
     return metrics
+
+
+def pooled_mask(entries: list[dict]) -> dict[str, float]:
+    """IoU and F1 of the mask pixel counts (each entry's ``mask_*_pixels``, as eval records a view) summed over
+    ``entries``: the split's pooled mask scores, or those of any group of its views."""
+    return iou_and_f1(*(sum(e[f"mask_{k}_pixels"] for e in entries) for k in ("both", "true", "predicted")))
 
 
 def require_run(run: Path) -> None:
