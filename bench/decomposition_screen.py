@@ -145,6 +145,11 @@ SETTINGS = {
     "shared_space_plain_sum": {"dynamic_shares_space": True, "dynamic": {**DECOMP_DYNAMIC, "channels": 16},
                                "train_min_weight": 1e-4, "dynamic_area_weight": 0.0, "entropy_weight": 0.0,
                                "mask_entropy_weight": 0.0, "robust_static": 0.0, "dynamic_occupancy": False},
+    # a Lambertian static field (colour without the view direction): a static edge of density that shows the
+    # moving sphere to the clip's last cameras must then show the same colour to every camera that sees it
+    "static_lambertian": {"direction_frequencies": None},
+    # a fourth dynamic level of 256 cells (at 128 a cell is about 1.6 pixels of the 160x120 frames at the sphere)
+    "dynamic_256": {"dynamic": {**DECOMP_DYNAMIC, "resolutions": (32, 64, 128, 256)}},
 }
 # settings that train another model than decomp, as a reference on the same split (fast: a static field alone)
 OTHER_MODELS = {"fastdyn": "fastdyn", "fast": "fast"}
