@@ -33,7 +33,7 @@ def random_levels(channels: int, generator: torch.Generator) -> list[list[torch.
 
 
 @needs_kernel
-@pytest.mark.parametrize("channels", [3, 8, 16, 32])
+@pytest.mark.parametrize("channels", [3, 8, 16, 32, 48])
 def test_fused_product_and_gradients_equal_grid_sample(channels):
     generator = torch.Generator().manual_seed(channels)
     levels = random_levels(channels, generator)
@@ -217,7 +217,7 @@ def test_the_compiled_mlp_is_not_used_with_gradients_or_skips():
 
 
 @needs_kernel
-@pytest.mark.parametrize("channels", [3, 8, 16, 32])
+@pytest.mark.parametrize("channels", [3, 8, 16, 32, 48])
 @pytest.mark.parametrize("scaled", [False, True])
 def test_the_planes_straight_into_the_mlp_give_the_features_and_outputs_of_the_two_steps(channels, scaled):
     """``fused.plane_mlp``: the plane features of ``sample_plane_product`` to the bit (a training step's density

@@ -42,6 +42,7 @@ at::Tensor plane_product(at::TensorList levels, const at::Tensor& coords_in) {
   if (channels == 8) forward_points<8>(planes, uv, count, channels, result);
   else if (channels == 16) forward_points<16>(planes, uv, count, channels, result);
   else if (channels == 32) forward_points<32>(planes, uv, count, channels, result);
+  else if (channels == 48) forward_points<48>(planes, uv, count, channels, result);
   else forward_points<0>(planes, uv, count, channels, result);
   return out;
 }
@@ -114,6 +115,7 @@ std::vector<at::Tensor> plane_product_backward(const at::Tensor& grad_in, at::Te
   if (channels == 8) backward_points<8>(planes, plane_grads, uv, g, count, channels);
   else if (channels == 16) backward_points<16>(planes, plane_grads, uv, g, count, channels);
   else if (channels == 32) backward_points<32>(planes, plane_grads, uv, g, count, channels);
+  else if (channels == 48) backward_points<48>(planes, plane_grads, uv, g, count, channels);
   else backward_points<0>(planes, plane_grads, uv, g, count, channels);
   std::vector<at::Tensor> grads;
   // [P, H, W, C] memory seen as [P, C, H, W]: channel-last, the planes' own layout (models.planes.plane_parameter)
