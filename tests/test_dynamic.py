@@ -133,6 +133,14 @@ def test_holding_out_times_moves_every_kth_training_time_out_of_training(moving_
                       checkpoint_every=10**6), tmp_path / "run", show_progress=False)
     metrics = evaluate(tmp_path / "run", HELD_OUT_TIMES, show_progress=False)
     assert metrics["num_images"] == len(held_times)
+    # both protocols in metrics.json: the mean of per-image PSNRs and the PSNR of the pooled MSE (D-NeRF's)
+    from pipeline.metrics import mse_to_psnr, pooled_psnr
+
+    views = metrics["per_image"]
+    assert metrics["psnr"] == pytest.approx(float(np.mean([mse_to_psnr(v["mse"]) for v in views])))
+    assert metrics["psnr_pooled"] == pytest.approx(pooled_psnr([v["mse"] for v in views]))
+    assert metrics["psnr_pooled"] <= metrics["psnr"] + 1e-9  # Jensen: pooling never scores higher
+    assert {"ssim_valid", "protocol"} <= set(metrics) and all("ssim_valid" in v for v in views)
 
 
 def test_holding_out_the_ends_leaves_training_times_strictly_inside_the_clip(moving_ball):
@@ -176,14 +184,6 @@ def test_a_time_beyond_the_training_frames_is_rendered_at_the_nearest_trained_ti
     assert sorted(e.get("rendered_time") for e in metrics["per_image"]) == sorted(span)
     free = evaluate(tmp_path / "run", HELD_OUT_TIMES, show_progress=False)
     assert free["times_held_to"] is None and not any("rendered_time" in e for e in free["per_image"])
-    # both protocols in metrics.json: the mean of per-image PSNRs and the PSNR of the pooled MSE (D-NeRF's)
-    from pipeline.metrics import mse_to_psnr, pooled_psnr
-
-    views = metrics["per_image"]
-    assert metrics["psnr"] == pytest.approx(float(np.mean([mse_to_psnr(v["mse"]) for v in views])))
-    assert metrics["psnr_pooled"] == pytest.approx(pooled_psnr([v["mse"] for v in views]))
-    assert metrics["psnr_pooled"] <= metrics["psnr"] + 1e-9  # Jensen: pooling never scores higher
-    assert {"ssim_valid", "protocol"} <= set(metrics) and all("ssim_valid" in v for v in views)
 
 
 def test_random_training_backgrounds_only_for_rgba_data(moving_ball):

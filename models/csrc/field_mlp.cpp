@@ -179,11 +179,9 @@ std::tuple<at::Tensor, at::Tensor> plane_mlp(at::TensorList levels, at::IntArray
       for (int64_t l = 0; l < num_levels; ++l) {
         const Plane* level = planes[l].data();
         const int64_t count_planes = static_cast<int64_t>(planes[l].size());
-        if (channels == 8) point_product<8>(level, count_planes, uv, count, n, channels, f + l * channels);
-        else if (channels == 16) point_product<16>(level, count_planes, uv, count, n, channels, f + l * channels);
-        else if (channels == 32) point_product<32>(level, count_planes, uv, count, n, channels, f + l * channels);
-        else if (channels == 48) point_product<48>(level, count_planes, uv, count, n, channels, f + l * channels);
-        else point_product<0>(level, count_planes, uv, count, n, channels, f + l * channels);
+        with_channels(channels, [&](auto k) {
+          point_product<decltype(k)::value>(level, count_planes, uv, count, n, channels, f + l * channels);
+        });
       }
       if (kept != nullptr) std::memcpy(kept + n * width, f, sizeof(float) * width);
       if (scale != nullptr) {

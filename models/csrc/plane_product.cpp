@@ -39,11 +39,7 @@ at::Tensor plane_product(at::TensorList levels, const at::Tensor& coords_in) {
   at::Tensor out = at::empty({count, channels}, coords.options());
   const float* uv = coords.data_ptr<float>();
   float* result = out.data_ptr<float>();
-  if (channels == 8) forward_points<8>(planes, uv, count, channels, result);
-  else if (channels == 16) forward_points<16>(planes, uv, count, channels, result);
-  else if (channels == 32) forward_points<32>(planes, uv, count, channels, result);
-  else if (channels == 48) forward_points<48>(planes, uv, count, channels, result);
-  else forward_points<0>(planes, uv, count, channels, result);
+  with_channels(channels, [&](auto k) { forward_points<decltype(k)::value>(planes, uv, count, channels, result); });
   return out;
 }
 
@@ -112,11 +108,9 @@ std::vector<at::Tensor> plane_product_backward(const at::Tensor& grad_in, at::Te
   }
   const float* uv = coords.data_ptr<float>();
   const float* g = grad.data_ptr<float>();
-  if (channels == 8) backward_points<8>(planes, plane_grads, uv, g, count, channels);
-  else if (channels == 16) backward_points<16>(planes, plane_grads, uv, g, count, channels);
-  else if (channels == 32) backward_points<32>(planes, plane_grads, uv, g, count, channels);
-  else if (channels == 48) backward_points<48>(planes, plane_grads, uv, g, count, channels);
-  else backward_points<0>(planes, plane_grads, uv, g, count, channels);
+  with_channels(channels, [&](auto k) {
+    backward_points<decltype(k)::value>(planes, plane_grads, uv, g, count, channels);
+  });
   std::vector<at::Tensor> grads;
   // [P, H, W, C] memory seen as [P, C, H, W]: channel-last, the planes' own layout (models.planes.plane_parameter)
   for (const auto& buffer : buffers) grads.push_back(buffer.sum(0).permute({0, 3, 1, 2}));

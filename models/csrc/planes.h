@@ -11,6 +11,7 @@
 
 #include <algorithm>
 #include <cmath>
+#include <type_traits>
 #include <vector>
 
 namespace {
@@ -114,6 +115,19 @@ inline void point_product(const Plane* planes, int64_t num_planes, const float* 
     if (p > 0) {
       for (int64_t k = 0; k < channels; ++k) product[k] *= value[k];
     }
+  }
+}
+
+// Calls f with the channel count as a compile-time constant (std::integral_constant) where the kernels have
+// unrolled loops for it (8, 16, 32, 48), else with 0 (the run-time loops): the one list of specialised counts.
+template <typename F>
+inline void with_channels(int64_t channels, F&& f) {
+  switch (channels) {
+    case 8: f(std::integral_constant<int64_t, 8>{}); break;
+    case 16: f(std::integral_constant<int64_t, 16>{}); break;
+    case 32: f(std::integral_constant<int64_t, 32>{}); break;
+    case 48: f(std::integral_constant<int64_t, 48>{}); break;
+    default: f(std::integral_constant<int64_t, 0>{});
   }
 }
 
