@@ -15,7 +15,10 @@ union over time. A refresh probes a cell occupied at any time in every bin (so e
 often as one union grid would), and every other cell in one bin drawn at random (so content appearing where
 nothing was is still found): about the union grid's cost, not ``time_bins`` times it. Each bin's cells are
 dilated by one cell within the union of the bins: one random point a refresh finds a thin or fast part in a
-bin's stretch less often than in the whole clip.
+bin's stretch less often than in the whole clip. With ``merge_share``, every bin takes the union at a refresh
+where the bins hold on average more than that share of the union's cells: bins that barely shrink the grid save
+few samples (bouncingballs' bins hold 0.92 of their union and gave 1.01-1.04x the steps, jumpingjacks' 0.68 and
+1.17x), and on the one scene of that kind screened they cost 0.77 dB on ``val`` (docs/experiments.md, session 39).
 """
 
 from __future__ import annotations
@@ -49,18 +52,31 @@ def any_in_blocks(occupied: Tensor, factor: int) -> Tensor:
     return padded.view(bins, blocks, factor, blocks, factor, blocks, factor).any(6).any(4).any(2)
 
 
+def bins_share(occupied: Tensor, union: Tensor) -> float:
+    """The mean over bins of ``occupied [B, R, R, R]``'s occupied cells, as a share of ``union [R, R, R]``'s (1:
+    every bin holds the whole union; 1 for an empty union)."""
+    total = int(union.sum())
+    return 1.0 if total == 0 else int(occupied.sum()) / (occupied.shape[0] * total)
+
+
 class OccupancyGrid(nn.Module):
     def __init__(self, aabb: Tensor, resolution: int = 64, decay: float = 0.95, threshold: float = 0.01,
-                 dilate: bool = False, time_bins: int = 1, absolute: bool = False, dilate_bins: bool = True):
+                 dilate: bool = False, time_bins: int = 1, absolute: bool = False, dilate_bins: bool = True,
+                 merge_share: float | None = None):
         """``dilate``: also mark the 26 neighbours of occupied cells, so rays that graze a cell's thin sliver of
         content (which random probes may miss) are still sampled; exact rims for about twice the samples.
         ``absolute``: the threshold alone decides, never lowered to the mean: a grid that may empty, for a field
         that should be empty nearly everywhere (a decomposition's dynamic field). ``dilate_bins`` (with time bins):
-        each bin's cells dilated by one within the union of the bins (see the module's notes)."""
+        each bin's cells dilated by one within the union of the bins (see the module's notes). ``merge_share`` (with
+        time bins; None: never): every bin takes the union where the bins hold on average more than this share of
+        its cells (:meth:`bins_share`), decided again at every refresh (see the module's notes)."""
         super().__init__()
+        if merge_share is not None and not 0 < merge_share <= 1:
+            raise ValueError(f"merge_share must lie in (0, 1] or be None, got {merge_share}")
         self.resolution, self.decay, self.threshold, self.dilate = resolution, decay, threshold, dilate
         self.absolute, self.dilate_bins = absolute, dilate_bins
-        self.time_bins = time_bins
+        self.time_bins, self.merge_share = time_bins, merge_share
+        self.merged = False  # whether the last refresh gave every bin the union (merge_share)
         self.register_buffer("aabb", aabb.clone().float())
         # EMA of probed densities per time bin; -1 marks a cell never probed, which counts as occupied
         self.register_buffer("density", torch.full((time_bins,) + (resolution,) * 3, -1.0))
@@ -177,9 +193,12 @@ class OccupancyGrid(nn.Module):
             occupied = dilated(occupied) & occupied.any(dim=0)
         if self.dilate:
             occupied = dilated(occupied)
-        self.occupied = occupied
+        union = occupied.any(dim=0)
+        self.merged = self.merge_share is not None and self.time_bins > 1 and \
+            bins_share(occupied, union) > self.merge_share
+        self.occupied = union.expand_as(occupied).clone() if self.merged else occupied
         self._coarse = {}
-        self.occupied_aabb = self.bounds(occupied.any(dim=0))
+        self.occupied_aabb = self.bounds(union)
 
     @torch.no_grad()
     def refined(self, density_fn, step_size: float, threshold: float, time: float | None = None,

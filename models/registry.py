@@ -83,8 +83,10 @@ def _fast_config(values: dict) -> FastFieldConfig:
 
 
 def _grid(values: dict, aabb: Tensor) -> OccupancyGrid:
-    """Cells beyond the box are empty at once; one grid per stretch of time for a dynamic field."""
-    return OccupancyGrid(enclosing_cube(aabb), values["grid_resolution"], time_bins=values["time_bins"])
+    """Cells beyond the box are empty at once; one grid per stretch of time for a dynamic field (each taking
+    the union while the bins hold more than ``time_bins_merge`` of its cells, OccupancyGrid's merge_share)."""
+    return OccupancyGrid(enclosing_cube(aabb), values["grid_resolution"], time_bins=values["time_bins"],
+                         merge_share=values.get("time_bins_merge"))
 
 
 def _occupancy_settings(values: dict) -> dict:

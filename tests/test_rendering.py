@@ -13,7 +13,7 @@ from geometry.boxes import ray_box_interval
 from geometry.compositing import packed_weights
 from models import fused
 from models.field import FieldOutput, RadianceField
-from models.occupancy import OccupancyGrid
+from models.occupancy import OccupancyGrid, bins_share
 from models.occupancy_renderer import OccupancyRenderer
 from models.rendering import HierarchicalRenderer, render_chunked
 
@@ -229,6 +229,42 @@ def test_a_time_binned_grid_keeps_each_stretchs_content_and_drops_where_it_is_at
     assert not bool(binned.occupied[0][inside(1.0)].any()) and not bool(binned.occupied[3][inside(0.0)].any())
     assert bool(union.occupied[0][inside(0.125) | inside(0.875)].all())
     assert int(binned.occupied[0].sum()) < 0.5 * int(union.occupied[0].sum())
+
+
+def test_bins_share_is_the_mean_bins_cells_over_the_unions_by_hand():
+    occupied = torch.zeros(2, 4, 4, 4, dtype=torch.bool)
+    occupied[0, 0, 0, :3] = True  # 3 cells in bin 0, 1 of them and 1 more in bin 1: a union of 4
+    occupied[1, 0, 0, 2:4] = True
+    assert bins_share(occupied, occupied.any(dim=0)) == (3 + 2) / (2 * 4)
+    assert bins_share(torch.zeros_like(occupied), torch.zeros(4, 4, 4, dtype=torch.bool)) == 1.0
+
+
+def test_time_bins_take_their_union_only_while_they_hold_more_than_merge_share_of_it():
+    """A ball crossing the box: each of 4 bins holds well under the clip's union (0.57 of it), so a merge share of
+    0.9 keeps the bins as they are and one of 0.1 gives every bin the union; a ball at rest fills every bin with
+    the union, which 0.9 then merges (the same cells either way)."""
+    results = {}
+    for name, field in (("crossing", Crossing()), ("still", Ball(radius=0.5))):
+        for share in (None, 0.1, 0.9):
+            grid = OccupancyGrid(AABB, resolution=20, time_bins=4, merge_share=share)
+            torch.manual_seed(0)
+            for _ in range(30):
+                grid.update(lambda p, t: field.density(p, t) if name == "crossing" else field.density(p),
+                            step_size=0.05)
+            results[name, share] = grid
+    crossing = results["crossing", None].occupied
+    union = crossing.any(dim=0)
+    assert bins_share(crossing, union) < 0.7
+    assert not results["crossing", 0.9].merged and torch.equal(results["crossing", 0.9].occupied, crossing)
+    merged = results["crossing", 0.1]
+    assert merged.merged and all(torch.equal(merged.occupied[b], union) for b in range(4))
+    assert merged.occupied_fraction() > results["crossing", None].occupied_fraction()
+    still = results["still", None].occupied
+    assert bins_share(still, still.any(dim=0)) > 0.9 and results["still", 0.9].merged
+    assert torch.equal(results["still", 0.9].occupied, still.any(dim=0).expand_as(still))
+    for bad in (0.0, 1.5):
+        with pytest.raises(ValueError, match="merge_share"):
+            OccupancyGrid(AABB, resolution=4, time_bins=2, merge_share=bad)
 
 
 def test_a_one_bin_grid_loads_into_every_bin_with_its_densities_unknown():
