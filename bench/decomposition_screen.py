@@ -150,6 +150,9 @@ SETTINGS = {
     "static_lambertian": {"direction_frequencies": None},
     # a fourth dynamic level of 256 cells (at 128 a cell is about 1.6 pixels of the 160x120 frames at the sphere)
     "dynamic_256": {"dynamic": {**DECOMP_DYNAMIC, "resolutions": (32, 64, 128, 256)}},
+    # the area penalty over the first half of training only: once the sphere is the dynamic field's (the robust
+    # static field ends then too), nothing pushes the dynamic field to give its edge at the clip's end to the static one
+    "area_until_0.5": {"dynamic_area_until": 0.5},
 }
 # settings that train another model than decomp, as a reference on the same split (fast: a static field alone)
 OTHER_MODELS = {"fastdyn": "fastdyn", "fast": "fast"}

@@ -207,6 +207,7 @@ class DecompositionLoss:
     entropy_skew: float = 2.0  # k in H(w^k)
     entropy_ramp: float = 1e-2  # the entropy weight starts at this fraction of its final value (1: no ramp)
     dynamic_area: float = 1e-3  # mean dynamic mask (the share of the image the dynamic layer takes)
+    dynamic_area_until: float = 1.0  # the area term weighs nothing from this fraction of training on
     shadow: float = 1e-1  # rendered squared shadow (with the shadow field only)
     persistence: float = 0.0  # > 0: the dynamic opacity that is there at two times (see DecompositionRenderer)
     mask_entropy: float = 0.0  # skewed binary entropy of each pixel's mask (D²NeRF's pixel blend loss), ramped too
@@ -357,7 +358,8 @@ class DecompositionRenderer(OccupancyRenderer):
             else:  # released: every ray teaches the static field, as much as the dynamic field does not cover it
                 losses["static_robust"] = masked_mse(static_rgb, static_target,
                                                      output.layers["mask"][kept].detach())
-        weights = {"entropy": ramped(d.entropy, d.entropy_ramp, self.progress), "dynamic_area": d.dynamic_area,
+        area = d.dynamic_area if self.progress < d.dynamic_area_until else 0.0
+        weights = {"entropy": ramped(d.entropy, d.entropy_ramp, self.progress), "dynamic_area": area,
                    "shadow": d.shadow, "persistence": d.persistence,
                    "mask_entropy": ramped(d.mask_entropy, d.entropy_ramp, self.progress),
                    "static_distortion": self.loss.distortion,

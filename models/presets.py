@@ -136,7 +136,7 @@ PRESETS["decomp"] = {
     "default": _with(FAST["default"], {"resolutions": (32, 64, 128), "channels": 16, "color_padding": 1e-3},
                      dynamic=DECOMP_DYNAMIC, shadow=False, entropy_weight=1e-2, entropy_skew=2.0, entropy_ramp=1e-2,
                      mask_entropy_weight=1e-2, mask_entropy_skew=None, veil_weight=0.0, veil_from=0.0,
-                     dynamic_area_weight=1e-2, shadow_weight=1e-1, persistence_weight=0.0,
+                     dynamic_area_weight=1e-2, dynamic_area_until=1.0, shadow_weight=1e-1, persistence_weight=0.0,
                      static_delay=0.0, robust_static=0.9, robust_until=0.5, robust_patch=1, robust_share=0.5,
                      robust_release=1.0, robust_final=1.0, time_smoothness_weight=1e-2, time_staticness_weight=0.0,
                      target_samples=2**15, steps_per_cell=2.0, dynamic_deformation=None, dynamic_track=None,

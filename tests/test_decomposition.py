@@ -181,6 +181,13 @@ def test_training_terms_and_their_weights():
     assert float(losses["entropy"]) == pytest.approx(2.0 * float(out.terms["entropy"]))
     assert float(losses["dynamic_area"]) == pytest.approx(3.0 * float(out.terms["dynamic_area"]))
     assert "shadow" not in losses and "shadow" not in out.terms
+    # with dynamic_area_until, the area term up to that fraction of training and none of it from there on
+    renderer.decomposition = replace(loss, dynamic_area_until=0.5)
+    renderer.progress = 0.4
+    assert float(renderer.losses(out, torch.zeros(rays.shape[0], 3))["dynamic_area"]) == \
+        pytest.approx(float(losses["dynamic_area"]))
+    renderer.progress = 0.5
+    assert "dynamic_area" not in renderer.losses(out, torch.zeros(rays.shape[0], 3))
 
 
 def test_the_veil_is_the_static_opacity_in_front_of_what_the_dynamic_field_shows_and_moves_only_the_static_field():
