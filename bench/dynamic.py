@@ -92,9 +92,11 @@ def run_one(args: argparse.Namespace, model: str, scene: str) -> dict:
     run = ROOT / "runs" / "bench_dynamic" / name
     overrides = json.loads(args.overrides) if args.overrides else {}
     train_overrides = json.loads(args.train_overrides) if args.train_overrides else {}
-    config = TrainConfig(data=str(DNERF / scene), model=model, preset=args.preset, steps=10**7,
-                         max_minutes=args.minutes, downscale=args.downscale, holdout_times=args.holdout_times,
-                         model_overrides=overrides, **train_overrides)
+    # --train-overrides may set steps too (a pair at equal steps, which a drift of the machine's speed cannot move;
+    # --minutes then only caps the time)
+    config = TrainConfig(**{"data": str(DNERF / scene), "model": model, "preset": args.preset, "steps": 10**7,
+                            "max_minutes": args.minutes, "downscale": args.downscale,
+                            "holdout_times": args.holdout_times, "model_overrides": overrides, **train_overrides})
     start = time.perf_counter()
     summary = train(config, run, overwrite=True)
     split = args.split

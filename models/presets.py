@@ -60,7 +60,8 @@ PRESETS = {
     # resolutions (32, 64, 128): three levels (on validation at 5 and 15 minutes they led four levels to 256 by
     # 0.03-0.6 dB with 1.35-1.5x the steps; the 512 level cost more steps)
     # channels 32 (K-Planes' count; 16 before): on val at 15 minutes beside the preset the same day, pooled:
-    # jumpingjacks +0.71 dB (19 of 20 views higher) at 0.80x the steps, hook +0.23 (15 of 20) at 0.82x (session 40)
+    # jumpingjacks +0.71 dB (19 of 20 views higher) at 0.80x the steps, hook +0.23 (15 of 20) at 0.82x (session 40);
+    # 48 the same way: jumpingjacks +0.21 at 0.85x, hook -0.16 at 0.77x, level (sessions 41-42)
     # color_padding, color_leak: a widened sigmoid with a slope beyond it, so dark colours cannot die
     # time_smoothness_weight 1e-2 (default): a tie between neighbouring times (1e-1 lower, 1e-3 within the spread)
     # time_staticness_weight 0: K-Planes' pull towards static planes did not help
@@ -83,7 +84,9 @@ PRESETS = {
     # time_bins 8: the occupancy grid per eighth of the clip (models.occupancy: each bin refreshed as often as the
     # union was, dilated within it); on val at 15 minutes beside the preset the same day, pooled: jumpingjacks
     # +0.57 dB (20 of 20 views higher) at 1.17x the steps, hook +0.04 (10 of 20) at 1.15x, standup -0.12 (10 of 20)
-    # at 1.02x: +0.16 on average (session 38)
+    # at 1.02x: +0.16 on average (session 38); time_bins_merge None: every bin the union where the bins hold over
+    # 0.875 of it (bouncingballs 0.93), on val +0.30 on bouncingballs and -0.32 on hook on a day that slowed 1.28x
+    # through the runs: not measured by them, not taken (session 42)
     "fastdyn": {name: _with(preset, {"time_resolution": 32,
                                      **({"resolutions": (32, 64, 128), "channels": 32,
                                          "color_padding": 1e-3, "color_leak": 1e-2, "level_ramp": 0.3}

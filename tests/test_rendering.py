@@ -11,10 +11,12 @@ from torch import Tensor
 from geometry import Cameras, RayBundle, image_rays, look_at
 from geometry.boxes import ray_box_interval
 from geometry.compositing import packed_weights
+from geometry.errors import InputError
 from models import fused
 from models.field import FieldOutput, RadianceField
 from models.occupancy import OccupancyGrid, bins_share
 from models.occupancy_renderer import OccupancyRenderer
+from models.registry import ModelConfig, build_model
 from models.rendering import HierarchicalRenderer, render_chunked
 
 AABB = torch.tensor([[-1.5, -1.5, -1.5], [1.5, 1.5, 1.5]])
@@ -265,6 +267,9 @@ def test_time_bins_take_their_union_only_while_they_hold_more_than_merge_share_o
     for bad in (0.0, 1.5):
         with pytest.raises(ValueError, match="merge_share"):
             OccupancyGrid(AABB, resolution=4, time_bins=2, merge_share=bad)
+        with pytest.raises(InputError, match="time_bins_merge must lie in"):  # the preset's setting: one line
+            build_model(ModelConfig("fastdyn", overrides={"time_bins_merge": bad}), AABB)
+    assert build_model(ModelConfig("fastdyn", overrides={"time_bins_merge": 0.875}), AABB).grid.merge_share == 0.875
 
 
 def test_a_one_bin_grid_loads_into_every_bin_with_its_densities_unknown():
@@ -461,7 +466,6 @@ def test_coarse_blocks_are_empty_only_with_nothing_occupied_within_the_factor():
 
 
 def test_a_renderers_losses_are_its_named_terms_times_their_weights():
-    from models.registry import ModelConfig, build_model
     from models.rendering import LossConfig, RenderOutput
 
     box = torch.tensor([[-1.0] * 3, [1.0] * 3])
@@ -481,7 +485,6 @@ def test_a_renderers_losses_are_its_named_terms_times_their_weights():
 
 
 def test_a_dynamic_fields_space_time_plane_tv_is_a_named_loss_at_its_preset_weight():
-    from models.registry import ModelConfig, build_model
     from models.rendering import RenderOutput
 
     box = torch.tensor([[-1.0] * 3, [1.0] * 3])
