@@ -69,7 +69,7 @@ class OccupancyGrid(nn.Module):
         that should be empty nearly everywhere (a decomposition's dynamic field). ``dilate_bins`` (with time bins):
         each bin's cells dilated by one within the union of the bins (see the module's notes). ``merge_share`` (with
         time bins; None: never): every bin takes the union where the bins hold on average more than this share of
-        its cells (:meth:`bins_share`), decided again at every refresh (see the module's notes)."""
+        its cells (:func:`bins_share`), decided again at every refresh (see the module's notes)."""
         super().__init__()
         if merge_share is not None and not 0 < merge_share <= 1:
             raise ValueError(f"merge_share must lie in (0, 1] or be None, got {merge_share}")
