@@ -86,8 +86,8 @@ PRESETS = {
     # +0.57 dB (20 of 20 views higher) at 1.17x the steps, hook +0.04 (10 of 20) at 1.15x, standup -0.12 (10 of 20)
     # at 1.02x: +0.16 on average (session 38); time_bins_merge None: every bin the union where the bins hold over
     # 0.875 of it (bouncingballs 0.93), on val +0.30 on bouncingballs and -0.32 on hook on a day that slowed 1.28x
-    # through the runs: not measured by them; at equal steps bouncingballs +0.63 (17 of 20), other scenes unmeasured,
-    # not taken yet (session 42)
+    # through the runs: not measured by them; at equal steps bouncingballs +0.63 (17 of 20), hook +0.05 (9 of 20);
+    # its speed unmeasured, not taken yet (session 42)
     "fastdyn": {name: _with(preset, {"time_resolution": 32,
                                      **({"resolutions": (32, 64, 128), "channels": 32,
                                          "color_padding": 1e-3, "color_leak": 1e-2, "level_ramp": 0.3}
