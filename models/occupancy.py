@@ -28,6 +28,8 @@ import math
 import torch
 from torch import Tensor, nn
 
+from geometry.errors import InputError
+
 
 def dilated(occupied: Tensor) -> Tensor:
     """``occupied [..., X, Y, Z]`` (bool) or'ed with each cell's 26 neighbours (a 3x3x3 maximum filter, nothing
@@ -71,8 +73,9 @@ class OccupancyGrid(nn.Module):
         time bins; None: never): every bin takes the union where the bins hold on average more than this share of
         its cells (:func:`bins_share`), decided again at every refresh (see the module's notes)."""
         super().__init__()
-        if merge_share is not None and not 0 < merge_share <= 1:
-            raise ValueError(f"merge_share must lie in (0, 1] or be None, got {merge_share}")
+        if merge_share is not None and not 0 < merge_share <= 1:  # the preset's time_bins_merge: one line, exit 2
+            raise InputError(f"time_bins_merge must lie in (0, 1] (the bins' share of their union's cells above "
+                             f"which they take it, OccupancyGrid's merge_share) or be null for never, got {merge_share}")
         self.resolution, self.decay, self.threshold, self.dilate = resolution, decay, threshold, dilate
         self.absolute, self.dilate_bins = absolute, dilate_bins
         self.time_bins, self.merge_share = time_bins, merge_share

@@ -85,12 +85,8 @@ def _fast_config(values: dict) -> FastFieldConfig:
 def _grid(values: dict, aabb: Tensor) -> OccupancyGrid:
     """Cells beyond the box are empty at once; one grid per stretch of time for a dynamic field (each taking
     the union while the bins hold more than ``time_bins_merge`` of its cells, OccupancyGrid's merge_share)."""
-    merge = values.get("time_bins_merge")
-    if merge is not None and not 0 < merge <= 1:
-        raise InputError(f"time_bins_merge must lie in (0, 1] (the bins' share of their union's cells above which "
-                         f"they take it) or be null for never, got {merge}")
     return OccupancyGrid(enclosing_cube(aabb), values["grid_resolution"], time_bins=values["time_bins"],
-                         merge_share=merge)
+                         merge_share=values.get("time_bins_merge"))
 
 
 def _occupancy_settings(values: dict) -> dict:
