@@ -45,6 +45,28 @@ def scored(model, rays, target, background, grid: OccupancyGrid) -> dict:
             "kept_samples": int(out.samples_per_ray.sum()), "occupied_fraction": round(grid.occupied_fraction(), 4)}
 
 
+def loaded_run(run: Path):
+    """A run's config, dataset and training state from its checkpoint (the run is only read), on the CPU."""
+    config = read_run_config(run)
+    dataset = run_dataset(config)
+    device = torch.device("cpu")
+    return config, dataset, init_state(config, dataset, device, load_checkpoint(run, device), run)
+
+
+def batch_of(state, config, dataset, rays: int) -> tuple:
+    """``rays`` training rays, their pixels and background: the run's own draw at its last step."""
+    state.batch_rays = rays
+    return training_batch(state, config, dataset, TrainSync())[:3]
+
+
+def write_record(name: str, config, record: dict, start: float) -> None:
+    """``record`` with the CPU, torch and the wall time -> bench/results/<name>_<scene>.json; its grids printed."""
+    record = {"cpu": cpu_record(), **record, "torch": torch.__version__, "threads": torch.get_num_threads(),
+              "wall_seconds": round(time.perf_counter() - start, 1)}
+    atomic_write_json(ROOT / "bench" / "results" / f"{name}_{Path(config.data).name}.json", record)
+    print(json.dumps(record["grids"], indent=2))
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--resume", type=Path, required=True, metavar="RUN")
@@ -53,31 +75,22 @@ def main() -> None:
     parser.add_argument("--rays", type=int, default=32768)
     args = parser.parse_args()
     start = time.perf_counter()
-    config = read_run_config(args.resume)
-    device = torch.device("cpu")
-    dataset = run_dataset(config)
-    state = init_state(config, dataset, device, load_checkpoint(args.resume, device), args.resume)
+    config, dataset, state = loaded_run(args.resume)
     model, union = state.model, state.model.grid
     binned = OccupancyGrid(union.aabb, union.resolution, union.decay, union.threshold, union.dilate,
-                           time_bins=args.bins).to(device)
+                           time_bins=args.bins)
     torch.manual_seed(0)
     for _ in range(args.refreshes):
         binned.update(model.field.density, model.step_size, model.probe_fraction)
-    state.batch_rays = args.rays
-    rays, target, background, _ = training_batch(state, config, dataset, TrainSync())
+    rays, target, background = batch_of(state, config, dataset, args.rays)
     results = {"union (the run's grid)": scored(model, rays, target, background, union)}
     for dilate in (False, True):
         binned.dilate_bins = dilate
         binned.refresh_occupancy(model.step_size)
         name = "bins dilated within their union" if dilate else "bins"
         results[name] = scored(model, rays, target, background, binned)
-    record = {"cpu": cpu_record(), "run": str(args.resume), "step": state.step, "bins": args.bins,
-              "refreshes": args.refreshes, "rays": int(rays.shape[0]), "grids": results,
-              "torch": torch.__version__, "threads": torch.get_num_threads(),
-              "wall_seconds": round(time.perf_counter() - start, 1)}
-    scene = Path(config.data).name
-    atomic_write_json(ROOT / "bench" / "results" / f"time_bins_{scene}.json", record)
-    print(json.dumps(record["grids"], indent=2))
+    write_record("time_bins", config, {"run": str(args.resume), "step": state.step, "bins": args.bins,
+                                       "refreshes": args.refreshes, "rays": int(rays.shape[0]), "grids": results}, start)
 
 
 if __name__ == "__main__":

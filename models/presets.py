@@ -84,10 +84,11 @@ PRESETS = {
     # time_bins 8: the occupancy grid per eighth of the clip (models.occupancy: each bin refreshed as often as the
     # union was, dilated within it); on val at 15 minutes beside the preset the same day, pooled: jumpingjacks
     # +0.57 dB (20 of 20 views higher) at 1.17x the steps, hook +0.04 (10 of 20) at 1.15x, standup -0.12 (10 of 20)
-    # at 1.02x: +0.16 on average (session 38); time_bins_merge None: every bin the union where the bins hold over
-    # 0.875 of it (bouncingballs 0.93), on val +0.30 on bouncingballs and -0.32 on hook on a day that slowed 1.28x
-    # through the runs: not measured by them; at equal steps bouncingballs +0.63 (17 of 20), hook +0.05 (9 of 20);
-    # its speed unmeasured, not taken yet (session 42)
+    # at 1.02x: +0.16 on average (session 38); time_bins_merge 0.875: every bin takes the union at a refresh where
+    # the bins hold over 0.875 of it (bouncingballs 0.93 at the end, lego 0.89-0.91; every scene early on); on val
+    # at an equal 3,000 steps, pooled: bouncingballs +0.63 dB (17 of 20 views higher), hook +0.05 (9 of 20),
+    # jumpingjacks +0.04 (12 of 20), lego +0.11 (7 of 11); a late bouncingballs step marches 6 % more samples, its
+    # time within the day's noise (sessions 42-43)
     "fastdyn": {name: _with(preset, {"time_resolution": 32,
                                      **({"resolutions": (32, 64, 128), "channels": 32,
                                          "color_padding": 1e-3, "color_leak": 1e-2, "level_ramp": 0.3}
@@ -99,6 +100,7 @@ PRESETS = {
                             steps_per_cell=2.0 if name == "default" else preset["steps_per_cell"],
                             distortion_weight=1e-3 if name == "default" else preset["distortion_weight"],
                             time_bins=8 if name == "default" else preset["time_bins"],
+                            time_bins_merge=0.875 if name == "default" else preset["time_bins_merge"],
                             time_jitter=0.0, time_jitter_until=None)
                 for name, preset in FAST.items()},
     # fastdef: the static fast field (canonical) seen through a grid deformation, at fastdyn's sampling and

@@ -269,7 +269,9 @@ def test_time_bins_take_their_union_only_while_they_hold_more_than_merge_share_o
             OccupancyGrid(AABB, resolution=4, time_bins=2, merge_share=bad)
         with pytest.raises(InputError, match="time_bins_merge must lie in"):  # the preset's setting: one line
             build_model(ModelConfig("fastdyn", overrides={"time_bins_merge": bad}), AABB)
-    assert build_model(ModelConfig("fastdyn", overrides={"time_bins_merge": 0.875}), AABB).grid.merge_share == 0.875
+    for overrides in ({"time_bins_merge": 0.6}, {"time_bins_merge": None}):  # a value and "never" reach the grid
+        assert build_model(ModelConfig("fastdyn", overrides=overrides), AABB).grid.merge_share == \
+            overrides["time_bins_merge"]
 
 
 def test_a_one_bin_grid_loads_into_every_bin_with_its_densities_unknown():
