@@ -45,7 +45,7 @@ def scored(model, rays, target, background, grid: OccupancyGrid) -> dict:
             "kept_samples": int(out.samples_per_ray.sum()), "occupied_fraction": round(grid.occupied_fraction(), 4)}
 
 
-def loaded_run(run: Path):
+def loaded_run(run: Path) -> tuple:
     """A run's config, dataset and training state from its checkpoint (the run is only read), on the CPU."""
     config = read_run_config(run)
     dataset = run_dataset(config)
