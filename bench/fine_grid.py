@@ -3,12 +3,13 @@ bench/results/fine_grid_<scene>.json.
 
 A training march samples every occupied 64^3 cell of a time bin as a whole, though a cell is occupied where a corner
 of it holds content (the render's refined grid, ``OccupancyGrid.refined``, cut a jumpingjacks view's marched samples
-from 531k to 167k). This loads a run's checkpoint (``--resume``; only read), splits each occupied cell of each of its
-grid's time bins in eight, probes the field at every half-size cell's centre at ``--times`` stratified times within
-the bin, keeps a half-size cell where a probe gives one step an opacity above the renderer's ``early_stop`` (or where
-one of its 26 neighbours does, within the coarse bin), and marches one training batch (the run's own ray draw at its
-last step) through the run's grid and through the fine one: samples marched, samples kept (weight above the run's
-``train_min_weight``), PSNR without jitter, and what building the fine grid cost (probes and seconds).
+from 531k to 167k). This loads a run's checkpoint (``--resume``; only read), splits each occupied cell of each of
+its grid's time bins in eight (``OccupancyGrid.refined`` at each of ``--times`` stratified times within the bin: a
+half-size cell kept where a centre probe gives one step an opacity above the renderer's ``early_stop``, or where one
+of its 26 neighbours does, within the coarse bin; the bin takes the union over its times), and marches one training
+batch (the run's own ray draw at its last step) through the run's grid and through the fine one: samples marched,
+samples kept (weight above the run's ``train_min_weight``), PSNR without jitter, and what building the fine grid
+cost (probes and seconds).
 
     .venv/bin/python bench/fine_grid.py --resume runs/bench_dynamic/fastdyn_bouncingballs_ch32-s41
 """
@@ -26,36 +27,24 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 from bench.time_bins import batch_of, loaded_run, scored, write_record  # noqa: E402
-from models.occupancy import OccupancyGrid, dilated  # noqa: E402
+from models.occupancy import OccupancyGrid  # noqa: E402
 
 
 @torch.no_grad()
-def fine_binned(grid: OccupancyGrid, density_fn, step_size: float, threshold: float, times: int,
-                chunk: int = 65536) -> tuple[OccupancyGrid, int]:
-    """A grid of twice ``grid``'s resolution with its time bins, each bin's occupied cells split in eight and kept
-    where a centre probe at one of ``times`` stratified times in the bin (or a neighbour's) is above ``threshold``;
-    and the number of probes it took."""
+def fine_binned(grid: OccupancyGrid, density_fn, step_size: float, threshold: float, times: int
+                ) -> tuple[OccupancyGrid, int]:
+    """A grid of twice ``grid``'s resolution with its time bins: each bin the union of ``grid.refined`` at
+    ``times`` stratified times in the bin (the render's refinement, once per time), its probe densities their
+    maximum; and the number of probes it took."""
     bins, resolution = grid.time_bins, 2 * grid.resolution
     occupied = torch.zeros((bins,) + (resolution,) * 3, dtype=torch.bool)
     density = torch.zeros(occupied.shape)
-    corners = torch.stack(torch.meshgrid(*[torch.arange(2)] * 3, indexing="ij"), -1).reshape(1, 8, 3)
-    probes = 0
+    probes = 8 * times * int(grid.occupied.sum())  # refined probes every half-size cell of the bin's cells
     for b in range(bins):
-        cells = grid.occupied[b].nonzero()  # [C, 3]
-        fine = (cells[:, None, :] * 2 + corners).reshape(-1, 3)  # [8C, 3]
-        points = grid.aabb[0] + (fine + 0.5) * (grid.cell_size / 2)
-        peak = torch.zeros(fine.shape[0])
         for k in range(times):
-            when = torch.full((1, 1), (b + (k + 0.5) / times) / bins)
-            peak = torch.maximum(peak, torch.cat([density_fn(part, when.expand(part.shape[0], 1)).float()
-                                                  for part in points.split(chunk)]))
-            probes += points.shape[0]
-        seen = torch.zeros((resolution,) * 3, dtype=torch.bool)
-        kept = fine[1 - torch.exp(-peak * step_size) > threshold]
-        seen[kept[:, 0], kept[:, 1], kept[:, 2]] = True
-        within = grid.occupied[b].repeat_interleave(2, 0).repeat_interleave(2, 1).repeat_interleave(2, 2)
-        occupied[b] = dilated(seen[None])[0] & within
-        density[b, fine[:, 0], fine[:, 1], fine[:, 2]] = peak
+            fine = grid.refined(density_fn, step_size, threshold, (b + (k + 0.5) / times) / bins)
+            occupied[b] |= fine.occupied[0]
+            density[b] = torch.maximum(density[b], fine.density[0])
     out = OccupancyGrid(grid.aabb, resolution, grid.decay, threshold, absolute=True, time_bins=bins)
     out.occupied, out.density = occupied, density
     out.occupied_aabb = grid.occupied_aabb.clone()
