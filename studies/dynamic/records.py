@@ -27,6 +27,8 @@ NEW_MODEL = "fastdyn"
 # The preset's earlier headline runs, kept under these tags when the headline moved on, newest first, each with
 # what it was (the 15-minute comparisons' caption names them with these words)
 HEADLINE_COPIES = {
+    "ch32-s41": "the runs of session 41, with 32 channels a plane and a grid per eighth of the clip, before "
+                "`time_bins_merge` 0.875, on a slow day",
     "ch16-s39": "the runs of session 39, with 16 channels a plane, before `channels` 32, on a faster day",
     "one-grid-s35": "the runs of session 35, through one occupancy grid for the whole clip, before `time_bins` 8",
     "no-distortion-s28": "the runs of session 28, before the distortion loss, on a faster day",
