@@ -71,6 +71,7 @@ PRESETS = {
     # steps_per_cell 2 (default): half the samples a ray, twice the rays a step
     # level_ramp 0.3: coarse-to-fine levels (the 64 level fades in over the first 15 % of training, the 128 level
     # over the next 15 %); on held-out times at 15 minutes +0.40 dB pooled on jumpingjacks, +0.16 on hook
+    # (0.15 and 0.45 on jumpingjacks' val at an equal 3,000 steps: -0.18 dB pooled each, session 44)
     # time_jitter 0: training rays at their own frame's time (pipeline.data.datasets.jitter_times)
     # exposure_cells 0 (every occupancy preset): no per-time exposure correction (models.exposure), screened on decomp
     # train_min_weight 1e-4 (default): gradients only for the samples that carry weight, steps of 2^15 of them
@@ -81,6 +82,7 @@ PRESETS = {
     # average over the four scenes (the six-scene headline with it: docs/experiments.md, session 35)
     # adam_eps 1e-8 (fast's): instant-ngp's 1e-15, a 2-6x larger step for the planes, on val at 15 minutes beside
     # the preset the same day: jumpingjacks +0.02 dB pooled, hook -0.19 (session 37)
+    # adam_betas (0.9, 0.999): beta2 0.99 on jumpingjacks' val at an equal 3,000 steps +0.02 dB pooled (session 44)
     # time_bins 8: the occupancy grid per eighth of the clip (models.occupancy: each bin refreshed as often as the
     # union was, dilated within it); on val at 15 minutes beside the preset the same day, pooled: jumpingjacks
     # +0.57 dB (20 of 20 views higher) at 1.17x the steps, hook +0.04 (10 of 20) at 1.15x, standup -0.12 (10 of 20)
