@@ -80,6 +80,7 @@ PRESETS = {
     # distortion_weight 1e-3: mip-NeRF 360's distortion loss; on val at 15 minutes beside the preset the same day,
     # pooled: jumpingjacks +0.23 dB, hook +0.02, standup -0.07, bouncingballs +0.74 and +0.05 (two days): +0.14 on
     # average over the four scenes (the six-scene headline with it: docs/experiments.md, session 35)
+    # (3e-3 on jumpingjacks' val at an equal 3,000 steps: -0.09 dB pooled, session 44)
     # adam_eps 1e-8 (fast's): instant-ngp's 1e-15, a 2-6x larger step for the planes, on val at 15 minutes beside
     # the preset the same day: jumpingjacks +0.02 dB pooled, hook -0.19 (session 37)
     # adam_betas (0.9, 0.999): beta2 0.99 on jumpingjacks' val at an equal 3,000 steps +0.02 dB pooled (session 44)
