@@ -13,6 +13,11 @@ Every pair runs in its own process, so peak memory is that run's. Pairs with a r
     .venv/bin/python bench/dynamic.py --ablations abl-base,abl-no-smoothness --scenes standup --minutes 2 --downscale 2
     .venv/bin/python bench/dynamic.py --scenes standup --minutes 4 --tag tune-tv-1e-4 --overrides '{"tv_weight": 1e-4}'
     .venv/bin/python bench/dynamic.py --scenes jumpingjacks --split val --tag val-jitter --overrides '{"time_jitter": 0.02}'
+    .venv/bin/python bench/dynamic.py --scenes hook,lego --rescore val-s43-merge-3k --tag val-s45-render-3
+
+``--rescore TAG`` trains nothing: it scores the runs of the ``TAG`` records again, on their split, with what a
+render does today (a render setting such as ``render_steps_per_cell`` decided after they were trained), into
+records that keep the training's figures (steps, rays/s, the curve) and name the records they came from.
 
 With ``--holdout-times`` every ablation also scores the held-out training times: what each component does for
 time interpolation, not only for the test views. Tuning runs (``--tag tune-<what>`` beside ``tune-base``) try a
@@ -42,6 +47,7 @@ from pipeline.data.datasets import load_dataset  # noqa: E402
 from pipeline.evaluate import camera_motion, evaluate  # noqa: E402
 from pipeline.io import atomic_write_json  # noqa: E402
 from pipeline.train import TrainConfig, train  # noqa: E402
+from pipeline.train_config import read_run_config  # noqa: E402
 
 # The D-NeRF scenes this benchmark runs. Each is scored on test, as the published numbers are; lego also on val
 # (its test scene is known to differ from its training one, and some later works report val), kept beside.
@@ -99,29 +105,15 @@ def run_one(args: argparse.Namespace, model: str, scene: str) -> dict:
                             "holdout_times": args.holdout_times, "model_overrides": overrides, **train_overrides})
     start = time.perf_counter()
     summary = train(config, run, overwrite=True)
-    split = args.split
-    metrics = evaluate(run, split, every=args.every)
     saved = json.loads((run / "config.json").read_text())
     record = {
         "cpu": cpu_record(), "model": model, "scene": scene, "tag": args.tag, "overrides": {**overrides, **train_overrides},
         "preset": saved["train"]["preset"], "field": saved["model"]["resolved"]["field"],  # every field setting
-        "run": os.path.relpath(run, ROOT), "split": split, "resolution": metrics["resolution"],
-        "train_minutes": args.minutes, "steps": summary["step"], "train_seconds": summary["seconds"],
-        "train_rays_per_second": summary["rays_per_second"],
-        "psnr": metrics["psnr"], "psnr_pooled": metrics["psnr_pooled"], "ssim": metrics["ssim"],
-        "ssim_valid": metrics["ssim_valid"], "eval_images": metrics["num_images"], "every": args.every,
-        "render_seconds_per_image": metrics["seconds_per_image"],
-        "per_image": metrics["per_image"], **camera_motion(load_dataset(DNERF / scene, downscale=8)),  # cameras only
+        "run": os.path.relpath(run, ROOT), "train_minutes": args.minutes, "steps": summary["step"],
+        "train_seconds": summary["seconds"], "train_rays_per_second": summary["rays_per_second"],
+        **scores(run, scene, args.split, args.every, args.holdout_times),
+        **camera_motion(load_dataset(DNERF / scene, downscale=8)),  # cameras only
     }
-    if scene in ALSO_SCORED and split == "test":
-        other = evaluate(run, ALSO_SCORED[scene], every=args.every)
-        record["also_scored"] = {ALSO_SCORED[scene]: {k: other[k] for k in ("psnr", "psnr_pooled", "ssim", "ssim_valid",
-                                                                          "num_images", "per_image")}}
-    if args.holdout_times:  # the time-interpolation check: frames at training times never seen
-        held = evaluate(run, "heldout_times", every=1)
-        record.update(holdout_times=args.holdout_times, heldout_times_psnr=held["psnr"],
-                      heldout_times_ssim=held["ssim"], heldout_times_images=held["num_images"],
-                      heldout_per_image=held["per_image"])
     log = [json.loads(line) for line in (run / "train_log.jsonl").read_text().splitlines()]
     record.update(
         peak_memory_gb=round(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1e6, 2),  # Linux: kB
@@ -132,6 +124,51 @@ def run_one(args: argparse.Namespace, model: str, scene: str) -> dict:
         torch=torch.__version__, threads=torch.get_num_threads(),
         plane_kernel=fused.kernel_name())
     return record
+
+
+def scores(run: Path, scene: str, split: str, every: int, holdout_times: int) -> dict:
+    """A trained run's evaluation fields of its record: ``split`` (lego's test also val), every ``every``-th
+    view, and with ``holdout_times`` the held-out training times; with the render step they were rendered at."""
+    metrics = evaluate(run, split, every=every)
+    record = {"split": split, "resolution": metrics["resolution"], "psnr": metrics["psnr"],
+              "psnr_pooled": metrics["psnr_pooled"], "ssim": metrics["ssim"], "ssim_valid": metrics["ssim_valid"],
+              "eval_images": metrics["num_images"], "every": every,
+              "render_seconds_per_image": metrics["seconds_per_image"],
+              "render_steps_per_cell": render_steps_per_cell(run), "per_image": metrics["per_image"]}
+    if scene in ALSO_SCORED and split == "test":
+        other = evaluate(run, ALSO_SCORED[scene], every=every)
+        record["also_scored"] = {ALSO_SCORED[scene]: {k: other[k] for k in ("psnr", "psnr_pooled", "ssim", "ssim_valid",
+                                                                          "num_images", "per_image")}}
+    if holdout_times:  # the time-interpolation check: frames at training times never seen
+        held = evaluate(run, "heldout_times", every=1)
+        record.update(holdout_times=holdout_times, heldout_times_psnr=held["psnr"],
+                      heldout_times_ssim=held["ssim"], heldout_times_images=held["num_images"],
+                      heldout_per_image=held["per_image"])
+    return record
+
+
+def render_steps_per_cell(run: Path) -> float | None:
+    """The steps a cell the run's renders march (its sampler's ``steps_per_cell`` unless a render has its own)."""
+    values = read_run_config(run).model_config.resolved()
+    return values.get("render_steps_per_cell") or values.get("steps_per_cell")
+
+
+def rescore_one(args: argparse.Namespace, model: str, scene: str) -> dict:
+    """Score the run of the ``--rescore`` record again (no training), as its record did; returns the new record:
+    the old one's training figures with today's scores."""
+    source_path = result_path(model, scene, args.rescore)
+    if not source_path.exists():
+        raise SystemExit(f"error: no record {source_path.relative_to(ROOT)} to rescore")
+    source = json.loads(source_path.read_text())
+    run = ROOT / source["run"]
+    if not (run / "checkpoint.pt").exists():
+        raise SystemExit(f"error: the run {source['run']} of {source_path.name} is gone; nothing to rescore")
+    start = time.perf_counter()
+    kept = {k: v for k, v in source.items() if k not in ("also_scored", "heldout_per_image")}
+    return {**kept, "cpu": cpu_record(), "tag": args.tag, "rescored_from": args.rescore,
+            **scores(run, scene, source["split"], source.get("every", 1), source.get("holdout_times", 0)),
+            "rescore_seconds": round(time.perf_counter() - start, 1), "torch": torch.__version__,
+            "threads": torch.get_num_threads(), "plane_kernel": fused.kernel_name()}
 
 
 def main() -> None:
@@ -152,11 +189,13 @@ def main() -> None:
     parser.add_argument("--ablations", nargs="?", const="all", default=None, metavar="TAGS",
                         help="run fastdyn's ablations (ABLATIONS; all, or comma-separated tags) instead")
     parser.add_argument("--force", action="store_true", help="rerun pairs that already have a result")
+    parser.add_argument("--rescore", default=None, metavar="TAG",
+                        help="train nothing: score the runs of the TAG records again with today's render settings")
     parser.add_argument("--single", nargs=2, metavar=("MODEL", "SCENE"), help=argparse.SUPPRESS)
     args = parser.parse_args()
     if args.single:
         model, scene = args.single
-        record = run_one(args, model, scene)
+        record = rescore_one(args, model, scene) if args.rescore is not None else run_one(args, model, scene)
         atomic_write_json(result_path(model, scene, args.tag), record)
         print(json.dumps({k: v for k, v in record.items() if k not in ("psnr_curve", "per_image",
                                                                          "heldout_per_image")}, indent=2))
@@ -179,7 +218,8 @@ def main() -> None:
             if path.exists() and not args.force:
                 print(f"skip {model} {scene}: {path.name} exists (--force reruns)")
                 continue
-            print(f"== {model} {extra['--tag']} on {scene} ({args.minutes:g} min)", flush=True)
+            what = f"rescoring {args.rescore}" if args.rescore is not None else f"{args.minutes:g} min"
+            print(f"== {model} {extra['--tag']} on {scene} ({what})", flush=True)
             options = [item for key, value in extra.items() for item in (key, value)]
             subprocess.run([sys.executable, __file__, *passthrough, *options, "--single", model, scene], check=True)
 

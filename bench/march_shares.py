@@ -48,7 +48,7 @@ def main() -> None:
     with torch.no_grad():
         for start in range(0, rays.shape[0], 8192):
             ids, t, sigma, _ = renderer.march(rays[start:start + 8192], False, grid=grid)
-            weights, transmittance, _ = packed_weights(sigma, torch.full_like(t, renderer.step_size), ids)
+            weights, transmittance, _ = packed_weights(sigma, torch.full_like(t, renderer.render_step_size), ids)
             behind = transmittance <= renderer.early_stop
             counts["marched"] += ids.numel()
             counts["behind"] += int(behind.sum())

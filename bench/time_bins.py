@@ -40,7 +40,7 @@ def scored(model, rays, target, background, grid: OccupancyGrid) -> dict:
     out = model(rays, randomized=False, background=background, grid=grid)
     mse = float(((out.rgb - target) ** 2).mean())
     torch.manual_seed(0)  # the same march jitter for every grid
-    marched = model.march(rays, randomized=True, grid=grid)[0].numel()
+    marched = model.march(rays, randomized=True, grid=grid, step=model.step_size)[0].numel()
     return {"psnr": round(-10 * math.log10(mse), 3), "marched_samples": marched,
             "kept_samples": int(out.samples_per_ray.sum()), "occupied_fraction": round(grid.occupied_fraction(), 4)}
 

@@ -306,7 +306,7 @@ class DecompositionRenderer(OccupancyRenderer):
         extras = out.extras
         sigma_s, sigma_d = extras["static_density"].float(), extras["dynamic_density"].float()
         static_rgb = extras["static_rgb"].float()
-        delta = torch.full_like(sigma_s, self.step_size)
+        delta = torch.full_like(sigma_s, seen.step)
         transmittance, layers, terms = seen.transmittance, {}, {}
         sigma_s_trained = sigma_s  # the static density before the robust static field's detach below
         if torch.is_grad_enabled() and self.field.static_apart:

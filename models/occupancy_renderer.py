@@ -43,9 +43,12 @@ class OccupancyRenderer(Renderer):
 
     def __init__(self, field: RadianceField, grid, steps_per_cell: float = 2.0, update_every: int = 16,
                  probe_fraction: float = 0.125, loss: LossConfig | None = None, early_stop: float = 1e-4,
-                 segment: int = 32, skip_factor: int = 4, train_min_weight: float = 0.0, exposure_cells: int = 0):
+                 segment: int = 32, skip_factor: int = 4, train_min_weight: float = 0.0, exposure_cells: int = 0,
+                 render_steps_per_cell: float | None = None):
         """``exposure_cells`` > 1: a video's exposure drift corrected in every render at a time
-        (:class:`models.exposure.TimeExposure`, that many time cells); 0: none."""
+        (:class:`models.exposure.TimeExposure`, that many time cells); 0: none. ``render_steps_per_cell``: the
+        steps a cell of a render (a forward without gradients: eval, render-orbit, the viewer, export) when it
+        differs from training's ``steps_per_cell`` (None: the same)."""
         super().__init__(loss)
         self.field, self.grid = field, grid
         self.exposure = TimeExposure(exposure_cells) if exposure_cells else None
@@ -56,8 +59,13 @@ class OccupancyRenderer(Renderer):
         # weights far below 1e-4 (a late standup step: 81 % of them)
         self.train_min_weight = train_min_weight
         self.step_size = float(grid.cell_size.min()) / steps_per_cell
-        diagonal = float((grid.aabb[1] - grid.aabb[0]).norm())
-        self.max_samples = int(diagonal / self.step_size) + 1
+        # A render marches at its own step: training's samples sit at a random offset along each ray's steps, so
+        # the field learns to be right on average over where they fall, and one render at that step (offsets
+        # at the middle of each step) is one draw of that; a finer step integrates closer to the average
+        # (docs/experiments.md, session 45: on val 3 steps a cell against 2 +0.06-0.12 dB, 1.25-1.4x the time)
+        self.render_step_size = float(grid.cell_size.min()) / (render_steps_per_cell or steps_per_cell)
+        self.diagonal = float((grid.aabb[1] - grid.aabb[0]).norm())
+        self.max_samples = self.samples_at_most(self.step_size)
         self.update_every, self.probe_fraction = update_every, probe_fraction
         self.early_stop, self.segment = early_stop, segment
         # rendering: shade from the density pass's features when the field offers them (False: a second lookup)
@@ -88,6 +96,14 @@ class OccupancyRenderer(Renderer):
         # or point cloud (vidnerf export turns it on); off elsewhere: 1-3 % of a lego render's time
         self.render_median_depth = False
 
+    def samples_at_most(self, step: float) -> int:
+        """The most samples a ray marches at ``step``: the grid box's diagonal over it."""
+        return int(self.diagonal / step) + 1
+
+    def marching_step(self) -> float:
+        """The step a forward starting now marches at: training's with gradients, else the render's."""
+        return self.step_size if torch.is_grad_enabled() else self.render_step_size
+
     def for_image(self, time: float | None = None) -> Callable[..., RenderOutput]:
         """At a ``time``, this renderer marching through its grid refined for it (:meth:`OccupancyGrid.refined`:
         twice the resolution, the cells empty at that time dropped), probed here from the field as it is now: a
@@ -102,7 +118,7 @@ class OccupancyRenderer(Renderer):
         if not self.refine_images or time is None:
             return self.grid
         with torch.no_grad():
-            return self.grid.refined(self.field.density, self.step_size, self.early_stop, time)
+            return self.grid.refined(self.field.density, self.render_step_size, self.early_stop, time)
 
     def _march_settings(self, grid) -> MarchSettings:
         """This renderer's march settings for ``grid``: on a finer grid than its own, coarse blocks of as many
@@ -131,39 +147,43 @@ class OccupancyRenderer(Renderer):
         if own_grid:
             grid = type(grid)(grid.aabb, grid.resolution, grid.decay, grid.threshold, grid.dilate).to(grid.aabb.device)
             grid.update(lambda points, times: field.density(points), self.step_size)
-        renderer = OccupancyRenderer(field, grid, float(grid.cell_size.min()) / self.step_size, update_every=0,
-                                     early_stop=self.early_stop, segment=self.segment, skip_factor=self.skip_factor)
+        cell = float(grid.cell_size.min())
+        renderer = OccupancyRenderer(field, grid, cell / self.step_size, update_every=0, early_stop=self.early_stop,
+                                     segment=self.segment, skip_factor=self.skip_factor,
+                                     render_steps_per_cell=cell / self.render_step_size)
         renderer.exposure = self.exposure  # the camera's exposure is every layer's
         return renderer
 
-    def march(self, rays: RayBundle, randomized: bool, keep: Callable | None = None, grid: OccupancyGrid | None = None
-              ) -> tuple[Tensor, Tensor, Tensor | None, Reordered | None]:
+    def march(self, rays: RayBundle, randomized: bool, keep: Callable | None = None, grid: OccupancyGrid | None = None,
+              step: float | None = None) -> tuple[Tensor, Tensor, Tensor | None, Reordered | None]:
         """Packed samples in occupied cells, ``ray_ids [M]`` (sorted by ray, then along it) and ``t [M]``, and
         with ``early_stop > 0`` their densities ``[M]`` from a pass without gradients; with ``keep`` (and early
         stopping), the field's method that gives that pass's density and per-sample features (``[M, F]``:
         ``field.density_and_geometry``, ``field.density_and_encoding``), also those features, gathered in the
         samples' order only for the rows selected from them; else None.
 
+        ``step``: the world step between samples (None: :meth:`marching_step`).
         Rays march in rounds (``models.march``: :class:`KernelSteps` on the CPU, else :class:`TensorSteps`);
         with ``early_stop`` a ray stops marching once its transmittance falls below it, so the inside of a solid
         object is never sampled. Either stepper gives every sample a later pass keeps (transmittance above
         ``early_stop``)."""
         grid = self.grid if grid is None else grid
+        step = self.marching_step() if step is None else step
         t_enter, t_exit = ray_box_interval(rays, grid.occupied_aabb)  # nothing to sample outside it
-        dt = (self.step_size / rays.directions.norm(dim=-1, keepdim=True))[:, 0]  # world step -> ray parameter
+        dt = (step / rays.directions.norm(dim=-1, keepdim=True))[:, 0]  # world step -> ray parameter
         t_enter, t_exit = t_enter[:, 0], t_exit[:, 0]
         if not randomized:
             offset = torch.full_like(t_enter, 0.5)
         else:
             offset = torch.rand_like(t_enter) if rays.jitter is None else rays.jitter[:, 0].to(t_enter)
         span = ((t_exit - t_enter) / dt).clamp(min=0)
-        total = min(int(span.max().ceil()) if span.numel() else 0, self.max_samples)
+        total = min(int(span.max().ceil()) if span.numel() else 0, self.samples_at_most(step))
         path = RayPath(rays, t_enter, t_exit, dt, offset, total)
         optical_depth = torch.zeros_like(t_enter, dtype=torch.float64)
         stop_depth = -math.log(self.early_stop) if self.early_stop > 0 else math.inf
         stepper = KernelSteps if self.use_kernel and fused.march_usable(t_enter) else TensorSteps
         predict = self.early_stop > 0 and self.predict_slack is not None and not torch.is_grad_enabled()
-        stopping = Stopping(optical_depth, stop_depth, self.step_size, self.predict_slack) if predict else None
+        stopping = Stopping(optical_depth, stop_depth, step, self.predict_slack) if predict else None
         steps = stepper(path, grid, self._march_settings(grid), stopping)
         ids, ts, sigmas, kept = [], [], [], []
         while (found := steps.next()) is not None:
@@ -180,7 +200,7 @@ class OccupancyRenderer(Renderer):
                         sigma = self.field.density(points, sample_times)
                     sigma = sigma.float()
                 sigmas.append(sigma)
-                optical_depth.index_add_(0, rows, (sigma * self.step_size).double())
+                optical_depth.index_add_(0, rows, (sigma * step).double())
                 steps.stop(optical_depth >= stop_depth)
         ray_ids, t = torch.cat(ids) if ids else t_enter.new_zeros(0, dtype=torch.long), \
             torch.cat(ts) if ts else t_enter.new_zeros(0)
@@ -203,16 +223,17 @@ class OccupancyRenderer(Renderer):
 
     def _forward(self, rays: RayBundle, randomized: bool, background: Tensor | None, grid: OccupancyGrid | None
                  ) -> RenderOutput:
-        num_rays = rays.shape[0]
+        num_rays, step = rays.shape[0], self.marching_step()
         # rendering with early stopping: the density pass's features shade the samples that count, when the
         # field can hand them over (one plane lookup a sample instead of two)
-        ray_ids, t, sigma, features = self.march(rays, randomized, keep=self._density_pass_features(rays), grid=grid)
+        ray_ids, t, sigma, features = self.march(rays, randomized, keep=self._density_pass_features(rays), grid=grid,
+                                                 step=step)
         marched = ray_ids.shape[0]
         median = None
         if sigma is not None:
-            weights, transmittance, alpha = packed_weights(sigma, torch.full_like(t, self.step_size), ray_ids)
+            weights, transmittance, alpha = packed_weights(sigma, torch.full_like(t, step), ray_ids)
             if self.render_median_depth and not torch.is_grad_enabled():  # a render for a mesh or point cloud
-                dt = (self.step_size / rays.directions.norm(dim=-1))[ray_ids]
+                dt = (step / rays.directions.norm(dim=-1))[ray_ids]
                 median = packed_median_depth(t, dt, transmittance, alpha, ray_ids, num_rays)
         if sigma is None or torch.is_grad_enabled():
             # training: the full field with gradients, on the samples the ray still sees (T > early_stop) or, with
@@ -224,9 +245,9 @@ class OccupancyRenderer(Renderer):
                 if features is not None:
                     known = self._known_inputs(features[keep])
             out = self.field(*self._inputs(rays, ray_ids, t), **known)
-            weights, transmittance, _ = packed_weights(out.density.float(), torch.full_like(t, self.step_size), ray_ids)
+            weights, transmittance, _ = packed_weights(out.density.float(), torch.full_like(t, step), ray_ids)
             distances = t * rays.directions.norm(dim=-1)[ray_ids] if self.loss.distortion else None
-            seen = Seen(ray_ids, weights, transmittance, distances)
+            seen = Seen(ray_ids, weights, transmittance, step, distances)
         else:  # rendering: colour only where a sample contributes; the weights are the first pass's
             if self.early_stop > 0:  # none past a ray's stop: how far its last round went is not the ray's
                 weights = weights.where(transmittance > self.early_stop, 0.0)
@@ -235,7 +256,7 @@ class OccupancyRenderer(Renderer):
                 out = self.field.from_geometry(sigma[keep], features[keep], rays.viewdirs[ray_ids[keep]])
             else:
                 out = self.field(*self._inputs(rays, ray_ids[keep], t[keep]))
-            seen = Seen(ray_ids[keep], weights[keep], transmittance[keep])
+            seen = Seen(ray_ids[keep], weights[keep], transmittance[keep], step)
         rgb, layers, terms = self.shade(out, seen, num_rays)
         if torch.is_grad_enabled() and self.loss.distortion:
             terms["distortion"] = self.distortion(seen.weights, seen, num_rays)
@@ -286,7 +307,7 @@ class OccupancyRenderer(Renderer):
 
     def distortion(self, weights: Tensor, seen: "Seen", num_rays: int) -> Tensor:
         """The batch's mean distortion loss of ``weights [M]`` at the ``seen`` samples (training only)."""
-        return packed_distortion(weights, seen.distances, self.step_size, seen.ray_ids, num_rays).mean()
+        return packed_distortion(weights, seen.distances, seen.step, seen.ray_ids, num_rays).mean()
 
     def shade(self, out: FieldOutput, seen: "Seen", num_rays: int
               ) -> tuple[Tensor, dict[str, Tensor], dict[str, Tensor]]:
@@ -298,9 +319,10 @@ class OccupancyRenderer(Renderer):
 @dataclass
 class Seen:
     """The packed samples the field was evaluated at: ``ray_ids [M]``, their ``weights [M]`` and
-    ``transmittance [M]`` (of the total density), and in training with the distortion loss their world
-    ``distances [M]`` along the ray."""
+    ``transmittance [M]`` (of the total density), the world ``step`` between them, and in training with the
+    distortion loss their world ``distances [M]`` along the ray."""
     ray_ids: Tensor
     weights: Tensor
     transmittance: Tensor
+    step: float
     distances: Tensor | None = None

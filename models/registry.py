@@ -101,7 +101,8 @@ def _occupancy_settings(values: dict) -> dict:
                                               "time_tv": values.get("time_tv_weight", 0.0)},
                                 distortion=values.get("distortion_weight", 0.0)),
                 early_stop=values["early_stop"], skip_factor=values["skip_factor"],
-                train_min_weight=values.get("train_min_weight", 0.0), exposure_cells=values.get("exposure_cells", 0))
+                train_min_weight=values.get("train_min_weight", 0.0), exposure_cells=values.get("exposure_cells", 0),
+                render_steps_per_cell=values.get("render_steps_per_cell"))
 
 
 def _decomposition(values: dict, aabb: Tensor) -> nn.Module:

@@ -64,23 +64,27 @@ def _rays(n: int = 64, time: float = 0.3) -> RayBundle:
 
 
 def _renderer(static: RadianceField, dynamic: RadianceField, loss: DecompositionLoss | None = None,
-              shadow: bool = False) -> DecompositionRenderer:
+              shadow: bool = False, render_steps_per_cell: float | None = None) -> DecompositionRenderer:
     grid = OccupancyGrid(BOX, 16)  # never probed: every cell occupied
     return DecompositionRenderer(DecomposedField(static, dynamic, shadow), grid, loss or DecompositionLoss(),
-                                 steps_per_cell=4.0, update_every=0, early_stop=0.0)
+                                 steps_per_cell=4.0, update_every=0, early_stop=0.0,
+                                 render_steps_per_cell=render_steps_per_cell)
 
 
-def test_compositing_matches_a_slow_reference_of_the_additive_formula():
+@pytest.mark.parametrize("render_steps_per_cell", [None, 7.0])
+def test_compositing_matches_a_slow_reference_of_the_additive_formula(render_steps_per_cell):
     """C = sum_i T_i (alpha_s c_s + alpha_d c_d) + T_N bg with T from the summed density, ray by ray in a loop;
-    the mask is sum_i T_i alpha_d, depth and opacity those of the total density."""
+    the mask is sum_i T_i alpha_d, depth and opacity those of the total density; a render at its own step
+    (``render_steps_per_cell``) composites with that step's alphas."""
     static = BlobField([0.0, 0.0, 0.2], 6.0, [0.9, 0.2, 0.1])
     dynamic = BlobField([0.1, 0.0, -0.3], 4.0, [0.1, 0.3, 0.8], moving=True)
-    renderer = _renderer(static, dynamic)
+    renderer = _renderer(static, dynamic, render_steps_per_cell=render_steps_per_cell)
     rays, background = _rays(), torch.tensor([1.0, 1.0, 0.0])
     with torch.no_grad():
         out = renderer(rays, randomized=False, background=background)
         ray_ids, t, _, _ = renderer.march(rays, randomized=False)
-    delta = renderer.step_size
+    delta = renderer.render_step_size
+    assert delta == pytest.approx(renderer.step_size * 4.0 / (render_steps_per_cell or 4.0))
     for r in range(rays.shape[0]):
         ts = t[ray_ids == r].double()
         points = rays.origins[r].double() + ts[:, None] * rays.directions[r].double()

@@ -116,6 +116,40 @@ def test_occupancy_renderer_matches_a_dense_reference_on_an_analytic_field():
     assert float((errors[False] > 0.02).float().mean()) < 0.1
 
 
+def test_a_render_marches_at_its_own_step_and_training_at_trainings():
+    """``render_steps_per_cell``: a forward without gradients marches that many steps a cell (the samples a ray
+    scale with it) and integrates the semi-transparent ball closer to a dense reference than at training's
+    coarse step; with gradients it marches training's step, sample for sample; set to training's own count it
+    renders what None does."""
+    rays = image_rays(_camera(size=12), 0, near=2.0, far=6.0)
+    ball, background = Ball(radius=1.0, sigma=5.0), torch.ones(3)
+    reference = render_chunked(HierarchicalRenderer(ball, None, 2048, 0), rays, 4096, background)
+    grid = OccupancyGrid(AABB, resolution=16, dilate=True)
+    coarse = OccupancyRenderer(ball, grid, steps_per_cell=1.0)
+    grid.update(lambda p, t: ball.density(p), coarse.step_size, fraction=1.0)
+    fine = OccupancyRenderer(ball, grid, steps_per_cell=1.0, render_steps_per_cell=8.0)
+    same = OccupancyRenderer(ball, grid, steps_per_cell=1.0, render_steps_per_cell=1.0)
+    assert fine.render_step_size == pytest.approx(coarse.step_size / 8) and fine.step_size == coarse.step_size
+    flat = rays.reshape(-1)
+    with torch.no_grad():
+        images = {name: render_chunked(r, rays, 4096, background) for name, r in
+                  (("coarse", coarse), ("fine", fine), ("same", same))}
+        marched = {name: float(r(flat, randomized=False).marched_per_ray[0, 0]) for name, r in
+                   (("coarse", coarse), ("fine", fine))}
+    assert 7.0 < marched["fine"] / marched["coarse"] < 9.0
+    assert torch.equal(images["same"].rgb, images["coarse"].rgb)
+    errors = {name: (image.rgb - reference.rgb).abs() for name, image in images.items()}
+    assert float(errors["fine"].max()) < 0.5 * float(errors["coarse"].max())
+    assert float(errors["fine"].mean()) < 0.25 * float(errors["coarse"].mean())
+    with torch.enable_grad():
+        torch.manual_seed(3)
+        trained_fine = fine(flat, randomized=True, background=background)
+        torch.manual_seed(3)
+        trained_coarse = coarse(flat, randomized=True, background=background)
+    assert torch.equal(trained_fine.marched_per_ray, trained_coarse.marched_per_ray)
+    assert torch.equal(trained_fine.rgb, trained_coarse.rgb)
+
+
 @pytest.mark.parametrize("sigma", [5.0, 200.0])
 def test_early_termination_changes_the_image_by_less_than_its_threshold(sigma):
     """The training path (field on every sample with T > eps) and the rendering path (colour only where the

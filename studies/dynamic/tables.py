@@ -82,8 +82,12 @@ def interpolation_rows(results: list[dict]) -> list[str]:
 
 
 def overrides_cell(record: dict, none: str = "-") -> str:
-    """A run's model overrides as a table cell (``none`` when it ran the preset as it was)."""
-    return ", ".join(f"`{k}={v}`" for k, v in record["overrides"].items()) or none
+    """A run's model overrides as a table cell (``none`` when it ran the preset as it was); a run scored again
+    without training (``bench/dynamic.py --rescore``) also names the record it came from and its render step."""
+    cell = ", ".join(f"`{k}={v}`" for k, v in record["overrides"].items()) or none
+    if "rescored_from" in record:
+        cell += f" (`{record['rescored_from']}` rendered at {record['render_steps_per_cell']:g} steps a cell)"
+    return cell
 
 
 def variant_rows(results: list[dict], prefix: str = "abl-") -> list[str]:
