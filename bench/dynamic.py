@@ -16,8 +16,9 @@ Every pair runs in its own process, so peak memory is that run's. Pairs with a r
     .venv/bin/python bench/dynamic.py --scenes hook,lego --rescore val-s43-merge-3k --tag val-s45-render-3
 
 ``--rescore TAG`` trains nothing: it scores the runs of the ``TAG`` records again, on their split, with what a
-render does today (a render setting such as ``render_steps_per_cell`` decided after they were trained), into
-records that keep the training's figures (steps, rays/s, the curve) and name the records they came from.
+render does today (a render setting such as ``render_steps_per_cell`` decided after they were trained), or with
+``--render-steps-per-cell S``, into records that keep the training's figures (steps, rays/s, the curve) and name
+the records they came from.
 
 With ``--holdout-times`` every ablation also scores the held-out training times: what each component does for
 time interpolation, not only for the test views. Tuning runs (``--tag tune-<what>`` beside ``tune-base``) try a
@@ -47,7 +48,6 @@ from pipeline.data.datasets import load_dataset  # noqa: E402
 from pipeline.evaluate import camera_motion, evaluate  # noqa: E402
 from pipeline.io import atomic_write_json  # noqa: E402
 from pipeline.train import TrainConfig, train  # noqa: E402
-from pipeline.train_config import read_run_config  # noqa: E402
 
 # The D-NeRF scenes this benchmark runs. Each is scored on test, as the published numbers are; lego also on val
 # (its test scene is known to differ from its training one, and some later works report val), kept beside.
@@ -126,31 +126,27 @@ def run_one(args: argparse.Namespace, model: str, scene: str) -> dict:
     return record
 
 
-def scores(run: Path, scene: str, split: str, every: int, holdout_times: int) -> dict:
+def scores(run: Path, scene: str, split: str, every: int, holdout_times: int,
+           render_steps_per_cell: float | None = None) -> dict:
     """A trained run's evaluation fields of its record: ``split`` (lego's test also val), every ``every``-th
-    view, and with ``holdout_times`` the held-out training times; with the render step they were rendered at."""
-    metrics = evaluate(run, split, every=every)
+    view, and with ``holdout_times`` the held-out training times; with the render step they were rendered at
+    (``render_steps_per_cell``, None: the run's)."""
+    metrics = evaluate(run, split, every=every, render_steps_per_cell=render_steps_per_cell)
     record = {"split": split, "resolution": metrics["resolution"], "psnr": metrics["psnr"],
               "psnr_pooled": metrics["psnr_pooled"], "ssim": metrics["ssim"], "ssim_valid": metrics["ssim_valid"],
               "eval_images": metrics["num_images"], "every": every,
               "render_seconds_per_image": metrics["seconds_per_image"],
-              "render_steps_per_cell": render_steps_per_cell(run), "per_image": metrics["per_image"]}
+              "render_steps_per_cell": metrics["render_steps_per_cell"], "per_image": metrics["per_image"]}
     if scene in ALSO_SCORED and split == "test":
-        other = evaluate(run, ALSO_SCORED[scene], every=every)
+        other = evaluate(run, ALSO_SCORED[scene], every=every, render_steps_per_cell=render_steps_per_cell)
         record["also_scored"] = {ALSO_SCORED[scene]: {k: other[k] for k in ("psnr", "psnr_pooled", "ssim", "ssim_valid",
                                                                           "num_images", "per_image")}}
     if holdout_times:  # the time-interpolation check: frames at training times never seen
-        held = evaluate(run, "heldout_times", every=1)
+        held = evaluate(run, "heldout_times", every=1, render_steps_per_cell=render_steps_per_cell)
         record.update(holdout_times=holdout_times, heldout_times_psnr=held["psnr"],
                       heldout_times_ssim=held["ssim"], heldout_times_images=held["num_images"],
                       heldout_per_image=held["per_image"])
     return record
-
-
-def render_steps_per_cell(run: Path) -> float | None:
-    """The steps a cell the run's renders march (its sampler's ``steps_per_cell`` unless a render has its own)."""
-    values = read_run_config(run).model_config.resolved()
-    return values.get("render_steps_per_cell") or values.get("steps_per_cell")
 
 
 def rescore_one(args: argparse.Namespace, model: str, scene: str) -> dict:
@@ -166,7 +162,8 @@ def rescore_one(args: argparse.Namespace, model: str, scene: str) -> dict:
     start = time.perf_counter()
     kept = {k: v for k, v in source.items() if k not in ("also_scored", "heldout_per_image")}
     return {**kept, "cpu": cpu_record(), "tag": args.tag, "rescored_from": args.rescore,
-            **scores(run, scene, source["split"], source.get("every", 1), source.get("holdout_times", 0)),
+            **scores(run, scene, source["split"], source.get("every", 1), source.get("holdout_times", 0),
+                     args.render_steps_per_cell),
             "rescore_seconds": round(time.perf_counter() - start, 1), "torch": torch.__version__,
             "threads": torch.get_num_threads(), "plane_kernel": fused.kernel_name()}
 
@@ -191,6 +188,8 @@ def main() -> None:
     parser.add_argument("--force", action="store_true", help="rerun pairs that already have a result")
     parser.add_argument("--rescore", default=None, metavar="TAG",
                         help="train nothing: score the runs of the TAG records again with today's render settings")
+    parser.add_argument("--render-steps-per-cell", type=float, default=None, metavar="S",
+                        help="with --rescore: render at S steps a grid cell instead of the runs' setting")
     parser.add_argument("--single", nargs=2, metavar=("MODEL", "SCENE"), help=argparse.SUPPRESS)
     args = parser.parse_args()
     if args.single:

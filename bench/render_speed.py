@@ -19,13 +19,17 @@ alternately -> bench/results/render_speed_<choice>.json.
   ``plane_mlp`` and ``mlp``, ``FastField.compiled_passes``, the default) against torch's ops.
 - ``--choice shade``: a render's samples shaded where their weight exceeds the renderer's ``shade_min_weight``
   (its ``early_stop``) against ``--other-shade`` (fewer samples shaded: not the same image).
+- ``--choice steps``: a render's marching steps a grid cell (``OccupancyRenderer.render_steps_per_cell``, the
+  run's) against ``--other-steps`` (not the same image: a finer step integrates the field more closely).
 
 The largest difference between the two settings' images is recorded, and each setting's pooled PSNR on the views
-rendered (against the split's images, on its background as eval scores them); only ``shade`` may differ.
+rendered (against the split's images, on its background as eval scores them); only ``shade`` and ``steps`` may
+differ.
 
     .venv/bin/python bench/render_speed.py --run runs/bench_lego_fast_10min --views 6 --choice layout
     .venv/bin/python bench/render_speed.py --run runs/bench_dynamic/fastdyn_lego --choice chunk --tag fastdyn_lego
     .venv/bin/python bench/render_speed.py --run runs/bench_lego_fast_10min_val-s25 --split val --choice shade
+    .venv/bin/python bench/render_speed.py --run runs/bench_dynamic/fastdyn_lego_merge-s44 --choice steps --other-steps 2
 """
 
 from __future__ import annotations
@@ -80,6 +84,11 @@ def settings(loaded, args) -> dict:
             raise SystemExit("the run's renderer does not shade by weight")
         return {f"shade_{weight:g}": then_chunk(lambda weight=weight: setattr(renderer, "shade_min_weight", weight))
                 for weight in (renderer.shade_min_weight, args.other_shade)}
+    if choice == "steps":
+        if not hasattr(renderer, "render_steps_per_cell"):
+            raise SystemExit("the run's renderer does not march an occupancy grid")
+        return {f"steps_{steps:g}": then_chunk(lambda steps=steps: setattr(renderer, "render_steps_per_cell", steps))
+                for steps in (renderer.render_steps_per_cell, args.other_steps)}
     return {name: then_chunk(put) for name, put in _model_settings(renderer, choice).items()}
 
 
@@ -123,7 +132,7 @@ def main() -> None:
     parser.add_argument("--views", type=int, default=6)
     parser.add_argument("--choice", default="layout",
                         choices=("shortcut", "layout", "march", "refine", "chunk", "rounds", "predict", "shade",
-                                 "compiled"))
+                                 "compiled", "steps"))
     parser.add_argument("--split", default="test", help="the views rendered (val for a choice that changes images)")
     parser.add_argument("--chunk", type=int, default=DEFAULT_CHUNK, help="rays a renderer call")
     parser.add_argument("--other-chunk", type=int, default=4 * DEFAULT_CHUNK, help="--choice chunk: the other")
@@ -131,6 +140,7 @@ def main() -> None:
     parser.add_argument("--other-slack", type=int, default=-1,
                         help="--choice predict: the other slack (-1: no prediction)")
     parser.add_argument("--other-shade", type=float, default=1e-3, help="--choice shade: the other least weight")
+    parser.add_argument("--other-steps", type=float, default=2.0, help="--choice steps: the other steps a cell")
     parser.add_argument("--tag", default="", help="suffix of the result file")
     args = parser.parse_args()
     fused.flush_denormals()  # as eval does

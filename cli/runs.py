@@ -109,13 +109,17 @@ def add_eval(sub) -> None:
     p.add_argument("--hold-times", action="store_true",
                    help="dynamic: render a view before the first or after the last training time at the nearest "
                         "trained time, the scene as last seen (default: at its own time, as the field extrapolates)")
+    p.add_argument("--render-steps-per-cell", type=float, default=None, metavar="S",
+                   help="occupancy models: march S steps a grid cell (default: the run's setting; finer is slower "
+                        "and closer to the field's integral)")
     p.add_argument("--quiet", action="store_true")
 
     def run(args: argparse.Namespace) -> str | None:
         from pipeline.evaluate import evaluate
 
         m = evaluate(args.run_dir, args.split, args.every, args.device, args.chunk, show_progress=not args.quiet,
-                     mask_threshold=args.mask_threshold, hold_times=args.hold_times)
+                     mask_threshold=args.mask_threshold, hold_times=args.hold_times,
+                     render_steps_per_cell=args.render_steps_per_cell)
         if not m:
             return None  # under torchrun, rank 0 says how evaluation went
         layers = "".join(f", {label} {m[key]:{fmt}}" for key, label, fmt in (

@@ -21,6 +21,7 @@ from geometry import (
     packed_weights,
     ray_box_interval,
 )
+from geometry.errors import InputError
 from models import fused
 from models.exposure import TimeExposure
 from models.field import FieldOutput, RadianceField
@@ -62,7 +63,7 @@ class OccupancyRenderer(Renderer):
         # A render marches at its own step: training's samples sit at a random offset along each ray's steps, so
         # the field learns to be right on average over where they fall, and one render at that step (offsets
         # at the middle of each step) is one draw of that; a finer step integrates closer to the average
-        # (docs/experiments.md, session 45: on val 3 steps a cell against 2 +0.06-0.12 dB, 1.25-1.4x the time)
+        # (docs/experiments.md, session 45: on val 3 steps a cell against 2 +0.06-0.12 dB, 1.25x the time)
         self.render_step_size = float(grid.cell_size.min()) / (render_steps_per_cell or steps_per_cell)
         self.diagonal = float((grid.aabb[1] - grid.aabb[0]).norm())
         self.max_samples = self.samples_at_most(self.step_size)
@@ -95,6 +96,17 @@ class OccupancyRenderer(Renderer):
         # rendering: also the depth where each ray's opacity reaches 1/2 (RenderOutput.median_depth), for a mesh
         # or point cloud (vidnerf export turns it on); off elsewhere: 1-3 % of a lego render's time
         self.render_median_depth = False
+
+    @property
+    def render_steps_per_cell(self) -> float:
+        """The steps a grid cell a render marches (``vidnerf eval --render-steps-per-cell`` sets it)."""
+        return float(self.grid.cell_size.min()) / self.render_step_size
+
+    @render_steps_per_cell.setter
+    def render_steps_per_cell(self, value: float) -> None:
+        if not value > 0:
+            raise InputError(f"the render steps a cell must be positive, got {value}")
+        self.render_step_size = float(self.grid.cell_size.min()) / float(value)
 
     def samples_at_most(self, step: float) -> int:
         """The most samples a ray marches at ``step``: the grid box's diagonal over it."""

@@ -69,6 +69,10 @@ PRESETS = {
     # minutes: level on hook and jumpingjacks (+0.03, -0.05 dB)
     # target_samples 2^15: steps of 2^15 samples (steps limit a 15-minute budget more than samples a step)
     # steps_per_cell 2 (default): half the samples a ray, twice the rays a step
+    # render_steps_per_cell 3: renders march finer than training (training's jittered samples teach the field the
+    # average over where they fall; a finer render integrates closer to it); the same val runs scored again at 3,
+    # pooled: jumpingjacks +0.09 dB, hook +0.12, bouncingballs +0.08, lego +0.06 (68 of 71 views higher) at
+    # 1.25-1.27x a render's time; 4 a further -0.00 to +0.02 at 1.2x more, at 0.8 s a frame (session 45)
     # level_ramp 0.3: coarse-to-fine levels (the 64 level fades in over the first 15 % of training, the 128 level
     # over the next 15 %); on held-out times at 15 minutes +0.40 dB pooled on jumpingjacks, +0.16 on hook
     # (0.15 and 0.45 on jumpingjacks' val at an equal 3,000 steps: -0.18 dB pooled each, session 44)

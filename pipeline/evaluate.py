@@ -231,6 +231,17 @@ def pooled_mask(entries: list[dict]) -> dict[str, float]:
     return iou_and_f1(*(sum(e[f"mask_{k}_pixels"] for e in entries) for k in ("both", "true", "predicted")))
 
 
+def with_render_steps(loaded: LoadedRun, steps_per_cell: float | None) -> None:
+    """Make ``loaded``'s renders march ``steps_per_cell`` steps a grid cell (None: leave its run's setting);
+    raises ``InputError`` for a model that marches no grid."""
+    if steps_per_cell is None:
+        return
+    if not hasattr(loaded.model, "render_steps_per_cell"):
+        raise InputError(f"--render-steps-per-cell is for the models that march an occupancy grid (fast, fastdyn, "
+                         f"fastdef, decomp); this run's model is {loaded.config.model}")
+    loaded.model.render_steps_per_cell = steps_per_cell
+
+
 def require_run(run: Path) -> None:
     """Before a lock file is made in it: ``run`` must be a training run's folder."""
     if not (run / "config.json").is_file():
@@ -270,13 +281,14 @@ def on_every_rank(what: str, device: str, main: Callable[[Rendezvous], dict],
 
 def evaluate(run: Path, split: str = "test", every: int = 1, device: str = "auto", chunk: int = DEFAULT_CHUNK,
              show_progress: bool = True, mask_threshold: float = DEFAULT_MASK_THRESHOLD,
-             hold_times: bool = False) -> dict:
+             hold_times: bool = False, render_steps_per_cell: float | None = None) -> dict:
     """Render every ``every``-th image of ``split``; writes images and ``metrics.json`` to ``RUN/eval/<split>/``
     (built beside it and swapped in when complete: a failed evaluation keeps the previous one). A layered model
     also writes its static and dynamic layers and its mask, scored against the dataset's ``masks/`` and
     ``static/`` where it has them (``mask_threshold``: a pixel is dynamic where the mask exceeds it).
     ``hold_times``: a view at a time beyond the training frames' is rendered at the nearest trained time
-    (:func:`held_time`; its entry says so as ``rendered_time``), not at its own.
+    (:func:`held_time`; its entry says so as ``rendered_time``), not at its own. ``render_steps_per_cell``: an
+    occupancy model's renders march that many steps a grid cell instead of its run's setting.
 
     Under torchrun the ranks take turns at the images and rank 0 writes them all (:func:`on_every_rank`): the
     same files as one process."""
@@ -284,8 +296,11 @@ def evaluate(run: Path, split: str = "test", every: int = 1, device: str = "auto
         raise InputError(f"--every must be at least 1, got {every}")
     if not 0 < mask_threshold < 1:
         raise InputError(f"--mask-threshold must lie strictly between 0 and 1, got {mask_threshold}")
+    if render_steps_per_cell is not None and not render_steps_per_cell > 0:
+        raise InputError(f"--render-steps-per-cell must be positive, got {render_steps_per_cell:g}")
 
     def timed(loaded: LoadedRun) -> LoadedRun:
+        with_render_steps(loaded, render_steps_per_cell)
         return replace(loaded, time_range=trained_time_range(loaded.dataset)) if hold_times else loaded
 
     def main(rendezvous: Rendezvous) -> dict:
@@ -379,6 +394,7 @@ def _write_evaluation(out: Path, loaded: LoadedRun, plan: EvalPlan, views: Itera
         "num_images": len(per_image),
         "every": plan.every, "resolution": [int(width), int(height)], "step": loaded.step,
         "times_held_to": None if loaded.time_range is None else list(loaded.time_range),
+        "render_steps_per_cell": getattr(loaded.model, "render_steps_per_cell", None),
         "seconds_per_image": round((time.perf_counter() - start) / len(per_image), 3), "per_image": per_image,
     }
     if plan.layers:

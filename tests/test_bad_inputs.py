@@ -141,6 +141,8 @@ CASES = [
      2, "needs a decomposition run"),
     ("render-layer-unknown", lambda w, t: ["render-orbit", str(w["run"]), "--layer", "shadow", "--quiet"], 2,
      "--layer must be one of full, static, dynamic"),
+    ("eval-render-steps-0", lambda w, t: ["eval", str(w["run"]), "--render-steps-per-cell", "0", "--quiet"], 2,
+     "--render-steps-per-cell must be positive"),
     ("eval-mask-threshold-1", lambda w, t: ["eval", str(w["run"]), "--mask-threshold", "1", "--quiet"], 2,
      "--mask-threshold"),
     # export
@@ -441,3 +443,26 @@ def test_a_run_written_by_a_newer_version_names_it_and_an_older_one_loads(world,
     del config["train"]["checkpoint_minutes"], config["vidnerf"]  # as a run written before these existed
     (older / "config.json").write_text(json.dumps(config))
     assert main(["eval", str(older), "--split", "train", "--quiet"]) == 0
+
+
+def test_eval_renders_at_the_asked_steps_a_cell_and_a_model_without_a_grid_says_so(world, tmp_path):
+    """``--render-steps-per-cell`` reaches the renderer and metrics.json names the step a render marched (the
+    run's own without it); a model that marches no occupancy grid (NeRF's sampler) is one clear error."""
+    import torch
+
+    from geometry.errors import InputError
+    from models.rendering import HierarchicalRenderer
+    from pipeline.evaluate import LoadedRun, evaluate, with_render_steps
+    from pipeline.train_config import TrainConfig
+
+    run = tmp_path / "run"
+    shutil.copytree(world["run"], run)
+    plain = evaluate(run, "train", every=3, show_progress=False)
+    finer = evaluate(run, "train", every=3, show_progress=False, render_steps_per_cell=8.0)
+    assert plain["render_steps_per_cell"] == pytest.approx(4.0)  # the small preset's steps a cell
+    assert finer["render_steps_per_cell"] == pytest.approx(8.0)
+    assert [e["mse"] for e in finer["per_image"]] != [e["mse"] for e in plain["per_image"]]
+    nerf = LoadedRun(TrainConfig(data="unused", model="nerf"), None, HierarchicalRenderer(None, None, 8, 0),
+                     torch.device("cpu"), 0)
+    with pytest.raises(InputError, match="march an occupancy grid"):
+        with_render_steps(nerf, 3.0)
