@@ -27,7 +27,9 @@ NEW_MODEL = "fastdyn"
 # The preset's earlier headline runs, kept under these tags when the headline moved on, newest first, each with
 # what it was (the 15-minute comparisons' caption names them with these words)
 HEADLINE_COPIES = {
-    "merge-s44": "the same runs of session 44, with `time_bins_merge` 0.875, rendered at training's 2 steps a cell "
+    "rescored-s45": "session 44's runs scored again at 3 steps a cell (`render_steps_per_cell` 3), before the "
+                    "preset's fresh runs of session 45",
+    "merge-s44": "the runs of session 44, with `time_bins_merge` 0.875, rendered at training's 2 steps a cell "
                  "before `render_steps_per_cell` 3",
     "ch32-s41": "the runs of session 41, with 32 channels a plane and a grid per eighth of the clip, before "
                 "`time_bins_merge` 0.875, on a slow day",
