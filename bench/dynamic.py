@@ -135,7 +135,8 @@ def scores(run: Path, scene: str, split: str, every: int, holdout_times: int,
     record = {"split": split, "resolution": metrics["resolution"], "psnr": metrics["psnr"],
               "psnr_pooled": metrics["psnr_pooled"], "ssim": metrics["ssim"], "ssim_valid": metrics["ssim_valid"],
               "eval_images": metrics["num_images"], "every": every,
-              "render_seconds_per_image": metrics["seconds_per_image"],
+              "render_seconds_per_image": metrics["seconds_per_image"],  # with scoring and writing, as ever
+              "render_only_seconds_per_image": metrics["render_seconds_per_image"],
               "render_steps_per_cell": metrics["render_steps_per_cell"], "per_image": metrics["per_image"]}
     if scene in ALSO_SCORED and split == "test":
         other = evaluate(run, ALSO_SCORED[scene], every=every, render_steps_per_cell=render_steps_per_cell)

@@ -357,7 +357,9 @@ def _evaluate_view(loaded: LoadedRun, plan: EvalPlan, i: int, chunk: int, mask_t
                    ) -> tuple[dict, dict[str, bytes]]:
     ds, data = loaded.dataset, plan.data
     time_value = time_of(data, i)
+    start = time.perf_counter()
     result = render_view(loaded, data.cameras, i, time_value, chunk)
+    render_seconds = time.perf_counter() - start
     target = data.colors(i, ds.background)
     name = data.names[i]
     files = {f"{name}_rgb.png": encode_rgb(result.rgb),
@@ -365,7 +367,7 @@ def _evaluate_view(loaded: LoadedRun, plan: EvalPlan, i: int, chunk: int, mask_t
              f"{name}_opacity.png": encode_rgb(result.opacity.expand(*result.opacity.shape[:-1], 3))}
     error = mse(result.rgb, target)
     entry = {"name": name, "psnr": mse_to_psnr(error), "mse": error, "ssim": ssim(result.rgb, target),
-             "ssim_valid": ssim(result.rgb, target, "valid")}
+             "ssim_valid": ssim(result.rgb, target, "valid"), "render_seconds": round(render_seconds, 4)}
     if time_value is not None:
         entry["time"] = time_value
         rendered = held_time(time_value, loaded.time_range)
@@ -395,7 +397,10 @@ def _write_evaluation(out: Path, loaded: LoadedRun, plan: EvalPlan, views: Itera
         "every": plan.every, "resolution": [int(width), int(height)], "step": loaded.step,
         "times_held_to": None if loaded.time_range is None else list(loaded.time_range),
         "render_steps_per_cell": getattr(loaded.model, "render_steps_per_cell", None),
-        "seconds_per_image": round((time.perf_counter() - start) / len(per_image), 3), "per_image": per_image,
+        "seconds_per_image": round((time.perf_counter() - start) / len(per_image), 3),
+        # the full render alone, without scoring, writing or the other layers (what a frame costs to view)
+        "render_seconds_per_image": round(float(np.mean([e["render_seconds"] for e in per_image])), 3),
+        "per_image": per_image,
     }
     if plan.layers:
         metrics.update(layer_metrics(per_image, plan.references, set(plan.layers), mask_threshold))

@@ -462,6 +462,8 @@ def test_eval_renders_at_the_asked_steps_a_cell_and_a_model_without_a_grid_says_
     assert plain["render_steps_per_cell"] == pytest.approx(4.0)  # the small preset's steps a cell
     assert finer["render_steps_per_cell"] == pytest.approx(8.0)
     assert [e["mse"] for e in finer["per_image"]] != [e["mse"] for e in plain["per_image"]]
+    for metrics in (plain, finer):  # the render alone is part of each image's evaluation time
+        assert 0 < metrics["render_seconds_per_image"] <= metrics["seconds_per_image"]
     nerf = LoadedRun(TrainConfig(data="unused", model="nerf"), None, HierarchicalRenderer(None, None, 8, 0),
                      torch.device("cpu"), 0)
     with pytest.raises(InputError, match="march an occupancy grid"):
