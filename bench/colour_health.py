@@ -22,8 +22,8 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 from models.fast import LIVE_LOGIT, FastField, color_activation  # noqa: E402
-from pipeline.evaluate import load_run  # noqa: E402
 from pipeline.io import atomic_write_json  # noqa: E402
+from pipeline.loaded_run import load_run  # noqa: E402
 
 RESULTS = ROOT / "bench" / "results" / "colour_health"
 

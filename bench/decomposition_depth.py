@@ -37,8 +37,8 @@ from bench.decomposition import RESULTS  # noqa: E402
 from geometry.compositing import weights_from_density  # noqa: E402
 from geometry.rays import image_rays  # noqa: E402
 from pipeline.data.references import LayerReferences  # noqa: E402
-from pipeline.evaluate import load_run  # noqa: E402
 from pipeline.io import atomic_write_json  # noqa: E402
+from pipeline.loaded_run import load_run  # noqa: E402
 
 SAMPLES = 128  # along each ray, from the near plane to just before the true surface
 GAP = 0.03  # world units before the true surface where the march stops

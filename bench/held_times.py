@@ -1,5 +1,5 @@
 """Benchmark (a validation probe): a dynamic run's views at times beyond its training frames, rendered at the
-nearest trained time (``eval --hold-times``, ``pipeline.evaluate.held_time``) or at their own time, the field
+nearest trained time (``eval --hold-times``, ``pipeline.loaded_run.held_time``) or at their own time, the field
 left to extrapolate (eval's default) -> bench/results/decomposition/held_times_<model>_<tag>.json.
 
 Why: by the LLFF convention a video's every 8th frame is a test frame, so the synthetic video's last frame (47 of

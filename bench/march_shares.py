@@ -23,8 +23,8 @@ sys.path.insert(0, str(ROOT))
 
 from bench.cpu import cpu_record  # noqa: E402
 from geometry import image_rays, packed_weights  # noqa: E402
-from pipeline.evaluate import load_run, time_of  # noqa: E402
 from pipeline.io import atomic_write_json  # noqa: E402
+from pipeline.loaded_run import load_run, time_of  # noqa: E402
 
 
 def main() -> None:

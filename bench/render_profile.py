@@ -1,6 +1,6 @@
 """Benchmark: where rendering a test view of a run spends its time -> bench/results/render_profile_<name>.json.
 
-Renders ``--views`` test views as ``vidnerf eval`` does (:func:`pipeline.evaluate.render_view`), timed, and
+Renders ``--views`` test views as ``vidnerf eval`` does (:func:`pipeline.loaded_run.render_view`), timed, and
 counts per view the samples marched (the density pass sees them) and shaded (the colour MLP sees them); then
 renders the same views again under ``torch.profiler`` and records the ``--ops`` operators with the most self
 time per view (the profiler's own overhead is in these, not in the timed renders). Nothing else should run
@@ -25,8 +25,8 @@ sys.path.insert(0, str(ROOT))
 
 from bench.cpu import cpu_record  # noqa: E402
 from models import fused  # noqa: E402
-from pipeline.evaluate import load_run, render_view, time_of  # noqa: E402
 from pipeline.io import atomic_write_json  # noqa: E402
+from pipeline.loaded_run import load_run, render_view, time_of  # noqa: E402
 
 
 def top_operators(profile, views: int, count: int) -> list[dict]:

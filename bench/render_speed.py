@@ -8,7 +8,7 @@ alternately -> bench/results/render_speed_<choice>.json.
 - ``--choice march``: the compiled march (``models.fused.march``, the default on a CPU) against the tensor march.
 - ``--choice refine``: each image marched through the grid refined for its time (``OccupancyRenderer.for_image``,
   the default) against the trained grid (``refine_images = False``).
-- ``--choice chunk``: ``--chunk`` rays a renderer call (the default ``pipeline.evaluate.DEFAULT_CHUNK``) against
+- ``--choice chunk``: ``--chunk`` rays a renderer call (the default ``pipeline.loaded_run.DEFAULT_CHUNK``) against
   ``--other-chunk``.
 - ``--choice rounds``: the kernel march's samples a ray a round (``round_samples``, the renderer's) against
   ``--other-rounds``.
@@ -49,8 +49,8 @@ sys.path.insert(0, str(ROOT))
 from bench.cpu import cpu_record  # noqa: E402
 from models import fused  # noqa: E402
 from models.fast import set_compiled_passes  # noqa: E402
-from pipeline.evaluate import DEFAULT_CHUNK, load_run, render_view, time_of  # noqa: E402
 from pipeline.io import atomic_write_json  # noqa: E402
+from pipeline.loaded_run import DEFAULT_CHUNK, load_run, render_view, time_of  # noqa: E402
 from pipeline.metrics import mse, pooled_psnr  # noqa: E402
 
 

@@ -56,7 +56,7 @@ def _wait(condition, timeout: float = 60.0) -> float:
 
 
 def latency(run: Path, views: int) -> dict:
-    from pipeline.evaluate import load_run
+    from pipeline.loaded_run import load_run
     from pipeline.view_render import BrowserCamera, ViewSettings, layer_renderers, render_image
     from pipeline.viewer import Viewer
 

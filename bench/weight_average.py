@@ -29,8 +29,8 @@ sys.path.insert(0, str(ROOT))
 
 from bench.cpu import cpu_record  # noqa: E402
 from pipeline.distributed import TrainSync  # noqa: E402
-from pipeline.evaluate import load_run, render_view, time_of  # noqa: E402
 from pipeline.io import atomic_write_json  # noqa: E402
+from pipeline.loaded_run import load_run, render_view, time_of  # noqa: E402
 from pipeline.metrics import mse, pooled_psnr  # noqa: E402
 from pipeline.run import load_checkpoint  # noqa: E402
 from pipeline.train_config import read_run_config  # noqa: E402

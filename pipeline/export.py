@@ -31,8 +31,8 @@ from geometry import Cameras, InputError, image_rays
 from geometry.errors import require_choice
 from models.layers import layer_renderer, layers_of
 from models.rendering import RenderOutput
-from pipeline.evaluate import DEFAULT_CHUNK, LoadedRun, render_view, run_for_rendering
 from pipeline.io import atomic_write_json, write_ply
+from pipeline.loaded_run import DEFAULT_CHUNK, LoadedRun, render_view, run_for_rendering
 from pipeline.outputs import check_output, check_output_path, staged_output
 from pipeline.progress import progress
 

@@ -21,7 +21,8 @@ from models.layers import LAYERS, layer_renderer, layers_of
 from models.registry import deformation_models
 from pipeline.data.images import save_rgb
 from pipeline.distributed import Rendezvous
-from pipeline.evaluate import (
+from pipeline.io import atomic_write_json
+from pipeline.loaded_run import (
     DEFAULT_CHUNK,
     LoadedRun,
     colorize_depth,
@@ -30,7 +31,6 @@ from pipeline.evaluate import (
     run_for_rendering,
     shared_run,
 )
-from pipeline.io import atomic_write_json
 from pipeline.progress import progress
 
 
@@ -144,7 +144,7 @@ def check_orbit(config: OrbitConfig) -> None:
 def render_orbit(run: Path, config: OrbitConfig, device: str = "auto", chunk: int = DEFAULT_CHUNK,
                  show_progress: bool = True) -> dict:
     """Render the orbit's videos into ``run``. Under torchrun the ranks take turns at the frames and rank 0
-    writes the videos (:func:`pipeline.evaluate.on_every_rank`): the same files as one process."""
+    writes the videos (:func:`pipeline.loaded_run.on_every_rank`): the same files as one process."""
     check_orbit(config)
 
     def main(rendezvous: Rendezvous) -> dict:

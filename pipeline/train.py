@@ -179,7 +179,7 @@ def _viewer(view: dict | None, config: TrainConfig, dataset: Dataset, state, dev
     if not view:
         yield None
         return
-    from pipeline.evaluate import LoadedRun
+    from pipeline.loaded_run import LoadedRun
     from pipeline.pacing import FairLock
     from pipeline.viewer import Viewer
 

@@ -16,7 +16,7 @@ from torch import Tensor
 
 from geometry import Cameras, c2w_to_viser, image_rays, pinhole_from_fov, vertical_fov, viser_to_c2w
 from models.layers import layer_renderer, layers_of
-from pipeline.evaluate import LoadedRun, colorize_depth
+from pipeline.loaded_run import LoadedRun, colorize_depth
 
 OUTPUTS = ("rgb", "depth", "opacity")
 

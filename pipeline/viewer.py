@@ -36,7 +36,7 @@ import torch
 
 from geometry import InputError
 from models import fused
-from pipeline.evaluate import LoadedRun
+from pipeline.loaded_run import LoadedRun
 from pipeline.pacing import FairLock, RenderBudget, live_width
 from pipeline.view_render import (
     OUTPUTS,
@@ -350,7 +350,7 @@ def open_viewer(run: Path, host: str = "127.0.0.1", port: int = 8080, allow_remo
                 device: str = "auto", chunk: int = 8192) -> Viewer:
     """A viewer of the trained run in ``run`` (InputError for a folder that is not a run or has no checkpoint,
     a non-local host without ``allow_remote``, a port in use)."""
-    from pipeline.evaluate import load_run, require_run
+    from pipeline.loaded_run import load_run, require_run
     from pipeline.train_config import resolve_device
 
     if chunk < 1:

@@ -452,7 +452,8 @@ def test_eval_renders_at_the_asked_steps_a_cell_and_a_model_without_a_grid_says_
 
     from geometry.errors import InputError
     from models.rendering import HierarchicalRenderer
-    from pipeline.evaluate import LoadedRun, evaluate, with_render_steps
+    from pipeline.evaluate import evaluate
+    from pipeline.loaded_run import LoadedRun, with_render_steps
     from pipeline.train_config import TrainConfig
 
     run = tmp_path / "run"

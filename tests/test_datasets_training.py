@@ -20,7 +20,7 @@ from cli.main import main
 from geometry import InputError, RunError, image_rays
 from models.fast import FastFieldConfig
 from pipeline.data.datasets import load_dataset
-from pipeline.evaluate import load_run
+from pipeline.loaded_run import load_run
 from pipeline.train import TrainConfig, train
 
 SHARED = Path(__file__).resolve().parents[1] / ".." / "shared" / "data"

@@ -161,7 +161,7 @@ def test_a_time_beyond_the_training_frames_is_rendered_at_the_nearest_trained_ti
     from dataclasses import replace
 
     from pipeline.data.datasets import HELD_OUT_TIMES
-    from pipeline.evaluate import held_time, load_run, render_view, trained_time_range
+    from pipeline.loaded_run import held_time, load_run, render_view, trained_time_range
 
     assert held_time(None, (0.1, 0.9)) is None and held_time(1.0, None) == 1.0
     assert (held_time(0.0, (0.1, 0.9)), held_time(0.5, (0.1, 0.9)), held_time(1.0, (0.1, 0.9))) == (0.1, 0.5, 0.9)
@@ -275,7 +275,7 @@ def test_a_fastdef_run_renders_its_canonical_scene_and_deformation_videos(moving
     moving = render_orbit(run, config, show_progress=False)
     assert Path(moving["deformation"]).stat().st_size > 0
     # the colour scale's top is the largest |dx| a pixel of the video saw (1.0 when nothing moved at all)
-    from pipeline.evaluate import load_run, render_view
+    from pipeline.loaded_run import load_run, render_view
     from pipeline.render import orbit_cameras
 
     loaded = load_run(run)

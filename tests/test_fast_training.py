@@ -14,8 +14,8 @@ import torch
 
 from geometry import Cameras, OrbitSpec, RayBundle, image_rays, orbit
 from pipeline.data.synthetic import transforms_payload
-from pipeline.evaluate import load_run, render_view
 from pipeline.io import atomic_write_json
+from pipeline.loaded_run import load_run, render_view
 from pipeline.metrics import psnr
 from pipeline.train import TrainConfig, train
 

@@ -17,7 +17,8 @@ import torch
 
 from cli.main import main
 from geometry import InputError
-from pipeline.evaluate import evaluate, load_run
+from pipeline.evaluate import evaluate
+from pipeline.loaded_run import load_run
 from pipeline.metrics import mse, mse_to_psnr
 from pipeline.train import TrainConfig, train
 
