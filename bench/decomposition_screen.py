@@ -11,6 +11,13 @@ setting ``fastdyn`` (the fastdyn model) is the bar's reference.
 
     .venv/bin/python bench/decomposition_screen.py --settings base release_0.5 release_0.25
     .venv/bin/python bench/decomposition_screen.py --video cat --minutes 5 --eval-every 3 --settings base fastdyn
+
+``--rescore TAG`` trains nothing: it scores the runs of the records of ``TAG`` (the same ``--settings``,
+``--seed``, ``--minutes``, ``--video``) again, with ``--render-steps-per-cell S`` for a render setting (docs/
+TUNING.md: a render setting is screened on the same weights), into records tagged ``--tag``:
+
+    .venv/bin/python bench/decomposition_screen.py --minutes 2.5 --seed 1 --settings base --rescore s46 \
+        --render-steps-per-cell 3 --tag s46-render-3
 """
 
 from __future__ import annotations
@@ -153,12 +160,26 @@ SETTINGS = {
     # the area penalty over the first half of training only: once the sphere is the dynamic field's (the robust
     # static field ends then too), nothing pushes the dynamic field to give its edge at the clip's end to the static one
     "area_until_0.5": {"dynamic_area_until": 0.5},
+    # the area term's log form (models.decomposition.saturated_area): a haze pays as before (or twice), a pixel the
+    # dynamic layer wholly covers 1 + 1/s times less (s46)
+    "area_log_0.3": {"dynamic_area_saturation": 0.3},
+    "area_2e-2_log_0.3": {"dynamic_area_weight": 2e-2, "dynamic_area_saturation": 0.3},
 }
 # settings that train another model than decomp, as a reference on the same split (fast: a static field alone)
 OTHER_MODELS = {"fastdyn": "fastdyn", "fast": "fast"}
 # video -> (its folder, made on first use; the downscale it is trained and scored at)
 VIDEOS = {"synthetic": (synthetic_video, DOWNSCALE), "cat": (cat_video, 1)}
-KEPT = ("mask_iou", "mask_f1", "static_psnr", "static_psnr_pooled", "psnr", "psnr_pooled", "num_images")
+KEPT = ("mask_iou", "mask_f1", "static_psnr", "static_psnr_pooled", "psnr", "psnr_pooled", "num_images",
+        "render_steps_per_cell")
+# of each frame's scores, what a record keeps (where the mask is lost: bench/mask_edges.py reads the images)
+PER_IMAGE = ("name", "time", "psnr", "static_psnr", "mask_iou", "mask_true_pixels", "mask_predicted_pixels",
+             "mask_both_pixels")
+
+
+def kept_metrics(metrics: dict) -> dict:
+    """What a screen's record keeps of eval's ``metrics.json``: the pooled scores and, per frame, PER_IMAGE."""
+    per_image = [{k: image[k] for k in PER_IMAGE if k in image} for image in metrics.get("per_image", [])]
+    return {**{k: metrics[k] for k in KEPT if k in metrics}, "per_image": per_image}
 
 
 def screen(name: str, steps: int, seed: int, minutes: float | None = None, tag: str = "", chamfer: bool = False,
@@ -184,7 +205,26 @@ def screen(name: str, steps: int, seed: int, minutes: float | None = None, tag: 
     return {"setting": name, "video": video, "model": model, "overrides": overrides, "resolved": resolved,
             "steps": summary["step"], "minutes": minutes, "seed": seed, "eval_every": eval_every,
             "split": "heldout_times", "holdout_times": HOLDOUT, "train_wall_seconds": round(seconds, 1), "train": summary,
-            "metrics": {**{k: metrics[k] for k in KEPT if k in metrics}, **extra}}
+            "metrics": {**kept_metrics(metrics), **extra}}
+
+
+def rescore(name: str, source_tag: str, render_steps_per_cell: float | None, eval_every: int | None) -> dict:
+    """The run of record ``screen_<name><source_tag>`` scored again on its split (no training): its training
+    figures with new scores, at ``render_steps_per_cell`` steps a grid cell where given (eval's in-place output of
+    the run is replaced; the source record keeps its scores)."""
+    source_path = RESULTS / f"screen_{name}{source_tag}.json"
+    if not source_path.exists():
+        raise SystemExit(f"error: no record {source_path.relative_to(ROOT)} to rescore")
+    source = json.loads(source_path.read_text())
+    run = WORK / f"screen_{name}{source_tag}"
+    if not (run / "checkpoint.pt").exists():
+        raise SystemExit(f"error: the run {run.relative_to(ROOT)} of {source_path.name} is gone; nothing to rescore")
+    every = source["eval_every"] if eval_every is None else eval_every
+    start = time.perf_counter()
+    metrics = evaluate(run, source["split"], every, show_progress=False, render_steps_per_cell=render_steps_per_cell)
+    return {**source, "eval_every": every, "rescored_from": source_path.stem,
+            "rescore_seconds": round(time.perf_counter() - start, 1),
+            "metrics": {**kept_metrics(metrics), **{k: v for k, v in source["metrics"].items() if k.startswith("chamfer")}}}
 
 
 def main() -> None:
@@ -192,20 +232,36 @@ def main() -> None:
     parser.add_argument("--settings", nargs="+", choices=sorted(SETTINGS) + sorted(OTHER_MODELS),
                         default=sorted(SETTINGS))
     parser.add_argument("--video", choices=sorted(VIDEOS), default="synthetic")
-    parser.add_argument("--eval-every", type=int, default=1, help="score every such held-out frame")
+    parser.add_argument("--eval-every", type=int, default=None,
+                        help="score every such held-out frame (default 1; with --rescore, the record's)")
     parser.add_argument("--steps", type=int, default=700)
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--minutes", type=float, default=None,
                         help="train each setting this long instead of --steps (run nothing else meanwhile)")
     parser.add_argument("--chamfer", action="store_true", help="also export and score the static mesh")
     parser.add_argument("--tag", default="", help="a suffix of the record's name (a rerun beside earlier ones)")
+    parser.add_argument("--rescore", default=None, metavar="TAG",
+                        help="train nothing: score the runs of the TAG records of these settings again")
+    parser.add_argument("--render-steps-per-cell", type=float, default=None, metavar="S",
+                        help="with --rescore: render at S steps a grid cell instead of the runs' setting")
     args = parser.parse_args()
+    if args.render_steps_per_cell is not None and args.rescore is None:
+        parser.error("--render-steps-per-cell is for --rescore (a new run renders at its preset's setting)")
+    if args.rescore is not None and args.rescore == args.tag:
+        parser.error("--rescore needs another --tag than the records it scores again")
+    suffix = screen_suffix(args.video, args.seed, args.minutes, args.chamfer)
     for name in args.settings:
-        tag = screen_suffix(args.video, args.seed, args.minutes, args.chamfer) + (f"_{args.tag}" if args.tag else "")
-        record = {"cpu": cpu_record(), **screen(name, args.steps, args.seed, args.minutes, tag, args.chamfer,
-                                                args.video, args.eval_every)}
+        tag = suffix + (f"_{args.tag}" if args.tag else "")
+        if args.rescore is not None:
+            record = {**rescore(name, suffix + (f"_{args.rescore}" if args.rescore else ""),
+                                args.render_steps_per_cell, args.eval_every),
+                      "cpu": cpu_record()}
+        else:
+            record = {"cpu": cpu_record(), **screen(name, args.steps, args.seed, args.minutes, tag, args.chamfer,
+                                                    args.video, args.eval_every or 1)}
         atomic_write_json(RESULTS / f"screen_{name}{tag}.json", record)
-        print(json.dumps({"setting": name, **record["metrics"]}), flush=True)
+        print(json.dumps({"setting": name, **{k: v for k, v in record["metrics"].items() if k != "per_image"}}),
+              flush=True)
 
 
 if __name__ == "__main__":

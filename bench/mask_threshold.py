@@ -8,6 +8,7 @@ split's pixels at each threshold: whether the masks miss the sphere's pixels for
 would gain there) or because the dynamic field does not hold them.
 
     .venv/bin/python bench/mask_threshold.py --split heldout_times runs/bench_decomposition/screen_base_*2.5min_s3*
+    .venv/bin/python bench/mask_threshold.py runs/bench_decomposition/screen_*_s46 --tag s46  # -> mask_threshold_s46.json
 """
 
 from __future__ import annotations
@@ -54,6 +55,8 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("runs", nargs="+", type=Path)
     parser.add_argument("--split", default="heldout_times")
+    parser.add_argument("--tag", default="", help="a suffix of the record's name (mask_threshold_<tag>.json), so a "
+                        "later session's runs do not replace an earlier record")
     args = parser.parse_args()
     try:
         records = [pooled_iou_by_threshold(run, args.split, THRESHOLDS) for run in sorted(args.runs)]
@@ -61,8 +64,9 @@ def main() -> None:
         raise SystemExit(f"error: {error}") from None
     for record in records:
         print(Path(record["run"]).name, record["best"], " ".join(f"{k}:{v:.3f}" for k, v in record["iou"].items()))
-    atomic_write_json(RESULTS / "mask_threshold.json", {"cpu": cpu_record(), "split": args.split,
-                                                        "thresholds": list(THRESHOLDS), "runs": records})
+    name = f"mask_threshold_{args.tag}.json" if args.tag else "mask_threshold.json"
+    atomic_write_json(RESULTS / name, {"cpu": cpu_record(), "split": args.split, "thresholds": list(THRESHOLDS),
+                                       "runs": records})
 
 
 if __name__ == "__main__":

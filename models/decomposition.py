@@ -91,6 +91,19 @@ def trimmed_mse(prediction: Tensor, target: Tensor, quantile: float, patch: int 
     return error[~outlier].mean()
 
 
+def saturated_area(mask: Tensor, saturation: float | None) -> Tensor:
+    """The dynamic layer's area term over a batch's masks ``[R, 1]``: their mean (``saturation`` None), or the
+    mean of ``s log(1 + m / s)`` with ``s = saturation``, whose gradient is 1 at ``m = 0``, as the mean's is, and
+    ``s / (s + m)`` at ``m``: a faint dynamic haze pays as before, a pixel the dynamic layer wholly covers (an
+    object that moves) ``1 + 1 / s`` times less, so a large moving object is not priced out of the dynamic layer
+    by its size."""
+    if saturation is None:
+        return mask.mean()
+    if saturation <= 0:
+        raise ValueError(f"saturation must be positive or None, got {saturation}")
+    return (saturation * torch.log1p(mask.clamp(min=0) / saturation)).mean()
+
+
 def masked_mse(prediction: Tensor, target: Tensor, mask: Tensor) -> Tensor:
     """The MSE ``[R, 3]`` with each ray weighted by ``1 - mask [R, 1]`` (the share of the pixel the dynamic layer
     does not cover), over the rays' total weight: the static field's loss once the dynamic field holds what moves."""
@@ -208,6 +221,7 @@ class DecompositionLoss:
     entropy_ramp: float = 1e-2  # the entropy weight starts at this fraction of its final value (1: no ramp)
     dynamic_area: float = 1e-3  # mean dynamic mask (the share of the image the dynamic layer takes)
     dynamic_area_until: float = 1.0  # the area term weighs nothing from this fraction of training on
+    dynamic_area_saturation: float | None = None  # None: the mean mask; > 0: saturated_area's log form
     shadow: float = 1e-1  # rendered squared shadow (with the shadow field only)
     persistence: float = 0.0  # > 0: the dynamic opacity that is there at two times (see DecompositionRenderer)
     mask_entropy: float = 0.0  # skewed binary entropy of each pixel's mask (D²NeRF's pixel blend loss), ramped too
@@ -234,6 +248,11 @@ class DecompositionLoss:
     # from this fraction of training on, the static field's rays are weighted by 1 - the dynamic mask instead of
     # trimmed (the trim found what moves; it would keep dropping the hardest detail too). 1: never
     robust_release: float = 1.0
+
+    def __post_init__(self) -> None:
+        if self.dynamic_area_saturation is not None and not self.dynamic_area_saturation > 0:
+            raise InputError(f"dynamic_area_saturation must be positive (or null for the area's plain mean), got "
+                             f"{self.dynamic_area_saturation}")
 
     @property
     def pixel_entropy_skew(self) -> float:
@@ -334,7 +353,7 @@ class DecompositionRenderer(OccupancyRenderer):
                 shown_behind = packed_from(weights_d.detach(), seen.ray_ids, num_rays)
                 veil = transmittance.detach() * alpha_from_density(sigma_s_trained, delta) * shown_behind
                 terms["veil"] = packed_accumulate(veil, seen.ray_ids, num_rays).mean()
-            terms["dynamic_area"] = mask.mean()
+            terms["dynamic_area"] = saturated_area(mask, self.decomposition.dynamic_area_saturation)
             if "dynamic_density_elsewhen" in extras:  # what the dynamic field holds at both times is static
                 persistent = alpha_from_density(torch.minimum(sigma_d, extras["dynamic_density_elsewhen"].float()), delta)
                 terms["persistence"] = packed_accumulate(persistent, seen.ray_ids, num_rays).mean()

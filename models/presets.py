@@ -145,17 +145,21 @@ PRESETS = {
 # dynamic_shares_space False: the dynamic field reading the static field's space planes (K-Planes' product, 16
 # channels) was mixed on the synthetic video (IoU -0.06/+0.04, static layer +2.6/-1.7 dB, seeds 0/1 at 2.5 minutes)
 # and lower on cat.mp4 (-0.32 dB pooled); plainly summed it scored as the separate fields do (s34, shared_space*)
+# render_steps_per_cell 3 (training marches 2, as fastdyn's): the validation frames of four screen runs scored again
+# from the same weights (two seeds in sessions 45 and 46), full render +0.10/+0.12/+0.13/+0.17 dB pooled, static
+# layer +0.08/+0.09/+0.10/+0.16, mask IoU -0.002 to +0.000
 DECOMP_DYNAMIC = dict(resolutions=(32, 64, 128), channels=8, hidden=32, time_resolution=32, density_bias=-1.0)
 PRESETS["decomp"] = {
     "default": _with(FAST["default"], {"resolutions": (32, 64, 128), "channels": 16, "color_padding": 1e-3},
                      dynamic=DECOMP_DYNAMIC, shadow=False, entropy_weight=1e-2, entropy_skew=2.0, entropy_ramp=1e-2,
                      mask_entropy_weight=1e-2, mask_entropy_skew=None, veil_weight=0.0, veil_from=0.0,
-                     dynamic_area_weight=1e-2, dynamic_area_until=1.0, shadow_weight=1e-1, persistence_weight=0.0,
+                     dynamic_area_weight=1e-2, dynamic_area_until=1.0,
+                     dynamic_area_saturation=None, shadow_weight=1e-1, persistence_weight=0.0,
                      static_delay=0.0, robust_static=0.9, robust_until=0.5, robust_patch=1, robust_share=0.5,
                      robust_release=1.0, robust_final=1.0, time_smoothness_weight=1e-2, time_staticness_weight=0.0,
                      target_samples=2**15, steps_per_cell=2.0, dynamic_deformation=None, dynamic_track=None,
                      dynamic_occupancy=True, dynamic_sparse_from=0.25, dynamic_threshold=1e-2, dynamic_time_bins=1,
-                     dynamic_shares_space=False),
+                     dynamic_shares_space=False, render_steps_per_cell=3.0),
 }
 # shadow: a shadow darkens the static colour anywhere, so the dynamic field is looked up everywhere beside it
 PRESETS["decomp"]["shadow"] = _with(PRESETS["decomp"]["default"], shadow=True, dynamic_occupancy=False)

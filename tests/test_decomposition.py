@@ -17,6 +17,7 @@ from models.decomposition import (
     DecompositionRenderer,
     masked_mse,
     ramped,
+    saturated_area,
     skewed_binary_entropy,
     trim_quantile,
     trimmed_mse,
@@ -167,6 +168,24 @@ def test_trim_quantile_rises_linearly_to_its_final_value_or_stays():
     assert trim_quantile(DecompositionLoss(robust_static=0.9), 0.7) == 0.9  # robust_final 0: constant
 
 
+def test_saturated_area_is_the_mean_for_a_haze_and_saturates_for_a_covered_pixel():
+    masks = torch.tensor([[0.0], [0.5], [1.0]], requires_grad=True)
+    assert float(saturated_area(masks.detach(), None)) == pytest.approx(0.5)
+    s = 0.3
+    expected = s * (math.log1p(0.5 / s) + math.log1p(1.0 / s)) / 3
+    value = saturated_area(masks, s)
+    assert float(value.detach()) == pytest.approx(expected, rel=1e-6)
+    (grad,) = torch.autograd.grad(value, masks)
+    # the mean's gradient (1/3 each) at m = 0, s / (s + m) of it elsewhere: a covered pixel pays 1 + 1/s times less
+    assert grad[:, 0].tolist() == pytest.approx([1 / 3, s / (s + 0.5) / 3, s / (s + 1.0) / 3], rel=1e-5)
+    tiny = torch.full((4, 1), 1e-4)
+    assert float(saturated_area(tiny, s)) == pytest.approx(float(tiny.mean()), rel=1e-3)  # a faint haze: the mean
+    with pytest.raises(ValueError, match="positive"):
+        saturated_area(masks, 0.0)
+    with pytest.raises(InputError, match="dynamic_area_saturation must be positive"):
+        DecompositionLoss(dynamic_area_saturation=-1.0)
+
+
 def test_training_terms_and_their_weights():
     """Each term at a known value: with equal densities the share is 1/2 everywhere, so the visibility-weighted
     entropy is H(2^-k) times the mean opacity; the area term is the mean mask, the mask entropy H(mask^k)."""
@@ -192,6 +211,11 @@ def test_training_terms_and_their_weights():
         pytest.approx(float(losses["dynamic_area"]))
     renderer.progress = 0.5
     assert "dynamic_area" not in renderer.losses(out, torch.zeros(rays.shape[0], 3))
+    # the area's log form is the term the renderer hands over with dynamic_area_saturation
+    renderer.decomposition = replace(loss, dynamic_area_saturation=0.3)
+    saturated = renderer(rays, randomized=False, background=torch.ones(3))
+    assert float(saturated.terms["dynamic_area"]) == \
+        pytest.approx(float(saturated_area(saturated.layers["mask"].detach(), 0.3)), abs=1e-6)
 
 
 def test_the_veil_is_the_static_opacity_in_front_of_what_the_dynamic_field_shows_and_moves_only_the_static_field():
