@@ -147,7 +147,7 @@ PRESETS = {
 # and lower on cat.mp4 (-0.32 dB pooled); plainly summed it scored as the separate fields do (s34, shared_space*)
 # render_steps_per_cell 3 (training marches 2, as fastdyn's): the validation frames of four screen runs scored again
 # from the same weights (two seeds in sessions 45 and 46), full render +0.10/+0.12/+0.13/+0.17 dB pooled, static
-# layer +0.08/+0.09/+0.10/+0.16, mask IoU -0.002 to +0.000
+# layer +0.08/+0.09/+0.10/+0.16, mask IoU -0.002 to +0.000, at about twice a render's time (2.0-2.3x on those frames)
 DECOMP_DYNAMIC = dict(resolutions=(32, 64, 128), channels=8, hidden=32, time_resolution=32, density_bias=-1.0)
 PRESETS["decomp"] = {
     "default": _with(FAST["default"], {"resolutions": (32, 64, 128), "channels": 16, "color_padding": 1e-3},
