@@ -250,15 +250,19 @@ def main() -> None:
     if args.rescore is not None and args.rescore == args.tag:
         parser.error("--rescore needs another --tag than the records it scores again")
     suffix = screen_suffix(args.video, args.seed, args.minutes, args.chamfer)
+
+    def tagged(tag: str) -> str:  # what a record's name adds to its setting's: the run's suffix, then its --tag
+        return suffix + (f"_{tag}" if tag else "")
+
+    tag = tagged(args.tag)
     for name in args.settings:
-        tag = suffix + (f"_{args.tag}" if args.tag else "")
         if args.rescore is not None:
-            record = {**rescore(name, suffix + (f"_{args.rescore}" if args.rescore else ""),
-                                args.render_steps_per_cell, args.eval_every),
+            record = {**rescore(name, tagged(args.rescore), args.render_steps_per_cell, args.eval_every),
                       "cpu": cpu_record()}
         else:
+            every = 1 if args.eval_every is None else args.eval_every
             record = {"cpu": cpu_record(), **screen(name, args.steps, args.seed, args.minutes, tag, args.chamfer,
-                                                    args.video, args.eval_every or 1)}
+                                                    args.video, every)}
         atomic_write_json(RESULTS / f"screen_{name}{tag}.json", record)
         print(json.dumps({"setting": name, **{k: v for k, v in record["metrics"].items() if k != "per_image"}}),
               flush=True)
