@@ -133,6 +133,10 @@ SETTINGS = {
     # the pixel mask's entropy with its peak at 1/2 (the sample entropy keeps k = 2): a pixel the dynamic field
     # holds at 0.6-0.7, under a static haze, is pushed to 1, not to 0
     "mask_skew_1": {"mask_entropy_skew": 1.0},
+    # the mask entropy's peak at a quarter (k = 1/2): a pixel the dynamic layer covers by more is pushed to 1,
+    # against the colour-opacity trade (a darker, fainter sphere over the bright sky fits the same blend and the
+    # area term prefers it: validation frame 3's mask has a median of 0.49-0.68 inside the sphere, s47)
+    "mask_skew_0.5": {"mask_entropy_skew": 0.5},
     # the static haze in front of what the dynamic field shows (DecompositionLoss.veil)
     "veil_1e-2": {"veil_weight": 1e-2},
     # the dynamic field's grid per stretch of the clip (OccupancyGrid time bins): at a time, the dynamic field only
@@ -164,6 +168,23 @@ SETTINGS = {
     # dynamic layer wholly covers 1 + 1/s times less (s46)
     "area_log_0.3": {"dynamic_area_saturation": 0.3},
     "area_2e-2_log_0.3": {"dynamic_area_weight": 2e-2, "dynamic_area_saturation": 0.3},
+    # the dynamic field at fastdyn's width (32 channels a plane, a 64-wide MLP; the preset's is 8 and 32): on
+    # cat.mp4 the dynamic layer is what fixes the static field's misfit even where nothing moves (s47)
+    "dynamic_fastdyn_width": {"dynamic": {**DECOMP_DYNAMIC, "channels": 32, "hidden": 64}},
+    "dynamic_32": {"dynamic": {**DECOMP_DYNAMIC, "channels": 32}},
+    # what the decomposition's three losses cost the full render with today's preset (s30's no_losses row had
+    # train_min_weight 1e-4 and the static field of then)
+    "no_losses": {"dynamic_area_weight": 0.0, "entropy_weight": 0.0, "mask_entropy_weight": 0.0},
+    # the dynamic layer's own colour smooth between neighbouring pixels (models.decomposition.
+    # patch_colour_smoothness), so the silhouette's edge pixels keep the opacity their blend needs; it needs rays
+    # in 2x2 patches, whose trim is the plain one at robust_share 0 (patch_2 alone: what the patches cost, s47)
+    "patch_2": {"robust_patch": 2, "robust_share": 0.0},
+    "colour_smooth_0.3": {"robust_patch": 2, "robust_share": 0.0, "dynamic_colour_smoothness": 0.3},
+    "colour_smooth_1": {"robust_patch": 2, "robust_share": 0.0, "dynamic_colour_smoothness": 1.0},
+    # the same smoothness in space instead, without patches: the dynamic colour at each weighted sample against
+    # its colour a finest cell away (models.decomposition.DecompositionRenderer.colour_jitter, s47)
+    "colour_jitter_0.1": {"dynamic_colour_jitter": 0.1},
+    "colour_jitter_1": {"dynamic_colour_jitter": 1.0},
 }
 # settings that train another model than decomp, as a reference on the same split (fast: a static field alone)
 OTHER_MODELS = {"fastdyn": "fastdyn", "fast": "fast"}

@@ -67,7 +67,8 @@ ENTROPY_CLAMP = 1e-6  # H(x) is evaluated on x clamped into [eps, 1 - eps]: fini
 def skewed_binary_entropy(share: Tensor, skew: float) -> Tensor:
     """``H(w^k)`` per element, ``H(x) = -(x log x + (1 - x) log(1 - x))`` (nats): 0 at w = 0 and w = 1, its
     peak ``log 2`` at ``w = 2^(-1/k)``."""
-    x = share.clamp(0, 1).pow(skew).clamp(ENTROPY_CLAMP, 1 - ENTROPY_CLAMP)
+    # clamped before the power too: below k = 1 the power's own gradient at 0 is infinite (a NaN after the clamp)
+    x = share.clamp(ENTROPY_CLAMP, 1).pow(skew).clamp(ENTROPY_CLAMP, 1 - ENTROPY_CLAMP)
     return -(x * torch.log(x) + (1 - x) * torch.log1p(-x))
 
 
@@ -102,6 +103,29 @@ def saturated_area(mask: Tensor, saturation: float | None) -> Tensor:
     if saturation <= 0:
         raise ValueError(f"saturation must be positive or None, got {saturation}")
     return (saturation * torch.log1p(mask.clamp(min=0) / saturation)).mean()
+
+
+def patch_colour_smoothness(colour: Tensor, mask: Tensor, patch: int, floor: float = 0.05) -> Tensor:
+    """How far the dynamic layer's own colour changes between neighbouring pixels, over rays that come in
+    ``patch x patch`` squares, row by row (:func:`geometry.sample_patches`): ``colour [R, 3]`` is the layer's
+    premultiplied colour (``sum_i w_d,i c_d,i``) and ``mask [R, 1]`` its opacity; its own colour is their ratio
+    (the mask clamped to ``floor``). Each horizontal and vertical pair of a square counts its squared difference
+    (summed over channels) by the smaller of the pair's masks, held fixed; the mean over every pair.
+
+    Why: at a pixel the moving object only partly covers, the render fits the blend with any dynamic opacity whose
+    colour makes up the rest (a lower opacity with a colour darker or lighter than the object's). The area term
+    prefers the lowest, so the silhouette's edge pixels fall under the mask's threshold. An object's colour
+    changes slowly across its surface: asking the edge pixel's colour to match its neighbour inside the object
+    leaves it the opacity that blend needs."""
+    if patch < 2:
+        raise ValueError(f"the colour smoothness compares neighbours within ray patches; patch is {patch}")
+    if colour.shape[0] % (patch * patch):
+        raise ValueError(f"{colour.shape[0]} rays are not whole {patch}x{patch} patches")
+    own = (colour / mask.clamp(min=floor)).reshape(-1, patch, patch, 3)
+    weight = mask.detach().clamp(0, 1).reshape(-1, patch, patch, 1)
+    across = torch.minimum(weight[:, :, 1:], weight[:, :, :-1]) * (own[:, :, 1:] - own[:, :, :-1]).square()
+    down = torch.minimum(weight[:, 1:], weight[:, :-1]) * (own[:, 1:] - own[:, :-1]).square()
+    return torch.cat([across.sum(-1).reshape(-1), down.sum(-1).reshape(-1)]).mean()
 
 
 def masked_mse(prediction: Tensor, target: Tensor, mask: Tensor) -> Tensor:
@@ -222,6 +246,13 @@ class DecompositionLoss:
     dynamic_area: float = 1e-3  # mean dynamic mask (the share of the image the dynamic layer takes)
     dynamic_area_until: float = 1.0  # the area term weighs nothing from this fraction of training on
     dynamic_area_saturation: float | None = None  # None: the mean mask; > 0: saturated_area's log form
+    # > 0: patch_colour_smoothness of the dynamic layer's own colour between neighbouring rays (needs the rays in
+    # patches: robust_patch >= 2)
+    dynamic_colour_smoothness: float = 0.0
+    # > 0: the squared difference between the dynamic colour at each sample and at a point a finest dynamic cell
+    # away (Gaussian), weighted by the sample's dynamic weight (held fixed), per ray: the colour of what moves
+    # is smooth in space, so a silhouette's edge keeps the opacity its blend needs (see patch_colour_smoothness)
+    dynamic_colour_jitter: float = 0.0
     shadow: float = 1e-1  # rendered squared shadow (with the shadow field only)
     persistence: float = 0.0  # > 0: the dynamic opacity that is there at two times (see DecompositionRenderer)
     mask_entropy: float = 0.0  # skewed binary entropy of each pixel's mask (D²NeRF's pixel blend loss), ramped too
@@ -253,6 +284,18 @@ class DecompositionLoss:
         if self.dynamic_area_saturation is not None and not self.dynamic_area_saturation > 0:
             raise InputError(f"dynamic_area_saturation must be positive (or null for the area's plain mean), got "
                              f"{self.dynamic_area_saturation}")
+        if self.dynamic_colour_smoothness < 0:
+            raise InputError(f"dynamic_colour_smoothness must be 0 (off) or positive, got "
+                             f"{self.dynamic_colour_smoothness}")
+        for name in ("entropy_skew", "mask_entropy_skew"):
+            value = getattr(self, name)
+            if value is not None and not value > 0:
+                raise InputError(f"{name} must be positive (k in H(w^k)), got {value}")
+        if self.dynamic_colour_jitter < 0:
+            raise InputError(f"dynamic_colour_jitter must be 0 (off) or positive, got {self.dynamic_colour_jitter}")
+        if self.dynamic_colour_smoothness > 0 and (self.robust_patch < 2 or self.robust_static <= 0):
+            raise InputError("dynamic_colour_smoothness compares neighbouring rays, which come in patches only with "
+                             "robust_static > 0 and robust_patch >= 2; set those, or dynamic_colour_smoothness 0")
 
     @property
     def pixel_entropy_skew(self) -> float:
@@ -320,6 +363,32 @@ class DecompositionRenderer(OccupancyRenderer):
     def _known_inputs(self, features: Tensor) -> dict[str, Tensor]:
         return {}  # the density pass's features here are the static densities, not plane features
 
+    def _inputs(self, rays: RayBundle, ray_ids: Tensor, t: Tensor) -> tuple[Tensor, Tensor, Tensor | None]:
+        inputs = super()._inputs(rays, ray_ids, t)
+        # a training render's samples, for the dynamic colour's jitter term in shade (the samples it shades)
+        self._trained_inputs = inputs if torch.is_grad_enabled() else None
+        return inputs
+
+    def jitter_scale(self) -> float:
+        """The jitter term's spread (world units): one cell of the dynamic field's finest level, or of the
+        renderer's grid for a dynamic field without levels."""
+        extent = float((self.grid.aabb[1] - self.grid.aabb[0]).max())
+        resolutions = getattr(getattr(self.field.dynamic, "config", None), "resolutions", None)
+        return extent / (max(resolutions) if resolutions else self.grid.resolution)
+
+    def colour_jitter(self, dynamic_rgb: Tensor, weights_d: Tensor, ray_ids: Tensor, num_rays: int) -> Tensor:
+        """The batch's mean over rays of ``sum_i w_d,i |c_d(x_i) - c_d(x_i + e_i)|^2`` (summed over channels),
+        ``e_i`` Gaussian at :meth:`jitter_scale`, the weights held fixed; only the samples whose dynamic weight
+        exceeds 1e-4 are looked up again (``dynamic_rgb [M, 3]``, ``weights_d [M]`` of the shaded samples)."""
+        positions, viewdirs, times = self._trained_inputs
+        where = weights_d.detach() > 1e-4
+        if not bool(where.any()):
+            return dynamic_rgb.sum() * 0.0
+        jittered = positions[where] + torch.randn_like(positions[where]) * self.jitter_scale()
+        moved = self.field.dynamic(jittered, viewdirs[where], times[where]).rgb.float()
+        squared = (dynamic_rgb[where] - moved).square().sum(-1)
+        return packed_accumulate(weights_d[where].detach() * squared, ray_ids[where], num_rays).mean()
+
     def shade(self, out: FieldOutput, seen: Seen, num_rays: int
               ) -> tuple[Tensor, dict[str, Tensor], dict[str, Tensor]]:
         extras = out.extras
@@ -339,10 +408,17 @@ class DecompositionRenderer(OccupancyRenderer):
             sigma_s, static_rgb = sigma_s.detach(), static_rgb.detach()
         weights_s = transmittance * alpha_from_density(sigma_s, delta)
         weights_d = transmittance * alpha_from_density(sigma_d, delta)
-        rgb = packed_accumulate(weights_s, seen.ray_ids, num_rays, static_rgb) + \
-            packed_accumulate(weights_d, seen.ray_ids, num_rays, extras["dynamic_rgb"].float())
+        rgb = packed_accumulate(weights_s, seen.ray_ids, num_rays, static_rgb)
+        sample_dynamic_rgb = extras["dynamic_rgb"].float()
+        dynamic_rgb = packed_accumulate(weights_d, seen.ray_ids, num_rays, sample_dynamic_rgb)
+        rgb = rgb + dynamic_rgb
         mask = packed_accumulate(weights_d, seen.ray_ids, num_rays)
         if torch.is_grad_enabled():
+            if self.decomposition.dynamic_colour_smoothness > 0:
+                terms["dynamic_colour_smoothness"] = patch_colour_smoothness(dynamic_rgb, mask, self.ray_patch)
+            if self.decomposition.dynamic_colour_jitter > 0:
+                terms["dynamic_colour_jitter"] = self.colour_jitter(sample_dynamic_rgb, weights_d, seen.ray_ids,
+                                                                    num_rays)
             share = sigma_d / (sigma_s + sigma_d).clamp(min=1e-10)
             entropy = skewed_binary_entropy(share, self.decomposition.entropy_skew)
             # weighted by what each sample adds to its pixel: empty space, where either field is free to be
@@ -380,6 +456,8 @@ class DecompositionRenderer(OccupancyRenderer):
         area = d.dynamic_area if self.progress < d.dynamic_area_until else 0.0
         weights = {"entropy": ramped(d.entropy, d.entropy_ramp, self.progress), "dynamic_area": area,
                    "shadow": d.shadow, "persistence": d.persistence,
+                   "dynamic_colour_smoothness": d.dynamic_colour_smoothness,
+                   "dynamic_colour_jitter": d.dynamic_colour_jitter,
                    "mask_entropy": ramped(d.mask_entropy, d.entropy_ramp, self.progress),
                    "static_distortion": self.loss.distortion,
                    "veil": d.veil if self.progress >= d.veil_from else 0.0}

@@ -137,6 +137,8 @@ def _decomposition(values: dict, aabb: Tensor) -> nn.Module:
                              entropy_ramp=values["entropy_ramp"], dynamic_area=values["dynamic_area_weight"],
                              dynamic_area_until=values.get("dynamic_area_until", 1.0),
                              dynamic_area_saturation=values.get("dynamic_area_saturation"),
+                             dynamic_colour_smoothness=values.get("dynamic_colour_smoothness", 0.0),
+                             dynamic_colour_jitter=values.get("dynamic_colour_jitter", 0.0),
                              shadow=values["shadow_weight"] if shadow else 0.0,
                              persistence=values["persistence_weight"], mask_entropy=values["mask_entropy_weight"],
                              mask_entropy_skew=values["mask_entropy_skew"], veil=values["veil_weight"],

@@ -16,6 +16,7 @@ from models.decomposition import (
     DecompositionLoss,
     DecompositionRenderer,
     masked_mse,
+    patch_colour_smoothness,
     ramped,
     saturated_area,
     skewed_binary_entropy,
@@ -46,6 +47,18 @@ class BlobField(RadianceField):
     def density(self, positions, times=None):
         d = self.scale * torch.exp(-((positions - self.centre) ** 2).sum(-1) / 0.2)
         return d * (1 + times[..., 0]) if self.moving and times is not None else d
+
+
+class ShadedBlob(BlobField):
+    """A blob at the origin whose colour changes across it (red with x, green with y)."""
+
+    def __init__(self):
+        super().__init__([0.0, 0.0, 0.0], 5.0, [0.0, 0.0, 1.0])
+
+    def forward(self, positions, viewdirs, times=None) -> FieldOutput:
+        colour = torch.stack([torch.sigmoid(4 * positions[..., 0]), torch.sigmoid(4 * positions[..., 1]),
+                              torch.full_like(positions[..., 0], 0.5)], -1)
+        return FieldOutput(self.density(positions, times), colour)
 
 
 def _grads(model, loss: torch.Tensor, part) -> float:
@@ -155,6 +168,20 @@ def test_skewed_binary_entropy_at_known_shares():
     assert torch.isfinite(share.grad).all()
 
 
+def test_skewed_entropy_has_a_finite_gradient_at_zero_below_a_skew_of_one():
+    """With k < 1 the power w^k has an infinite slope at 0; the entropy clamps the share first, so a pixel no
+    field covers gives no gradient, not a NaN (a mask_entropy_skew of 0.5 made training NaN at its second step)."""
+    share = torch.tensor([0.0, 1e-3, 0.25, 0.9, 1.0], requires_grad=True)
+    value = skewed_binary_entropy(share, 0.5)
+    assert float(value[2].detach()) == pytest.approx(math.log(2), rel=1e-6)  # its peak at w = 2^(-1/k) = 1/4
+    value.sum().backward()
+    assert bool(torch.isfinite(share.grad).all()) and float(share.grad[0]) == 0.0
+    with pytest.raises(InputError, match="mask_entropy_skew must be positive"):
+        DecompositionLoss(mask_entropy_skew=0.0)
+    with pytest.raises(InputError, match="entropy_skew must be positive"):
+        DecompositionLoss(entropy_skew=-1.0)
+
+
 def test_entropy_weight_ramps_exponentially():
     assert ramped(1e-3, 1e-2, 0.0) == pytest.approx(1e-5)
     assert ramped(1e-3, 1e-2, 0.5) == pytest.approx(1e-4)
@@ -184,6 +211,59 @@ def test_saturated_area_is_the_mean_for_a_haze_and_saturates_for_a_covered_pixel
         saturated_area(masks, 0.0)
     with pytest.raises(InputError, match="dynamic_area_saturation must be positive"):
         DecompositionLoss(dynamic_area_saturation=-1.0)
+
+
+def test_patch_colour_smoothness_compares_each_pixels_own_colour_with_its_neighbours():
+    """One 2x2 patch, row by row: an edge pixel (mask 0.4) whose own colour is 0.1 below its neighbours' (mask 1,
+    own colour 0.5 in every channel), which agree. Of the four pairs, the two with the edge pixel count
+    0.4 * 3 * 0.1^2 each; the value is their mean over the four. Its gradient raises the edge pixel's own colour:
+    at a fixed premultiplied colour, it lowers the mask there (the own colour is their ratio)."""
+    mask = torch.tensor([[1.0], [0.4], [1.0], [1.0]], requires_grad=True)
+    own = torch.tensor([0.5, 0.4, 0.5, 0.5])[:, None].repeat(1, 3)
+    colour = (own * mask).detach().requires_grad_()
+    value = patch_colour_smoothness(colour, mask, 2)
+    assert float(value.detach()) == pytest.approx(2 * 0.4 * 3 * 0.1 ** 2 / 4, rel=1e-5)
+    value.backward()
+    assert (colour.grad[1] < 0).all()  # descent raises the edge pixel's premultiplied colour ...
+    assert float(mask.grad[1]) > 0  # ... and at the same colour a smaller mask raises its own colour
+    # a pixel the dynamic layer does not cover carries no weight, however its colour differs
+    empty = torch.tensor([[1.0], [0.0], [1.0], [1.0]])
+    assert float(patch_colour_smoothness(own * empty, empty, 2)) == pytest.approx(0.0, abs=1e-7)
+    with pytest.raises(ValueError, match="whole 2x2 patches"):
+        patch_colour_smoothness(colour[:3], mask[:3], 2)
+    with pytest.raises(ValueError, match="within ray patches"):
+        patch_colour_smoothness(colour, mask, 1)
+    with pytest.raises(InputError, match="robust_patch >= 2"):
+        DecompositionLoss(dynamic_colour_smoothness=0.1, robust_static=0.9, robust_patch=1)
+    with pytest.raises(InputError, match="0 \\(off\\) or positive"):
+        DecompositionLoss(dynamic_colour_smoothness=-1.0)
+
+
+def test_colour_jitter_is_the_expected_colour_change_a_cell_away_weighted_by_the_dynamic_layer():
+    """A dynamic colour linear in x, ``0.5 + g x`` in each channel: a jitter ``e`` changes it by ``g e_x``, so the
+    term's expectation is ``3 g^2 s^2`` times each ray's dynamic weight summed (its mask), ``s`` the jitter's
+    spread (here the renderer grid's cell, 2 / 16: a blob has no levels); a Monte Carlo estimate over the
+    batch's samples. Off, the renderer hands no such term over; negative, the loss is refused."""
+
+    class LinearColourBlob(BlobField):
+        def forward(self, positions, viewdirs, times=None) -> FieldOutput:
+            colour = (0.5 + 0.5 * positions[..., :1]).expand(*positions.shape[:-1], 3)
+            return FieldOutput(self.density(positions, times), colour)
+
+    loss = DecompositionLoss(entropy_ramp=1.0, dynamic_colour_jitter=2.0)
+    renderer = _renderer(BlobField([0.0, 0.0, 0.0], 1.0, [1.0, 0.0, 0.0]),
+                         LinearColourBlob([0.0, 0.0, 0.0], 5.0, [0.0, 0.0, 1.0]), loss)
+    assert renderer.jitter_scale() == pytest.approx(2.0 / 16)
+    torch.manual_seed(0)
+    out = renderer(_rays(256), randomized=False, background=torch.ones(3))
+    expected = 3 * 0.5 ** 2 * (2.0 / 16) ** 2 * float(out.layers["mask"].mean())
+    assert float(out.terms["dynamic_colour_jitter"]) == pytest.approx(expected, rel=0.15)
+    losses = renderer.losses(out, torch.zeros(256, 3))
+    assert float(losses["dynamic_colour_jitter"]) == pytest.approx(2.0 * float(out.terms["dynamic_colour_jitter"]))
+    renderer.decomposition = replace(loss, dynamic_colour_jitter=0.0)
+    assert "dynamic_colour_jitter" not in renderer(_rays(16), randomized=False, background=torch.ones(3)).terms
+    with pytest.raises(InputError, match="dynamic_colour_jitter must be 0"):
+        DecompositionLoss(dynamic_colour_jitter=-0.5)
 
 
 def test_training_terms_and_their_weights():
@@ -216,6 +296,18 @@ def test_training_terms_and_their_weights():
     saturated = renderer(rays, randomized=False, background=torch.ones(3))
     assert float(saturated.terms["dynamic_area"]) == \
         pytest.approx(float(saturated_area(saturated.layers["mask"].detach(), 0.3)), abs=1e-6)
+    # the colour smoothness is the term the renderer hands over, of the dynamic layer over its patches, weighted in
+    # the losses: with no static density the full render before the white background is the dynamic layer
+    smooth_loss = replace(loss, dynamic_colour_smoothness=0.5, robust_static=0.9, robust_patch=2)
+    smoothed_renderer = _renderer(BlobField([0.0, 0.0, 0.0], 0.0, [1.0, 0.0, 0.0]), ShadedBlob(), smooth_loss)
+    smoothed_renderer.ray_patch = 2
+    smoothed = smoothed_renderer(rays, randomized=False, background=torch.ones(3))
+    dynamic_rgb = smoothed.rgb - (1.0 - smoothed.opacity)
+    expected = patch_colour_smoothness(dynamic_rgb, smoothed.layers["mask"], 2)
+    assert float(expected) > 1e-4  # the colour varies across the patches
+    assert float(smoothed.terms["dynamic_colour_smoothness"]) == pytest.approx(float(expected), rel=1e-4)
+    assert float(smoothed_renderer.losses(smoothed, torch.zeros(rays.shape[0], 3))["dynamic_colour_smoothness"]) \
+        == pytest.approx(0.5 * float(smoothed.terms["dynamic_colour_smoothness"]), rel=1e-6)
 
 
 def test_the_veil_is_the_static_opacity_in_front_of_what_the_dynamic_field_shows_and_moves_only_the_static_field():
