@@ -137,6 +137,10 @@ SETTINGS = {
     # against the colour-opacity trade (a darker, fainter sphere over the bright sky fits the same blend and the
     # area term prefers it: validation frame 3's mask has a median of 0.49-0.68 inside the sphere, s47)
     "mask_skew_0.5": {"mask_entropy_skew": 0.5},
+    # random background colours for the video's opaque frames too (TrainConfig.opaque_random_background): a field
+    # that lets the background through is then wrong by a random colour (s47)
+    "opaque": {"opaque_random_background": True},
+    "fastdyn_opaque": {"opaque_random_background": True},  # the same for fastdyn (OTHER_MODELS)
     # the static haze in front of what the dynamic field shows (DecompositionLoss.veil)
     "veil_1e-2": {"veil_weight": 1e-2},
     # the dynamic field's grid per stretch of the clip (OccupancyGrid time bins): at a time, the dynamic field only
@@ -187,7 +191,7 @@ SETTINGS = {
     "colour_jitter_1": {"dynamic_colour_jitter": 1.0},
 }
 # settings that train another model than decomp, as a reference on the same split (fast: a static field alone)
-OTHER_MODELS = {"fastdyn": "fastdyn", "fast": "fast"}
+OTHER_MODELS = {"fastdyn": "fastdyn", "fast": "fast", "fastdyn_opaque": "fastdyn"}
 # video -> (its folder, made on first use; the downscale it is trained and scored at)
 VIDEOS = {"synthetic": (synthetic_video, DOWNSCALE), "cat": (cat_video, 1)}
 KEPT = ("mask_iou", "mask_f1", "static_psnr", "static_psnr_pooled", "psnr", "psnr_pooled", "num_images",

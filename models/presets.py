@@ -33,14 +33,14 @@ FAST = {
                     steps_per_cell=4.0, update_every=16, probe_fraction=1.0, tv_weight=0.0, occupancy=True,
                     early_stop=1e-4, time_bins=1, time_bins_merge=None, skip_factor=4,
                     lr=2e-2, lr_final=2e-3, batch_rays=4096, target_samples=2**15, adam_betas=(0.9, 0.999),
-                    adam_eps=1e-8, random_background=True, error_sampling=0.0, distortion_weight=0.0,
-                    train_min_weight=0.0, exposure_cells=0, render_steps_per_cell=None),
+                    adam_eps=1e-8, random_background=True, opaque_random_background=False, error_sampling=0.0,
+                    distortion_weight=0.0, train_min_weight=0.0, exposure_cells=0, render_steps_per_cell=None),
     "small": dict(field=dict(resolutions=(64, 128), channels=8, hidden=32), grid_resolution=32,
                   steps_per_cell=4.0, update_every=16, probe_fraction=1.0, tv_weight=1e-4, occupancy=True,
                   early_stop=1e-4, time_bins=1, time_bins_merge=None, skip_factor=4,
                   lr=1e-2, lr_final=1e-3, batch_rays=2048, target_samples=2**15, adam_betas=(0.9, 0.999),
-                  adam_eps=1e-8, random_background=True, error_sampling=0.0, distortion_weight=0.0,
-                  train_min_weight=0.0, exposure_cells=0, render_steps_per_cell=None),
+                  adam_eps=1e-8, random_background=True, opaque_random_background=False, error_sampling=0.0,
+                  distortion_weight=0.0, train_min_weight=0.0, exposure_cells=0, render_steps_per_cell=None),
 }
 # D-NeRF's deformation network: 8x256, skip at 4, L = 10 for x and for t (as its canonical network).
 DEFORMATION = {"paper": dict(width=256, depth=8, skip=4), "small": dict(width=128, depth=6, skip=3),

@@ -37,6 +37,11 @@ class TrainConfig:
     # could not prune. Evaluation keeps the fixed --background. None: the preset's (on for the occupancy models;
     # off for the MLPs, which trained on the fixed background in their papers, see models.presets).
     random_background: bool | None = None
+    # with random_background, images without alpha too: a real capture's pixel is the scene's, never the
+    # background's, so a field that lets the background through is wrong by a random colour and learns to be
+    # opaque (with the fixed background, cat.mp4's fastdyn renders a median pixel 0.48 opaque, a haze over white
+    # that no ray stops in). None: the preset's (off where a preset does not name it)
+    opaque_random_background: bool | None = None
     holdout_times: int = 0  # > 0: every such training frame (in time order) is held out, see hold_out_times
     holdout_ends: bool = False  # the first and last training frames held out too (times beyond the trained ones)
     target_samples: int | None = None  # occupancy models: rays per batch adapt to this many samples; preset's
@@ -58,8 +63,8 @@ class TrainConfig:
     def with_preset_defaults(self) -> "TrainConfig":
         """The same config with every ``None`` filled from the model preset (what config.json records)."""
         values = self.model_config.resolved()
-        keys = ("batch_rays", "lr", "lr_final", "target_samples", "random_background", "error_sampling",
-                "time_jitter", "time_jitter_until")
+        keys = ("batch_rays", "lr", "lr_final", "target_samples", "random_background", "opaque_random_background",
+                "error_sampling", "time_jitter", "time_jitter_until")
         filled = {k: values.get(k) for k in keys if getattr(self, k) is None}
         return TrainConfig(**{**asdict(self), **filled, "preset": self.model_config.preset_name})
 

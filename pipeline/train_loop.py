@@ -84,8 +84,9 @@ def init_state(config: TrainConfig, dataset: Dataset, device: torch.device, save
 
 
 def training_background(config: TrainConfig, dataset: Dataset, num_rays: int, generator: torch.Generator) -> Tensor:
-    """``[R, 3]`` random colours for RGBA data with ``random_background``, else the dataset's ``[3]``."""
-    if config.random_background and dataset.split("train").has_alpha:
+    """``[R, 3]`` random colours for RGBA data with ``random_background`` (for any data with
+    ``opaque_random_background`` too), else the dataset's ``[3]``."""
+    if config.random_background and (dataset.split("train").has_alpha or config.opaque_random_background):
         return torch.rand(num_rays, 3, generator=generator)
     return dataset.background
 

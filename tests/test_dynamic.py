@@ -4,6 +4,8 @@ times. The MLP models' learning test is in ``test_dynamic_mlp.py``."""
 
 from __future__ import annotations
 
+from dataclasses import replace
+
 import numpy as np
 import pytest
 import torch
@@ -187,6 +189,8 @@ def test_a_time_beyond_the_training_frames_is_rendered_at_the_nearest_trained_ti
 
 
 def test_random_training_backgrounds_only_for_rgba_data(moving_ball):
+    """Random colours for RGBA data under the occupancy presets; for RGB data only with opaque_random_background
+    (the pixel is the scene's, so a field that lets the background through is wrong by the colour)."""
     from pipeline.data.datasets import load_dataset
     from pipeline.train_loop import training_background
 
@@ -194,6 +198,12 @@ def test_random_training_backgrounds_only_for_rgba_data(moving_ball):
     generator = torch.Generator().manual_seed(0)
     assert torch.equal(training_background(TrainConfig(data=moving_ball, model="fastdyn").with_preset_defaults(), rgb,
                                            16, generator), rgb.background)
+    opaque = TrainConfig(data=moving_ball, model="fastdyn",
+                         model_overrides={"opaque_random_background": True}).with_preset_defaults()
+    colours = training_background(opaque, rgb, 16, generator)
+    assert colours.shape == (16, 3) and colours.std() > 0.1
+    assert torch.equal(training_background(replace(opaque, random_background=False), rgb, 16, generator),
+                       rgb.background)  # only with random_background, as for RGBA data
     rgba = load_dataset(moving_ball)
     split = rgba.splits["train"]
     split.images = torch.cat([split.images, torch.full_like(split.images[..., :1], 255)], dim=-1)
