@@ -168,7 +168,7 @@ SETTINGS = {
     # the area penalty over the first half of training only: once the sphere is the dynamic field's (the robust
     # static field ends then too), nothing pushes the dynamic field to give its edge at the clip's end to the static one
     "area_until_0.5": {"dynamic_area_until": 0.5},
-    # the area term's log form (models.decomposition.saturated_area): a haze pays as before (or twice), a pixel the
+    # the area term's log form (models.decomposition_losses.saturated_area): a haze pays as before (or twice), a pixel the
     # dynamic layer wholly covers 1 + 1/s times less (s46)
     "area_log_0.3": {"dynamic_area_saturation": 0.3},
     "area_2e-2_log_0.3": {"dynamic_area_weight": 2e-2, "dynamic_area_saturation": 0.3},
@@ -179,7 +179,7 @@ SETTINGS = {
     # what the decomposition's three losses cost the full render with today's preset (s30's no_losses row had
     # train_min_weight 1e-4 and the static field of then)
     "no_losses": {"dynamic_area_weight": 0.0, "entropy_weight": 0.0, "mask_entropy_weight": 0.0},
-    # the dynamic layer's own colour smooth between neighbouring pixels (models.decomposition.
+    # the dynamic layer's own colour smooth between neighbouring pixels (models.decomposition_losses.
     # patch_colour_smoothness), so the silhouette's edge pixels keep the opacity their blend needs; it needs rays
     # in 2x2 patches, whose trim is the plain one at robust_share 0 (patch_2 alone: what the patches cost, s47)
     "patch_2": {"robust_patch": 2, "robust_share": 0.0},
@@ -254,7 +254,7 @@ def rescore(name: str, source_tag: str, render_steps_per_cell: float | None, eva
 
 def main() -> None:
     parser = argparse.ArgumentParser()
-    parser.add_argument("--settings", nargs="+", choices=sorted(SETTINGS) + sorted(OTHER_MODELS),
+    parser.add_argument("--settings", nargs="+", choices=sorted(set(SETTINGS) | set(OTHER_MODELS)),
                         default=sorted(SETTINGS))
     parser.add_argument("--video", choices=sorted(VIDEOS), default="synthetic")
     parser.add_argument("--eval-every", type=int, default=None,

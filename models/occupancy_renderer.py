@@ -256,10 +256,11 @@ class OccupancyRenderer(Renderer):
                 ray_ids, t = ray_ids[keep], t[keep]
                 if features is not None:
                     known = self._known_inputs(features[keep])
-            out = self.field(*self._inputs(rays, ray_ids, t), **known)
+            inputs = self._inputs(rays, ray_ids, t)
+            out = self.field(*inputs, **known)
             weights, transmittance, _ = packed_weights(out.density.float(), torch.full_like(t, step), ray_ids)
             distances = t * rays.directions.norm(dim=-1)[ray_ids] if self.loss.distortion else None
-            seen = Seen(ray_ids, weights, transmittance, step, distances)
+            seen = Seen(ray_ids, weights, transmittance, step, distances, inputs)
         else:  # rendering: colour only where a sample contributes; the weights are the first pass's
             if self.early_stop > 0:  # none past a ray's stop: how far its last round went is not the ray's
                 weights = weights.where(transmittance > self.early_stop, 0.0)
@@ -331,10 +332,13 @@ class OccupancyRenderer(Renderer):
 @dataclass
 class Seen:
     """The packed samples the field was evaluated at: ``ray_ids [M]``, their ``weights [M]`` and
-    ``transmittance [M]`` (of the total density), the world ``step`` between them, and in training with the
-    distortion loss their world ``distances [M]`` along the ray."""
+    ``transmittance [M]`` (of the total density), the world ``step`` between them, in training with the
+    distortion loss their world ``distances [M]`` along the ray, and in training the field's ``inputs``
+    (positions ``[M, 3]``, view directions ``[M, 3]``, times ``[M, 1]`` or None) for a term that looks the field
+    up again near them."""
     ray_ids: Tensor
     weights: Tensor
     transmittance: Tensor
     step: float
     distances: Tensor | None = None
+    inputs: tuple[Tensor, Tensor, Tensor | None] | None = None

@@ -15,7 +15,8 @@ from torch import Tensor, nn
 
 from geometry.boxes import enclosing_cube
 from geometry.errors import InputError
-from models.decomposition import DecomposedField, DecompositionLoss, DecompositionRenderer
+from models.decomposition import DecomposedField, DecompositionRenderer
+from models.decomposition_losses import DecompositionLoss
 from models.dynamic import (
     DeformationConfig,
     DeformationField,

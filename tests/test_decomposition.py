@@ -11,10 +11,9 @@ import pytest
 import torch
 
 from geometry import InputError, RayBundle, packed_weights
-from models.decomposition import (
-    DecomposedField,
+from models.decomposition import DecomposedField, DecompositionRenderer
+from models.decomposition_losses import (
     DecompositionLoss,
-    DecompositionRenderer,
     masked_mse,
     patch_colour_smoothness,
     ramped,
