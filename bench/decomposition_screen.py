@@ -189,6 +189,23 @@ SETTINGS = {
     # its colour a finest cell away (models.decomposition.DecompositionRenderer.colour_jitter, s47)
     "colour_jitter_0.1": {"dynamic_colour_jitter": 0.1},
     "colour_jitter_1": {"dynamic_colour_jitter": 1.0},
+    # the dynamic layer's own colour against the pixel's where it covers it (models.decomposition_losses.
+    # own_colour_error): the opaque object rather than a fainter, darker layer over the bright sky (s48)
+    "own_colour_0.1": {"dynamic_own_colour": 0.1},
+    "own_colour_1": {"dynamic_own_colour": 1.0},
+    # weighted by the mask's fourth power rather than its square: a faint correction of the static layer keeps a
+    # colour of its own (at m^2 the term turned them opaque: frames 35 and 43 spilled onto the static spheres, s48)
+    "own_colour_1_power_2": {"dynamic_own_colour": 1.0, "dynamic_own_colour_power": 2.0},
+    "own_colour_3_power_2": {"dynamic_own_colour": 3.0, "dynamic_own_colour_power": 2.0},
+    # from halfway on only, once the static field has learnt what few frames see (those spills start early)
+    "own_colour_1_from_0.5": {"dynamic_own_colour": 1.0, "dynamic_own_colour_from": 0.5},
+    # the static field's levels faded in coarse to fine as fastdyn's are (its static field of then: +0.5 dB on
+    # cat.mp4's validation frames, s30; not screened at the present shape)
+    "level_ramp_0.3": {"level_ramp": 0.3},
+    # the own colour asked only of a dynamic layer in front of what the static field shows behind it (beyond 8
+    # grid cells), not of one lying at a static surface, a correction of it (the spills of own_colour_*, s48)
+    "own_colour_1_occluding_8": {"dynamic_own_colour": 1.0, "dynamic_own_colour_margin": 8.0},
+    "own_colour_0.3_occluding_8": {"dynamic_own_colour": 0.3, "dynamic_own_colour_margin": 8.0},
 }
 # settings that train another model than decomp, as a reference on the same split (fast: a static field alone)
 OTHER_MODELS = {"fastdyn": "fastdyn", "fast": "fast", "fastdyn_opaque": "fastdyn"}

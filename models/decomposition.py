@@ -58,6 +58,8 @@ from geometry.errors import InputError
 from models.decomposition_losses import (
     DecompositionLoss,
     masked_mse,
+    occluding_share,
+    own_colour_error,
     patch_colour_smoothness,
     ramped,
     saturated_area,
@@ -241,6 +243,19 @@ class DecompositionRenderer(OccupancyRenderer):
         squared = (dynamic_rgb[where] - moved).square().sum(-1)
         return packed_accumulate(weights_d[where].detach() * squared, ray_ids[where], num_rays).mean()
 
+    def occludes(self, sigma_s: Tensor, weights_d: Tensor, mask: Tensor, seen: Seen, num_rays: int) -> Tensor:
+        """:func:`occluding_share` of a training render's rays ``[R, 1]`` (no gradient): the static field's own
+        weights on the ``seen`` samples, a sample behind the dynamic layer where it lies beyond the layer's mean
+        point (``sum_i w_d,i x_i / m``) along the view direction by ``dynamic_own_colour_margin`` grid cells."""
+        with torch.no_grad():
+            positions, viewdirs, _ = seen.inputs
+            alone, _, _ = packed_weights(sigma_s.detach(), torch.full_like(sigma_s, seen.step), seen.ray_ids)
+            point = packed_accumulate(weights_d, seen.ray_ids, num_rays, positions.float()) / mask.clamp(min=1e-6)
+            beyond = ((positions.float() - point[seen.ray_ids]) * viewdirs.float()).sum(-1)
+            cell = float((self.grid.aabb[1] - self.grid.aabb[0]).max()) / self.grid.resolution
+            return occluding_share(alone, beyond > self.decomposition.dynamic_own_colour_margin * cell,
+                                   seen.ray_ids, num_rays)
+
     def shade(self, out: FieldOutput, seen: Seen, num_rays: int
               ) -> tuple[Tensor, dict[str, Tensor], dict[str, Tensor]]:
         extras = out.extras
@@ -268,6 +283,12 @@ class DecompositionRenderer(OccupancyRenderer):
         if torch.is_grad_enabled():
             if self.decomposition.dynamic_colour_smoothness > 0:
                 terms["dynamic_colour_smoothness"] = patch_colour_smoothness(dynamic_rgb, mask, self.ray_patch)
+            if self.decomposition.dynamic_own_colour > 0:  # scored against the pixels in losses(); the weights
+                # held fixed: the term teaches the dynamic colour, never where (or how faint) the layer is
+                layers["dynamic_premultiplied"] = packed_accumulate(weights_d.detach(), seen.ray_ids, num_rays,
+                                                                    sample_dynamic_rgb)
+                if self.decomposition.dynamic_own_colour_margin > 0:
+                    layers["dynamic_occludes"] = self.occludes(sigma_s_trained, weights_d, mask, seen, num_rays)
             if self.decomposition.dynamic_colour_jitter > 0:
                 terms["dynamic_colour_jitter"] = self.colour_jitter(sample_dynamic_rgb, weights_d, seen, num_rays)
             share = sigma_d / (sigma_s + sigma_d).clamp(min=1e-10)
@@ -304,6 +325,11 @@ class DecompositionRenderer(OccupancyRenderer):
             else:  # released: every ray teaches the static field, as much as the dynamic field does not cover it
                 losses["static_robust"] = masked_mse(static_rgb, static_target,
                                                      output.layers["mask"][kept].detach())
+        if d.dynamic_own_colour > 0 and "dynamic_premultiplied" in output.layers and \
+                self.progress >= d.dynamic_own_colour_from:
+            losses["dynamic_own_colour"] = d.dynamic_own_colour * own_colour_error(
+                output.layers["dynamic_premultiplied"], output.layers["mask"], target, d.dynamic_own_colour_power,
+                output.layers.get("dynamic_occludes"))
         area = d.dynamic_area if self.progress < d.dynamic_area_until else 0.0
         weights = {"entropy": ramped(d.entropy, d.entropy_ramp, self.progress), "dynamic_area": area,
                    "shadow": d.shadow, "persistence": d.persistence,

@@ -10,6 +10,7 @@ from dataclasses import dataclass
 import torch
 from torch import Tensor
 
+from geometry import packed_accumulate
 from geometry.errors import InputError
 from models.rendering import ray_squared_errors
 
@@ -80,6 +81,47 @@ def patch_colour_smoothness(colour: Tensor, mask: Tensor, patch: int, floor: flo
     return torch.cat([across.sum(-1).reshape(-1), down.sum(-1).reshape(-1)]).mean()
 
 
+def own_colour_error(colour: Tensor, mask: Tensor, target: Tensor, power: float = 0.0,
+                     weight: Tensor | None = None) -> Tensor:
+    """How far the dynamic layer, seen as opaque, is from the pixel: the mean over rays of
+    ``m^p |C_d - m t|^2`` (summed over channels), ``C_d [R, 3]`` its premultiplied colour, ``m [R, 1]`` its mask
+    (held fixed), ``t [R, 3]`` the pixel's colour and ``p`` the ``power``; that is ``m^(p + 2) |c_d - t|^2`` with
+    ``c_d = C_d / m`` its own colour.
+
+    Why: where a moving object covers a pixel against a bright background, the render fits the pixel with a full
+    opacity and the object's colour, or with a fainter, darker dynamic layer and the background showing through
+    (the colour-opacity trade); the area term prefers the fainter, and the mask falls under its threshold inside
+    the object. Asking the dynamic layer's own colour to be the pixel's leaves the fit only the opaque solution:
+    ``C_d = m t`` and the render ``C_d + (1 - m) c_behind = t`` together give ``m = 1`` wherever what is behind
+    differs from the pixel. The renderer hands ``C_d`` over with the sample weights held fixed, so the term moves
+    the dynamic colour only: through the weights it would also thin the dynamic layer wherever its colour is not
+    yet the pixel's (early in training, the moving object first).
+
+    What it costs: a correction of a static surface the static field has not learnt yet cannot be faint in the
+    pixel's own colour (``m (t - b)`` with ``c_d = t`` is the whole residual only at ``m = 1``), so the term turns
+    such corrections opaque, false pixels of the mask (docs/experiments.md, session 48). ``power`` > 0 weighs
+    fainter layers less (``m^(p + 2)``); ``weight [R, 1]`` (held fixed) scales each ray's error, e.g. by
+    :func:`occluding_share`, so that only a dynamic layer in front of what is behind it is asked to be opaque,
+    not one that lies at a static surface."""
+    m = mask.detach().clamp(0, 1)
+    error = (colour - m * target).square().sum(-1)
+    if power != 0:
+        error = m[:, 0] ** power * error
+    if weight is not None:
+        error = weight.detach()[:, 0] * error
+    return error.mean()
+
+
+def occluding_share(static_weights: Tensor, behind: Tensor, ray_ids: Tensor, num_rays: int) -> Tensor:
+    """``[R, 1]``: the share of each ray's static render that lies well behind its dynamic layer, with what the
+    static field leaves to the background: ``1 - sum_i w_s,i [not behind_i]``, ``static_weights [M]`` the static
+    field's own weights (as if alone on the ray) and ``behind [M]`` whether a sample lies beyond the dynamic
+    layer's depth by the margin. 1 for a moving object in front of the background or a far surface; near 0 for a
+    dynamic layer at a static surface (a correction of it, faint as it may be)."""
+    near = packed_accumulate(static_weights * (~behind).to(static_weights), ray_ids, num_rays)
+    return (1.0 - near).clamp(0, 1)
+
+
 def masked_mse(prediction: Tensor, target: Tensor, mask: Tensor) -> Tensor:
     """The MSE ``[R, 3]`` with each ray weighted by ``1 - mask [R, 1]`` (the share of the pixel the dynamic layer
     does not cover), over the rays' total weight: the static field's loss once the dynamic field holds what moves."""
@@ -117,6 +159,14 @@ class DecompositionLoss:
     # away (Gaussian), weighted by the sample's dynamic weight (held fixed), per ray: the colour of what moves
     # is smooth in space, so a silhouette's edge keeps the opacity its blend needs (see patch_colour_smoothness)
     dynamic_colour_jitter: float = 0.0
+    # > 0: own_colour_error, the dynamic layer's own colour against the pixel's where it covers it (weighted by
+    # its mask squared): the opaque object, not a fainter darker layer with the background showing through
+    dynamic_own_colour: float = 0.0
+    dynamic_own_colour_power: float = 0.0  # p in own_colour_error: its weight m^(p + 2)
+    dynamic_own_colour_from: float = 0.0  # the own colour term weighs nothing before this fraction of training
+    # > 0: each ray's own colour error weighted by its occluding_share, a sample "behind" the dynamic layer when
+    # beyond its depth by this many cells of the renderer's grid (0: every ray counts alike)
+    dynamic_own_colour_margin: float = 0.0
     shadow: float = 1e-1  # rendered squared shadow (with the shadow field only)
     persistence: float = 0.0  # > 0: the dynamic opacity that is there at two times (see DecompositionRenderer)
     mask_entropy: float = 0.0  # skewed binary entropy of each pixel's mask (D²NeRF's pixel blend loss), ramped too
@@ -155,6 +205,14 @@ class DecompositionLoss:
             value = getattr(self, name)
             if value is not None and not value > 0:
                 raise InputError(f"{name} must be positive (k in H(w^k)), got {value}")
+        if self.dynamic_own_colour < 0:
+            raise InputError(f"dynamic_own_colour must be 0 (off) or positive, got {self.dynamic_own_colour}")
+        if self.dynamic_own_colour_margin < 0:
+            raise InputError(f"dynamic_own_colour_margin must be 0 (off) or positive (grid cells), got "
+                             f"{self.dynamic_own_colour_margin}")
+        if self.dynamic_own_colour_power < 0:
+            raise InputError(f"dynamic_own_colour_power must be 0 or positive (the mask's power that weights the "
+                             f"term), got {self.dynamic_own_colour_power}")
         if self.dynamic_colour_jitter < 0:
             raise InputError(f"dynamic_colour_jitter must be 0 (off) or positive, got {self.dynamic_colour_jitter}")
         if self.dynamic_colour_smoothness > 0 and (self.robust_patch < 2 or self.robust_static <= 0):

@@ -155,6 +155,8 @@ PRESETS["decomp"] = {
                      mask_entropy_weight=1e-2, mask_entropy_skew=None, veil_weight=0.0, veil_from=0.0,
                      dynamic_area_weight=1e-2, dynamic_area_until=1.0,
                      dynamic_area_saturation=None, dynamic_colour_smoothness=0.0, dynamic_colour_jitter=0.0,
+                     dynamic_own_colour=0.0, dynamic_own_colour_power=0.0, dynamic_own_colour_from=0.0,
+                     dynamic_own_colour_margin=0.0,
                      shadow_weight=1e-1, persistence_weight=0.0,
                      static_delay=0.0, robust_static=0.9, robust_until=0.5, robust_patch=1, robust_share=0.5,
                      robust_release=1.0, robust_final=1.0, time_smoothness_weight=1e-2, time_staticness_weight=0.0,

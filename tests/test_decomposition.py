@@ -15,6 +15,8 @@ from models.decomposition import DecomposedField, DecompositionRenderer
 from models.decomposition_losses import (
     DecompositionLoss,
     masked_mse,
+    occluding_share,
+    own_colour_error,
     patch_colour_smoothness,
     ramped,
     saturated_area,
@@ -263,6 +265,97 @@ def test_colour_jitter_is_the_expected_colour_change_a_cell_away_weighted_by_the
     assert "dynamic_colour_jitter" not in renderer(_rays(16), randomized=False, background=torch.ones(3)).terms
     with pytest.raises(InputError, match="dynamic_colour_jitter must be 0"):
         DecompositionLoss(dynamic_colour_jitter=-0.5)
+
+
+def test_own_colour_error_prefers_the_opaque_object_to_a_faint_darker_layer_over_the_background():
+    """Two fits of one pixel (colour ``t = (0.6, 0.7, 0.8)``) over a white background: the object opaque in its
+    own colour (``m = 1``, ``C_d = t``), and a layer half as opaque and darker (``m = 1/2``, ``C_d = t - 1/2``,
+    own colour ``2 t - 1``) with the white showing through the rest. Both render ``t``; the term is 0 for the
+    first and ``|C_d - t / 2|^2`` for the second. Its gradient moves
+    the premultiplied colour towards ``m t`` and never the mask (held fixed); a layer that covers nothing pays
+    nothing."""
+    target = torch.tensor([[0.6, 0.7, 0.8]])
+    opaque = own_colour_error(target.clone(), torch.ones(1, 1), target)
+    assert float(opaque) == pytest.approx(0.0, abs=1e-12)
+    colour = (target - 0.5).requires_grad_(True)  # + (1 - 1/2) * white = target: the same render
+    mask = torch.full((1, 1), 0.5, requires_grad=True)
+    faint = own_colour_error(colour, mask, target)
+    assert float(faint.detach()) == pytest.approx(float(((target - 0.5) - 0.5 * target).square().sum()), rel=1e-6)
+    faint.backward()
+    assert (colour.grad < 0).all()  # towards m t = (0.3, 0.35, 0.4) from (0.1, 0.2, 0.3)
+    assert mask.grad is None
+    assert float(own_colour_error(torch.zeros(1, 3), torch.zeros(1, 1), target)) == 0.0
+    # with a power p the error is weighted by m^p more: (1/2)^2 of it here
+    assert float(own_colour_error(colour, mask, target, power=2.0).detach()) == pytest.approx(0.25 * float(faint.detach()))
+    with pytest.raises(InputError, match="dynamic_own_colour_power must be 0 or positive"):
+        DecompositionLoss(dynamic_own_colour_power=-1.0)
+    with pytest.raises(InputError, match="dynamic_own_colour must be 0"):
+        DecompositionLoss(dynamic_own_colour=-1.0)
+
+
+def test_the_renderer_scores_the_dynamic_layers_own_colour_against_the_pixels_when_asked():
+    """With ``dynamic_own_colour`` the training render carries the dynamic layer's premultiplied colour, and the
+    loss is the weight times :func:`own_colour_error` of it, the mask and the target; its gradient reaches the
+    dynamic colour and not the dynamic density (the weights are held fixed). Off, neither is there."""
+
+    class LearntBlob(BlobField):
+        def __init__(self):
+            super().__init__([0.0, 0.0, 0.0], 5.0, [0.0, 0.0, 1.0])
+            self.scale, self.colour = torch.nn.Parameter(torch.tensor(5.0)), torch.nn.Parameter(self.colour)
+
+    loss = DecompositionLoss(entropy_ramp=1.0, dynamic_own_colour=0.5)
+    dynamic = LearntBlob()
+    renderer = _renderer(BlobField([0.0, 0.0, 0.0], 1.0, [1.0, 0.0, 0.0]), dynamic, loss)
+    out = renderer(_rays(32), randomized=False, background=torch.ones(3))
+    target = torch.rand(32, 3, generator=torch.Generator().manual_seed(1))
+    colour, mask = out.layers["dynamic_premultiplied"], out.layers["mask"]
+    assert float(mask.max()) > 0.5
+    assert torch.allclose(colour.detach(), mask.detach() * torch.tensor([0.0, 0.0, 1.0]), atol=1e-5)
+    losses = renderer.losses(out, target)
+    expected = 0.5 * float(own_colour_error(colour, mask, target).detach())
+    assert float(losses["dynamic_own_colour"].detach()) == pytest.approx(expected)
+    losses["dynamic_own_colour"].backward()
+    assert float(dynamic.colour.grad.abs().sum()) > 0 and dynamic.scale.grad is None
+    renderer.decomposition = replace(loss, dynamic_own_colour=0.0)
+    off = renderer(_rays(32), randomized=False, background=torch.ones(3))
+    assert "dynamic_premultiplied" not in off.layers and "dynamic_own_colour" not in renderer.losses(off, target)
+    with torch.no_grad():  # an evaluation render carries no training layers
+        renderer.decomposition = loss
+        assert "dynamic_premultiplied" not in renderer(_rays(8), randomized=False).layers
+
+
+def test_occluding_share_is_what_the_static_render_leaves_behind_the_dynamic_layer():
+    """Two rays of three samples: the static weights (0.1, 0.6, 0.2) with only the last beyond the dynamic layer
+    (a correction at a static surface: 1 - 0.7), and (0.0, 0.1, 0.5) with the last two beyond it (what is behind
+    is far: 1 - 0, the background's 0.4 included)."""
+    weights = torch.tensor([0.1, 0.6, 0.2, 0.0, 0.1, 0.5])
+    behind = torch.tensor([False, False, True, False, True, True])
+    ray_ids = torch.tensor([0, 0, 0, 1, 1, 1])
+    share = occluding_share(weights, behind, ray_ids, 2)
+    assert torch.allclose(share, torch.tensor([[0.3], [1.0]]))
+    with pytest.raises(InputError, match="dynamic_own_colour_margin must be 0"):
+        DecompositionLoss(dynamic_own_colour_margin=-1.0)
+
+
+@pytest.mark.parametrize("static_z, occluding", [(0.7, True), (-0.5, False)])
+def test_the_own_colour_is_asked_of_a_dynamic_layer_in_front_of_the_static_one_only(static_z, occluding):
+    """With a margin, each ray's own colour error is weighted by its occluding share: a dynamic blob at z = -0.5
+    (the rays come from z = -3) in front of a static blob at z = 0.7 occludes it (share near 1); at the static
+    blob's own place it is a correction of it (share near 0: the static blob's opacity lies within the margin of
+    2 cells but for its tail). The loss is the weighted error."""
+    loss = DecompositionLoss(entropy_ramp=1.0, dynamic_own_colour=1.0, dynamic_own_colour_margin=2.0)
+    renderer = _renderer(BlobField([0.0, 0.0, static_z], 8.0, [1.0, 0.0, 0.0]),
+                         BlobField([0.0, 0.0, -0.5], 2.0, [0.0, 0.0, 1.0]), loss)
+    out = renderer(_rays(16), randomized=False, background=torch.ones(3))
+    share = out.layers["dynamic_occludes"]
+    if occluding:
+        assert float(share.min()) > 0.95
+    else:
+        assert float(share.max()) < 0.4 and float(share.mean()) < 0.2  # the blob's tail beyond the margin
+    target = torch.full((16, 3), 0.5)
+    colour, mask = out.layers["dynamic_premultiplied"], out.layers["mask"]
+    expected = float(own_colour_error(colour, mask, target, weight=share).detach())
+    assert float(renderer.losses(out, target)["dynamic_own_colour"].detach()) == pytest.approx(expected)
 
 
 def test_training_terms_and_their_weights():
