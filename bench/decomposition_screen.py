@@ -206,6 +206,11 @@ SETTINGS = {
     # grid cells), not of one lying at a static surface, a correction of it (the spills of own_colour_*, s48)
     "own_colour_1_occluding_8": {"dynamic_own_colour": 1.0, "dynamic_own_colour_margin": 8.0},
     "own_colour_0.3_occluding_8": {"dynamic_own_colour": 0.3, "dynamic_own_colour_margin": 8.0},
+    # with the persistence term back: an opaque patch of a static surface that few frames see is there at other
+    # times too (nothing there says otherwise), the moving sphere's place of a time is seen empty at others
+    "own_colour_0.1_persistence_3e-3": {"dynamic_own_colour": 0.1, "persistence_weight": 3e-3},
+    "own_colour_0.1_persistence_1e-2": {"dynamic_own_colour": 0.1, "persistence_weight": 1e-2},
+    "persistence_3e-3": {"persistence_weight": 3e-3},  # the persistence term alone, with the present preset
 }
 # settings that train another model than decomp, as a reference on the same split (fast: a static field alone)
 OTHER_MODELS = {"fastdyn": "fastdyn", "fast": "fast", "fastdyn_opaque": "fastdyn"}

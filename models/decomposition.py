@@ -26,7 +26,7 @@ and weights are :mod:`models.decomposition_losses`; this module is the field and
 - with the shadow field, a penalty on the shadow it renders, ``sum_i T_i alpha_s,i rho_i^2``: a shadow only where
   the static colour needs darkening.
 
-Four options of ours aim at a split within a CPU budget of minutes rather than D²NeRF's 100k steps
+Five options of ours aim at a split within a CPU budget of minutes rather than D²NeRF's 100k steps
 (docs/experiments.md, reports/decomposition):
 - ``robust_static`` (on in the default preset, 0.9): the static field learns from its own render only, with
   RobustNeRF's trimmed loss: the rays whose error is above the batch's 0.9 quantile do not pull on it. A moving
@@ -35,10 +35,17 @@ Four options of ours aim at a split within a CPU budget of minutes rather than D
   it explains what the static field cannot: what moves (the entropy and area terms move the dynamic field
   only). Without it the static field, which learns faster,
   explained the moving sphere as a ghost smeared over the views that saw it, and the dynamic field never took it;
-- ``persistence`` (off in the default preset: level at equal steps, its steps dearer): the dynamic opacity that
-  is there at the sample's time *and* at another, random time,
-  ``sum_i T_i (1 - exp(-min(sigma_d(x, t), sigma_d(x, t')) delta))``: what the dynamic field holds at two times
-  does not move, so it is pushed out of the dynamic field (the static one holds it);
+- ``dynamic_own_colour`` (off in the default preset): the dynamic layer seen as opaque must be the pixel
+  (:func:`models.decomposition_losses.own_colour_error`). Against a bright background a fainter, darker dynamic
+  layer fits a moving object's pixels as well as the opaque object does, and the area term prefers it, so the
+  mask fell under its threshold inside the object; this leaves only the opaque fit. With persistence it led
+  at equal steps and fell behind at equal time (docs/experiments.md, session 48);
+- ``persistence`` (off in the default preset: its steps dearer): the dynamic opacity that is there at
+  the sample's time *and* at another, random one (one per sample), summed along the ray whether seen or not,
+  ``sum_i (1 - exp(-min(sigma_d(x, t), sigma_d(x, t')) delta))``: what the dynamic field holds at two times
+  does not move, so it is pushed out of the dynamic field (the static one holds it). The own colour makes the
+  dynamic layer's corrections of what few frames see opaque too; those are there at other times (nothing seen
+  then says otherwise), while a moving object's place at one time is seen empty at others;
 - ``static_delay`` (off): over the first part of training the static field does not learn, so the space-time
   field fits the video first, moving parts included;
 - a dynamic occupancy grid (on in the default preset, from a quarter of training): the dynamic field is looked

@@ -132,6 +132,9 @@ PRESETS = {
 # synthetic validation, two seeds at 2.5 minutes: the full render +1.08/+1.79 dB, mask IoU +0.02/-0.03 and the
 # static layer -0.31/+0.62 dB, within a seed's spread: screen robust_until_0.5_2.5min_s29);
 # persistence 0: level at equal steps, better at equal time, its steps cheaper (Z13-Z15, Z17-Z20)
+# dynamic_own_colour 0: with persistence 3e-3 ahead at equal steps on the validation frames (IoU 0.792 / 0.770
+# against 0.741 / 0.625) but lower at equal time (2.5 minutes, 0.69x / 0.82x the steps: 0.511 / 0.656 against
+# 0.763 / 0.713; screen own_colour_0.1_persistence_3e-3_*_s48b), alone lower either way (session 48)
 # dynamic_track None: a rigid path for the dynamic field did not find the motion from rest (screen track_8)
 # dynamic_occupancy, dynamic_sparse_from 0.25, dynamic_threshold 1e-2: from a quarter of training on, the dynamic
 # field is looked up only in its own grid's cells, empty below an opacity of 1e-2 a step (two seeds at 2.5

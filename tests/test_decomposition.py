@@ -358,6 +358,34 @@ def test_the_own_colour_is_asked_of_a_dynamic_layer_in_front_of_the_static_one_o
     assert float(renderer.losses(out, target)["dynamic_own_colour"].detach()) == pytest.approx(expected)
 
 
+class LateBlob(BlobField):
+    """A blob that is there only over the clip's second half (density 0 at t <= 1/2)."""
+
+    def density(self, positions, times=None):
+        return super().density(positions) * (times[..., 0] > 0.5).to(positions)
+
+
+@pytest.mark.parametrize("dynamic, time, share", [(BlobField([0.0, 0.0, 0.0], 0.5, [0.0, 0.0, 1.0]), 0.9, 1.0),
+                                                  (LateBlob([0.0, 0.0, 0.0], 0.5, [0.0, 0.0, 1.0]), 0.9, 0.5)])
+def test_persistence_is_the_dynamic_opacity_that_is_there_at_another_random_time(dynamic, time, share):
+    """The persistence term sums, along each ray, the opacity of the smaller of the dynamic densities at the ray's
+    time and at a random other time (uniform over the clip, one per sample). A blob the same at every time pays
+    its whole optical depth, ``sum_i alpha_i``, which for a faint blob is ``-log(1 - mask)`` to within a percent
+    (each ``sigma delta`` below 0.02); a blob there only over the second half, seen at t = 0.9, pays about half of
+    it (a random time falls in the first half half the time)."""
+    loss = DecompositionLoss(entropy_ramp=1.0, persistence=1.0)
+    field = DecomposedField(BlobField([0.0, 0.0, 0.0], 0.0, [1.0, 0.0, 0.0]), dynamic, persistence=True)
+    renderer = DecompositionRenderer(field, OccupancyGrid(BOX, 16), loss, steps_per_cell=4.0, update_every=0,
+                                     early_stop=0.0)
+    torch.manual_seed(0)
+    out = renderer(_rays(256, time=time), randomized=False, background=torch.ones(3))
+    depth = float(-torch.log1p(-out.layers["mask"].clamp(max=1 - 1e-6)).mean())
+    assert depth > 0.1  # the rays cross the blob
+    assert float(out.terms["persistence"]) == pytest.approx(share * depth, rel=0.01 if share == 1.0 else 0.1)
+    assert float(renderer.losses(out, torch.zeros(256, 3))["persistence"]) == pytest.approx(
+        float(out.terms["persistence"]))
+
+
 def test_training_terms_and_their_weights():
     """Each term at a known value: with equal densities the share is 1/2 everywhere, so the visibility-weighted
     entropy is H(2^-k) times the mean opacity; the area term is the mean mask, the mask entropy H(mask^k)."""
