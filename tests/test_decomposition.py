@@ -271,9 +271,8 @@ def test_own_colour_error_prefers_the_opaque_object_to_a_faint_darker_layer_over
     """Two fits of one pixel (colour ``t = (0.6, 0.7, 0.8)``) over a white background: the object opaque in its
     own colour (``m = 1``, ``C_d = t``), and a layer half as opaque and darker (``m = 1/2``, ``C_d = t - 1/2``,
     own colour ``2 t - 1``) with the white showing through the rest. Both render ``t``; the term is 0 for the
-    first and ``|C_d - t / 2|^2`` for the second. Its gradient moves
-    the premultiplied colour towards ``m t`` and never the mask (held fixed); a layer that covers nothing pays
-    nothing."""
+    first and ``|C_d - t / 2|^2`` for the second. Its gradient moves the premultiplied colour towards ``m t`` and
+    never the mask (held fixed); a layer that covers nothing pays nothing."""
     target = torch.tensor([[0.6, 0.7, 0.8]])
     opaque = own_colour_error(target.clone(), torch.ones(1, 1), target)
     assert float(opaque) == pytest.approx(0.0, abs=1e-12)
