@@ -119,7 +119,7 @@ class DecomposedField(RadianceField):
         times = require_times(times, "the decomposition model")
         with torch.set_grad_enabled(torch.is_grad_enabled() and not self.static_frozen):
             static = self.static(positions, viewdirs)
-        dynamic = self._dynamic(positions, viewdirs, times)
+        dynamic, where = self._dynamic(positions, viewdirs, times)
         static_rgb = static.rgb
         extras = {"static_density": static.density, "dynamic_density": dynamic.density, "dynamic_rgb": dynamic.rgb}
         if self.shadow:
@@ -127,7 +127,7 @@ class DecomposedField(RadianceField):
             static_rgb = static_rgb * (1 - extras["shadow"][..., None])
         extras["static_rgb"] = static_rgb
         if self.persistence and torch.is_grad_enabled():  # the dynamic density at another, random time
-            extras["dynamic_density_elsewhen"] = self.dynamic.density(positions, torch.rand_like(times))
+            extras["dynamic_density_elsewhen"] = self._density_elsewhen(positions, times, where)
         sigma_s = static.density
         if self.static_apart and torch.is_grad_enabled():
             sigma_s, static_rgb = sigma_s.detach(), static_rgb.detach()
@@ -150,15 +150,24 @@ class DecomposedField(RadianceField):
         dynamic = self.dynamic.density(positions[where], None if times is None else times[where])
         return static.index_put((where,), dynamic, accumulate=True), static[..., None]
 
-    def _dynamic(self, positions: Tensor, viewdirs: Tensor, times: Tensor) -> FieldOutput:
-        """The dynamic field at ``positions [N, 3]``; with ``dynamic_sparse`` looked up only inside its grid's
-        occupied cells, empty (density and colour 0) elsewhere."""
+    def _dynamic(self, positions: Tensor, viewdirs: Tensor, times: Tensor) -> tuple[FieldOutput, Tensor | None]:
+        """The dynamic field at ``positions [N, 3]``, and where it was looked up (``[N]`` bool, None: everywhere);
+        with ``dynamic_sparse`` only inside its grid's occupied cells, empty (density and colour 0) elsewhere."""
         if not self.dynamic_sparse:
-            return self.dynamic(positions, viewdirs, times)
+            return self.dynamic(positions, viewdirs, times), None
         where = self.dynamic_grid.query(positions, times)
         inside = self.dynamic(positions[where], viewdirs[where], times[where])
         return FieldOutput(density=scattered(inside.density, where), rgb=scattered(inside.rgb, where),
-                           extras={name: scattered(value, where) for name, value in inside.extras.items()})
+                           extras={name: scattered(value, where) for name, value in inside.extras.items()}), where
+
+    def _density_elsewhen(self, positions: Tensor, times: Tensor, where: Tensor | None) -> Tensor:
+        """The dynamic density ``[N]`` at a random time of the clip, one per sample (the persistence term's). Where
+        the dynamic field counts as empty at the sample's own time (``where`` False) it is 0 without a lookup: the
+        term takes the smaller of the two densities, 0 there either way."""
+        other = torch.rand_like(times)
+        if where is None:
+            return self.dynamic.density(positions, other)
+        return scattered(self.dynamic.density(positions[where], other[where]), where)
 
     def before_step(self, progress: float) -> None:
         self.static.before_step(progress)

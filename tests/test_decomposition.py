@@ -775,6 +775,29 @@ def test_a_dynamic_occupancy_grid_looks_the_dynamic_field_up_only_where_it_holds
     torch.testing.assert_close(field(points, dirs, times).density, full)
 
 
+def test_the_persistence_term_looks_the_dynamic_field_up_again_only_inside_its_grid_and_is_the_same():
+    """With the dynamic grid in use, the second lookup at a random time is made only where the dynamic field was
+    looked up at the sample's own time; elsewhere its density is 0 at that time, so the term's min is 0 either
+    way: the term equals the one with the second lookup everywhere (the same random times), at fewer lookups."""
+    static, dynamic = BlobField((0.0, 0.0, 0.5), 2.0, (0.2, 0.4, 0.6)), CountingBlob((0.5, 0.5, -0.5), 8.0, (1., 0., 0.))
+    grid = OccupancyGrid(BOX, 8, dilate=True)
+    field = DecomposedField(static, dynamic, persistence=True, dynamic_grid=grid)
+    grid.update(dynamic.density, step_size=0.05)
+    points = torch.rand(4000, 3, generator=torch.Generator().manual_seed(0)) * 2 - 1
+    dirs, times = torch.nn.functional.normalize(torch.ones(4000, 3), dim=-1), torch.full((4000, 1), 0.4)
+    inside = grid.query(points)
+    torch.manual_seed(1)
+    dynamic.looked_up = 0
+    sparse = field(points, dirs, times).extras
+    assert dynamic.looked_up == 2 * int(inside.sum())  # at the sample's time and at another, inside only
+    torch.manual_seed(1)
+    other = torch.rand_like(times)  # the random times the lookup drew
+    everywhere = dynamic.density(points, other)
+    term = torch.minimum(sparse["dynamic_density"], sparse["dynamic_density_elsewhen"])
+    torch.testing.assert_close(term, torch.minimum(sparse["dynamic_density"], everywhere))
+    assert torch.all(sparse["dynamic_density_elsewhen"][~inside] == 0)
+
+
 def test_the_dynamic_grid_is_probed_with_the_dynamic_field_and_used_from_its_start_fraction():
     """``dynamic_occupancy``: a grid at half the renderer's resolution; each refresh probes it with the dynamic
     density; the dynamic field is looked up sparsely only from ``dynamic_sparse_from`` on; the shadow, which
