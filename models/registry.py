@@ -106,6 +106,20 @@ def _occupancy_settings(values: dict) -> dict:
                 render_steps_per_cell=values.get("render_steps_per_cell"))
 
 
+# DecompositionLoss fields whose preset key has another name (the weights end in _weight there)
+LOSS_WEIGHT_KEYS = {"entropy": "entropy_weight", "dynamic_area": "dynamic_area_weight",
+                    "persistence": "persistence_weight", "mask_entropy": "mask_entropy_weight", "veil": "veil_weight"}
+
+
+def _decomposition_loss(values: dict, shadow: bool) -> DecompositionLoss:
+    """The decomposition's loss weights from its resolved settings: each DecompositionLoss field from the preset
+    key of the same name (LOSS_WEIGHT_KEYS where renamed), the dataclass default where a run's saved settings
+    predate it; the shadow penalty only with the shadow field (the preset's ``shadow`` is the field's switch)."""
+    names = {f.name: LOSS_WEIGHT_KEYS.get(f.name, f.name) for f in fields(DecompositionLoss) if f.name != "shadow"}
+    return DecompositionLoss(**{name: values[key] for name, key in names.items() if key in values},
+                             shadow=values["shadow_weight"] if shadow else 0.0)
+
+
 def _decomposition(values: dict, aabb: Tensor) -> nn.Module:
     """D²NeRF's two fields (static fast planes + a space-time plane field, or with ``dynamic_deformation`` a
     canonical plane field seen through a grid deformation, fastdef's) through one occupancy grid."""
@@ -134,25 +148,7 @@ def _decomposition(values: dict, aabb: Tensor) -> nn.Module:
             raise InputError("decomp's dynamic_shares_space needs the space-time dynamic field; with "
                              "dynamic_deformation or dynamic_track set, turn it off")
         dynamic.share_space_planes(static)
-    loss = DecompositionLoss(entropy=values["entropy_weight"], entropy_skew=values["entropy_skew"],
-                             entropy_ramp=values["entropy_ramp"], dynamic_area=values["dynamic_area_weight"],
-                             dynamic_area_until=values.get("dynamic_area_until", 1.0),
-                             dynamic_area_saturation=values.get("dynamic_area_saturation"),
-                             dynamic_colour_smoothness=values.get("dynamic_colour_smoothness", 0.0),
-                             dynamic_colour_jitter=values.get("dynamic_colour_jitter", 0.0),
-                             dynamic_own_colour=values.get("dynamic_own_colour", 0.0),
-                             dynamic_own_colour_power=values.get("dynamic_own_colour_power", 0.0),
-                             dynamic_own_colour_from=values.get("dynamic_own_colour_from", 0.0),
-                             dynamic_own_colour_margin=values.get("dynamic_own_colour_margin", 0.0),
-                             shadow=values["shadow_weight"] if shadow else 0.0,
-                             persistence=values["persistence_weight"], mask_entropy=values["mask_entropy_weight"],
-                             mask_entropy_skew=values["mask_entropy_skew"], veil=values["veil_weight"],
-                             veil_from=values["veil_from"],
-                             static_delay=values["static_delay"], robust_static=values["robust_static"],
-                             robust_until=values["robust_until"], robust_patch=values["robust_patch"],
-                             robust_share=values["robust_share"], robust_release=values["robust_release"],
-                             robust_final=values["robust_final"],
-                             dynamic_sparse_from=values.get("dynamic_sparse_from", 0.0))
+    loss = _decomposition_loss(values, shadow)
     # the dynamic field's own grid, half the renderer's resolution (a probe of every cell costs an eighth), its
     # cells dilated by one: what moves is looked up with a margin around where it was seen; with
     # dynamic_threshold, a cell is empty below that opacity a step (else the renderer's grid's rule);
